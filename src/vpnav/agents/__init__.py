@@ -1,0 +1,1 @@
+"""Agents: objects that map observations to actions (random, oracle, follower, VPNet)."""

@@ -1,0 +1,1 @@
+"""Benchmarks behind 'vpnav bench ...': each prints what it measured."""

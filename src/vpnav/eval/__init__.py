@@ -1,0 +1,1 @@
+"""Evaluation: R2R metrics, the evaluation runner, reports (tables, pictures)."""

@@ -1,0 +1,1 @@
+"""Neural models, one readable file each (VPNet)."""

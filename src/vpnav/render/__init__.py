@@ -1,0 +1,1 @@
+"""Embree ray casting: egocentric views at any pose, 36-view panoramas, top-view floor maps."""

@@ -1,0 +1,1 @@
+"""Training: configs, the BC + DAgger loop, checkpoints, DDP."""

@@ -1,0 +1,1 @@
+"""Scenes and navigation graphs: procedural houses, real scan meshes, MP3D connectivity."""
