@@ -10,8 +10,6 @@ from vpnav.errors import VpnavError
 
 # Each module defines register(subparsers), adding its subcommand(s) with set_defaults(func=...).
 COMMAND_MODULES = (
-    "vpnav.cli.synth",
-    "vpnav.cli.render",
     "vpnav.cli.bench",
 )
 
