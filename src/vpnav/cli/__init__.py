@@ -12,6 +12,7 @@ from vpnav.errors import VpnavError
 COMMAND_MODULES = (
     "vpnav.cli.synth",
     "vpnav.cli.bench",
+    "vpnav.cli.metrics",
 )
 
 

@@ -1,16 +1,21 @@
-"""Episodes: R2R-schema files (R2R, PREVALENT, ScaleVLN, VPN-Synth) and R2R-CE continuous episodes."""
+"""Episodes: R2R-schema files (R2R, PREVALENT, ScaleVLN, VPN-Synth), R2R-CE continuous episodes, and the
+sampling of VPN-Synth episodes and splits from navigation graphs."""
 
 from __future__ import annotations
 
 import gzip
 import json
 import os
+import zlib
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from vpnav.errors import VpnavError
+from vpnav.world.graph import NavGraph
 
 
 @dataclass
@@ -120,3 +125,160 @@ def _read_json_any(path: str | os.PathLike, what: str):
             return json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
         raise VpnavError(f"{what} {path} cannot be read as JSON: {e}") from None
+
+
+# --- sampling VPN-Synth episodes -------------------------------------------------------------------
+
+SPLITS = ("train", "val_seen", "val_unseen", "test", "aug_in", "aug_out")
+"""Every episode split, in the order their path_id blocks are laid out."""
+
+DEFAULT_EPISODES_PER_SCENE = {"train": 40, "val_seen": 8, "val_unseen": 40, "test": 40, "aug_in": 120, "aug_out": 60}
+"""Episodes sampled per scene for each split (a scene gives fewer when it has too few valid start/goal pairs)."""
+
+SPLIT_SCENES = {"train": "train", "val_seen": "train", "aug_in": "train",
+                "val_unseen": "val_unseen", "test": "test", "aug_out": "aug_out"}
+"""The scene group each split samples from: val_seen and aug_in reuse the train scenes, as R2R and PREVALENT do."""
+
+PATH_ID_BLOCK = 1_000_000
+"""Split k of SPLITS numbers its episodes from k * PATH_ID_BLOCK, so path_ids are unique across splits."""
+
+
+def hop_counts(graph: NavGraph, max_hops: int | None = None) -> np.ndarray:
+    """(N, N) number of edges on the shortest path `graph.shortest_path(i, j)` follows; -1 where unreachable.
+
+    Walks the predecessor matrix level by level (one vectorised gather per level). With `max_hops`, paths of
+    more edges are left at -1.
+    """
+    pred = graph.predecessors
+    n = len(graph)
+    hops = np.full((n, n), -1, dtype=np.int64)
+    hops[np.arange(n), np.arange(n)] = 0
+    has_parent = pred >= 0
+    parent = np.where(has_parent, pred, 0)
+    for level in range(1, (n if max_hops is None else max_hops) + 1):
+        reached = has_parent & (hops < 0) & (np.take_along_axis(hops, parent, axis=1) == level - 1)
+        if not reached.any():
+            break
+        hops[reached] = level
+    return hops
+
+
+def sample_pairs(graph: NavGraph, count: int, rng: np.random.Generator, min_len: int = 4, max_len: int = 7,
+                 min_dist: float = 5.0, max_dist: float = 20.0) -> np.ndarray:
+    """Up to `count` random (start, goal) index pairs whose shortest path has min_len..max_len viewpoints and
+    min_dist..max_dist metres, as a (K, 2) array in random order.
+
+    No two pairs share the same two endpoints, in either direction, so the first rows and any later rows of
+    one draw are disjoint sets. Fewer than `count` rows come back when the graph has too few valid pairs.
+    """
+    dist = graph.distances
+    hops = hop_counts(graph, max_len - 1)
+    inc = graph.included
+    valid = (inc[:, None] & inc[None, :] & (hops >= min_len - 1) & (hops <= max_len - 1)
+             & (dist >= min_dist) & (dist <= max_dist))
+    starts, goals = np.nonzero(valid)
+    order = rng.permutation(len(starts))
+    starts, goals = starts[order], goals[order]
+    endpoints = np.minimum(starts, goals) * len(graph) + np.maximum(starts, goals)
+    _, first = np.unique(endpoints, return_index=True)
+    keep = np.sort(first)[:count]
+    return np.stack([starts[keep], goals[keep]], axis=1)
+
+
+def episodes_from_pairs(graph: NavGraph, pairs: np.ndarray, rng: np.random.Generator,
+                        first_path_id: int = 0) -> list[Episode]:
+    """One episode per (start, goal) row: the shortest path, its length (rounded to cm as R2R), a random start
+    heading in [0, 2 pi) and consecutive path_ids from `first_path_id`. Instructions stay empty."""
+    headings = rng.uniform(0.0, 2.0 * np.pi, size=len(pairs))
+    episodes = []
+    for k, (start, goal) in enumerate(pairs):
+        path = [graph.ids[i] for i in graph.shortest_path(int(start), int(goal))]
+        episodes.append(Episode(first_path_id + k, graph.scan, path, float(headings[k]),
+                                round(float(graph.distances[start, goal]), 2)))
+    return episodes
+
+
+def sample_episodes(graph: NavGraph, count: int, rng: np.random.Generator, min_len: int = 4, max_len: int = 7,
+                    min_dist: float = 5.0, max_dist: float = 20.0, first_path_id: int = 0) -> list[Episode]:
+    """Up to `count` episodes along shortest paths between random included viewpoints of `graph`.
+
+    Each path has min_len..max_len viewpoints and min_dist..max_dist metres; no two episodes share their two
+    endpoints. A graph with fewer valid pairs gives fewer episodes (the caller reports the shortfall).
+    """
+    pairs = sample_pairs(graph, count, rng, min_len, max_len, min_dist, max_dist)
+    return episodes_from_pairs(graph, pairs, rng, first_path_id)
+
+
+def scene_rng(seed: int, group: str, scan: str) -> np.random.Generator:
+    """The generator of one scene within one scene group: independent of the other scenes in the build."""
+    return np.random.default_rng([seed, zlib.crc32(group.encode()), zlib.crc32(scan.encode())])
+
+
+def make_splits(graphs_by_group: Mapping[str, Iterable[NavGraph]], seed: int,
+                per_scene: Mapping[str, int] | None = None, min_len: int = 4, max_len: int = 7,
+                min_dist: float = 5.0, max_dist: float = 20.0) -> dict[str, list[Episode]]:
+    """Episodes of every split in SPLITS, sampled per scene as R2R splits its data.
+
+    `graphs_by_group` maps a scene group ("train", "val_unseen", "test", "aug_out"; a missing group gives empty
+    splits) to its graphs. Each split samples from the group in SPLIT_SCENES: train, val_seen and aug_in share
+    the train scenes and take disjoint start/goal pairs of one draw per scene (train first, so a small scene
+    shortens aug_in before train). `per_scene` overrides DEFAULT_EPISODES_PER_SCENE; the path limits are those
+    of sample_pairs. Deterministic by `seed`; each scene's episodes
+    depend only on the seed, its group and its scan name. path_ids of split k start at k * PATH_ID_BLOCK.
+    """
+    counts = {**DEFAULT_EPISODES_PER_SCENE, **(per_scene or {})}
+    unknown = set(counts) - set(SPLITS)
+    if unknown:
+        raise VpnavError(f"unknown split(s) {sorted(unknown)}; the splits are {', '.join(SPLITS)}")
+    unknown = set(graphs_by_group) - set(SPLIT_SCENES.values())
+    if unknown:
+        raise VpnavError(f"unknown scene group(s) {sorted(unknown)}; expected {sorted(set(SPLIT_SCENES.values()))}")
+    splits: dict[str, list[Episode]] = {name: [] for name in SPLITS}
+    for group, graphs in graphs_by_group.items():
+        group_splits = [name for name in SPLITS if SPLIT_SCENES[name] == group]
+        for graph in tqdm(list(graphs), desc=f"episodes ({group} scenes)", disable=None):
+            rng = scene_rng(seed, group, graph.scan)
+            total = sum(counts[name] for name in group_splits)
+            pairs = sample_pairs(graph, total, rng, min_len, max_len, min_dist, max_dist)
+            begin = 0
+            for name in group_splits:
+                chunk = pairs[begin:begin + counts[name]]
+                begin += len(chunk)
+                first_id = SPLITS.index(name) * PATH_ID_BLOCK + len(splits[name])
+                splits[name] += episodes_from_pairs(graph, chunk, rng, first_id)
+    for name, episodes in splits.items():
+        if len(episodes) > PATH_ID_BLOCK:
+            raise VpnavError(f"split {name} has {len(episodes)} episodes, more than its {PATH_ID_BLOCK} path_ids")
+    return splits
+
+
+# --- validation ----------------------------------------------------------------------------------------
+
+def validate_episodes(episodes: Iterable[Episode], graphs: Mapping[str, NavGraph]) -> list[str]:
+    """Problems of episodes against their graphs, one line each: unknown scan, empty path, a viewpoint not in
+    the scan, consecutive viewpoints that are not connected. `graphs` may be a GraphStore. Empty when valid."""
+    problems = []
+    for episode in episodes:
+        where = f"episode {episode.path_id} (scan {episode.scan})"
+        try:
+            graph = graphs[episode.scan]
+        except KeyError:
+            problems.append(f"{where}: unknown scan")
+            continue
+        except VpnavError as e:
+            problems.append(f"{where}: {e}")
+            continue
+        if not episode.path:
+            problems.append(f"{where}: empty path")
+            continue
+        unknown = [v for v in episode.path if v not in graph.index]
+        if unknown:
+            problems.append(f"{where}: viewpoint(s) not in the scan: {', '.join(dict.fromkeys(unknown))}")
+            continue
+        idx = np.array([graph.index[v] for v in episode.path])
+        a, b = idx[:-1], idx[1:]
+        broken = np.flatnonzero((a != b) & ~graph.edge_mask[a, b])
+        if len(broken):
+            jumps = ", ".join(f"{graph.ids[a[k]]} -> {graph.ids[b[k]]}" for k in broken)
+            problems.append(f"{where}: consecutive viewpoints not connected: {jumps}")
+    return problems
