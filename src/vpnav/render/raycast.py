@@ -90,7 +90,7 @@ class Renderer:
         tri = vertices[faces].astype(np.float64)
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        # Row F is the "no hit" entry: zero normal, zero plane offset, black colour.
+        # The last row (index F, also reached as -1) is the "no hit" entry: zero normal and plane, black.
         num_faces = len(faces)
         self._normals = np.zeros((num_faces + 1, 3), np.float32)
         self._normals[:num_faces] = normals
@@ -109,16 +109,17 @@ class Renderer:
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """First hits of rays (n, 3) float32: face index (-1 = miss), ray parameter t (0 = miss) and n . d.
 
-        `t` is in units of the direction's length, so a unit direction gives metres.
+        `t` is in units of the direction's length (metres for unit directions); it comes from the hit face's
+        plane, which is cheaper than asking Embree for its own distance output.
         """
         face = self.raw_first_hit(origins, directions)
-        row = np.where(face >= 0, face, self.num_faces)
-        normals = self._normals[row]
+        normals = np.take(self._normals, face, axis=0)  # face -1 takes the zero "no hit" row
         n_dot_d = np.einsum("ij,ij->i", normals, directions)
-        n_dot_o = np.einsum("ij,ij->i", normals, origins)
+        t = np.take(self._plane, face)
+        t -= np.einsum("ij,ij->i", normals, origins)
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (self._plane[row] - n_dot_o) / n_dot_d
-        t = np.where(face >= 0, np.maximum(t, 0.0), 0.0).astype(np.float32)
+            t /= n_dot_d
+        np.fmax(t, 0.0, out=t)  # misses are 0 / 0 = nan, which fmax turns into 0
         return face, t, n_dot_d
 
     # --- views ----------------------------------------------------------------------------------
@@ -157,13 +158,19 @@ class Renderer:
         directions = np.matmul(cam[None], frames).reshape(-1, 3)
         origins = np.repeat(positions.astype(np.float32), pixels, axis=0)
         face, depth, n_dot_d = self.cast(origins, directions)
-        ray_length = np.tile(np.linalg.norm(cam, axis=1), n)
-        distance = depth * ray_length
-        gain = (AMBIENT + (1.0 - AMBIENT) * np.abs(n_dot_d) / ray_length) / (
-            1.0 + np.square(distance / ATTENUATION_DISTANCE)
-        )
-        rows = np.where(face >= 0, face, self.num_faces)
-        rgb = (self._colors[rows] * gain[:, None] + 0.5).astype(np.uint8)
+        # Shading per pixel, with the per-pixel ray length broadcast over the views.
+        ray_length = np.linalg.norm(cam, axis=1)
+        distance = depth.reshape(n, pixels) * ray_length
+        distance *= 1.0 / ATTENUATION_DISTANCE
+        np.square(distance, out=distance)
+        distance += 1.0
+        gain = np.abs(n_dot_d).reshape(n, pixels)
+        gain *= (1.0 - AMBIENT) / ray_length
+        gain += AMBIENT
+        gain /= distance
+        rgb = np.take(self._colors, face, axis=0)
+        rgb *= gain.reshape(-1, 1)
+        rgb = rgb.astype(np.uint8)
         return View(rgb.reshape(n, height, width, 3), depth.reshape(n, height, width))
 
     def render(self, position: np.ndarray, heading: float, elevation: float, vfov_deg: float,
