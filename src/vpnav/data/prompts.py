@@ -1,0 +1,479 @@
+"""Visual prompts: a trajectory drawn with green arrows on top-view floor maps, cropped, one image per floor.
+
+The pipeline for one floor run (maximal sequence of consecutive waypoints on one floor), following the paper:
+  1. draw arrows between consecutive waypoints (colour (0, 255, 0), 2 px, anti-aliased, tip 0.15 of the
+     arrow, each arrow shortened by 9 px at both ends) and, for forms c/d, numbered waypoint dots;
+  2. trajectory-centred square crop: side = max(w, h) + 60 px around the waypoints' bounding box, clamped
+     to the image (form a skips this step and keeps the whole floor map);
+  3. tight crop to the bounding box of the pixels whose grey value is above 1 (computed with the drawing);
+  4. resize to S x S (box prefilter when shrinking by 3x or more, then bilinear: see `resize_square`).
+
+Forms (the paper's ablation of prompt types): a = whole map + lines, b = cropped map without marks,
+c = cropped + numbered dots, d = cropped + lines + numbered dots, e = cropped + lines (the default).
+
+Decisions beyond the paper:
+- Floors: a path is split into maximal runs on one floor, in traversal order (Order-Aware Floor
+  Concatenation), so up the stairs and back down gives floors [0, 1, 0]. No arrow is drawn for the step that
+  changes floor; each run is drawn on its own floor's map.
+- A run with one waypoint (a floor the path only touches) gets a green ring of radius 6 px around it in the
+  forms with lines, so every image shows where the path is on that floor.
+- A step shorter than 36 px is shortened by a quarter of its length at each end instead of 9 px, so it
+  stays visible.
+- Numbered dots are red (255, 0, 0) discs of radius 7 px with a white number; numbers count the waypoints of
+  the whole path from 1, continuing across floors.
+- Arrows are drawn on the crop only (plus a margin that holds every arrow head), which gives exactly the
+  pixels of drawing on the whole map and cropping after, at a fraction of the cost.
+- Rotation augmentation is np.rot90 of the final S x S images (counter-clockwise by `rotation` degrees); it is
+  exact and cheap and makes precomputed and on-the-fly prompts identical.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vpnav.data.episodes import ContinuousEpisode, Episode
+from vpnav.data.maps import MapFrame, MapStore, ScanMaps
+from vpnav.errors import VpnavError
+
+FORMS = ("a", "b", "c", "d", "e")
+DEFAULT_FORM = "e"
+DEFAULT_SIZE = 224
+ROTATIONS = (0, 90, 180, 270)
+INDEX_FILE = "index.json"
+
+ARROW_COLOR = (0, 255, 0)
+ARROW_THICKNESS = 2
+ARROW_TIP = 0.15
+ARROW_SHORTEN = 9.0
+CROP_MARGIN = 60
+RING_RADIUS = 6
+DOT_COLOR = (255, 0, 0)
+DOT_TEXT_COLOR = (255, 255, 255)
+DOT_RADIUS = 7
+GREY_THRESHOLD = 1
+SHIFT = 4  # cv2 drawing works in fixed point with 4 fractional bits (1/16 px)
+_ONE = 1 << SHIFT
+
+Waypoint = tuple[int, tuple[float, float]]  # (floor index, (u, v) pixel)
+
+
+@dataclass(frozen=True)
+class PromptImage:
+    """One prompt image: S x S x 3 uint8 RGB, and the floor it shows."""
+
+    image: np.ndarray
+    floor: int
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Perturbations of a prompt: salt-and-pepper ratio, first arrow removed, end-point jitter sigma (px)."""
+
+    salt_pepper: float = 0.0
+    drop_first: bool = False
+    jitter: float = 0.0
+
+    @property
+    def redraws(self) -> bool:
+        """Whether the noise changes the drawing itself (not only the final pixels)."""
+        return self.drop_first or self.jitter > 0
+
+
+def parse_noise(text: str | None) -> Noise:
+    """Parse a noise spec: "salt-pepper:P", "drop-first", "jitter:SIGMA", comma-separated, or "none"."""
+    if text is None or text.strip().lower() in ("", "none"):
+        return Noise()
+    salt, drop, jitter = 0.0, False, 0.0
+    for part in text.split(","):
+        name, _, value = part.strip().partition(":")
+        try:
+            if name == "salt-pepper" and value:
+                salt = float(value)
+                if not 0.0 <= salt <= 1.0:
+                    raise ValueError("the ratio must lie in [0, 1]")
+            elif name == "jitter" and value:
+                jitter = float(value)
+                if not (jitter >= 0 and np.isfinite(jitter)):
+                    raise ValueError("sigma must be a non-negative number of pixels")
+            elif name == "drop-first" and not value:
+                drop = True
+            else:
+                raise ValueError("expected salt-pepper:P, drop-first or jitter:SIGMA")
+        except ValueError as e:
+            raise VpnavError(f"bad noise spec {part.strip()!r} in {text!r}: {e}") from None
+    return Noise(salt, drop, jitter)
+
+
+def floor_runs(waypoints: Sequence[Waypoint]) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Split waypoints into maximal same-floor runs in traversal order: [(floor, (n, 2) pixels, indices)]."""
+    runs: list[tuple[int, list, list]] = []
+    for i, (floor, uv) in enumerate(waypoints):
+        if not runs or runs[-1][0] != floor:
+            runs.append((floor, [], []))
+        runs[-1][1].append(uv)
+        runs[-1][2].append(i)
+    return [(f, np.asarray(p, dtype=np.float64).reshape(-1, 2), np.asarray(ix)) for f, p, ix in runs]
+
+
+def crop_box(points: np.ndarray, width: int, height: int) -> tuple[int, int, int, int]:
+    """The trajectory crop (x0, y0, x1, y1), half-open: side max(w, h) + 60 centred on the points, clamped.
+
+    The box of `side` pixel indices is the one whose centre, x0 + (side - 1) / 2, is nearest the centre of the
+    points' bounding box (with symmetric rounding, so the box turns exactly with the image under np.rot90).
+    """
+    lo, hi = points.min(0), points.max(0)
+    side = int(np.round((hi - lo).max())) + CROP_MARGIN
+    x0, y0 = (int(c) for c in np.round((lo + hi) / 2 - (side - 1) / 2))
+    return max(x0, 0), max(y0, 0), min(x0 + side, width), min(y0 + side, height)
+
+
+def nonblack_box(image: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Bounding box (x0, y0, x1, y1) of the pixels with grey value above 1, or None if there are none."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    x, y, w, h = cv2.boundingRect((grey > GREY_THRESHOLD).view(np.uint8))
+    return None if w == 0 or h == 0 else (x, y, x + w, y + h)
+
+
+def resize_square(image: np.ndarray, size: int) -> np.ndarray:
+    """Resize to size x size: bilinear, after an odd box blur of about the shrink factor when it is 3x or more.
+
+    The box prefilter stands in for area averaging (cv2.INTER_AREA costs 5x more at non-integer factors), so
+    2 px strokes survive a strong shrink instead of breaking up.
+    """
+    h, w = image.shape[:2]
+    kx, ky = (2 * int(f // 2) + 1 for f in (w / size, h / size))
+    if kx > 1 or ky > 1:
+        image = cv2.blur(image, (kx, ky))
+    if (h, w) == (size, size):
+        return np.array(image)
+    return cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
+
+
+def rotate_prompts(prompts: list[PromptImage], rotation: int) -> list[PromptImage]:
+    """Rotate every image of an episode counter-clockwise by `rotation` degrees (0, 90, 180 or 270)."""
+    if rotation not in ROTATIONS:
+        raise VpnavError(f"prompt rotation must be one of {ROTATIONS} degrees, got {rotation}")
+    if rotation == 0:
+        return prompts
+    code = _CV2_ROTATIONS[rotation]
+    return [PromptImage(cv2.rotate(p.image, code), p.floor) for p in prompts]
+
+
+# cv2.rotate gives the pixels of np.rot90(image, rotation // 90) at a fraction of the cost of copying that view
+_CV2_ROTATIONS = {90: cv2.ROTATE_90_COUNTERCLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_CLOCKWISE}
+
+
+def salt_and_pepper(image: np.ndarray, ratio: float, rng: np.random.Generator) -> np.ndarray:
+    """Set round(ratio * pixels) distinct pixels to black (half) or white (the other half)."""
+    h, w = image.shape[:2]
+    count = int(round(ratio * h * w))
+    if count == 0:
+        return image
+    flat = image.reshape(h * w, -1).copy()
+    chosen = rng.choice(h * w, size=count, replace=False)
+    flat[chosen[: count // 2]] = 0
+    flat[chosen[count // 2:]] = 255
+    return flat.reshape(image.shape)
+
+
+def _shortened(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The arrow from p to q, pulled back by 9 px (a quarter of short steps) at both ends."""
+    d = q - p
+    length = float(np.hypot(*d))
+    if length == 0:
+        return p, q
+    cut = min(ARROW_SHORTEN, length / 4)
+    return p + d * (cut / length), q - d * (cut / length)
+
+
+def _fixed(point: np.ndarray, origin: np.ndarray) -> tuple[int, int]:
+    """A pixel position as cv2 fixed-point coordinates relative to the canvas origin."""
+    x, y = np.round((point - origin) * _ONE).astype(np.int64)
+    return int(x), int(y)
+
+
+def _draw_marks(canvas: np.ndarray, origin: np.ndarray, arrows: list[tuple[np.ndarray, np.ndarray]],
+                rings: list[np.ndarray], dots: list[tuple[np.ndarray, int]]) -> None:
+    """Draw arrows, single-waypoint rings and numbered dots (in global pixels) onto canvas at `origin`."""
+    for a, b in arrows:
+        cv2.arrowedLine(canvas, _fixed(a, origin), _fixed(b, origin), ARROW_COLOR, ARROW_THICKNESS,
+                        cv2.LINE_AA, SHIFT, ARROW_TIP)
+    for c in rings:
+        cv2.circle(canvas, _fixed(c, origin), RING_RADIUS * _ONE, ARROW_COLOR, ARROW_THICKNESS, cv2.LINE_AA, SHIFT)
+    for c, number in dots:
+        cv2.circle(canvas, _fixed(c, origin), DOT_RADIUS * _ONE, DOT_COLOR, -1, cv2.LINE_AA, SHIFT)
+        text = str(number)
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)
+        x, y = np.round(c - origin).astype(int)
+        cv2.putText(canvas, text, (int(x - tw // 2), int(y + th // 2)), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    DOT_TEXT_COLOR, 1, cv2.LINE_AA)
+
+
+def render_floor(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarray, form: str = DEFAULT_FORM,
+                 size: int = DEFAULT_SIZE, skip_first_arrow: bool = False, full_canvas: bool = False) -> np.ndarray:
+    """One floor run's prompt image (size x size x 3 uint8) from its map and (n, 2) waypoint pixels.
+
+    `numbers` are the waypoints' 1-based numbers in the whole path (for the dots of forms c/d).
+    `full_canvas` draws on a copy of the whole map before cropping (the definition; slower); the default draws
+    on the crop plus a margin holding every mark, which gives the same pixels.
+    """
+    height, width = floor_image.shape[:2]
+    lines, with_dots = form in ("a", "d", "e"), form in ("c", "d")
+    arrows = [_shortened(points[i], points[i + 1]) for i in range(len(points) - 1)] if lines else []
+    if skip_first_arrow:
+        arrows = arrows[1:]
+    rings = [points[0]] if lines and len(points) == 1 else []
+    dots = list(zip(points, numbers.tolist(), strict=True)) if with_dots else []
+
+    box = (0, 0, width, height) if form == "a" else crop_box(points, width, height)
+    if full_canvas or form == "a":
+        canvas_box = (0, 0, width, height)
+    else:
+        longest = max((float(np.hypot(*(b - a))) for a, b in arrows), default=0.0)
+        pad = int(np.ceil(ARROW_TIP * longest)) + 2 * DOT_RADIUS + ARROW_THICKNESS + 2
+        canvas_box = (max(box[0] - pad, 0), max(box[1] - pad, 0), min(box[2] + pad, width), min(box[3] + pad, height))
+    cx0, cy0, cx1, cy1 = canvas_box
+    canvas = floor_image[cy0:cy1, cx0:cx1].copy()
+    if arrows or rings or dots:
+        _draw_marks(canvas, np.array([cx0, cy0], dtype=np.float64), arrows, rings, dots)
+    crop = canvas[box[1] - cy0: box[3] - cy0, box[0] - cx0: box[2] - cx0]
+    tight = nonblack_box(crop)
+    if tight is not None:
+        crop = crop[tight[1]: tight[3], tight[0]: tight[2]]
+    return resize_square(crop, size)
+
+
+def draw_prompt(floor_images: dict[int, np.ndarray], waypoints: Sequence[Waypoint], form: str = DEFAULT_FORM,
+                size: int = DEFAULT_SIZE, rotation: int = 0, noise: Noise | None = None,
+                rng: np.random.Generator | None = None, episode: str = "prompt") -> list[PromptImage]:
+    """An episode's prompt images, one per floor run in traversal order.
+
+    `waypoints` are (floor, (u, v)) in the floor maps' pixels (viewpoints or metric points already projected).
+    `noise` is applied with `rng` (default: np.random.default_rng(0)): jitter moves every waypoint by
+    N(0, sigma) px before drawing, drop-first leaves out the path's first arrow, salt-and-pepper is applied to
+    the final images; rotation comes last.
+    """
+    if form not in FORMS:
+        raise VpnavError(f"{episode}: unknown prompt form {form!r} (expected one of {', '.join(FORMS)})")
+    if len(waypoints) < 2:
+        raise VpnavError(f"{episode}: a prompt needs a path of at least 2 waypoints, got {len(waypoints)}")
+    noise = noise or Noise()
+    rng = rng if rng is not None else np.random.default_rng(0)
+    runs = floor_runs(waypoints)
+    for floor, pts, _ in runs:
+        if floor not in floor_images:
+            raise VpnavError(f"{episode}: no floor map for floor {floor}")
+        h, w = floor_images[floor].shape[:2]
+        outside = (pts[:, 0] < 0) | (pts[:, 0] > w - 1) | (pts[:, 1] < 0) | (pts[:, 1] > h - 1)
+        if outside.any():
+            u, v = pts[np.flatnonzero(outside)[0]]
+            raise VpnavError(f"{episode}: waypoint pixel ({u:.1f}, {v:.1f}) lies outside the {w}x{h} map of floor "
+                             f"{floor}")
+    if noise.jitter > 0:
+        shifts = rng.normal(0.0, noise.jitter, (len(waypoints), 2))
+        runs = [(f, _clip(pts + shifts[ix], floor_images[f]), ix) for f, pts, ix in runs]
+    first_arrow_run = next((k for k, (_, pts, _) in enumerate(runs) if len(pts) > 1), None)
+    prompts = []
+    for k, (floor, pts, ix) in enumerate(runs):
+        image = render_floor(floor_images[floor], pts, ix + 1, form, size,
+                             skip_first_arrow=noise.drop_first and k == first_arrow_run)
+        if noise.salt_pepper > 0:
+            image = salt_and_pepper(image, noise.salt_pepper, rng)
+        prompts.append(PromptImage(image, floor))
+    return rotate_prompts(prompts, rotation)
+
+
+def _clip(points: np.ndarray, image: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    return np.clip(points, 0, [w - 1, h - 1])
+
+
+# --- episodes -> waypoints ------------------------------------------------------------------------------------
+
+def episode_key(episode: Episode | ContinuousEpisode) -> str:
+    """The id prompts are stored under: the R2R path_id, or the R2R-CE episode_id."""
+    return str(episode.episode_id if isinstance(episode, ContinuousEpisode) else episode.path_id)
+
+
+def discrete_waypoints(path: Sequence[str], node2pix: dict[str, list], episode: str = "episode") -> list[Waypoint]:
+    """Viewpoint path -> (floor, (u, v)) through a scan's node2pix table {viewpoint: [[u, v], z, floor]}."""
+    waypoints = []
+    for vp in path:
+        entry = node2pix.get(vp)
+        if entry is None:
+            raise VpnavError(f"{episode}: viewpoint {vp} is missing from node2pix")
+        try:
+            (u, v), _, floor = entry
+            waypoints.append((int(floor), (float(u), float(v))))
+        except (TypeError, ValueError):
+            raise VpnavError(f"{episode}: node2pix entry of viewpoint {vp} is malformed: {entry!r}") from None
+    return waypoints
+
+
+def floor_of_heights(z: np.ndarray, floors: Sequence[dict]) -> np.ndarray:
+    """Floor index of each floor-level height: the floor whose z_floor is nearest."""
+    try:
+        levels = np.array([f["z_floor"] for f in floors], dtype=np.float64)
+        indices = np.array([f["index"] for f in floors])
+    except (KeyError, TypeError):
+        raise VpnavError("the map's floor list lacks z_floor heights (needed for metric paths)") from None
+    return indices[np.abs(np.asarray(z, dtype=np.float64)[:, None] - levels[None, :]).argmin(1)]
+
+
+def continuous_waypoints(points: np.ndarray, frame: MapFrame, floors: Sequence[dict],
+                         episode: str = "episode") -> list[Waypoint]:
+    """Metric (K, 3) floor-level points (z-up) -> (floor, (u, v)) with the map frame's metres per pixel."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise VpnavError(f"{episode}: expected a (K, 3) reference path, got shape {points.shape}")
+    if frame is None:
+        raise VpnavError(f"{episode}: the map has no meta.json frame, so metric points cannot be drawn")
+    uv = frame.to_pixels(points[:, :2])
+    fl = floor_of_heights(points[:, 2], floors)
+    return [(int(f), (float(u), float(v))) for f, (u, v) in zip(fl, uv, strict=True)]
+
+
+def episode_waypoints(episode: Episode | ContinuousEpisode, scan_maps: ScanMaps) -> list[Waypoint]:
+    """An episode's waypoints on its scan's maps (discrete via node2pix, continuous via the MapFrame)."""
+    name = f"episode {episode_key(episode)} (scan {episode.scan})"
+    if isinstance(episode, ContinuousEpisode):
+        return continuous_waypoints(episode.reference_path, scan_maps.frame, scan_maps.floors, name)
+    return discrete_waypoints(episode.path, scan_maps.node2pix, name)
+
+
+# --- taps (the tap-to-navigate page) --------------------------------------------------------------------------
+
+def prompt_from_taps(floor_image: np.ndarray, taps: Sequence[tuple[float, float]], floor: int,
+                     node2pix: dict[str, list] | None = None, mode: str = "discrete", form: str = DEFAULT_FORM,
+                     size: int = DEFAULT_SIZE) -> tuple[list[PromptImage], list[str] | np.ndarray]:
+    """A prompt from pixel positions a person tapped on one floor map.
+
+    discrete: each tap snaps to the nearest viewpoint of that floor in `node2pix` (repeated snaps collapse);
+    returns the prompt and the viewpoint ids. continuous: taps are kept as free points; returns the prompt and
+    the (n, 2) pixel points. Taps outside the map raise a VpnavError.
+    """
+    h, w = floor_image.shape[:2]
+    pts = np.asarray(taps, dtype=np.float64).reshape(-1, 2)
+    outside = (pts[:, 0] < 0) | (pts[:, 0] > w - 1) | (pts[:, 1] < 0) | (pts[:, 1] > h - 1)
+    if outside.any():
+        i = int(np.flatnonzero(outside)[0])
+        raise VpnavError(f"tap {i} at ({pts[i, 0]:.1f}, {pts[i, 1]:.1f}) lies outside the {w}x{h} map of floor {floor}")
+    if mode == "continuous":
+        return draw_prompt({floor: floor_image}, [(floor, tuple(p)) for p in pts], form, size, episode="taps"), pts
+    if mode != "discrete":
+        raise VpnavError(f"tap mode must be 'discrete' or 'continuous', got {mode!r}")
+    if not node2pix:
+        raise VpnavError("discrete taps need the scan's node2pix table")
+    ids = [vp for vp, entry in node2pix.items() if int(entry[2]) == floor]
+    if not ids:
+        raise VpnavError(f"no viewpoint of node2pix lies on floor {floor}")
+    cand = np.array([node2pix[vp][0] for vp in ids], dtype=np.float64)
+    nearest = np.linalg.norm(pts[:, None, :] - cand[None, :, :], axis=-1).argmin(1)
+    snapped = [ids[nearest[0]]] if len(nearest) else []
+    for j in nearest[1:]:
+        if ids[j] != snapped[-1]:
+            snapped.append(ids[j])
+    waypoints = discrete_waypoints(snapped, node2pix, "taps")
+    return draw_prompt({floor: floor_image}, waypoints, form, size, episode="taps"), snapped
+
+
+# --- prompt sources for training and evaluation ---------------------------------------------------------------
+
+def prompt_dir(data_dir: str | os.PathLike, split: str, form: str = DEFAULT_FORM, size: int = DEFAULT_SIZE,
+               continuous: bool = False) -> Path:
+    """Where `vpnav prompts build` writes a split: DIR/prompts/[ce_]{form}_{size}/{split}."""
+    return Path(data_dir) / "prompts" / f"{'ce_' if continuous else ''}{form}_{size}" / split
+
+
+class DrawnPrompts:
+    """Prompts drawn on the fly from LED-layout maps, caching floor maps (LRU) and episode waypoints."""
+
+    def __init__(self, maps: MapStore, form: str = DEFAULT_FORM, size: int = DEFAULT_SIZE, max_floor_maps: int = 64):
+        if form not in FORMS:
+            raise VpnavError(f"unknown prompt form {form!r} (expected one of {', '.join(FORMS)})")
+        self.maps, self.form, self.size = maps, form, size
+        self.max_floor_maps = max_floor_maps
+        self._floor_maps: collections.OrderedDict[tuple[str, int], np.ndarray] = collections.OrderedDict()
+        self._scans: dict[str, ScanMaps] = {}
+        self._waypoints: dict[tuple[str, str], list[Waypoint]] = {}
+
+    def scan_maps(self, scan: str) -> ScanMaps:
+        if scan not in self._scans:
+            self._scans[scan] = self.maps[scan]
+        return self._scans[scan]
+
+    def floor_map(self, scan: str, floor: int) -> np.ndarray:
+        key = (scan, floor)
+        if key in self._floor_maps:
+            self._floor_maps.move_to_end(key)
+        else:
+            self._floor_maps[key] = self.scan_maps(scan).floor_image(floor)
+            if len(self._floor_maps) > self.max_floor_maps:
+                self._floor_maps.popitem(last=False)
+        return self._floor_maps[key]
+
+    def waypoints(self, episode: Episode | ContinuousEpisode) -> list[Waypoint]:
+        key = (episode.scan, episode_key(episode))
+        if key not in self._waypoints:
+            self._waypoints[key] = episode_waypoints(episode, self.scan_maps(episode.scan))
+        return self._waypoints[key]
+
+    def get(self, episode: Episode | ContinuousEpisode, rotation: int = 0, noise: Noise | None = None,
+            rng: np.random.Generator | None = None) -> list[PromptImage]:
+        """The episode's prompt images, rotated counter-clockwise by `rotation` degrees."""
+        name = f"episode {episode_key(episode)} (scan {episode.scan})"
+        waypoints = self.waypoints(episode)
+        try:
+            floors = {f: self.floor_map(episode.scan, f) for f in {f for f, _ in waypoints}}
+        except VpnavError as e:
+            raise VpnavError(f"{name}: {e}") from None
+        return draw_prompt(floors, waypoints, self.form, self.size, rotation, noise, rng, name)
+
+
+class PrecomputedPrompts:
+    """Prompts written by `vpnav prompts build`: index.json plus one PNG per image; rotation applied on load."""
+
+    def __init__(self, directory: str | os.PathLike):
+        self.directory = Path(directory)
+        index_path = self.directory / INDEX_FILE
+        if not index_path.is_file():
+            raise VpnavError(f"no prompt index {index_path} (run `vpnav prompts build` first)")
+        try:
+            index = json.loads(index_path.read_text())
+            self.form, self.size, self.episodes = index["form"], int(index["size"]), index["episodes"]
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise VpnavError(f"prompt index {index_path} is malformed ({e})") from None
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.episodes
+
+    def get(self, episode: Episode | ContinuousEpisode, rotation: int = 0, noise: Noise | None = None,
+            rng: np.random.Generator | None = None) -> list[PromptImage]:
+        """The stored images of an episode; only salt-and-pepper noise can be added after drawing."""
+        key = episode_key(episode)
+        if key not in self.episodes:
+            raise VpnavError(f"episode {key} has no prompts in {self.directory}")
+        noise = noise or Noise()
+        if noise.redraws:
+            raise VpnavError("drop-first and jitter noise change the drawing: use prompts drawn on the fly")
+        rng = rng if rng is not None else np.random.default_rng(0)
+        prompts = []
+        for item in self.episodes[key]:
+            path = self.directory / item["file"]
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise VpnavError(f"episode {key}: prompt image {path} cannot be read")
+            image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            if noise.salt_pepper > 0:
+                image = salt_and_pepper(image, noise.salt_pepper, rng)
+            prompts.append(PromptImage(image, int(item["floor"])))
+        return rotate_prompts(prompts, rotation)
+
