@@ -1,0 +1,158 @@
+"""VPN-Synth: build a whole dataset (scenes, graphs, maps, features, episodes) from procedural houses.
+
+Layout of the output folder DIR:
+    scenes/{scan}.ply + {scan}.json     coloured, labelled meshes (trimesh opens them)
+    connectivity/{scan}_connectivity.json   MP3D schema
+    maps/floor_{k}/{scan}_{k}.png, maps/allScans_Node2pix.json, maps/meta.json   LED layout
+    features.h5                          DUET layout, key {scan}_{viewpoint} -> (36, D) float32
+    R2R_{train,val_seen,val_unseen,test,aug_in,aug_out}.json   R2R schema
+    manifest.json                        version, seed, parameters, scenes per split, counts
+A scan is finished when its part file parts/{scan}.json exists (written last, atomically), so an
+interrupted build resumes with the scans still missing; the merged files are rewritten at the end.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+import vpnav
+from vpnav.data.episodes import make_splits, save_episodes
+from vpnav.data.features import FeatureStore, encode_scene_panoramas, get_encoder, merge_feature_parts
+from vpnav.data.maps import MapFrame, write_all_entries
+from vpnav.errors import VpnavError
+from vpnav.fileio import read_json, write_json
+from vpnav.render.topview import write_scene_maps
+from vpnav.world.graph import load_graph, save_graph
+from vpnav.world.house import STYLES, generate_house
+from vpnav.world.meshio import save_scene
+from vpnav.world.navgraph import build_navgraph
+
+SPLIT_FILES = ("train", "val_seen", "val_unseen", "test", "aug_in", "aug_out")
+MAX_HOUSE_TRIES = 8
+
+
+@dataclass
+class SynthConfig:
+    """Everything that decides the content of a VPN-Synth build (saved in manifest.json)."""
+
+    seed: int = 0
+    train_scenes: int = 60
+    val_unseen_scenes: int = 10
+    test_scenes: int = 5
+    aug_out_scenes: int = 10
+    style: str = "mp3d"
+    aug_out_style: str = "hm3d"
+    view_size: int = 64
+    mpp: float = 0.05
+    encoder: str = "pixstats"
+    encoder_weights: str | None = None
+    episodes_per_scene: dict = field(default_factory=dict)
+
+    def scene_plan(self) -> list[tuple[str, str, str, int]]:
+        """(scan, split group, style, house seed) for every scene of the build, in a fixed order."""
+        plan = []
+        groups = [("train", self.train_scenes, self.style), ("val_unseen", self.val_unseen_scenes, self.style),
+                  ("test", self.test_scenes, self.style), ("aug_out", self.aug_out_scenes, self.aug_out_style)]
+        for group, count, style in groups:
+            for k in range(count):
+                house_seed = _derive_seed(self.seed, group, k)
+                plan.append((f"vs{_short(group)}{k:03d}_{house_seed % 100000:05d}", group, style, house_seed))
+        return plan
+
+
+def _derive_seed(seed: int, group: str, k: int) -> int:
+    digest = hashlib.sha256(f"vpn-synth:{seed}:{group}:{k}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def _short(group: str) -> str:
+    return {"train": "tr", "val_unseen": "vu", "test": "te", "aug_out": "ao"}[group]
+
+
+def _build_scene(job: tuple) -> tuple[str, float]:
+    """Generate, graph, map and featurise one scan; returns (scan, seconds). Runs in a worker process."""
+    out, scan, style, house_seed, cfg_dict = job
+    cfg = SynthConfig(**cfg_dict)
+    out = Path(out)
+    start = time.perf_counter()
+    last_error = None
+    for attempt in range(MAX_HOUSE_TRIES):
+        scene = generate_house(house_seed + 7919 * attempt, style=style, scan=scan)
+        try:
+            scene.graph = build_navgraph(scene, seed=house_seed)
+            break
+        except VpnavError as e:
+            last_error = e
+    else:
+        raise VpnavError(f"scan {scan}: no navigable house after {MAX_HOUSE_TRIES} tries ({last_error})")
+    save_scene(scene, out / "scenes")
+    save_graph(scene.graph, out / "connectivity")
+    frame, floors, node2pix = write_scene_maps(scene, out / "maps", mpp=cfg.mpp)
+    encoder = get_encoder(cfg.encoder, cfg.encoder_weights)
+    encode_scene_panoramas(scene, encoder, size=cfg.view_size, out_path=out / "parts" / f"{scan}.h5")
+    write_json(out / "parts" / f"{scan}.json",
+               {"scan": scan, "style": style, "house_seed": house_seed, "frame": asdict(frame), "floors": floors,
+                "node2pix": node2pix, "viewpoints": len(scene.graph), "faces": int(len(scene.faces))})
+    return scan, time.perf_counter() - start
+
+
+def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> dict:
+    """Build (or finish) a VPN-Synth dataset in `out`; returns the manifest."""
+    if cfg.style not in STYLES or cfg.aug_out_style not in STYLES:
+        raise VpnavError(f"unknown style: choose from {', '.join(STYLES)}")
+    if cfg.train_scenes < 1 or cfg.val_unseen_scenes < 1:
+        raise VpnavError("a build needs at least one train scene and one val-unseen scene")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / "manifest.json"
+    cfg_dict = asdict(cfg)
+    if manifest_path.exists():
+        old = read_json(manifest_path, "manifest")
+        if old.get("config") != cfg_dict:
+            raise VpnavError(f"{out} holds a build with other parameters (see {manifest_path}); use a new folder")
+    plan = cfg.scene_plan()
+    todo = [(str(out), scan, style, seed, cfg_dict) for scan, _, style, seed in plan
+            if not (out / "parts" / f"{scan}.json").exists()]
+    timings: list[float] = []
+    if todo:
+        bar = tqdm(total=len(todo), desc="scenes", unit="scene", disable=None)
+        if workers > 1:
+            with mp.get_context("fork").Pool(workers) as pool:
+                for _, seconds in pool.imap_unordered(_build_scene, todo):
+                    timings.append(seconds)
+                    bar.update()
+        else:
+            for job in todo:
+                timings.append(_build_scene(job)[1])
+                bar.update()
+        bar.close()
+    parts = {scan: read_json(out / "parts" / f"{scan}.json", "scene part") for scan, *_ in plan}
+    write_all_entries(out / "maps", {s: (MapFrame(**p["frame"]), p["floors"], p["node2pix"]) for s, p in parts.items()})
+    merge_feature_parts([out / "parts" / f"{scan}.h5" for scan, *_ in plan], out / "features.h5")
+    graphs_by_group: dict[str, list] = {}
+    for scan, group, _, _ in plan:
+        graphs_by_group.setdefault(group, []).append(load_graph(out / "connectivity", scan))
+    splits = make_splits(graphs_by_group, seed=cfg.seed, per_scene=cfg.episodes_per_scene or None)
+    for name in SPLIT_FILES:
+        save_episodes(out / f"R2R_{name}.json", splits.get(name, []))
+    manifest = {
+        "version": vpnav.__version__,
+        "config": cfg_dict,
+        "scenes": {group: [scan for scan, g, _, _ in plan if g == group] for group in graphs_by_group},
+        "counts": {
+            "episodes": {name: len(splits.get(name, [])) for name in SPLIT_FILES},
+            "viewpoints": sum(p["viewpoints"] for p in parts.values()),
+            "faces": sum(p["faces"] for p in parts.values()),
+            "feature_dim": FeatureStore(out / "features.h5").dim,
+        },
+        "build_seconds_this_run": round(sum(timings), 1),
+    }
+    write_json(manifest_path, manifest, indent=1)
+    return manifest
