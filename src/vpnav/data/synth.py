@@ -117,6 +117,8 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
         old = read_json(manifest_path, "manifest")
         if old.get("config") != cfg_dict:
             raise VpnavError(f"{out} holds a build with other parameters (see {manifest_path}); use a new folder")
+    else:
+        write_json(manifest_path, {"version": vpnav.__version__, "config": cfg_dict, "complete": False}, indent=1)
     plan = cfg.scene_plan()
     todo = [(str(out), scan, style, seed, cfg_dict) for scan, _, style, seed in plan
             if not (out / "parts" / f"{scan}.json").exists()]
@@ -145,6 +147,7 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
     manifest = {
         "version": vpnav.__version__,
         "config": cfg_dict,
+        "complete": True,
         "scenes": {group: [scan for scan, g, _, _ in plan if g == group] for group in graphs_by_group},
         "counts": {
             "episodes": {name: len(splits.get(name, [])) for name in SPLIT_FILES},
