@@ -96,8 +96,8 @@ class Renderer:
         self._normals[:num_faces] = normals
         self._plane = np.zeros(num_faces + 1, np.float32)
         self._plane[:num_faces] = np.einsum("ij,ij->i", normals, tri[:, 0])
-        self._colors = np.zeros((num_faces + 1, 3), np.float32)
-        self._colors[:num_faces] = scene.face_colors
+        self.face_colors = np.zeros((num_faces + 1, 3), np.float32)  # RGB 0..255, last row black
+        self.face_colors[:num_faces] = scene.face_colors
         self.num_faces = num_faces
 
     # --- ray casting ----------------------------------------------------------------------------
@@ -168,7 +168,7 @@ class Renderer:
         gain *= (1.0 - AMBIENT) / ray_length
         gain += AMBIENT
         gain /= distance
-        rgb = np.take(self._colors, face, axis=0)
+        rgb = np.take(self.face_colors, face, axis=0)
         rgb *= gain.reshape(-1, 1)
         rgb = rgb.astype(np.uint8)
         return View(rgb.reshape(n, height, width, 3), depth.reshape(n, height, width))
