@@ -105,6 +105,18 @@ def write_all_entries(root: str | os.PathLike, entries: dict[str, tuple[MapFrame
     write_json(root / META_FILE, {s: {**asdict(e[0]), "floors": e[1]} for s, e in entries.items()}, indent=1)
 
 
+def merge_all_entries(root: str | os.PathLike, entries: dict[str, tuple[MapFrame, list[dict], dict]]) -> None:
+    """Add (or replace) many scans' entries in allScans_Node2pix.json and meta.json, keeping the others."""
+    root = Path(root)
+    all_n2p = read_json(root / NODE2PIX_FILE, "node2pix file") if (root / NODE2PIX_FILE).exists() else {}
+    meta = read_json(root / META_FILE, "map meta file") if (root / META_FILE).exists() else {}
+    for scan, (frame, floors, node2pix) in entries.items():
+        all_n2p[scan] = node2pix
+        meta[scan] = {**asdict(frame), "floors": floors}
+    write_json(root / NODE2PIX_FILE, all_n2p)
+    write_json(root / META_FILE, meta, indent=1)
+
+
 class MapStore:
     """Reads an LED-layout map folder; meta.json is optional (frames are then unknown)."""
 

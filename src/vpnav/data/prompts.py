@@ -430,11 +430,11 @@ class DrawnPrompts:
             rng: np.random.Generator | None = None) -> list[PromptImage]:
         """The episode's prompt images, rotated counter-clockwise by `rotation` degrees."""
         name = f"episode {episode_key(episode)} (scan {episode.scan})"
-        waypoints = self.waypoints(episode)
         try:
+            waypoints = self.waypoints(episode)
             floors = {f: self.floor_map(episode.scan, f) for f in {f for f, _ in waypoints}}
         except VpnavError as e:
-            raise VpnavError(f"{name}: {e}") from None
+            raise VpnavError(str(e) if str(e).startswith(name) else f"{name}: {e}") from None
         return draw_prompt(floors, waypoints, self.form, self.size, rotation, noise, rng, name)
 
 
