@@ -13,6 +13,8 @@ COMMAND_MODULES = (
     "vpnav.cli.synth",
     "vpnav.cli.bench",
     "vpnav.cli.metrics",
+    "vpnav.cli.eval",
+    "vpnav.cli.prompts",
 )
 
 
