@@ -22,6 +22,7 @@ from vpnav.data.maps import MapFrame, write_floor_image
 from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer
 from vpnav.world.graph import NavGraph
+from vpnav.world.navgraph import floor_of_viewpoints
 from vpnav.world.scene import Floor, Scene
 
 CLIP_OFFSET = 1e-3  # rays start this far below z_ceiling, so a face lying exactly on the clip plane is clipped
@@ -71,11 +72,6 @@ def node2pix_for(graph: NavGraph, frame: MapFrame, floor_index: np.ndarray) -> d
     }
 
 
-def viewpoint_floors(graph: NavGraph, scene: Scene) -> np.ndarray:
-    """(N,) floor index of each viewpoint, from the height of the floor under its camera."""
-    return np.array([scene.floor_of_height(z) for z in graph.positions[:, 2] - graph.heights], dtype=int)
-
-
 def write_scene_maps(scene: Scene, root: str | os.PathLike, mpp: float = 0.05,
                      renderer: Renderer | None = None) -> tuple[MapFrame, list[dict], dict[str, list]]:
     """Write floor_{k}/{scan}_{k}.png for every floor; return (frame, floors, node2pix) for meta.json and
@@ -86,5 +82,5 @@ def write_scene_maps(scene: Scene, root: str | os.PathLike, mpp: float = 0.05,
     for floor, image in zip(scene.floors, images, strict=True):
         write_floor_image(root, scene.scan, floor.index, image)
     floors = [{"index": f.index, "z_floor": f.z_floor, "z_ceiling": f.z_ceiling} for f in scene.floors]
-    node2pix = node2pix_for(scene.graph, frame, viewpoint_floors(scene.graph, scene))
+    node2pix = node2pix_for(scene.graph, frame, floor_of_viewpoints(scene.graph, scene))
     return frame, floors, node2pix
