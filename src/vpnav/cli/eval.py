@@ -1,0 +1,53 @@
+"""`vpnav eval`: run an agent over a split and write predictions, metrics, a table and trajectory pictures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from vpnav.cli.args import existing_dir, existing_file, non_negative_int, positive_int
+
+FORM_CHOICES = ("a", "b", "c", "d", "e")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "eval", help="run an agent (random, oracle, follower, ...) over a split and score it",
+        description="Run an agent over the episodes of a split in the discrete environment. Writes OUT/preds.json "
+                    "(R2R submission format), OUT/metrics_per_episode.json, OUT/metrics.md and "
+                    "OUT/trajectories/{path_id}.png; the last line of output is one JSON object of the averages.")
+    parser.add_argument("--data", type=existing_dir, help="a dataset folder (VPN-Synth layout)")
+    parser.add_argument("--split", help="split name: episodes from DIR/R2R_{split}.json")
+    parser.add_argument("--agent", required=True, help="agent name (random, oracle, follower, ...)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--compass", action="store_true", help="give the agent its absolute heading")
+    parser.add_argument("--noise", help="prompt noise: salt-pepper:P, drop-first or jitter:SIGMA (comma-separated)")
+    parser.add_argument("--form", choices=FORM_CHOICES, default="e", help="prompt form (default e: lines only)")
+    parser.add_argument("--size", type=positive_int, default=224, help="prompt image side in pixels (default 224)")
+    parser.add_argument("--connectivity", type=existing_dir, help="graphs folder (default DIR/connectivity)")
+    parser.add_argument("--episodes", type=existing_file, help="R2R-schema episode file (default DIR/R2R_{split}.json)")
+    parser.add_argument("--maps", type=existing_dir, help="LED-layout map folder (default DIR/maps)")
+    parser.add_argument("--batch", type=positive_int, default=32, help="episodes run together (default 32)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--pictures", type=non_negative_int, default=8, help="trajectory pictures (default 8)")
+    parser.add_argument("--max-steps", type=positive_int, default=15, help="moves before a forced stop (default 15)")
+    parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vpnav.eval.runner import EvalConfig, evaluate
+
+    options = {"ckpt": args.ckpt} if args.ckpt else {}
+    cfg = EvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
+                     connectivity=args.connectivity, episodes=args.episodes, maps=args.maps, compass=args.compass,
+                     noise=args.noise, form=args.form, size=args.size, batch=args.batch, seed=args.seed,
+                     pictures=args.pictures, max_steps=args.max_steps, agent_options=options,
+                     command=shlex.join(["vpnav", *sys.argv[1:]]))
+    averages = evaluate(cfg)
+    print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
+    print(json.dumps({key: round(value, 4) for key, value in averages.items()}))
+    return 0

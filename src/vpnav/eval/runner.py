@@ -1,0 +1,196 @@
+"""The evaluation runner: an agent over a split in batches, scored with the R2R metrics, written to a folder.
+
+Inputs follow the VPN-Synth layout of DIR (connectivity/, maps/, features.h5, R2R_{split}.json,
+optionally prompts/{form}_{size}/{split} built by `vpnav prompts build`), each overridable on its own: the
+real-data benchmark uses the MP3D graphs, the R2R episodes and schematic maps, with no view features.
+
+Outputs in OUT: preds.json (R2R submission format), metrics_per_episode.json, metrics.md (averages and the
+command line) and trajectories/{path_id}.png for a sample of episodes.
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from vpnav.agents.base import Agent, make_agent
+from vpnav.data.episodes import Episode, load_episodes, validate_episodes
+from vpnav.data.maps import MapStore
+from vpnav.data.prompts import (
+    DEFAULT_FORM,
+    DEFAULT_SIZE,
+    DrawnPrompts,
+    Noise,
+    PrecomputedPrompts,
+    parse_noise,
+    prompt_dir,
+)
+from vpnav.env.discrete import DiscreteEnv, FeatureProvider, PromptProvider
+from vpnav.errors import VpnavError
+from vpnav.eval.metrics import Prediction, Scores, score_predictions
+from vpnav.eval.report import write_metrics_markdown, write_trajectory_picture
+from vpnav.fileio import write_json
+from vpnav.world.graph import GraphStore
+
+FEATURES_FILE = "features.h5"
+
+
+@dataclass
+class EvalConfig:
+    """Where the data is and how to run; paths left None come from `data` (DIR)."""
+
+    agent: str
+    out: Path
+    data: Path | None = None
+    split: str | None = None
+    connectivity: Path | None = None
+    episodes: Path | None = None
+    maps: Path | None = None
+    compass: bool = False
+    noise: str | None = None
+    form: str = DEFAULT_FORM
+    size: int = DEFAULT_SIZE
+    batch: int = 32
+    seed: int = 0
+    pictures: int = 8
+    max_steps: int = 15
+    agent_options: dict = field(default_factory=dict)
+    command: str = ""
+
+
+@dataclass
+class EvalData:
+    graphs: GraphStore
+    episodes: list[Episode]
+    maps: MapStore
+    features: FeatureProvider | None
+    prompts: PromptProvider
+
+
+class NoisyPrompts:
+    """A prompt source with evaluation noise; each episode's noise is seeded by the seed and its path_id."""
+
+    def __init__(self, source: DrawnPrompts | PrecomputedPrompts, noise: Noise, seed: int = 0):
+        self.source, self.noise, self.seed = source, noise, seed
+
+    def get(self, episode: Episode, rotation: int = 0) -> list:
+        rng = np.random.default_rng([self.seed, zlib.crc32(str(episode.path_id).encode())])
+        return self.source.get(episode, rotation, self.noise, rng)
+
+
+def _resolve(explicit: Path | None, data: Path | None, relative: str, what: str) -> Path:
+    if explicit is not None:
+        return Path(explicit)
+    if data is None:
+        raise VpnavError(f"no {what}: pass --data DIR or --{what}")
+    return Path(data) / relative
+
+
+def load_eval_data(cfg: EvalConfig) -> EvalData:
+    """Graphs, episodes, maps, features and prompts of the evaluation; a VpnavError naming what is missing."""
+    if cfg.data is not None and not Path(cfg.data).is_dir():
+        raise VpnavError(f"data folder not found: {cfg.data}")
+    if cfg.episodes is None and cfg.split is None:
+        raise VpnavError("no episodes: pass --split S (with --data DIR) or --episodes FILE")
+    episodes_path = _resolve(cfg.episodes, cfg.data, f"R2R_{cfg.split}.json", "episodes")
+    if cfg.episodes is None and not episodes_path.is_file():
+        raise VpnavError(f"unknown split {cfg.split!r}: no {episodes_path}")
+    episodes = load_episodes(episodes_path)
+    if not episodes:
+        raise VpnavError(f"episode file {episodes_path} holds no episodes")
+    graphs = GraphStore(_resolve(cfg.connectivity, cfg.data, "connectivity", "connectivity"))
+    problems = validate_episodes(episodes, graphs)
+    if problems:
+        more = f" and {len(problems) - 3} more" if len(problems) > 3 else ""
+        raise VpnavError(f"invalid episodes in {episodes_path}: {'; '.join(problems[:3])}{more}")
+    maps = MapStore(_resolve(cfg.maps, cfg.data, "maps", "maps"))
+    missing = sorted({e.scan for e in episodes} - set(maps.scans()))
+    if missing:
+        raise VpnavError(f"maps {maps.root} have no entry for scan(s) {', '.join(missing[:5])}")
+    noise = parse_noise(cfg.noise)
+    source: DrawnPrompts | PrecomputedPrompts = DrawnPrompts(maps, cfg.form, cfg.size)
+    if cfg.data is not None and cfg.split is not None and cfg.episodes is None and not noise.redraws:
+        built = prompt_dir(cfg.data, cfg.split, cfg.form, cfg.size)
+        if built.is_dir():
+            source = PrecomputedPrompts(built)
+    prompts: PromptProvider = NoisyPrompts(source, noise, cfg.seed) if noise != Noise() else source
+    features = None
+    if cfg.data is not None and (Path(cfg.data) / FEATURES_FILE).is_file():
+        from vpnav.data.features import FeatureStore
+
+        features = FeatureStore(Path(cfg.data) / FEATURES_FILE)
+    return EvalData(graphs, episodes, maps, features, prompts)
+
+
+def run_agent(env: DiscreteEnv, agent: Agent, episodes: Sequence[Episode], batch: int = 32,
+              desc: str = "episodes") -> list[dict]:
+    """Run `agent` over `episodes`, `batch` at a time, to the end of each; the predictions (submission format)."""
+    predictions = []
+    with tqdm(total=len(episodes), desc=desc, unit="ep", disable=None) as bar:
+        for start in range(0, len(episodes), batch):
+            chunk = episodes[start:start + batch]
+            observations = env.reset(chunk)
+            agent.reset(observations)
+            while not all(obs.done for obs in observations):
+                observations, _, _ = env.step(agent.act(observations))
+            predictions.extend(env.prediction(i) for i in range(len(chunk)))
+            bar.update(len(chunk))
+    return predictions
+
+
+def score(episodes: Sequence[Episode], predictions: Sequence[dict], graphs: GraphStore) -> Scores:
+    """The R2R metrics of predictions written by `run_agent`."""
+    parsed = [Prediction(p["instr_id"], [step[0] for step in p["trajectory"]], p["instr_id"].rsplit("_", 1)[0])
+              for p in predictions]
+    return score_predictions(episodes, parsed, graphs)
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, float]:
+    """Run, score and write everything of one evaluation to cfg.out; returns the averaged metrics."""
+    data = load_eval_data(cfg)
+    env = DiscreteEnv(data.graphs, data.features, data.prompts, max_steps=cfg.max_steps, compass=cfg.compass,
+                      seed=cfg.seed)
+    agent = make_agent(cfg.agent, env, seed=cfg.seed, **cfg.agent_options)
+    predictions = run_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}")
+    scores = score(data.episodes, predictions, data.graphs)
+    out = Path(cfg.out)
+    write_json(out / "preds.json", predictions)
+    write_json(out / "metrics_per_episode.json", scores.per_episode, indent=1)
+    write_metrics_markdown(out / "metrics.md", scores.averages, title=_title(cfg), command=cfg.command,
+                           options=_options(cfg))
+    write_pictures(out / "trajectories", data, predictions, cfg.pictures, cfg.seed)
+    return scores.averages
+
+
+def write_pictures(directory: Path, data: EvalData, predictions: Sequence[dict], count: int, seed: int) -> list[Path]:
+    """Trajectory pictures of `count` episodes drawn at random (seeded), in episode-file order."""
+    count = min(count, len(data.episodes))
+    if count == 0:
+        return []
+    chosen = np.sort(np.random.default_rng(seed).choice(len(data.episodes), size=count, replace=False))
+    paths = []
+    for k in tqdm(chosen, desc="pictures", unit="pic", disable=None):
+        episode, prediction = data.episodes[k], predictions[k]
+        predicted = [step[0] for step in prediction["trajectory"]]
+        path = directory / f"{episode.path_id}.png"
+        write_trajectory_picture(path, data.maps[episode.scan], episode.path, predicted,
+                                 title=f"episode {episode.path_id} (scan {episode.scan})")
+        paths.append(path)
+    return paths
+
+
+def _title(cfg: EvalConfig) -> str:
+    where = cfg.split or (Path(cfg.episodes).name if cfg.episodes else "episodes")
+    return f"Evaluation: agent {cfg.agent} on {where}"
+
+
+def _options(cfg: EvalConfig) -> dict[str, str]:
+    return {"compass": "on" if cfg.compass else "off", "noise": cfg.noise or "none", "prompt form": cfg.form,
+            "prompt size": str(cfg.size), "max steps": str(cfg.max_steps), "seed": str(cfg.seed),
+            "data": os.fspath(cfg.data) if cfg.data else "-"}
