@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import sys
 from pathlib import Path
 
 from vpnav.cli.args import existing_dir, existing_file, non_negative_int, positive_int
@@ -38,6 +37,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def command_line(args: argparse.Namespace) -> str:
+    """The command that reproduces this evaluation: every option given or defaulted, flags when set."""
+    words = ["vpnav", "eval"]
+    for name in ("data", "split", "connectivity", "episodes", "maps", "agent", "ckpt", "noise", "form", "size",
+                 "batch", "seed", "max_steps", "pictures", "out"):
+        value = getattr(args, name)
+        if value is not None:
+            words += [f"--{name.replace('_', '-')}", str(value)]
+    if args.compass:
+        words.append("--compass")
+    return shlex.join(words)
+
+
 def run(args: argparse.Namespace) -> int:
     from vpnav.eval.runner import EvalConfig, evaluate
 
@@ -46,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
                      connectivity=args.connectivity, episodes=args.episodes, maps=args.maps, compass=args.compass,
                      noise=args.noise, form=args.form, size=args.size, batch=args.batch, seed=args.seed,
                      pictures=args.pictures, max_steps=args.max_steps, agent_options=options,
-                     command=shlex.join(["vpnav", *sys.argv[1:]]))
+                     command=command_line(args))
     averages = evaluate(cfg)
     print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
     print(json.dumps({key: round(value, 4) for key, value in averages.items()}))
