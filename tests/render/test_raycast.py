@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from vpnav.cli.render import panorama_sheet
 from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer
 from vpnav.world.scene import LABEL_ID, Floor, Scene
@@ -169,3 +170,16 @@ def test_bad_input_raises(renderer, kwargs, message):
 def test_bad_panorama_size_raises(renderer):
     with pytest.raises(VpnavError, match="size"):
         renderer.panorama(CAMERA, size=(8,))
+
+
+def test_panorama_sheet_layout(renderer):
+    rgb, _ = renderer.panorama(CAMERA, size=(32, 32))
+    sheet = panorama_sheet(rgb, gap=2, labels=False)
+    assert sheet.shape == (3 * 32 + 2 * 2, 12 * 32 + 11 * 2, 3)
+    # Top row is view 24 (looking up), middle row starts with view 12, bottom row with view 0.
+    np.testing.assert_array_equal(sheet[:32, :32], rgb[24])
+    np.testing.assert_array_equal(sheet[34:66, 34:66], rgb[13])
+    np.testing.assert_array_equal(sheet[68:, :32], rgb[0])
+    assert (sheet[32:34] == 255).all()
+    labelled = panorama_sheet(rgb)
+    assert labelled.shape == sheet.shape and not np.array_equal(labelled, sheet)

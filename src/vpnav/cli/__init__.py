@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "vpnav.cli.metrics",
     "vpnav.cli.eval",
     "vpnav.cli.prompts",
+    "vpnav.cli.render",
 )
 
 

@@ -75,6 +75,17 @@ def camera_frames(headings: np.ndarray, elevations: np.ndarray) -> np.ndarray:
     return np.stack([right, up, forward], 1)
 
 
+def panorama_poses(positions: np.ndarray, base_headings: np.ndarray | float = 0.0
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (P * 36, 3), headings and elevations (P * 36,) of the views of P panoramas, panorama-major."""
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    p = len(positions)
+    base = np.broadcast_to(np.asarray(base_headings, dtype=np.float64), p)
+    rel_headings, elevations = view_angles(0.0)
+    headings = np.mod(base[:, None] + rel_headings[None], 2 * np.pi).reshape(-1)
+    return np.repeat(positions, NUM_VIEWS, axis=0), headings, np.tile(elevations, p)
+
+
 class Renderer:
     """Ray casts one Scene; the Embree scene and the per-face shading tables are built once."""
 
@@ -141,11 +152,11 @@ class Renderer:
             )
         return positions
 
-    def render_many(self, positions: np.ndarray, headings: np.ndarray, elevations: np.ndarray,
-                    vfov_deg: float, width: int, height: int) -> View:
-        """N views in one Embree call: positions (N, 3), headings and elevations (N,) radians (or scalars).
+    def view_rays(self, positions: np.ndarray, headings: np.ndarray, elevations: np.ndarray,
+                  vfov_deg: float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """The rays of N views, checked: origins and directions (N * H * W, 3) float32, view-major, row-major.
 
-        Returns a View with rgb (N, H, W, 3) uint8 and depth (N, H, W) float32.
+        A direction's component along its view's optical axis is 1, so the ray parameter at a hit is z-depth.
         """
         positions = self.check_positions(positions)
         n = len(positions)
@@ -153,13 +164,23 @@ class Renderer:
         if not (np.isfinite(headings).all() and np.isfinite(elevations).all()):
             raise VpnavError("camera headings and elevations must be finite")
         cam = camera_rays(vfov_deg, width, height)
-        pixels = len(cam)
         frames = camera_frames(headings.astype(np.float64), elevations.astype(np.float64)).astype(np.float32)
         directions = np.matmul(cam[None], frames).reshape(-1, 3)
-        origins = np.repeat(positions.astype(np.float32), pixels, axis=0)
+        origins = np.repeat(positions.astype(np.float32), len(cam), axis=0)
+        return origins, directions
+
+    def render_many(self, positions: np.ndarray, headings: np.ndarray, elevations: np.ndarray,
+                    vfov_deg: float, width: int, height: int) -> View:
+        """N views in one Embree call: positions (N, 3), headings and elevations (N,) radians (or scalars).
+
+        Returns a View with rgb (N, H, W, 3) uint8 and depth (N, H, W) float32.
+        """
+        origins, directions = self.view_rays(positions, headings, elevations, vfov_deg, width, height)
+        pixels = width * height
+        n = len(origins) // pixels
         face, depth, n_dot_d = self.cast(origins, directions)
         # Shading per pixel, with the per-pixel ray length broadcast over the views.
-        ray_length = np.linalg.norm(cam, axis=1)
+        ray_length = np.linalg.norm(camera_rays(vfov_deg, width, height), axis=1)
         distance = depth.reshape(n, pixels) * ray_length
         distance *= 1.0 / ATTENUATION_DISTANCE
         np.square(distance, out=distance)
@@ -191,12 +212,8 @@ class Renderer:
         """
         positions = self.check_positions(positions)
         p = len(positions)
-        base = np.broadcast_to(np.asarray(base_headings, dtype=np.float64), p)
-        rel_headings, elevations = view_angles(0.0)
-        headings = np.mod(base[:, None] + rel_headings[None], 2 * np.pi).reshape(-1)
         width, height = image_size(size)
-        view = self.render_many(np.repeat(positions, NUM_VIEWS, axis=0), headings, np.tile(elevations, p),
-                                PANO_VFOV_DEG, width, height)
+        view = self.render_many(*panorama_poses(positions, base_headings), PANO_VFOV_DEG, width, height)
         return (view.rgb.reshape(p, NUM_VIEWS, height, width, 3), view.depth.reshape(p, NUM_VIEWS, height, width))
 
     def panorama(self, position: np.ndarray, base_heading: float = 0.0,

@@ -1,0 +1,66 @@
+"""`vpnav bench render`: panoramas and rays per second of the renderer against the raw Embree ray rate.
+
+On one generated house, the panoramas of its first viewpoints (reused in turn when it has fewer) are rendered
+in one batch; the bare Embree first-hit call is then timed on exactly the rays the renderer cast. Runs
+alternate between the two, and the best of --repeats is reported for each, which damps the noise of a
+shared machine. A last row adds the default view encoder (pixstats), as a data set build runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from vpnav.cli.args import positive_int
+from vpnav.data.features import get_encoder
+from vpnav.render.raycast import Renderer, panorama_poses
+from vpnav.world.geometry import NUM_VIEWS, PANO_VFOV_DEG
+from vpnav.world.house import generate_house
+from vpnav.world.navgraph import build_navgraph
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene-seed", type=int, default=0, help="seed of the generated house (default 0)")
+    parser.add_argument("--size", type=positive_int, default=64, help="side of each square view in px (default 64)")
+    parser.add_argument("--panoramas", type=positive_int, default=20, help="panoramas per batch (default 20)")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="timed runs of each, best kept (default 3)")
+
+
+def run(args: argparse.Namespace) -> int:
+    scene = generate_house(args.scene_seed)
+    scene.graph = build_navgraph(scene, seed=args.scene_seed)
+    renderer = Renderer(scene)
+    encoder = get_encoder("pixstats")
+    picks = np.arange(args.panoramas) % len(scene.graph)
+    positions = scene.graph.positions[picks]
+    size = args.size
+    origins, directions = renderer.view_rays(*panorama_poses(positions), PANO_VFOV_DEG, size, size)
+    rays = len(origins)
+
+    def render_and_encode() -> None:
+        rgb, depth = renderer.panoramas(positions, 0.0, (size, size))
+        encoder.encode(rgb.reshape(-1, size, size, 3), depth.reshape(-1, size, size))
+
+    runs = {
+        "raw Embree first hit": lambda: renderer.raw_first_hit(origins, directions),
+        "renderer (rgb + depth)": lambda: renderer.panoramas(positions, 0.0, (size, size)),
+        "renderer + pixstats": render_and_encode,
+    }
+    renderer.panoramas(positions[:1], 0.0, (size, size))  # warm up
+    timings: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(args.repeats):
+        for name, fn in runs.items():
+            start = time.perf_counter()
+            fn()
+            timings[name].append(time.perf_counter() - start)
+    best = {name: min(t) for name, t in timings.items()}
+    raw = best["raw Embree first hit"]
+    print(f"scene {scene.scan}: {len(scene.faces)} faces, {len(scene.graph)} viewpoints; "
+          f"{args.panoramas} panoramas of {NUM_VIEWS} views {size} x {size} = {rays} rays per batch")
+    print(f"{'':24s} {'seconds':>8s} {'pano/s':>8s} {'Mrays/s':>8s} {'vs raw':>7s}")
+    for name, seconds in best.items():
+        print(f"{name:24s} {seconds:8.3f} {args.panoramas / seconds:8.1f} {rays / seconds / 1e6:8.2f} "
+              f"{raw / seconds:7.2f}")
+    return 0
