@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vpnav.bench.env import measure
 from vpnav.data.episodes import Episode
 from vpnav.env.discrete import Action, DiscreteEnv
-from vpnav.world.graph import NavGraph
+from vpnav.world.graph import GraphStore, NavGraph, save_graph
 
 # A (0,0) -- B (0,2): +y;  A -- C (2,0): +x;  B -- D (1.5,1.5) -- C (a shortcut the agent learns late);
 # C -- E (4,0);  B -- F (0,4).  All at camera height 1.5; G (2,-1.2) is one metre lower, seen from C.
@@ -232,3 +233,10 @@ def test_replace_restarts_one_slot(graphs):
     obs = env.replace(0, episode(["E", "A"], path_id=3))
     assert obs.viewpoint == "E" and obs.step == 0 and env.trajectory(0) == ["E"]
     assert env.trajectory(1) == ["B", "F"] and env.episode(0).path_id == 3
+
+
+def test_bench_measures_random_walks(tmp_path):
+    save_graph(make_graph(), tmp_path)
+    result = measure(GraphStore(tmp_path), batch=4, steps=400, seed=1)
+    assert result["agent_steps"] >= 400 and result["episodes"] > 4 and result["scans"] == 1
+    assert result["steps_per_second"] > 0 and result["feature_dim"] == 0

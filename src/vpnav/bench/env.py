@@ -3,7 +3,8 @@
 A batch of agents takes uniformly random moves to neighbours (stopping with a small probability, ending at the
 step limit); each finished slot restarts at once on a new random episode, so the batch stays full. The graphs
 are the real MP3D ones (../shared/data/mp3d_connectivity) unless --data names a VPN-Synth folder (its
-connectivity/); no view features, no prompts: what is measured is the environment alone.
+connectivity/); no prompts, and no view features unless --features reads that folder's features.h5 (cached in
+memory after the first read, as in training): what is measured is the environment alone.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from tqdm import tqdm
 
 from vpnav.cli.args import existing_dir, positive_int
 from vpnav.data.episodes import Episode
-from vpnav.env.discrete import Action, DiscreteEnv
+from vpnav.env.discrete import Action, DiscreteEnv, FeatureProvider
 from vpnav.errors import VpnavError
 from vpnav.world.graph import GraphStore
 
@@ -29,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=positive_int, default=64, help="agents stepped together (default 64)")
     parser.add_argument("--steps", type=positive_int, default=200_000, help="agent-steps to time (default 200000)")
     parser.add_argument("--data", type=existing_dir, help="a VPN-Synth folder (its connectivity/ graphs)")
+    parser.add_argument("--features", action="store_true", help="with --data: serve DIR/features.h5 view features")
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -58,11 +60,11 @@ class _EpisodeSampler:
         return Episode(self.count, scan, [graph.ids[start], graph.ids[goal]], float(self.rng.uniform(0, 2 * np.pi)))
 
 
-def measure(graphs: GraphStore, batch: int, steps: int, seed: int = 0) -> dict:
+def measure(graphs: GraphStore, batch: int, steps: int, seed: int = 0, features: FeatureProvider | None = None) -> dict:
     """Time `steps` agent-steps of random moves at the given batch size; returns the numbers for the table."""
     rng = np.random.default_rng(seed)
     sample = _EpisodeSampler(graphs, rng)
-    env = DiscreteEnv(graphs, seed=seed)
+    env = DiscreteEnv(graphs, features, seed=seed)
     for scan in sample.scans:
         env.tables(scan)
     observations = env.reset([sample() for _ in range(batch)])
@@ -82,17 +84,25 @@ def measure(graphs: GraphStore, batch: int, steps: int, seed: int = 0) -> dict:
             bar.update(batch)
     seconds = time.perf_counter() - start
     return {"steps_per_second": done_steps / seconds, "batch": batch, "scans": len(sample.scans),
-            "agent_steps": done_steps, "seconds": seconds, "episodes": sample.count}
+            "agent_steps": done_steps, "seconds": seconds, "episodes": sample.count,
+            "feature_dim": observations[0].view_features.shape[1]}
 
 
 def run(args: argparse.Namespace) -> int:
     directory = args.data / "connectivity" if args.data else REAL_GRAPHS.resolve()
     if not directory.is_dir():
         raise VpnavError(f"no graphs to benchmark: {directory} not found (pass --data DIR)")
-    result = measure(GraphStore(directory), args.batch, args.steps, args.seed)
+    features = None
+    if args.features:
+        if args.data is None:
+            raise VpnavError("--features needs --data DIR (the real MP3D graphs come without features)")
+        from vpnav.data.features import FeatureStore
+
+        features = FeatureStore(args.data / "features.h5")
+    result = measure(GraphStore(directory), args.batch, args.steps, args.seed, features)
     print(f"graphs: {directory}")
-    print("| agent-steps/s | batch | scans | agent-steps | episodes | seconds |")
-    print("|---:|---:|---:|---:|---:|---:|")
-    print(f"| {result['steps_per_second']:,.0f} | {result['batch']} | {result['scans']} | {result['agent_steps']:,} "
-          f"| {result['episodes']:,} | {result['seconds']:.2f} |")
+    print("| agent-steps/s | batch | scans | feature dim | agent-steps | episodes | seconds |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| {result['steps_per_second']:,.0f} | {result['batch']} | {result['scans']} | {result['feature_dim']} "
+          f"| {result['agent_steps']:,} | {result['episodes']:,} | {result['seconds']:.2f} |")
     return 0
