@@ -1,0 +1,356 @@
+"""MP3D-style navigation graphs for any scene mesh, built by Embree ray casting.
+
+The method, every step a batch of rays:
+
+1. Walking surfaces. A grid of vertical columns (0.2 m, offset by the seed) is cast downward through every
+   layer of the mesh. A hit is a walking-surface candidate when its face is horizontal (|n_z| > 0.9), labelled
+   floor or stairs when the scene has labels (so furniture tops are never walked on), and lies between the
+   lowest floor and the top floor's ceiling (so a roof is not a floor).
+2. Free space. A candidate keeps its place when
+   - headroom: the column above it is free up to camera height + 0.2 m;
+   - support: a disc of downward probes (radii clearance / 2 and clearance, 24 spokes) lands on walkable
+     faces within 0.45 m of its height (no furniture, no step higher than two risers, no drop into a stairwell
+     or off a balcony within the clearance radius);
+   - clearance: 24 spokes of length `clearance` at four body heights (0.25 m up to camera height) are free.
+     Each spoke ends above its probe's surface, so on stairs the spokes follow the slope of the flight.
+3. Viewpoints. A maximal Poisson-disk subset of the free candidates (radius 0.7 x spacing, 3D distances),
+   taken in a seeded random order with stepped surfaces (stairs) first and narrow places (doors, corridors)
+   next, so flights and doorways always get viewpoints. Neighbours then lie between 0.7 and 1.4 x spacing.
+4. Edges. Two viewpoints within `max_edge` are joined when (a) segments between them at 0.3 m, mid-body and
+   camera height above each endpoint's own surface (so they follow a flight's slope), plus two at mid-body
+   height offset sideways by clearance / 2 (the body's width), hit nothing and (b) downward samples every
+   <= 0.2 m along the way land on walkable faces with no jump above 0.35 m between consecutive samples
+   (nothing connects across a stairwell hole or a balcony edge).
+5. The largest connected component is kept; a floor of the scene without a viewpoint in it is an error.
+   `visible` is the line of sight between camera centres within 15 m.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import trimesh
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+from vpnav.errors import VpnavError
+from vpnav.world.graph import NavGraph
+from vpnav.world.scene import LABEL_ID, Scene
+
+WALKABLE_LABELS = ("floor", "stairs")
+GRID_STEP = 0.2  # candidate column spacing (m)
+NUM_SPOKES = 24  # directions of the clearance fan and the support disc
+HORIZONTAL_NZ = 0.9  # |n_z| above which a face counts as horizontal
+HEADROOM_MARGIN = 0.2  # free space required above the camera (m)
+MAX_SUPPORT_STEP = 0.45  # height change tolerated between a viewpoint's surface and its support probes (m)
+MAX_PATH_STEP = 0.35  # height change tolerated between consecutive surface samples along an edge (m)
+PATH_SAMPLE_STEP = 0.2  # longest horizontal gap between surface samples along an edge (m)
+LOWEST_BODY_HEIGHT = 0.25  # lowest clearance spoke, above one stair riser (m)
+EDGE_STRAIGHT_HEIGHT = 0.5  # lowest straight segment between the endpoints above their surfaces (m)
+EDGE_LOW_HEIGHT = 0.3  # height of the low segments that follow the walked surface profile (m)
+STEPPED_RANGE = 0.1  # surface height range in the support disc that marks stairs (m)
+VISIBLE_RANGE = 15.0  # line-of-sight pairs are tested up to this distance (m)
+POISSON_FACTOR = 0.7  # Poisson-disk radius = POISSON_FACTOR * spacing
+MAX_BRIDGES = 32  # viewpoints forced into passages to join components, at most
+FLOOR_SLACK = 0.5  # a surface up to this far below a floor's z_floor belongs to that floor (as Scene.floor_of_height)
+_EPS = 1e-3
+
+
+class RayCaster:
+    """First-hit queries on a scene mesh through Embree; the acceleration structure is built once."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+        self._intersector = RayMeshIntersector(mesh)
+        triangles = mesh.vertices[mesh.faces]
+        normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        self.normals = normals
+        self._plane = np.einsum("ij,ij->i", normals, triangles[:, 0])
+
+    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Face index (-1 = miss) and distance (inf = miss) of the first hit of rays with unit directions."""
+        origins = np.asarray(origins, np.float64).reshape(-1, 3)
+        directions = np.asarray(directions, np.float64).reshape(-1, 3)
+        if len(origins) == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
+        face = np.asarray(self._intersector.intersects_first(origins, directions), np.int64)
+        dist = np.full(len(face), np.inf)
+        hit = face >= 0
+        n = self.normals[face[hit]]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (self._plane[face[hit]] - np.einsum("ij,ij->i", n, origins[hit])) / np.einsum(
+                "ij,ij->i", n, directions[hit]
+            )
+        dist[hit] = np.maximum(np.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+        return face, dist
+
+    def blocked(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """(n,) True where the straight segment from start to end hits the mesh."""
+        starts = np.asarray(starts, np.float64).reshape(-1, 3)
+        delta = np.asarray(ends, np.float64).reshape(-1, 3) - starts
+        length = np.linalg.norm(delta, axis=1)
+        directions = delta / np.maximum(length, 1e-12)[:, None]
+        _, dist = self.first_hit(starts, directions)
+        return dist < length - _EPS
+
+    def down(self, origins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Face and height of the first surface straight below each origin (-1 and -inf on a miss)."""
+        origins = np.asarray(origins, np.float64).reshape(-1, 3)
+        face, dist = self.first_hit(origins, np.broadcast_to([0.0, 0.0, -1.0], origins.shape))
+        return face, origins[:, 2] - dist
+
+    def all_hits_down(self, xy: np.ndarray, z_top: float, max_layers: int = 64) -> tuple[np.ndarray, ...]:
+        """Every surface crossed by vertical rays from z_top down: (column index, face, z), column-major order."""
+        columns, faces, heights = [], [], []
+        live = np.arange(len(xy))
+        z = np.full(len(xy), float(z_top))
+        for _ in range(max_layers):
+            if len(live) == 0:
+                break
+            face, z_hit = self.down(np.column_stack([xy[live], z[live]]))
+            hit = face >= 0
+            columns.append(live[hit])
+            faces.append(face[hit])
+            heights.append(z_hit[hit])
+            live = live[hit]
+            z[live] = z_hit[hit] - _EPS
+        return np.concatenate(columns), np.concatenate(faces), np.concatenate(heights)
+
+
+def _walkable_faces(scene: Scene, caster: RayCaster) -> np.ndarray:
+    """(F,) True for faces one may stand on: horizontal, and floor or stairs when the scene is labelled."""
+    walkable = np.abs(caster.normals[:, 2]) > HORIZONTAL_NZ
+    category = np.asarray(scene.face_category)
+    if category.size and np.any(category != 0):
+        walkable &= np.isin(category, [LABEL_ID[name] for name in WALKABLE_LABELS])
+    return walkable
+
+
+def _spokes(count: int = NUM_SPOKES) -> np.ndarray:
+    angles = 2 * np.pi * np.arange(count) / count
+    return np.column_stack([np.sin(angles), np.cos(angles), np.zeros(count)])
+
+
+def _surface_candidates(scene: Scene, caster: RayCaster, walkable: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(M, 3) walking-surface points under a seeded grid of columns."""
+    lo, hi = scene.bounds
+    offset = rng.uniform(0.0, GRID_STEP, 2)
+    xs = np.arange(lo[0] + offset[0], hi[0], GRID_STEP)
+    ys = np.arange(lo[1] + offset[1], hi[1], GRID_STEP)
+    xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    column, face, z = caster.all_hits_down(xy, hi[2] + 1.0)
+    keep = walkable[face]
+    if scene.floors:
+        z_floors = [f.z_floor for f in scene.floors]
+        top = max(scene.floors, key=lambda f: f.z_floor)
+        keep &= (z >= min(z_floors) - FLOOR_SLACK) & (z <= max(top.z_ceiling, top.z_floor + 1.0))
+    points = np.column_stack([xy[column[keep]], z[keep]])
+    return points[np.lexsort((points[:, 2], points[:, 1], points[:, 0]))]
+
+
+def _free_candidates(
+    points: np.ndarray, caster: RayCaster, walkable: np.ndarray, clearance: float, camera_height: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the candidates with headroom, support and clearance, and whether each stands on steps."""
+    up = np.broadcast_to([0.0, 0.0, 1.0], points.shape)
+    _, headroom = caster.first_hit(points + [0.0, 0.0, _EPS], up)
+    idx = np.flatnonzero(headroom >= camera_height + HEADROOM_MARGIN)
+
+    spokes = _spokes()
+    radii = np.array([clearance, 0.5 * clearance]) if clearance > 0 else np.zeros(0)
+    ring = (radii[:, None, None] * spokes[None]).reshape(-1, 3)  # (R * S, 3), outer ring first
+    ring_z = np.zeros((len(idx), len(ring)))
+    for r in range(len(radii)):
+        block = slice(r * NUM_SPOKES, (r + 1) * NUM_SPOKES)
+        origins = points[idx, None, :] + ring[None, block] + [0.0, 0.0, camera_height]
+        face, z = caster.down(origins.reshape(-1, 3))
+        face, z = face.reshape(len(idx), -1), z.reshape(len(idx), -1)
+        ok = (face >= 0) & walkable[np.maximum(face, 0)] & (np.abs(z - points[idx, 2:3]) <= MAX_SUPPORT_STEP)
+        keep = ok.all(1)
+        idx, ring_z = idx[keep], ring_z[keep]
+        ring_z[:, block] = z[keep]
+
+    outer = ring_z[:, :NUM_SPOKES] if len(radii) else np.repeat(points[idx, 2:3], NUM_SPOKES, 1)
+    for h in np.linspace(LOWEST_BODY_HEIGHT, camera_height, 4):
+        if clearance <= 0:
+            break
+        starts = np.repeat(points[idx] + [0.0, 0.0, h], NUM_SPOKES, 0)
+        ends = (points[idx, None, :2] + ring[None, :NUM_SPOKES, :2]).reshape(-1, 2)
+        ends = np.column_stack([ends, outer.reshape(-1) + h])
+        keep = ~caster.blocked(starts, ends).reshape(len(idx), NUM_SPOKES).any(1)
+        idx, ring_z, outer = idx[keep], ring_z[keep], outer[keep]
+
+    stepped = np.ptp(np.column_stack([ring_z, points[idx, 2]]), axis=1) > STEPPED_RANGE
+    return idx, stepped
+
+
+def _poisson_disk(points: np.ndarray, radius: float, order: np.ndarray) -> np.ndarray:
+    """Indices of a maximal subset with pairwise distances >= radius, taking candidates greedily in `order`."""
+    tree = cKDTree(points)
+    covered = np.zeros(len(points), bool)
+    chosen = []
+    for i in order:
+        if covered[i]:
+            continue
+        chosen.append(i)
+        covered[tree.query_ball_point(points[i], radius * (1 - 1e-9))] = True
+    return np.asarray(chosen, np.int64)
+
+
+def _free_space_graph(points: np.ndarray) -> csr_matrix:
+    """Sparse graph joining free candidates in neighbouring grid columns (Euclidean weights)."""
+    pairs = cKDTree(points).query_pairs(1.5 * GRID_STEP, output_type="ndarray")
+    pairs = pairs[np.abs(points[pairs[:, 0], 2] - points[pairs[:, 1], 2]) <= MAX_PATH_STEP]
+    length = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
+    n = len(points)
+    return coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
+
+
+def _bridge(free_space: csr_matrix, points: np.ndarray, chosen: np.ndarray, labels: np.ndarray) -> int | None:
+    """A free candidate between the largest viewpoint component and the nearest other one it can walk to.
+
+    It is the point of the shortest free-space path between them that lies farthest from every viewpoint
+    (a doorway, the middle of a flight); None when no other component is reachable through free space.
+    """
+    main = labels == np.argmax(np.bincount(labels))
+    dist, pred, _ = dijkstra(free_space, directed=False, indices=chosen[main], min_only=True,
+                             return_predecessors=True)
+    others = chosen[~main]
+    reachable = others[np.isfinite(dist[others])]
+    if len(reachable) == 0:
+        return None
+    node = reachable[np.argmin(dist[reachable])]
+    path = [node]
+    while pred[path[-1]] >= 0:
+        path.append(pred[path[-1]])
+    gap, _ = cKDTree(points[chosen]).query(points[path])
+    return int(path[int(np.argmax(gap))])
+
+
+def _edges(
+    surface: np.ndarray, caster: RayCaster, walkable: np.ndarray, clearance: float, camera_height: float,
+    max_edge: float,
+) -> np.ndarray:
+    """(E, 2) viewpoint pairs joined by an unobstructed, continuously walkable straight segment."""
+    pairs = cKDTree(surface).query_pairs(max_edge, output_type="ndarray")
+    if len(pairs) == 0:
+        return pairs.reshape(0, 2)
+    a, b = surface[pairs[:, 0]], surface[pairs[:, 1]]
+    horizontal = (b - a) * [1.0, 1.0, 0.0]
+    side = np.column_stack([-horizontal[:, 1], horizontal[:, 0], np.zeros(len(a))])
+    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
+    up = np.array([0.0, 0.0, 1.0])
+    heights = np.linspace(EDGE_STRAIGHT_HEIGHT, camera_height, 3)
+    offsets = [h * up for h in heights] + [heights[1] * up + s * 0.5 * clearance * side for s in (-1.0, 1.0)]
+    starts = np.concatenate([a + o for o in offsets])
+    ends = np.concatenate([b + o for o in offsets])
+    ok = ~caster.blocked(starts, ends).reshape(len(offsets), len(pairs)).any(0)
+    pairs, a, b = pairs[ok], a[ok], b[ok]
+
+    samples = int(np.ceil(max_edge / PATH_SAMPLE_STEP))
+    frac = np.arange(1, samples + 1) / (samples + 1)
+    line = a[:, None, :] + frac[None, :, None] * (b - a)[:, None, :]
+    face, z = caster.down((line + [0.0, 0.0, camera_height]).reshape(-1, 3))
+    face, z = face.reshape(len(pairs), samples), z.reshape(len(pairs), samples)
+    profile = np.concatenate([a[:, None], np.concatenate([line[..., :2], z[..., None]], -1), b[:, None]], 1)
+    smooth = (np.abs(np.diff(profile[..., 2], axis=1)) <= MAX_PATH_STEP).all(1)
+    on_floor = ((face >= 0) & walkable[np.maximum(face, 0)]).all(1)
+    ok = smooth & on_floor
+    pairs, profile = pairs[ok], profile[ok] + [0.0, 0.0, EDGE_LOW_HEIGHT]
+    low = caster.blocked(profile[:, :-1].reshape(-1, 3), profile[:, 1:].reshape(-1, 3))
+    return pairs[~low.reshape(len(pairs), -1).any(1)]
+
+
+def _floor_index(surface_z: np.ndarray, scene: Scene) -> np.ndarray:
+    """Floor index of walking-surface heights: the highest floor with z_floor <= z + FLOOR_SLACK."""
+    if not scene.floors:
+        return np.zeros(len(surface_z), np.int64)
+    floors = sorted(scene.floors, key=lambda f: f.z_floor)
+    z_floor = np.array([f.z_floor for f in floors])
+    k = np.clip(np.searchsorted(z_floor, surface_z + FLOOR_SLACK, side="right") - 1, 0, len(floors) - 1)
+    return np.array([f.index for f in floors], np.int64)[k]
+
+
+def floor_of_viewpoints(graph: NavGraph, scene: Scene) -> np.ndarray:
+    """(N,) floor index of each viewpoint, from its walking surface (camera centre minus camera height)."""
+    return _floor_index(graph.positions[:, 2] - graph.heights, scene)
+
+
+def viewpoint_id(scan: str, seed: int, index: int) -> str:
+    """A deterministic 32-character lowercase hex viewpoint id, like the MP3D ones."""
+    return hashlib.md5(f"vpnav-viewpoint:{scan}:{seed}:{index}".encode()).hexdigest()
+
+
+def build_navgraph(
+    scene: Scene,
+    seed: int = 0,
+    spacing: float = 2.0,
+    clearance: float = 0.3,
+    camera_height: float = 1.5,
+    max_edge: float = 3.5,
+) -> NavGraph:
+    """Viewpoints and edges for a scene mesh (see the module docstring); one connected component.
+
+    Raises VpnavError for bad parameters, a scene without free walking space, or a floor of the scene that has
+    no viewpoint in the connected graph (so a generator can reject the house).
+    """
+    for name, value in (("spacing", spacing), ("camera_height", camera_height), ("max_edge", max_edge)):
+        if not np.isfinite(value) or value <= 0:
+            raise VpnavError(f"navigation graph of scan {scene.scan}: {name} must be positive, got {value}")
+    if not np.isfinite(clearance) or clearance < 0:
+        raise VpnavError(f"navigation graph of scan {scene.scan}: clearance must be >= 0, got {clearance}")
+    if len(scene.faces) == 0:
+        raise VpnavError(f"navigation graph of scan {scene.scan}: the scene has no faces")
+    rng = np.random.default_rng(seed)
+    caster = RayCaster(scene.vertices, scene.faces)
+    walkable = _walkable_faces(scene, caster)
+
+    points = _surface_candidates(scene, caster, walkable, rng)
+    free, stepped = _free_candidates(points, caster, walkable, clearance, camera_height)
+    if len(free) == 0:
+        raise VpnavError(f"navigation graph of scan {scene.scan}: no free walking space for viewpoints")
+    points = points[free]
+    free_space = _free_space_graph(points)
+    order = np.lexsort((rng.permutation(len(points)), ~stepped))
+    bridges: list[int] = []
+    while True:
+        chosen = _poisson_disk(points, POISSON_FACTOR * spacing, np.concatenate([bridges, order]).astype(np.int64))
+        pairs = _edges(points[chosen], caster, walkable, clearance, camera_height, max_edge)
+        n = len(chosen)
+        graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        _, labels = connected_components(graph, directed=False)
+        bridge = _bridge(free_space, points, chosen, labels) if labels.max() > 0 else None
+        if bridge is None or bridge in bridges or len(bridges) == MAX_BRIDGES:
+            break
+        bridges.append(bridge)
+    surface = points[chosen]
+    kept = np.flatnonzero(labels == np.argmax(np.bincount(labels)))
+
+    floor = _floor_index(surface[kept, 2], scene)
+    missing = sorted({f.index for f in scene.floors} - set(floor.tolist()))
+    if missing:
+        raise VpnavError(
+            f"navigation graph of scan {scene.scan}: floor {missing[0]} has no viewpoint connected to the rest "
+            f"(largest component: {len(kept)} of {n} viewpoints)"
+        )
+    kept = kept[np.lexsort((surface[kept, 1], surface[kept, 0], floor))]
+    remap = np.full(n, -1)
+    remap[kept] = np.arange(len(kept))
+    pairs = remap[pairs]
+    pairs = pairs[(pairs >= 0).all(1)]
+    m = len(kept)
+    adjacency = np.zeros((m, m), bool)
+    adjacency[pairs[:, 0], pairs[:, 1]] = adjacency[pairs[:, 1], pairs[:, 0]] = True
+
+    cameras = surface[kept] + [0.0, 0.0, camera_height]
+    visible = adjacency.copy()
+    sight = cKDTree(cameras).query_pairs(VISIBLE_RANGE, output_type="ndarray")
+    if len(sight):
+        seen = sight[~caster.blocked(cameras[sight[:, 0]], cameras[sight[:, 1]])]
+        visible[seen[:, 0], seen[:, 1]] = visible[seen[:, 1], seen[:, 0]] = True
+    ids = [viewpoint_id(scene.scan, seed, k) for k in range(m)]
+    return NavGraph(scene.scan, ids, cameras, np.full(m, camera_height), adjacency, visible=visible)
