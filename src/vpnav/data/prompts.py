@@ -403,7 +403,7 @@ class DrawnPrompts:
         self.max_floor_maps = max_floor_maps
         self._floor_maps: collections.OrderedDict[tuple[str, int], np.ndarray] = collections.OrderedDict()
         self._scans: dict[str, ScanMaps] = {}
-        self._waypoints: dict[tuple[str, str], list[Waypoint]] = {}
+        self._waypoints: dict[tuple[bool, str, str], list[Waypoint]] = {}
 
     def scan_maps(self, scan: str) -> ScanMaps:
         if scan not in self._scans:
@@ -421,7 +421,7 @@ class DrawnPrompts:
         return self._floor_maps[key]
 
     def waypoints(self, episode: Episode | ContinuousEpisode) -> list[Waypoint]:
-        key = (episode.scan, episode_key(episode))
+        key = (isinstance(episode, ContinuousEpisode), episode.scan, episode_key(episode))
         if key not in self._waypoints:
             self._waypoints[key] = episode_waypoints(episode, self.scan_maps(episode.scan))
         return self._waypoints[key]
