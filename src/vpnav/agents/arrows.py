@@ -1,0 +1,364 @@
+"""Read a drawn trajectory back out of a visual prompt's pixels: green arrows -> ordered waypoints.
+
+The prompts of vpnav.data.prompts join consecutive waypoints with green (0, 255, 0) arrows, 2 px thick and
+anti-aliased, tip 0.15 of the arrow, each arrow pulled back by 9 map px (a quarter of steps under 36 px) at
+both ends; the map crop is then resized to S x S, possibly with different scales along x and y. Parsing:
+
+1. Greenness: G - max(R, B) of each pixel (the maps hold no saturated green), scaled to a [0, 1] weight.
+   Pure white / pure black pixels, when there are many of them (salt-and-pepper noise), are re-estimated from
+   their valid 3 x 3 neighbours (normalised convolution), so noise neither breaks nor thins a stroke.
+2. Strokes: connected components of the weak mask that hold a strong (core) pixel. A component that bends
+   (two arrows touching at a sharp turn) is split recursively at the pixel farthest from its chord
+   (Douglas-Peucker), so each part is one straight arrow.
+3. Each arrow: its axis from the weighted principal direction, its two end points where the mass profile
+   along the axis falls to half of the shaft's level, and a head vote: the head is the end whose neighbourhood
+   holds the wings' extra mass away from the axis.
+4. Order: arrow end points are linked greedily by distance (nearest free end points of two different chains
+   first), which gives one chain; the chain is walked in the direction the head votes agree on (summed over
+   all arrows, so a single tiny head that cannot be read does not decide alone).
+5. Waypoints: between arrows i and i + 1 the waypoint P satisfies P = head_i + a u_i = tail_{i+1} - b u_{i+1}
+   (u the arrows' unit directions); a and b are solved by least squares with a small pull towards a = b (the
+   pull only matters on nearly straight joints). The first and last waypoints lie one cut beyond the chain's
+   ends, the cut measured on the joints (per image axis, see `PromptScale`).
+
+Coordinates are (x, y) = (column, row) of the S x S image, pixel centres at integers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+CUT_MAP_PX = 9.0  # the arrows' pull-back at each end, in map pixels
+CROP_MARGIN_PX = 60.0  # crop side = extent + 60 map pixels
+SHORT_STEP_PX = 36.0  # steps shorter than this are pulled back by a quarter of their length instead
+CORE_EXCESS = 100  # G - max(R, B) of a stroke's core pixels
+EDGE_EXCESS = 30  # ... of the faintest rim pixels kept
+MIN_MASS = 2.5  # components lighter than this (summed weight) are noise
+NOISE_FRACTION = 0.01  # more pure-white pixels than this: the image carries salt-and-pepper noise
+TAIL_BIAS = 1.25  # the half-mass crossing lies this many map px beyond the true tail (round caps) ...
+HEAD_BIAS = 1.7  # ... and beyond the true tip (the wings' caps); measured on clean prompts
+JOINT_PULL = 0.05  # weight of the a = b pull on the joints
+STROKE_WIDTH = 3.3  # a 2 px anti-aliased stroke's mass per unit length, in map px (measured on clean prompts)
+
+
+@dataclass(frozen=True)
+class Arrow:
+    """One parsed arrow: tail and head (x, y) and how clearly its head was seen (-1..1, > 0 agrees)."""
+
+    tail: np.ndarray
+    head: np.ndarray
+    head_vote: float
+    density: float = 0.0  # shaft mass (summed greenness) per prompt pixel of length
+
+    @property
+    def length(self) -> float:
+        return float(np.hypot(*(self.head - self.tail)))
+
+    @property
+    def direction(self) -> np.ndarray:
+        d = self.head - self.tail
+        return d / max(float(np.hypot(*d)), 1e-9)
+
+
+@dataclass(frozen=True)
+class PromptScale:
+    """Prompt pixels per map pixel along the image's x and y axes.
+
+    `xy` is the best estimate; `lower` the bound the crop rule gives (both axes are at least this); `measured`
+    tells whether `xy` comes from the arrows' cuts (else it is the crop rule's isotropic value).
+    """
+
+    xy: np.ndarray
+    lower: float
+    measured: bool
+
+
+@dataclass(frozen=True)
+class ParsedPrompt:
+    """The trajectory read from one prompt image: waypoints (n, 2) in drawing order, floor, scale, arrows."""
+
+    floor: int
+    size: tuple[int, int]  # (height, width)
+    waypoints: np.ndarray
+    arrows: tuple[Arrow, ...]
+    scale: PromptScale
+    direction_confidence: float  # mean head vote along the chosen direction, 0..1
+
+    def displacements_map_px(self, scale: np.ndarray | None = None) -> np.ndarray:
+        """(n, 2) waypoints relative to the first, in map pixels (x right, y down) under `scale` (x, y)."""
+        s = self.scale.xy if scale is None else np.asarray(scale, dtype=np.float64)
+        return (self.waypoints - self.waypoints[:1]) / s
+
+
+def green_weight(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 greenness in [0, 1]: (G - max(R, B)) / 255, with salt-and-pepper pixels re-estimated."""
+    rgb = np.asarray(image)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an H x W x 3 image, got shape {rgb.shape}")
+    rgb16 = rgb.astype(np.int16)
+    excess = rgb16[..., 1] - np.maximum(rgb16[..., 0], rgb16[..., 2])
+    weight = np.clip(excess, 0, 255).astype(np.float32) / 255.0
+    white = (rgb == 255).all(-1)
+    if white.mean() > NOISE_FRACTION:
+        extreme = white | (rgb == 0).all(-1)
+        valid = (~extreme).astype(np.float32)
+        total = cv2.boxFilter(weight * valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        count = cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        weight = np.where(extreme, total / np.maximum(count, 1.0), weight).astype(np.float32)
+    return weight
+
+
+def stroke_components(weight: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The green strokes: [(points (k, 2) x, y float, weights (k,))], each a component holding a core pixel."""
+    edge = (weight >= EDGE_EXCESS / 255.0).astype(np.uint8)
+    count, labels = cv2.connectedComponents(edge, connectivity=8)
+    core_labels = np.unique(labels[weight >= CORE_EXCESS / 255.0])
+    ys, xs = np.nonzero(labels)
+    lab = labels[ys, xs]
+    order = np.argsort(lab, kind="stable")
+    ys, xs, lab = ys[order], xs[order], lab[order]
+    bounds = np.searchsorted(lab, np.arange(1, count + 1))
+    out = []
+    for k in core_labels[core_labels > 0]:
+        sl = slice(bounds[k - 1], bounds[k])
+        pts = np.column_stack([xs[sl], ys[sl]]).astype(np.float64)
+        w = weight[ys[sl], xs[sl]].astype(np.float64)
+        if w.sum() >= MIN_MASS:
+            out.append((pts, w))
+    return out
+
+
+def _split_bends(pts: np.ndarray, w: np.ndarray, depth: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Split a component at sharp bends (touching arrows) into straight parts, recursively."""
+    strong = w >= 0.3 * w.max()
+    centre = np.average(pts, axis=0, weights=w)
+    axis = _principal_axis(pts - centre, w)
+    t = (pts - centre) @ axis
+    a, b = pts[np.argmin(np.where(strong, t, np.inf))], pts[np.argmax(np.where(strong, t, -np.inf))]
+    chord = b - a
+    length = float(np.hypot(*chord))
+    if length < 6.0 or depth >= 5:
+        return [(pts, w)]
+    normal = np.array([-chord[1], chord[0]]) / length
+    dist = np.abs((pts - a) @ normal)
+    corner_index = int(np.argmax(np.where(strong, dist, -np.inf)))
+    # the stroke's half-width from its mass (a straight arrow's mass is about 1.3 x width x length, the wings
+    # adding 0.3); its wings stand off the axis by about 0.11 of its length plus that half-width
+    half_width = float(w.sum()) / (2.6 * length)
+    if dist[corner_index] <= max(2.0 * half_width + 1.5, 0.22 * length + 1.5 * half_width):
+        return [(pts, w)]
+    corner = pts[corner_index]
+    to_first = _segment_distance(pts, a, corner)
+    to_second = _segment_distance(pts, corner, b)
+    first = to_first <= to_second
+    parts = []
+    for mask in (first, ~first):
+        if w[mask].sum() >= MIN_MASS:
+            parts.extend(_split_bends(pts[mask], w[mask], depth + 1))
+    return parts
+
+
+def _segment_distance(pts: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = b - a
+    t = np.clip(((pts - a) @ d) / max(float(d @ d), 1e-9), 0.0, 1.0)
+    return np.linalg.norm(pts - (a + t[:, None] * d), axis=1)
+
+
+def _principal_axis(centred: np.ndarray, w: np.ndarray) -> np.ndarray:
+    cov = (centred * w[:, None]).T @ centred / w.sum()
+    _, vecs = np.linalg.eigh(cov)
+    return vecs[:, 1]
+
+
+def _is_ring(pts: np.ndarray, w: np.ndarray) -> bool:
+    """A single-waypoint mark: a closed ring (round mass, empty centre)."""
+    centre = np.average(pts, axis=0, weights=w)
+    cov = ((pts - centre) * w[:, None]).T @ (pts - centre) / w.sum()
+    low, high = np.linalg.eigvalsh(cov)
+    radius = np.sqrt(low + high)
+    hollow = np.average(np.linalg.norm(pts - centre, axis=1), weights=w) > 0.6 * radius
+    return bool(low > 0.5 * high and hollow and radius > 2.0)
+
+
+def fit_arrow(pts: np.ndarray, w: np.ndarray) -> Arrow:
+    """Tail, head and head vote of one straight arrow's pixels (points (k, 2), weights (k,))."""
+    centre = np.average(pts, axis=0, weights=w)
+    axis = _principal_axis(pts - centre, w)
+    normal = np.array([-axis[1], axis[0]])
+    t = (pts - centre) @ axis
+    n = (pts - centre) @ normal
+    # stroke half-width: weighted spread across the axis near the middle (the shaft)
+    span = t.max() - t.min()
+    middle = np.abs(t - (t.max() + t.min()) / 2) < 0.3 * span
+    half_width = float(np.sqrt(3.0 * np.average(n[middle] ** 2, weights=w[middle]))) if middle.any() else 1.0
+    density = float(w[middle].sum()) / max(0.6 * span, 1e-6)
+    lo, hi = _profile_ends(t, w)
+    length = max(hi - lo, 1e-6)
+    zone = 0.2 * length + half_width
+    off = np.maximum(np.abs(n) - half_width, 0.0) * w
+    at_lo, at_hi = float(off[t < lo + zone].sum()), float(off[t > hi - zone].sum())
+    vote = (at_hi - at_lo) / max(at_hi + at_lo, 1e-6)
+    # the caps' bias, in prompt px: map px times the scale across the stroke (density / STROKE_WIDTH)
+    across = density / STROKE_WIDTH
+    tail_bias, head_bias = (TAIL_BIAS * across, HEAD_BIAS * across)
+    if vote >= 0:
+        return Arrow(centre + (lo + tail_bias) * axis, centre + (hi - head_bias) * axis, vote, density)
+    return Arrow(centre + (hi - tail_bias) * axis, centre + (lo + head_bias) * axis, -vote, density)
+
+
+def _profile_ends(t: np.ndarray, w: np.ndarray, bin_px: float = 0.5) -> tuple[float, float]:
+    """Where the mass profile along the axis falls to half of the shaft's level, at both ends."""
+    start = t.min() - 1.0
+    idx = ((t - start) / bin_px).astype(np.int64)
+    profile = np.bincount(idx, weights=w, minlength=idx.max() + 3) / bin_px
+    centres = start + (np.arange(len(profile)) + 0.5) * bin_px
+    filled = np.flatnonzero(profile > 0)
+    inner = profile[filled[len(filled) // 4: max(3 * len(filled) // 4, len(filled) // 4 + 1)]]
+    level = 0.5 * float(np.median(inner))
+    above = np.flatnonzero(profile >= level)
+    first, last = above[0], above[-1]
+
+    def crossing(i_in: int, i_out: int) -> float:
+        f_in, f_out = profile[i_in], profile[i_out]
+        frac = (f_in - level) / max(f_in - f_out, 1e-9)
+        return float(centres[i_in] + frac * (centres[i_out] - centres[i_in]))
+
+    return crossing(first, max(first - 1, 0)), crossing(last, min(last + 1, len(profile) - 1))
+
+
+def _chain(arrows: list[Arrow]) -> tuple[list[Arrow], float]:
+    """Order arrows head-to-tail: greedy end-point linking, then the direction the head votes agree on."""
+    n = len(arrows)
+    if n == 1:
+        return arrows, abs(arrows[0].head_vote)
+    ends = np.array([[a.tail, a.head] for a in arrows]).reshape(2 * n, 2)
+    dist = np.linalg.norm(ends[:, None] - ends[None], axis=-1)
+    owner = np.arange(2 * n) // 2
+    dist[owner[:, None] == owner[None, :]] = np.inf
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    partner = np.full(2 * n, -1)
+    pairs = np.dstack(np.unravel_index(np.argsort(dist, axis=None), dist.shape))[0]
+    links = 0
+    for e, f in pairs:
+        if links == n - 1:
+            break
+        if e >= f or partner[e] >= 0 or partner[f] >= 0 or root(owner[e]) == root(owner[f]):
+            continue
+        partner[e], partner[f] = f, e
+        parent[root(owner[e])] = root(owner[f])
+        links += 1
+    # walk from a free end point: each arrow is entered at one end and left at its other
+    free = np.flatnonzero(partner < 0)
+    entry = int(free[0])
+    walk = []  # (arrow index, exit end is the head)
+    for _ in range(n):
+        k = owner[entry]
+        exit_end = entry ^ 1
+        walk.append((k, exit_end % 2 == 1))
+        entry = int(partner[exit_end])
+        if entry < 0:
+            break
+    votes = np.array([arrows[k].head_vote * (1 if forward else -1) for k, forward in walk])
+    if votes.sum() < 0:
+        walk = [(k, not forward) for k, forward in reversed(walk)]
+        votes = -votes[::-1]
+    ordered = [arrows[k] if forward else Arrow(arrows[k].head, arrows[k].tail, -arrows[k].head_vote, arrows[k].density)
+               for k, forward in walk]
+    return ordered, float(np.clip(votes.mean(), 0.0, 1.0))
+
+
+def _joint(first: Arrow, second: Arrow) -> tuple[np.ndarray, float, float]:
+    """The waypoint between two chained arrows and the cuts (prompt px) beyond the head and before the tail."""
+    u, v = first.direction, second.direction
+    gap = second.tail - first.head
+    # minimise |a u + b v - gap|^2 + JOINT_PULL (a - b)^2
+    m = np.array([[1.0 + JOINT_PULL, u @ v - JOINT_PULL], [u @ v - JOINT_PULL, 1.0 + JOINT_PULL]])
+    a, b = np.linalg.solve(m, np.array([u @ gap, v @ gap]))
+    a, b = max(a, 0.0), max(b, 0.0)
+    point = 0.5 * (first.head + a * u + second.tail - b * v)
+    return point, a, b
+
+
+def estimate_scale(arrows: Sequence[Arrow], cuts: Sequence[tuple[np.ndarray, float, float]],
+                   lower: float) -> np.ndarray:
+    """Per-axis prompt px per map px (sx, sy) that best explains the arrows, by a grid search in log scale.
+
+    Evidence, each a residual in log units:
+    - a joint's cut c (prompt px) along unit direction d is 9 map px: c |S^-1 d| = 9 (cuts of short steps,
+      a quarter of the step, are left out: they measure the step, not the scale);
+    - a shaft's mass per prompt px of length is STROKE_WIDTH map px across it: W sqrt(dx^2 sy^2 + dy^2 sx^2);
+    - the crop rule's lower bound (no axis is scaled less), and weak pulls to equal axes and to the bound,
+      which is the exact scale when the tight crop removed nothing.
+    """
+    grid = np.log(lower) + np.linspace(np.log(0.8), np.log(12.0), 141)
+    lx, ly = np.meshgrid(grid, grid, indexing="ij")
+    sx, sy = np.exp(lx), np.exp(ly)
+    cost = ((lx - ly) / 0.7) ** 2 + ((lx - np.log(lower)) / 1.0) ** 2 + ((ly - np.log(lower)) / 1.0) ** 2
+    cost += (np.minimum(lx - np.log(lower), 0) / 0.03) ** 2 + (np.minimum(ly - np.log(lower), 0) / 0.03) ** 2
+    for d, c, length in cuts:
+        if c <= 0.5 or c > 0.4 * length:
+            continue
+        predicted = CUT_MAP_PX / np.hypot(d[0] / sx, d[1] / sy)
+        cost += ((np.log(c) - np.log(predicted)) / (0.7 / c + 0.03)) ** 2
+    for a in arrows:
+        if a.density <= 0 or a.length < 6.0:
+            continue
+        d = a.direction
+        predicted = STROKE_WIDTH * np.hypot(d[0] * sy, d[1] * sx)
+        cost += ((np.log(a.density) - np.log(predicted)) / 0.12) ** 2
+    i, j = np.unravel_index(np.argmin(cost), cost.shape)
+    return np.array([sx[i, j], sy[i, j]])
+
+
+def _end_cut(arrow: Arrow, scale: np.ndarray) -> float:
+    """The cut beyond an end of `arrow` (prompt px): 9 map px along its direction, or a quarter of a short step."""
+    d = arrow.direction
+    nine = CUT_MAP_PX / float(np.hypot(d[0] / scale[0], d[1] / scale[1]))
+    return min(nine, arrow.length / 2.0)
+
+
+def parse_prompt(image: np.ndarray, floor: int = 0) -> ParsedPrompt:
+    """Parse one prompt image (H x W x 3 uint8 RGB) into its ordered waypoints; see the module docstring."""
+    height, width = image.shape[:2]
+    size = float(max(height, width))
+    parts = [p for pts, w in stroke_components(green_weight(image)) for p in _split_bends(pts, w)]
+    if not parts:
+        return ParsedPrompt(floor, (height, width), np.zeros((0, 2)), (), PromptScale(np.ones(2), 0.0, False), 0.0)
+    if len(parts) == 1 and _is_ring(*parts[0]):
+        centre = np.average(parts[0][0], axis=0, weights=parts[0][1])
+        iso = size / CROP_MARGIN_PX
+        return ParsedPrompt(floor, (height, width), centre[None], (), PromptScale(np.full(2, iso), iso, False), 1.0)
+    arrows, confidence = _chain([fit_arrow(pts, w) for pts, w in parts])
+    interior, cuts = [], []
+    for first, second in zip(arrows[:-1], arrows[1:], strict=True):
+        point, a, b = _joint(first, second)
+        interior.append(point)
+        cuts += [(first.direction, a, first.length), (second.direction, b, second.length)]
+    # crop rule: the waypoints' extent e (prompt px) of an S px image is E S / (E + 60) without a tight crop,
+    # so s = (S - e) / 60 there, and no axis is ever scaled less. e includes the end cuts: solve for s.
+    extent_arrows = np.ptp(np.array([[a.tail, a.head] for a in arrows]).reshape(-1, 2), axis=0)
+    first_d, last_d = np.abs(arrows[0].direction), np.abs(arrows[-1].direction)
+    lower = float(np.min((size - extent_arrows) / (CROP_MARGIN_PX + CUT_MAP_PX * (first_d + last_d))))
+    lower = max(lower, 1e-3)
+    scale = estimate_scale(arrows, cuts, lower)
+    start = arrows[0].tail - _end_cut(arrows[0], scale) * arrows[0].direction
+    end = arrows[-1].head + _end_cut(arrows[-1], scale) * arrows[-1].direction
+    waypoints = np.vstack([start, *interior, end]) if interior else np.vstack([start, end])
+    return ParsedPrompt(floor, (height, width), waypoints, tuple(arrows),
+                        PromptScale(scale, lower, True), confidence)
+
+
+def parse_prompts(prompts: Sequence) -> list[ParsedPrompt]:
+    """Parse an episode's prompt images (objects with `.image` and `.floor`), keeping their order."""
+    return [parse_prompt(p.image, int(p.floor)) for p in prompts]
