@@ -1,0 +1,169 @@
+"""Transformer building blocks and a plain-torch Vision Transformer (pre-norm, the layout of HF's ViTModel).
+
+Shapes: B batch, L query tokens, S context tokens, D width, h heads, d = D / h per-head width.
+All attention goes through torch.nn.functional.scaled_dot_product_attention (fused kernels on CPU and GPU).
+The ViT keeps the parameter layout of ``transformers.ViTModel`` closely enough that
+``load_hf_vit_state`` can copy a Hugging Face checkpoint (e.g. google/vit-base-patch16-224-in21k) into it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
+from torch import Tensor, nn
+
+LN_EPS = 1e-6
+
+
+class Attention(nn.Module):
+    """Multi-head attention of ``x`` over ``context`` (itself when None).
+
+    ``mask`` is broadcastable to (B, h, L, S): bool (True = may attend) or float (added to the logits).
+    """
+
+    def __init__(self, dim: int, n_heads: int, dropout: float = 0.0, context_dim: int | None = None):
+        super().__init__()
+        if dim % n_heads:
+            raise ValueError(f"width {dim} is not divisible by {n_heads} heads")
+        self.n_heads = n_heads
+        self.dropout = dropout
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(context_dim or dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, context: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
+        B, L, D = x.shape
+        ctx = x if context is None else context
+        S = ctx.shape[1]
+        h = self.n_heads
+        q = self.q(x).view(B, L, h, D // h).transpose(1, 2)  # (B, h, L, d)
+        k, v = self.kv(ctx).view(B, S, 2, h, D // h).permute(2, 0, 3, 1, 4)  # 2 x (B, h, S, d)
+        if mask is not None and mask.dtype != torch.bool:
+            mask = mask.to(q.dtype)  # SDPA wants an additive mask in the query's dtype (bf16 under autocast)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).reshape(B, L, D))  # (B, L, D)
+
+
+class MLP(nn.Module):
+    """Position-wise feed-forward network: Linear -> GELU -> Linear."""
+
+    def __init__(self, dim: int, hidden: int, dropout: float = 0.0):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.drop(self.fc2(F.gelu(self.fc1(x))))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-norm self-attention block: x + Attn(LN(x)), then x + MLP(LN(x))."""
+
+    def __init__(self, dim: int, n_heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+        super().__init__()
+        self.ln_attn = nn.LayerNorm(dim, eps=LN_EPS)
+        self.attn = Attention(dim, n_heads, dropout)
+        self.ln_mlp = nn.LayerNorm(dim, eps=LN_EPS)
+        self.mlp = MLP(dim, int(dim * mlp_ratio), dropout)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        x = x + self.drop(self.attn(self.ln_attn(x), mask=mask))
+        return x + self.mlp(self.ln_mlp(x))
+
+
+class TransformerEncoder(nn.Module):
+    """A stack of pre-norm blocks with a final LayerNorm."""
+
+    def __init__(self, dim: int, n_layers: int, n_heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+        super().__init__()
+        self.blocks = nn.ModuleList(TransformerBlock(dim, n_heads, mlp_ratio, dropout) for _ in range(n_layers))
+        self.ln_out = nn.LayerNorm(dim, eps=LN_EPS)
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        for block in self.blocks:
+            x = block(x, mask)
+        return self.ln_out(x)
+
+
+@dataclass
+class ViTConfig:
+    image_size: int = 224
+    patch_size: int = 16
+    dim: int = 768
+    n_layers: int = 12
+    n_heads: int = 12
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+
+    @property
+    def n_tokens(self) -> int:
+        """Tokens per image: one class token plus the patch grid."""
+        return 1 + (self.image_size // self.patch_size) ** 2
+
+
+class ViT(nn.Module):
+    """Vision Transformer over (M, 3, S, S) images in [0, 1] -> (M, T, D) tokens (class token first, final LN).
+
+    Pixels are normalised with mean 0.5 and std 0.5 per channel, as the in21k ViT checkpoints expect. The class
+    token and position embeddings start at zero: the owning model initialises its weights (see VPNet) or copies
+    them from a checkpoint (``load_hf_vit_state``).
+    """
+
+    def __init__(self, cfg: ViTConfig):
+        super().__init__()
+        if cfg.image_size % cfg.patch_size:
+            raise ValueError(f"image size {cfg.image_size} is not a multiple of patch size {cfg.patch_size}")
+        self.cfg = cfg
+        self.patch = nn.Conv2d(3, cfg.dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, cfg.n_tokens, cfg.dim))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.encoder = TransformerEncoder(cfg.dim, cfg.n_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout)
+
+    def forward(self, images: Tensor) -> Tensor:
+        M, _, S, _ = images.shape
+        if S != self.cfg.image_size or images.shape[-1] != S:
+            raise ValueError(f"expected {self.cfg.image_size} px square images, got {tuple(images.shape[-2:])}")
+        x = self.patch(images * 2.0 - 1.0)  # (M, D, S/p, S/p)
+        x = x.flatten(2).transpose(1, 2)  # (M, P, D)
+        x = torch.cat([self.cls_token.expand(M, -1, -1).to(x.dtype), x], dim=1) + self.pos_embed.to(x.dtype)
+        return self.encoder(self.drop(x))  # (M, T, D)
+
+
+def load_hf_vit_state(vit: ViT, hf_state: dict[str, Tensor]) -> None:
+    """Copy a ``transformers.ViTModel`` state dict (keys without the ``vit.`` prefix) into ``vit``.
+
+    Raises KeyError for a missing key and ValueError for a shape mismatch (e.g. another image or patch size).
+    """
+    get = {k.removeprefix("vit."): v for k, v in hf_state.items()}.__getitem__
+    mapping: dict[str, Tensor] = {
+        "patch.weight": get("embeddings.patch_embeddings.projection.weight"),
+        "patch.bias": get("embeddings.patch_embeddings.projection.bias"),
+        "cls_token": get("embeddings.cls_token"),
+        "pos_embed": get("embeddings.position_embeddings"),
+        "encoder.ln_out.weight": get("layernorm.weight"),
+        "encoder.ln_out.bias": get("layernorm.bias"),
+    }
+    for i in range(vit.cfg.n_layers):
+        hf, ours = f"encoder.layer.{i}.", f"encoder.blocks.{i}."
+        att = hf + "attention.attention."
+        for part in ("weight", "bias"):
+            mapping[ours + f"attn.q.{part}"] = get(att + f"query.{part}")
+            mapping[ours + f"attn.kv.{part}"] = torch.cat([get(att + f"key.{part}"), get(att + f"value.{part}")], 0)
+            mapping[ours + f"attn.proj.{part}"] = get(hf + f"attention.output.dense.{part}")
+            mapping[ours + f"ln_attn.{part}"] = get(hf + f"layernorm_before.{part}")
+            mapping[ours + f"ln_mlp.{part}"] = get(hf + f"layernorm_after.{part}")
+            mapping[ours + f"mlp.fc1.{part}"] = get(hf + f"intermediate.dense.{part}")
+            mapping[ours + f"mlp.fc2.{part}"] = get(hf + f"output.dense.{part}")
+    own = vit.state_dict()
+    for key, value in mapping.items():
+        if own[key].shape != value.shape:
+            raise ValueError(f"{key}: checkpoint shape {tuple(value.shape)} != model shape {tuple(own[key].shape)}")
+    missing = set(own) - set(mapping)
+    if missing:
+        raise KeyError(f"no checkpoint value for {sorted(missing)}")
+    vit.load_state_dict(mapping)
