@@ -8,6 +8,7 @@ import pytest
 from vpnav.bench.env import measure
 from vpnav.data.episodes import Episode
 from vpnav.env.discrete import Action, DiscreteEnv
+from vpnav.errors import VpnavError
 from vpnav.world.graph import GraphStore, NavGraph, save_graph
 
 # A (0,0) -- B (0,2): +y;  A -- C (2,0): +x;  B -- D (1.5,1.5) -- C (a shortcut the agent learns late);
@@ -164,6 +165,14 @@ def test_moves_to_unknown_or_unseen_viewpoints_raise(graphs):
         env.step([Action.move("A")])
     with pytest.raises(ValueError, match="got no action"):
         env.step([None])
+
+
+def test_unknown_scan_or_viewpoint_is_a_user_error(graphs):
+    env = DiscreteEnv(graphs)
+    with pytest.raises(VpnavError, match="unknown scan elsewhere"):
+        env.reset([Episode(1, "elsewhere", ["A", "B"], 0.0)])
+    with pytest.raises(VpnavError, match="viewpoint Z is not in scan toy"):
+        env.reset([episode(["Z", "A"])])
 
 
 def test_stop_and_step_limit(graphs):

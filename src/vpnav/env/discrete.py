@@ -34,13 +34,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from vpnav.data.episodes import Episode
+from vpnav.errors import VpnavError
 from vpnav.world.geometry import ELEVATIONS, HEADING_STEP, NUM_HEADINGS, NUM_VIEWS, elevation_of, heading_of
 from vpnav.world.graph import GraphStore, NavGraph
 
@@ -49,9 +50,19 @@ _VIEW_STEPS = np.arange(NUM_VIEWS) % NUM_HEADINGS
 _VIEW_ROWS = np.arange(NUM_VIEWS) // NUM_HEADINGS
 # _ROLL[s][j]: stored (absolute-order) view shown as egocentric view j when the agent's heading step is s.
 _ROLL = _VIEW_ROWS * NUM_HEADINGS + (_VIEW_STEPS[None, :] + np.arange(NUM_HEADINGS)[:, None]) % NUM_HEADINGS
+# Heading of egocentric view 12 + k relative to the agent's heading step, wrapped to (-pi, pi]; index 6 is pi.
+_VIEW_BASE_HEADINGS = np.pi - np.mod(np.pi - _VIEW_STEPS * HEADING_STEP, TWO_PI)
+_VIEW_AT_PI = _VIEW_STEPS == NUM_HEADINGS // 2
 _VIEW_ELEVATIONS = ELEVATIONS[_VIEW_ROWS]
 _NO_FEATURES = np.zeros((NUM_VIEWS, 0), np.float32)
-_NO_FEATURES.flags.writeable = False
+for _shared in (_VIEW_ELEVATIONS, _NO_FEATURES):
+    _shared.flags.writeable = False
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """Observations hand out views of the cached tables: agents must not be able to write into them."""
+    array.flags.writeable = False
+    return array
 
 
 class FeatureProvider(Protocol):
@@ -107,6 +118,18 @@ class Observation:
     prompts: tuple  # PromptImage objects in traversal order (each with its floor index)
 
 
+class _Edges(NamedTuple):
+    """One viewpoint's outgoing edges (arrays are read-only views of the scan's tables)."""
+
+    neighbors: np.ndarray  # (K,) viewpoint indices
+    gather: np.ndarray  # (K + 1,) the neighbours then the viewpoint itself
+    ids: tuple[str, ...]
+    headings: np.ndarray  # (K,) absolute
+    elevations: np.ndarray  # (K,)
+    views: np.ndarray  # (12, K) egocentric view index per agent heading step
+    lengths: np.ndarray  # (K,) metres
+
+
 class _ScanTables:
     """Per-scan static tables: each viewpoint's neighbours and the geometry of its outgoing edges."""
 
@@ -121,26 +144,28 @@ class _ScanTables:
         self._dst = dst
         self._headings = headings
         self._elevations = elevations
-        self._steps = np.mod(np.round(headings / HEADING_STEP), NUM_HEADINGS).astype(np.int64)
+        steps = np.mod(np.round(headings / HEADING_STEP), NUM_HEADINGS).astype(np.int64)
         rows = np.clip(np.round(elevations / np.radians(30.0)) + 1, 0, 2).astype(np.int64)
-        self._row_offsets = rows * NUM_HEADINGS
+        # _views[s, e]: egocentric view index that sees edge e when the agent's heading step is s.
+        self._views = rows * NUM_HEADINGS + np.mod(steps[None, :] - np.arange(NUM_HEADINGS)[:, None], NUM_HEADINGS)
         self._lengths = graph.edge_lengths[src, dst]
+        for table in (self._headings, self._elevations, self._views, self._lengths):
+            _read_only(table)
         self._ids = graph.ids
-        self._edges: dict[int, tuple] = {}
+        self._edges: dict[int, _Edges] = {}
         # (from, to) -> (absolute heading, length) of every directed edge.
         self.edge_geometry: dict[tuple[int, int], tuple[float, float]] = dict(
             zip(zip(src.tolist(), dst.tolist(), strict=True),
                 zip(headings.tolist(), self._lengths.tolist(), strict=True), strict=True))
 
-    def edges(self, i: int) -> tuple:
-        """Viewpoint i's neighbours, neighbours then i, their ids, and the edges' headings, elevations, heading
-        steps, view-row offsets and lengths."""
+    def edges(self, i: int) -> _Edges:
+        """Viewpoint i's neighbours and the geometry of its outgoing edges (built on first use)."""
         entry = self._edges.get(i)
         if entry is None:
             a, b = self._bounds[i], self._bounds[i + 1]
             nb = self._dst[a:b]
-            entry = (nb, np.append(nb, i), tuple(self._ids[j] for j in nb), self._headings[a:b],
-                     self._elevations[a:b], self._steps[a:b], self._row_offsets[a:b], self._lengths[a:b])
+            entry = _Edges(nb, np.append(nb, i), tuple(self._ids[j] for j in nb), self._headings[a:b],
+                           self._elevations[a:b], self._views[:, a:b], self._lengths[a:b])
             self._edges[i] = entry
         return entry
 
@@ -188,7 +213,11 @@ class DiscreteEnv:
     def tables(self, scan: str) -> _ScanTables:
         """The static tables of a scan, built once."""
         if scan not in self._tables:
-            self._tables[scan] = _ScanTables(self.graphs[scan])
+            try:
+                graph = self.graphs[scan]
+            except KeyError:
+                raise VpnavError(f"unknown scan {scan}: the environment has no graph for it") from None
+            self._tables[scan] = _ScanTables(graph)
         return self._tables[scan]
 
     def reset(self, episodes: Sequence[Episode], prompt_rotations: Sequence[int] | None = None) -> list[Observation]:
@@ -218,7 +247,7 @@ class DiscreteEnv:
         visited = np.zeros(len(graph), bool)
         seen = np.zeros(len(graph), bool)
         visited[start] = seen[start] = True
-        seen[tables.edges(start)[0]] = True
+        seen[tables.edges(start).neighbors] = True
         offset = 0.0 if self.compass else heading
         c, s = np.cos(offset), np.sin(offset)
         frame = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # p_episode = (p - origin) @ frame
@@ -277,7 +306,7 @@ class DiscreteEnv:
         agent.heading = heading
         agent.current = path[-1]
         agent.visited[agent.current] = True
-        agent.seen[agent.tables.edges(agent.current)[0]] = True
+        agent.seen[agent.tables.edges(agent.current).neighbors] = True
         agent.steps += 1
         ended = None
         if agent.steps >= self.max_steps:
@@ -313,17 +342,20 @@ class DiscreteEnv:
     def _observe(self, agent: _AgentState) -> Observation:
         graph = agent.tables.graph
         cur = agent.current
-        _, nb_and_cur, ids, headings, elevations, steps, row_offsets, lengths = agent.tables.edges(cur)
-        exact = agent.heading / HEADING_STEP
+        edges = agent.tables.edges(cur)
+        heading = agent.heading
+        exact = heading / HEADING_STEP
         nearest = round(exact)
         step = nearest % NUM_HEADINGS
-        remainder = (exact - nearest) * HEADING_STEP
-        view_headings = np.pi - np.mod(np.pi - (_VIEW_STEPS * HEADING_STEP - remainder), TWO_PI)
+        remainder = (exact - nearest) * HEADING_STEP  # in [-15, 15] degrees
+        view_headings = _VIEW_BASE_HEADINGS - remainder
+        if remainder < 0:
+            view_headings[_VIEW_AT_PI] -= TWO_PI
         if self.features is None:
             features = _NO_FEATURES
         else:
             features = np.asarray(self.features.get(agent.episode.scan, graph.ids[cur]))[_ROLL[step]]
-        frame_positions = agent.frame_positions[nb_and_cur]
+        frame_positions = agent.frame_positions[edges.gather]
         return Observation(
             episode_id=agent.episode.path_id,
             scan=agent.episode.scan,
@@ -331,16 +363,16 @@ class DiscreteEnv:
             step=agent.steps,
             done=agent.done,
             position=frame_positions[-1],
-            frame_heading=float(np.mod(agent.heading - agent.frame_offset, TWO_PI)),
-            heading=agent.heading if self.compass else None,
+            frame_heading=(heading - agent.frame_offset) % TWO_PI,
+            heading=heading if self.compass else None,
             view_features=features,
             view_headings=view_headings,
             view_elevations=_VIEW_ELEVATIONS,
-            candidate_ids=ids,
-            candidate_views=row_offsets + np.mod(steps - step, NUM_HEADINGS),
-            candidate_headings=np.pi - np.mod(np.pi - (headings - agent.heading), TWO_PI),
-            candidate_elevations=elevations,
-            candidate_distances=lengths,
+            candidate_ids=edges.ids,
+            candidate_views=edges.views[step],
+            candidate_headings=np.pi - np.mod((np.pi + heading) - edges.headings, TWO_PI),
+            candidate_elevations=edges.elevations,
+            candidate_distances=edges.lengths,
             candidate_positions=frame_positions[:-1],
             prompts=agent.prompts,
         )
