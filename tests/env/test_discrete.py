@@ -70,6 +70,8 @@ def test_reset_observation_facing_north(graphs):
     np.testing.assert_allclose(obs.position, 0.0)
     assert obs.heading is None and obs.frame_heading == 0.0
     np.testing.assert_array_equal(obs.view_features[:, 0], np.arange(36))
+    with pytest.raises(ValueError, match="read-only"):
+        obs.candidate_distances[0] = 0.0  # views of the environment's cached tables
 
 
 def test_heading_rotates_views_candidates_and_episode_frame(graphs):
