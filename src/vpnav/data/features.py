@@ -244,8 +244,9 @@ class PixStatsEncoder:
         """(N, HIST_BINS^3) square roots of the fractions of pixels in each joint RGB bin."""
         n = len(rgb)
         bins = self.HIST_BINS
-        q = (rgb.reshape(n, -1, 3).astype(np.int64) * bins) >> 8
-        index = (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2] + np.arange(n)[:, None] * bins**3
+        q = (rgb.reshape(n, -1, 3).astype(np.int32) * bins) >> 8
+        index = (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
+        index += (np.arange(n, dtype=np.int32) * bins**3)[:, None]
         counts = np.bincount(index.ravel(), minlength=n * bins**3).reshape(n, bins**3)
         return np.sqrt(counts / q.shape[1])
 
