@@ -184,37 +184,35 @@ def salt_and_pepper(image: np.ndarray, ratio: float, rng: np.random.Generator) -
     return flat.reshape(image.shape)
 
 
-def _shortened(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The arrow from p to q, pulled back by 9 px (a quarter of short steps) at both ends."""
+def _shortened_arrows(points: np.ndarray) -> np.ndarray:
+    """(n - 1, 2, 2) arrows between consecutive points, pulled back by 9 px (a quarter of short steps) at both ends."""
+    p, q = points[:-1], points[1:]
     d = q - p
-    length = float(np.hypot(*d))
-    if length == 0:
-        return p, q
-    cut = min(ARROW_SHORTEN, length / 4)
-    return p + d * (cut / length), q - d * (cut / length)
+    length = np.hypot(d[:, 0], d[:, 1])[:, None]
+    step = d * (np.minimum(ARROW_SHORTEN, length / 4) / np.where(length > 0, length, 1.0))
+    return np.stack([p + step, q - step], 1)
 
 
-def _fixed(point: np.ndarray, origin: np.ndarray) -> tuple[int, int]:
-    """A pixel position as cv2 fixed-point coordinates relative to the canvas origin."""
-    x, y = np.round((point - origin) * _ONE).astype(np.int64)
-    return int(x), int(y)
+def _fixed(points: np.ndarray, origin: np.ndarray) -> list:
+    """Pixel positions (..., 2) as nested lists of cv2 fixed-point coordinates relative to the canvas origin."""
+    return np.round((points - origin) * _ONE).astype(np.int64).tolist()
 
 
-def _draw_marks(canvas: np.ndarray, origin: np.ndarray, arrows: list[tuple[np.ndarray, np.ndarray]],
-                rings: list[np.ndarray], dots: list[tuple[np.ndarray, int]]) -> None:
-    """Draw arrows, single-waypoint rings and numbered dots (in global pixels) onto canvas at `origin`."""
-    for a, b in arrows:
-        cv2.arrowedLine(canvas, _fixed(a, origin), _fixed(b, origin), ARROW_COLOR, ARROW_THICKNESS,
-                        cv2.LINE_AA, SHIFT, ARROW_TIP)
-    for c in rings:
-        cv2.circle(canvas, _fixed(c, origin), RING_RADIUS * _ONE, ARROW_COLOR, ARROW_THICKNESS, cv2.LINE_AA, SHIFT)
-    for c, number in dots:
-        cv2.circle(canvas, _fixed(c, origin), DOT_RADIUS * _ONE, DOT_COLOR, -1, cv2.LINE_AA, SHIFT)
+def _draw_marks(canvas: np.ndarray, origin: np.ndarray, arrows: np.ndarray, rings: np.ndarray, dots: np.ndarray,
+                numbers: Sequence[int]) -> None:
+    """Draw arrows (m, 2, 2), single-waypoint rings (r, 2) and numbered dots (k, 2), all in map pixels, onto
+    the canvas whose top-left corner sits at `origin` of the map."""
+    for a, b in _fixed(arrows, origin):
+        cv2.arrowedLine(canvas, a, b, ARROW_COLOR, ARROW_THICKNESS, cv2.LINE_AA, SHIFT, ARROW_TIP)
+    for c in _fixed(rings, origin):
+        cv2.circle(canvas, c, RING_RADIUS * _ONE, ARROW_COLOR, ARROW_THICKNESS, cv2.LINE_AA, SHIFT)
+    for c, (x, y), number in zip(_fixed(dots, origin), np.round(dots - origin).astype(int).tolist(), numbers,
+                                 strict=True):
+        cv2.circle(canvas, c, DOT_RADIUS * _ONE, DOT_COLOR, -1, cv2.LINE_AA, SHIFT)
         text = str(number)
         (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)
-        x, y = np.round(c - origin).astype(int)
-        cv2.putText(canvas, text, (int(x - tw // 2), int(y + th // 2)), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
-                    DOT_TEXT_COLOR, 1, cv2.LINE_AA)
+        cv2.putText(canvas, text, (x - tw // 2, y + th // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, DOT_TEXT_COLOR, 1,
+                    cv2.LINE_AA)
 
 
 def render_floor(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarray, form: str = DEFAULT_FORM,
@@ -227,23 +225,23 @@ def render_floor(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarra
     """
     height, width = floor_image.shape[:2]
     lines, with_dots = form in ("a", "d", "e"), form in ("c", "d")
-    arrows = [_shortened(points[i], points[i + 1]) for i in range(len(points) - 1)] if lines else []
+    arrows = _shortened_arrows(points) if lines else np.zeros((0, 2, 2))
     if skip_first_arrow:
         arrows = arrows[1:]
-    rings = [points[0]] if lines and len(points) == 1 else []
-    dots = list(zip(points, numbers.tolist(), strict=True)) if with_dots else []
+    rings = points if lines and len(points) == 1 else np.zeros((0, 2))
+    dots, dot_numbers = (points, numbers.tolist()) if with_dots else (np.zeros((0, 2)), [])
 
     box = (0, 0, width, height) if form == "a" else crop_box(points, width, height)
     if full_canvas or form == "a":
         canvas_box = (0, 0, width, height)
     else:
-        longest = max((float(np.hypot(*(b - a))) for a, b in arrows), default=0.0)
+        longest = float(np.linalg.norm(arrows[:, 1] - arrows[:, 0], axis=1).max()) if len(arrows) else 0.0
         pad = int(np.ceil(ARROW_TIP * longest)) + 2 * DOT_RADIUS + ARROW_THICKNESS + 2
         canvas_box = (max(box[0] - pad, 0), max(box[1] - pad, 0), min(box[2] + pad, width), min(box[3] + pad, height))
     cx0, cy0, cx1, cy1 = canvas_box
     canvas = floor_image[cy0:cy1, cx0:cx1].copy()
-    if arrows or rings or dots:
-        _draw_marks(canvas, np.array([cx0, cy0], dtype=np.float64), arrows, rings, dots)
+    if len(arrows) or len(rings) or len(dots):
+        _draw_marks(canvas, np.array([cx0, cy0], dtype=np.float64), arrows, rings, dots, dot_numbers)
     crop = canvas[box[1] - cy0: box[3] - cy0, box[0] - cx0: box[2] - cx0]
     tight = nonblack_box(crop)
     if tight is not None:
