@@ -32,13 +32,12 @@ target of every move). After ``max_steps`` moves the episode ends as if the agen
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from vpnav.data.episodes import Episode
 from vpnav.errors import VpnavError
@@ -149,6 +148,9 @@ class _ScanTables:
         # _views[s, e]: egocentric view index that sees edge e when the agent's heading step is s.
         self._views = rows * NUM_HEADINGS + np.mod(steps[None, :] - np.arange(NUM_HEADINGS)[:, None], NUM_HEADINGS)
         self._lengths = graph.edge_lengths[src, dst]
+        # adjacency[i]: [(neighbour, edge length), ...] as Python numbers, for the planner's Dijkstra.
+        pairs = list(zip(dst.tolist(), self._lengths.tolist(), strict=True))
+        self.adjacency = [pairs[a:b] for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)]
         for table in (self._headings, self._elevations, self._views, self._lengths):
             _read_only(table)
         self._ids = graph.ids
@@ -180,6 +182,7 @@ class _AgentState:
     frame_positions: np.ndarray  # (N, 3) every viewpoint in the episode frame
     frame_offset: float  # heading in the episode frame = absolute heading - frame_offset
     visited: np.ndarray  # (N,) bool
+    visited_set: set[int]
     seen: np.ndarray  # (N,) bool
     prompts: tuple
     path: list  # traversed viewpoint indices, start first
@@ -253,8 +256,8 @@ class DiscreteEnv:
         frame = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # p_episode = (p - origin) @ frame
         frame_positions = (graph.positions - graph.positions[start]) @ frame
         prompts = tuple(self.prompts.get(episode, rotation)) if self.prompts is not None else ()
-        return _AgentState(episode, tables, start, goal, heading, frame_positions, offset, visited, seen, prompts,
-                           [start], [heading])
+        return _AgentState(episode, tables, start, goal, heading, frame_positions, offset, visited, {start}, seen,
+                           prompts, [start], [heading])
 
     @property
     def num_agents(self) -> int:
@@ -306,6 +309,7 @@ class DiscreteEnv:
         agent.heading = heading
         agent.current = path[-1]
         agent.visited[agent.current] = True
+        agent.visited_set.add(agent.current)
         agent.seen[agent.tables.edges(agent.current).neighbors] = True
         agent.steps += 1
         ended = None
@@ -327,17 +331,30 @@ class DiscreteEnv:
             raise ValueError(f"move to {viewpoint}: the agent of episode {agent.episode.path_id} is already there")
         if (agent.current, target) in agent.tables.edge_geometry:
             return [agent.current, target]
-        nodes = np.flatnonzero(agent.seen)
-        visited = agent.visited[nodes]
-        known = graph.edge_mask[np.ix_(nodes, nodes)] & (visited[:, None] | visited[None, :])
-        weights = np.where(known, graph.edge_lengths[np.ix_(nodes, nodes)], 0.0)
-        source = int(np.searchsorted(nodes, agent.current))
-        sink = int(np.searchsorted(nodes, target))
-        _, pred = dijkstra(csr_matrix(weights), directed=False, indices=source, return_predecessors=True)
-        route = [sink]
-        while route[-1] != source:
-            route.append(int(pred[route[-1]]))
-        return nodes[route[::-1]].tolist()
+        # Dijkstra over the known graph: an edge is known when one of its ends has been visited.
+        visited = agent.visited_set
+        adjacency = agent.tables.adjacency
+        best = {agent.current: 0.0}
+        previous: dict[int, int] = {}
+        heap = [(0.0, agent.current)]
+        while heap:
+            distance, node = heapq.heappop(heap)
+            if node == target:
+                break
+            if distance > best[node]:
+                continue
+            node_visited = node in visited
+            for neighbor, length in adjacency[node]:
+                if node_visited or neighbor in visited:
+                    candidate = distance + length
+                    if candidate < best.get(neighbor, np.inf):
+                        best[neighbor] = candidate
+                        previous[neighbor] = node
+                        heapq.heappush(heap, (candidate, neighbor))
+        route = [target]
+        while route[-1] != agent.current:
+            route.append(previous[route[-1]])
+        return route[::-1]
 
     def _observe(self, agent: _AgentState) -> Observation:
         graph = agent.tables.graph
