@@ -8,6 +8,7 @@ episode is done). Observations of finished episodes still come in (``obs.done``)
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
@@ -25,6 +26,9 @@ class Agent(Protocol):
 
 
 # name -> "module:factory"; a factory is called as factory(env, **options) and returns an Agent.
+# The options in OFFERED_OPTIONS go to every agent whose factory takes them (an agent without randomness need
+# not take a seed); any other option is the agent's own and an error when its factory does not take it.
+OFFERED_OPTIONS = ("seed",)
 AGENTS = {
     "random": "vpnav.agents.baselines:random_agent",
     "oracle": "vpnav.agents.baselines:oracle_agent",
@@ -54,6 +58,9 @@ def make_agent(name: str, env: DiscreteEnv, **options) -> Agent:
     factory = _factory(name) if name in AGENTS else None
     if factory is None:
         raise VpnavError(f"unknown agent {name!r} (available: {', '.join(agent_names())})")
+    parameters = inspect.signature(factory).parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    options = {k: v for k, v in options.items() if takes_any or k in parameters or k not in OFFERED_OPTIONS}
     try:
         return factory(env, **options)
     except TypeError as e:

@@ -68,5 +68,5 @@ def random_agent(env: DiscreteEnv, seed: int = 0) -> RandomAgent:
     return RandomAgent(seed=seed)
 
 
-def oracle_agent(env: DiscreteEnv, seed: int = 0) -> OracleAgent:
+def oracle_agent(env: DiscreteEnv) -> OracleAgent:
     return OracleAgent(env)
