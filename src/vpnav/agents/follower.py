@@ -1,0 +1,270 @@
+"""The training-free follower: reads the arrows off the prompt images and walks them through the graph.
+
+It uses only what a VPN agent may use, the observations (its position and its candidates' positions in the
+episode frame, and the prompt images); it never sees the episode's path or the environment's truth.
+
+Model. The prompt image of one floor run is the floor map cropped and resized, so a drawn waypoint p (prompt
+px) and its viewpoint's position x (episode frame, metres) are related, relative to the run's first waypoint
+p0 and its viewpoint x0, by
+    p - p0 = diag(sx, -sy) R(theta)^T (x - x0) / mpp
+with sx, sy the prompt px per map px along the image axes (the tight crop makes them differ), mpp the map's
+metres per pixel (0.05 unless told) and theta the map's orientation in the episode frame (0 with the compass:
+image up = world +y; unknown without it, shared by every floor).
+
+Search. The follower matches waypoints to viewpoints one at a time, depth first, with backtracking:
+- the options for waypoint k are the neighbours of the viewpoint matched to waypoint k - 1 (consecutive
+  waypoints of a reference path are graph neighbours); each option is scored by a fit of (theta, sx, sy) to
+  all matches of the run so far (per-axis least squares with a prior on the scales read from the arrows), and
+  kept when the fit is good, best first;
+- the first step of the first run without the compass leaves theta free: each neighbour that fits defines
+  its own theta (the one whose fitted scales agree best with the prior), so the rotation hypotheses are the
+  neighbours; the steps after it confirm one (its fit stays good) or refute it (no neighbour fits), and the
+  follower then returns (the global planner moves to any seen viewpoint) to try the next;
+- between floor runs (the next prompt image) the options are the neighbours that go up or down, as the floor
+  indices say, steepest first; the new run starts there with its own scales and the same theta;
+- with drop-first noise (the first arrow missing) the agent's start is not the first drawn waypoint but one
+  step before it: when no match of the drawn start fits (or when told `drop_first`), the start's neighbours
+  become the candidates for the first drawn waypoint;
+- the follower stops when the last waypoint of the last image is matched (or when nothing is left to try).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vpnav.agents.arrows import ParsedPrompt, parse_prompts
+from vpnav.env.discrete import Action, DiscreteEnv, Observation
+
+DEFAULT_MPP = 0.05
+THETA_GRID = np.radians(np.arange(0.0, 360.0, 1.0))
+REFINE_WINDOW = np.radians(np.arange(-12.0, 12.5, 1.0))
+MIN_STAIR_RISE = 0.25  # metres of height change that make a move a floor change
+
+
+@dataclass
+class Fit:
+    """A registration of one floor run: orientation, per-axis scale and how well it explains the matches."""
+
+    theta: float
+    scale: np.ndarray  # (2,) prompt px per map px along image x, y
+    cost: float
+
+
+@dataclass
+class Frame:
+    """One level of the search: waypoint k of image f, its ranked options and the option being tried."""
+
+    image: int
+    waypoint: int
+    options: list[tuple[str, Fit]]
+    index: int = 0
+
+    @property
+    def node(self) -> str:
+        return self.options[self.index][0]
+
+    @property
+    def fit(self) -> Fit:
+        return self.options[self.index][1]
+
+
+@dataclass
+class EpisodeState:
+    prompts: list[ParsedPrompt]
+    positions: dict[str, np.ndarray] = field(default_factory=dict)  # every seen viewpoint, episode frame
+    neighbours: dict[str, tuple[str, ...]] = field(default_factory=dict)  # of visited viewpoints
+    stack: list[Frame] = field(default_factory=list)
+    finished: bool = False
+
+
+class Follower:
+    """Follows the drawn arrows (see the module docstring).
+
+    `mpp`: the maps' metres per pixel. `drop_first`: the prompts lack their first arrow (None: detect it).
+    `pixel_sigma`: expected error of a parsed waypoint (prompt px); `scale_sigma`: relative trust in the scale
+    read from the arrows; `max_cost`: the worst fit cost an option may have.
+    """
+
+    def __init__(self, mpp: float = DEFAULT_MPP, drop_first: bool | None = None, pixel_sigma: float = 2.5,
+                 scale_sigma: float = 0.3, max_cost: float = 20.0):
+        if mpp <= 0:
+            raise ValueError(f"metres per pixel must be positive, got {mpp}")
+        self.mpp = mpp
+        self.drop_first = drop_first
+        self.pixel_sigma = pixel_sigma
+        self.scale_sigma = scale_sigma
+        self.max_cost = max_cost
+        self._states: list[EpisodeState] = []
+
+    # --- protocol ---------------------------------------------------------------------------------------
+
+    def reset(self, observations: list[Observation]) -> None:
+        self._states = []
+        for obs in observations:
+            prompts = [p for p in parse_prompts(obs.prompts)]
+            state = EpisodeState(prompts)
+            self._observe(state, obs)
+            state.stack = [Frame(0, 0, self._start_options(state, obs))]
+            self._states.append(state)
+
+    def act(self, observations: list[Observation]) -> list[Action]:
+        actions = []
+        for state, obs in zip(self._states, observations, strict=True):
+            if obs.done:
+                actions.append(Action.stop())
+                continue
+            self._observe(state, obs)
+            actions.append(self._decide(state, obs))
+        return actions
+
+    # --- search -----------------------------------------------------------------------------------------
+
+    def _observe(self, state: EpisodeState, obs: Observation) -> None:
+        state.positions[obs.viewpoint] = np.asarray(obs.position, dtype=np.float64)
+        for vp, pos in zip(obs.candidate_ids, obs.candidate_positions, strict=True):
+            state.positions[vp] = np.asarray(pos, dtype=np.float64)
+        state.neighbours[obs.viewpoint] = tuple(obs.candidate_ids)
+
+    def _decide(self, state: EpisodeState, obs: Observation) -> Action:
+        while state.stack:
+            top = state.stack[-1]
+            if top.node != obs.viewpoint:
+                # the option being tried is elsewhere: go there (a neighbour, or through the known graph)
+                return Action.move(top.node)
+            nxt = self._next_slot(state, top)
+            if nxt is None:
+                state.finished = True
+                return Action.stop()
+            options = self._options(state, obs, *nxt)
+            if options:
+                state.stack.append(Frame(nxt[0], nxt[1], options))
+                return Action.move(options[0][0])
+            self._backtrack(state)
+        return Action.stop()
+
+    def _backtrack(self, state: EpisodeState) -> None:
+        while state.stack:
+            top = state.stack[-1]
+            top.index += 1
+            if top.index < len(top.options):
+                return
+            state.stack.pop()
+
+    def _next_slot(self, state: EpisodeState, top: Frame) -> tuple[int, int] | None:
+        count = max(len(state.prompts[top.image].waypoints), 1)
+        if top.waypoint + 1 < count:
+            return top.image, top.waypoint + 1
+        if top.image + 1 < len(state.prompts):
+            return top.image + 1, 0
+        return None
+
+    def _start_options(self, state: EpisodeState, obs: Observation) -> list[tuple[str, Fit]]:
+        """Options for the first drawn waypoint: the start itself, then (drop-first) its neighbours."""
+        prior = Fit(0.0, self._prior_scale(state.prompts[0]) if state.prompts else np.ones(2), 0.0)
+        here = [(obs.viewpoint, prior)]
+        if not obs.candidate_ids or not state.prompts:
+            return here
+        ahead = [(vp, prior) for vp in self._rank_drop_first(state, obs)]
+        if self.drop_first is None:
+            return here + ahead
+        return ahead if self.drop_first else here
+
+    def _rank_drop_first(self, state: EpisodeState, obs: Observation) -> list[str]:
+        """The start's neighbours as the first drawn waypoint, those whose drawn continuation hits more seen
+        viewpoints first (with the compass; without it, in the order observed)."""
+        ids = list(obs.candidate_ids)
+        if obs.heading is None:
+            return ids
+        run = state.prompts[0]
+        offsets = self._to_frame(run.waypoints[1:] - run.waypoints[:1], Fit(0.0, self._prior_scale(run), 0.0))
+        seen = np.array([state.positions[v][:2] for v in state.positions])
+        scores = []
+        for vp in ids:
+            predicted = state.positions[vp][:2] + offsets
+            dist = np.linalg.norm(predicted[:, None] - seen[None], axis=-1).min(1) if len(predicted) else np.zeros(0)
+            scores.append(float(np.minimum(dist, 1.5).sum()))
+        return [ids[i] for i in np.argsort(scores, kind="stable")]
+
+    def _options(self, state: EpisodeState, obs: Observation, image: int, waypoint: int) -> list[tuple[str, Fit]]:
+        """Ranked options for waypoint `waypoint` of image `image`, from the current viewpoint."""
+        previous = state.stack[-1].fit
+        run = state.prompts[image]
+        if waypoint == 0:
+            return self._stair_options(state, obs, image, previous.theta)
+        anchor, matches = self._matches(state, image)
+        drawn = run.waypoints[1: waypoint + 1] - run.waypoints[:1]
+        used = {f.node for f in state.stack}
+        options = []
+        for vp in obs.candidate_ids:
+            if vp in used:
+                continue
+            pts = np.array([state.positions[v][:2] for v in matches] + [state.positions[vp][:2]]) - anchor[:2]
+            thetas = self._theta_choices(obs, image, waypoint, previous.theta)
+            fit = self._fit(drawn, pts, self._prior_scale(run), thetas)
+            if fit.cost <= self.max_cost:
+                options.append((vp, fit))
+        options.sort(key=lambda o: o[1].cost)
+        return options
+
+    def _theta_choices(self, obs: Observation, image: int, waypoint: int, theta: float) -> np.ndarray:
+        if obs.heading is not None:
+            return np.zeros(1)
+        if image == 0 and waypoint == 1:
+            return THETA_GRID
+        return theta + REFINE_WINDOW
+
+    def _stair_options(self, state: EpisodeState, obs: Observation, image: int, theta: float) -> list[tuple[str, Fit]]:
+        """Neighbours that change floor in the direction of the next image's floor, steepest first."""
+        up = state.prompts[image].floor > state.prompts[image - 1].floor
+        here = state.positions[obs.viewpoint]
+        rises = [(state.positions[vp][2] - here[2], vp) for vp in obs.candidate_ids]
+        good = [(abs(dz), vp) for dz, vp in rises if (dz > MIN_STAIR_RISE if up else dz < -MIN_STAIR_RISE)]
+        good.sort(key=lambda t: -t[0])
+        prior = Fit(theta, self._prior_scale(state.prompts[image]), 0.0)
+        return [(vp, prior) for _, vp in good]
+
+    def _matches(self, state: EpisodeState, image: int) -> tuple[np.ndarray, list[str]]:
+        """The run's anchor position (its first waypoint's viewpoint) and the viewpoints matched after it."""
+        frames = [f for f in state.stack if f.image == image]
+        anchor = state.positions[frames[0].node]
+        return anchor, [f.node for f in frames[1:]]
+
+    def _prior_scale(self, run: ParsedPrompt) -> np.ndarray:
+        return np.asarray(run.scale.xy, dtype=np.float64)
+
+    def _fit(self, drawn: np.ndarray, positions: np.ndarray, prior: np.ndarray, thetas: np.ndarray) -> Fit:
+        """Best (theta, sx, sy) over `thetas` for drawn offsets (n, 2) prompt px and positions (n, 2) metres.
+
+        For each theta the scales are the closed-form minimum of sum |D - s * Q|^2 / sigma^2 plus the prior
+        ((s - prior) / (scale_sigma prior))^2, Q the positions rotated into the map's axes in map px.
+        """
+        c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+        x, y = positions[:, 0][None], positions[:, 1][None]
+        # R(theta)^T x: the map's east and north components; image y grows southwards
+        qx = (c * x + s * y) / self.mpp
+        qy = -(-s * x + c * y) / self.mpp
+        sigma2 = self.pixel_sigma ** 2
+        lam = sigma2 / (self.scale_sigma * prior) ** 2
+        sx = ((drawn[:, 0][None] * qx).sum(1) + lam[0] * prior[0]) / ((qx ** 2).sum(1) + lam[0])
+        sy = ((drawn[:, 1][None] * qy).sum(1) + lam[1] * prior[1]) / ((qy ** 2).sum(1) + lam[1])
+        sx, sy = np.maximum(sx, 1e-3), np.maximum(sy, 1e-3)
+        resid = ((drawn[:, 0][None] - sx[:, None] * qx) ** 2 + (drawn[:, 1][None] - sy[:, None] * qy) ** 2).sum(1)
+        cost = resid / sigma2 + ((sx - prior[0]) / (self.scale_sigma * prior[0])) ** 2 \
+            + ((sy - prior[1]) / (self.scale_sigma * prior[1])) ** 2
+        best = int(np.argmin(cost))
+        return Fit(float(np.mod(thetas[best], 2 * np.pi)), np.array([sx[best], sy[best]]), float(cost[best]))
+
+    def _to_frame(self, drawn: np.ndarray, fit: Fit) -> np.ndarray:
+        """Drawn offsets (n, 2) prompt px -> episode-frame offsets (n, 2) metres under a fit."""
+        east = drawn[:, 0] / fit.scale[0] * self.mpp
+        north = -drawn[:, 1] / fit.scale[1] * self.mpp
+        c, s = np.cos(fit.theta), np.sin(fit.theta)
+        return np.column_stack([c * east - s * north, s * east + c * north])
+
+
+def follower_agent(env: DiscreteEnv, mpp: float = DEFAULT_MPP, drop_first: bool | None = None) -> Follower:
+    """The registry's factory: a Follower (the environment is not consulted: the follower reads only its
+    observations)."""
+    return Follower(mpp=mpp, drop_first=drop_first)
