@@ -115,7 +115,7 @@ def ray_parameters(triangles: np.ndarray, origins: np.ndarray, vectors: np.ndarr
             q = np.cross(s, e1[None])
             v = np.einsum("rtk,rtk->rt", d, q) * inv
             t = np.einsum("tk,rtk->rt", e2, q) * inv
-        valid = (np.abs(det) > 1e-12) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6)
+            valid = (np.abs(det) > 1e-12) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6)
         result[k : k + chunk] = np.where(valid, t, np.inf).min(1)
     return result
 
@@ -125,3 +125,43 @@ def segment_hits(triangles: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
     starts, ends = np.asarray(starts, np.float64), np.asarray(ends, np.float64)
     length = np.linalg.norm(ends - starts, axis=1)
     return ray_parameters(triangles, starts, ends - starts) < 1.0 - 1e-3 / np.maximum(length, 1e-9)
+
+
+def grid_house_scene(size: float = 20.0, rooms: int = 4, storeys: int = 2, seed: int = 0) -> Scene:
+    """A size x size m house of `storeys` storeys (3 m apart), each a rooms x rooms grid of rooms with a 1 m door
+    in every inner wall, a table per room and, between storeys, a straight flight along the y = 0 wall of the
+    double room made of the first two rooms of the bottom row, under a hole in the slab above."""
+    rng = np.random.default_rng(seed)
+    cell = size / rooms
+    boxes: list[Box] = [((0, 0, -0.2), (size, size, 0), "floor")]
+    run = STEPS * TREAD
+    for s in range(storeys):
+        z0 = s * UPPER_Z
+        z1 = z0 + UPPER_Z - 0.2
+        boxes += _walls(0, 0, size, size, z0, z1)
+        for k in range(1, rooms):
+            edge = k * cell
+            for r in range(rooms):
+                door = r * cell + rng.uniform(0.8, cell - 1.8)
+                if k > 1 or r > 0:
+                    boxes += [((edge - WALL / 2, r * cell, z0), (edge + WALL / 2, door, z1), "wall"),
+                              ((edge - WALL / 2, door + 1.0, z0), (edge + WALL / 2, (r + 1) * cell, z1), "wall")]
+                boxes += [((r * cell, edge - WALL / 2, z0), (door, edge + WALL / 2, z1), "wall"),
+                          ((door + 1.0, edge - WALL / 2, z0), ((r + 1) * cell, edge + WALL / 2, z1), "wall")]
+        for i in range(rooms):
+            for j in range(rooms):
+                x, y = i * cell + rng.uniform(1.0, cell - 2.5), j * cell + rng.uniform(1.5, cell - 2.5)
+                boxes.append(((x, y, z0), (x + 1.2, y + 0.8, z0 + 0.75), "table"))
+        top = z0 + UPPER_Z
+        if s + 1 < storeys:
+            x0 = 2.0
+            boxes += [((x0 + k * TREAD, WALL, z0 + k * RISE), (x0 + (k + 1) * TREAD, WALL + 1.0, z0 + (k + 1) * RISE),
+                       "stairs") for k in range(STEPS)]
+            boxes += [((0, 0, top - 0.2), (x0, size, top), "floor"),
+                      ((x0 + run, 0, top - 0.2), (size, size, top), "floor"),
+                      ((x0, WALL + 1.0, top - 0.2), (x0 + run, size, top), "floor"),
+                      ((x0, WALL + 1.0, top), (x0 + run, WALL + 1.05, top + 1.0), "railing")]
+        else:
+            boxes.append(((0, 0, top - 0.2), (size, size, top), "ceiling"))
+    floors = [Floor(s, s * UPPER_Z, s * UPPER_Z + 2.0) for s in range(storeys)]
+    return scene_from_boxes(f"grid{rooms}x{rooms}x{storeys}", boxes, floors)

@@ -42,7 +42,9 @@ from vpnav.world.scene import LABEL_ID, Scene
 
 WALKABLE_LABELS = ("floor", "stairs")
 GRID_STEP = 0.2  # candidate column spacing (m)
-NUM_SPOKES = 24  # directions of the clearance fan and the support disc
+NUM_SPOKES = 24  # directions of the clearance fan and of the outer support ring
+NUM_INNER_PROBES = 8  # support probes at half the clearance radius
+NUM_BODY_HEIGHTS = 3  # heights of the clearance fan, from LOWEST_BODY_HEIGHT to camera height
 HORIZONTAL_NZ = 0.9  # |n_z| above which a face counts as horizontal
 HEADROOM_MARGIN = 0.2  # free space required above the camera (m)
 MAX_SUPPORT_STEP = 0.45  # height change tolerated between a viewpoint's surface and its support probes (m)
@@ -57,6 +59,7 @@ POISSON_FACTOR = 0.7  # Poisson-disk radius = POISSON_FACTOR * spacing
 MAX_BRIDGES = 32  # viewpoints forced into passages to join components, at most
 FLOOR_SLACK = 0.5  # a surface up to this far below a floor's z_floor belongs to that floor (as Scene.floor_of_height)
 _EPS = 1e-3
+_UP = np.array([0.0, 0.0, 1.0])
 
 
 class RayCaster:
@@ -156,35 +159,25 @@ def _free_candidates(
     points: np.ndarray, caster: RayCaster, walkable: np.ndarray, clearance: float, camera_height: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the candidates with headroom, support and clearance, and whether each stands on steps."""
-    up = np.broadcast_to([0.0, 0.0, 1.0], points.shape)
-    _, headroom = caster.first_hit(points + [0.0, 0.0, _EPS], up)
+    _, headroom = caster.first_hit(points + [0.0, 0.0, _EPS], np.broadcast_to(_UP, points.shape))
     idx = np.flatnonzero(headroom >= camera_height + HEADROOM_MARGIN)
-
-    spokes = _spokes()
-    radii = np.array([clearance, 0.5 * clearance]) if clearance > 0 else np.zeros(0)
-    ring = (radii[:, None, None] * spokes[None]).reshape(-1, 3)  # (R * S, 3), outer ring first
-    ring_z = np.zeros((len(idx), len(ring)))
-    for r in range(len(radii)):
-        block = slice(r * NUM_SPOKES, (r + 1) * NUM_SPOKES)
-        origins = points[idx, None, :] + ring[None, block] + [0.0, 0.0, camera_height]
+    outer = clearance * _spokes(NUM_SPOKES)
+    inner = 0.5 * clearance * _spokes(NUM_INNER_PROBES)
+    support: list[np.ndarray] = []  # surface heights under each ring, rows aligned with idx
+    for ring in (outer, inner):
+        origins = points[idx, None, :] + ring[None] + [0.0, 0.0, camera_height]
         face, z = caster.down(origins.reshape(-1, 3))
         face, z = face.reshape(len(idx), -1), z.reshape(len(idx), -1)
-        ok = (face >= 0) & walkable[np.maximum(face, 0)] & (np.abs(z - points[idx, 2:3]) <= MAX_SUPPORT_STEP)
+        ok = (face >= 0) & walkable[face] & (np.abs(z - points[idx, 2:3]) <= MAX_SUPPORT_STEP)
         keep = ok.all(1)
-        idx, ring_z = idx[keep], ring_z[keep]
-        ring_z[:, block] = z[keep]
-
-    outer = ring_z[:, :NUM_SPOKES] if len(radii) else np.repeat(points[idx, 2:3], NUM_SPOKES, 1)
-    for h in np.linspace(LOWEST_BODY_HEIGHT, camera_height, 4):
-        if clearance <= 0:
-            break
+        idx, support = idx[keep], [s[keep] for s in support] + [z[keep]]
+    for h in np.linspace(LOWEST_BODY_HEIGHT, camera_height, NUM_BODY_HEIGHTS):
         starts = np.repeat(points[idx] + [0.0, 0.0, h], NUM_SPOKES, 0)
-        ends = (points[idx, None, :2] + ring[None, :NUM_SPOKES, :2]).reshape(-1, 2)
-        ends = np.column_stack([ends, outer.reshape(-1) + h])
+        rim = points[idx, None, :2] + outer[None, :, :2]
+        ends = np.concatenate([rim, support[0][..., None] + h], -1).reshape(-1, 3)
         keep = ~caster.blocked(starts, ends).reshape(len(idx), NUM_SPOKES).any(1)
-        idx, ring_z, outer = idx[keep], ring_z[keep], outer[keep]
-
-    stepped = np.ptp(np.column_stack([ring_z, points[idx, 2]]), axis=1) > STEPPED_RANGE
+        idx, support = idx[keep], [s[keep] for s in support]
+    stepped = np.ptp(np.column_stack([points[idx, 2], *support]), axis=1) > STEPPED_RANGE
     return idx, stepped
 
 
@@ -298,11 +291,10 @@ def build_navgraph(
     Raises VpnavError for bad parameters, a scene without free walking space, or a floor of the scene that has
     no viewpoint in the connected graph (so a generator can reject the house).
     """
-    for name, value in (("spacing", spacing), ("camera_height", camera_height), ("max_edge", max_edge)):
+    params = {"spacing": spacing, "clearance": clearance, "camera_height": camera_height, "max_edge": max_edge}
+    for name, value in params.items():
         if not np.isfinite(value) or value <= 0:
             raise VpnavError(f"navigation graph of scan {scene.scan}: {name} must be positive, got {value}")
-    if not np.isfinite(clearance) or clearance < 0:
-        raise VpnavError(f"navigation graph of scan {scene.scan}: clearance must be >= 0, got {clearance}")
     if len(scene.faces) == 0:
         raise VpnavError(f"navigation graph of scan {scene.scan}: the scene has no faces")
     rng = np.random.default_rng(seed)
