@@ -45,6 +45,14 @@ from vpnav.world.geometry import ELEVATIONS, HEADING_STEP, NUM_HEADINGS, NUM_VIE
 from vpnav.world.graph import GraphStore, NavGraph
 
 TWO_PI = 2 * np.pi
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """Observations hand out views of the cached tables: agents must not be able to write into them."""
+    array.flags.writeable = False
+    return array
+
+
 _VIEW_STEPS = np.arange(NUM_VIEWS) % NUM_HEADINGS
 _VIEW_ROWS = np.arange(NUM_VIEWS) // NUM_HEADINGS
 # _ROLL[s][j]: stored (absolute-order) view shown as egocentric view j when the agent's heading step is s.
@@ -52,16 +60,8 @@ _ROLL = _VIEW_ROWS * NUM_HEADINGS + (_VIEW_STEPS[None, :] + np.arange(NUM_HEADIN
 # Heading of egocentric view 12 + k relative to the agent's heading step, wrapped to (-pi, pi]; index 6 is pi.
 _VIEW_BASE_HEADINGS = np.pi - np.mod(np.pi - _VIEW_STEPS * HEADING_STEP, TWO_PI)
 _VIEW_AT_PI = _VIEW_STEPS == NUM_HEADINGS // 2
-_VIEW_ELEVATIONS = ELEVATIONS[_VIEW_ROWS]
-_NO_FEATURES = np.zeros((NUM_VIEWS, 0), np.float32)
-for _shared in (_VIEW_ELEVATIONS, _NO_FEATURES):
-    _shared.flags.writeable = False
-
-
-def _read_only(array: np.ndarray) -> np.ndarray:
-    """Observations hand out views of the cached tables: agents must not be able to write into them."""
-    array.flags.writeable = False
-    return array
+_VIEW_ELEVATIONS = _read_only(ELEVATIONS[_VIEW_ROWS])
+_NO_FEATURES = _read_only(np.zeros((NUM_VIEWS, 0), np.float32))
 
 
 class FeatureProvider(Protocol):
