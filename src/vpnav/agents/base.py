@@ -53,11 +53,17 @@ def agent_names() -> list[str]:
     return [name for name in AGENTS if _factory(name) is not None]
 
 
-def make_agent(name: str, env: DiscreteEnv, **options) -> Agent:
-    """Build the agent called `name` for `env`; a VpnavError for an unknown agent or an option it does not take."""
+def agent_factory(name: str) -> Callable[..., Agent]:
+    """The factory of a registered agent; a VpnavError naming the available ones when it is unknown."""
     factory = _factory(name) if name in AGENTS else None
     if factory is None:
         raise VpnavError(f"unknown agent {name!r} (available: {', '.join(agent_names())})")
+    return factory
+
+
+def make_agent(name: str, env: DiscreteEnv, **options) -> Agent:
+    """Build the agent called `name` for `env`; a VpnavError for an unknown agent or an option it does not take."""
+    factory = agent_factory(name)
     parameters = inspect.signature(factory).parameters
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
     options = {k: v for k, v in options.items() if takes_any or k in parameters or k not in OFFERED_OPTIONS}

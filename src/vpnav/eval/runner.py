@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vpnav.agents.base import Agent, make_agent
+from vpnav.agents.base import Agent, agent_factory, make_agent
 from vpnav.data.episodes import Episode, load_episodes, validate_episodes
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import (
@@ -153,6 +153,7 @@ def score(episodes: Sequence[Episode], predictions: Sequence[dict], graphs: Grap
 
 def evaluate(cfg: EvalConfig) -> dict[str, float]:
     """Run, score and write everything of one evaluation to cfg.out; returns the averaged metrics."""
+    agent_factory(cfg.agent)  # an unknown agent fails before any data is read
     data = load_eval_data(cfg)
     env = DiscreteEnv(data.graphs, data.features, data.prompts, max_steps=cfg.max_steps, compass=cfg.compass,
                       seed=cfg.seed)
