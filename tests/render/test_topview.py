@@ -8,6 +8,8 @@ from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer
 from vpnav.render.topview import node2pix_for, render_floor_maps, scene_frame, write_scene_maps
 from vpnav.world.graph import NavGraph
+from vpnav.world.house import generate_house
+from vpnav.world.navgraph import build_navgraph
 from vpnav.world.scene import LABEL_ID, Floor, Scene
 
 GROUND, UPPER, WHITE, GREY, RAMP = (150, 100, 50), (60, 120, 160), (250, 250, 250), (128, 128, 128), (40, 200, 40)
@@ -96,13 +98,10 @@ def test_maps_are_deterministic(maps):
         np.testing.assert_array_equal(a, b)
 
 
-def test_viewpoints_sit_on_walkable_floor_of_their_map(tmp_path):
-    scene = two_storey_house()
-    frame, floors, node2pix = write_scene_maps(scene, tmp_path, mpp=MPP)
-    assert [f["index"] for f in floors] == [0, 1] and floors[1] == {"index": 1, "z_floor": 3.0, "z_ceiling": 5.5}
-    assert {vp: entry[2] for vp, entry in node2pix.items()} == {"vp0": 0, "vp1": 0, "vp2": 0, "vp3": 1, "vp4": 1}
-    write_all_entries(tmp_path, {scene.scan: (frame, floors, node2pix)})
-    store = MapStore(tmp_path)[scene.scan]
+def assert_viewpoints_on_walkable_floor(scene: Scene, root, frame, floors, node2pix) -> None:
+    """Each viewpoint's pixel is drawn (non-black) on its floor's map, and the face seen there is floor or stairs."""
+    write_all_entries(root, {scene.scan: (frame, floors, node2pix)})
+    store = MapStore(root)[scene.scan]
     assert store.frame == frame
     renderer = Renderer(scene)
     walkable = {LABEL_ID["floor"], LABEL_ID["stairs"]}
@@ -115,6 +114,22 @@ def test_viewpoints_sit_on_walkable_floor_of_their_map(tmp_path):
         assert scene.face_category[face[0]] in walkable, vp
 
 
+def test_viewpoints_sit_on_walkable_floor_of_their_map(tmp_path):
+    scene = two_storey_house()
+    frame, floors, node2pix = write_scene_maps(scene, tmp_path, mpp=MPP)
+    assert [f["index"] for f in floors] == [0, 1] and floors[1] == {"index": 1, "z_floor": 3.0, "z_ceiling": 5.5}
+    assert {vp: entry[2] for vp, entry in node2pix.items()} == {"vp0": 0, "vp1": 0, "vp2": 0, "vp3": 1, "vp4": 1}
+    assert_viewpoints_on_walkable_floor(scene, tmp_path, frame, floors, node2pix)
+
+
+def test_generated_house_viewpoints_sit_on_walkable_floor(tmp_path):
+    scene = generate_house(1)
+    scene.graph = build_navgraph(scene, seed=1)
+    frame, floors, node2pix = write_scene_maps(scene, tmp_path)
+    assert len(floors) == len(scene.floors) and set(node2pix) == set(scene.graph.ids)
+    assert_viewpoints_on_walkable_floor(scene, tmp_path, frame, floors, node2pix)
+
+
 def test_node2pix_uses_the_pixel_holding_the_viewpoint():
     scene = two_storey_house()
     frame = scene_frame(scene, mpp=MPP)
@@ -125,3 +140,4 @@ def test_node2pix_uses_the_pixel_holding_the_viewpoint():
 def test_scene_without_graph_is_refused(tmp_path):
     with pytest.raises(VpnavError, match="no navigation graph"):
         write_scene_maps(two_storey_house(with_graph=False), tmp_path)
+

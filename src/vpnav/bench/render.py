@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-seed", type=int, default=0, help="seed of the generated house (default 0)")
     parser.add_argument("--size", type=positive_int, default=64, help="side of each square view in px (default 64)")
     parser.add_argument("--panoramas", type=positive_int, default=20, help="panoramas per batch (default 20)")
-    parser.add_argument("--repeats", type=positive_int, default=3, help="timed runs of each, best kept (default 3)")
+    parser.add_argument("--repeats", type=positive_int, default=5, help="timed runs of each, best kept (default 5)")
 
 
 def run(args: argparse.Namespace) -> int:

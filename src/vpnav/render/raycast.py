@@ -101,12 +101,12 @@ class Renderer:
         tri = vertices[faces].astype(np.float64)
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        # The last row (index F, also reached as -1) is the "no hit" entry: zero normal and plane, black.
+        # Face planes n . x = c as rows (n, c). The last row (index F, also reached as -1) is the "no hit"
+        # entry: zero plane, black colour.
         num_faces = len(faces)
-        self._normals = np.zeros((num_faces + 1, 3), np.float32)
-        self._normals[:num_faces] = normals
-        self._plane = np.zeros(num_faces + 1, np.float32)
-        self._plane[:num_faces] = np.einsum("ij,ij->i", normals, tri[:, 0])
+        self._planes = np.zeros((num_faces + 1, 4), np.float32)
+        self._planes[:num_faces, :3] = normals
+        self._planes[:num_faces, 3] = np.einsum("ij,ij->i", normals, tri[:, 0])
         self.face_colors = np.zeros((num_faces + 1, 3), np.float32)  # RGB 0..255, last row black
         self.face_colors[:num_faces] = scene.face_colors
         self.num_faces = num_faces
@@ -124,10 +124,10 @@ class Renderer:
         plane, which is cheaper than asking Embree for its own distance output.
         """
         face = self.raw_first_hit(origins, directions)
-        normals = np.take(self._normals, face, axis=0)  # face -1 takes the zero "no hit" row
+        planes = np.take(self._planes, face, axis=0)  # face -1 takes the zero "no hit" row
+        normals = planes[:, :3]
         n_dot_d = np.einsum("ij,ij->i", normals, directions)
-        t = np.take(self._plane, face)
-        t -= np.einsum("ij,ij->i", normals, origins)
+        t = planes[:, 3] - np.einsum("ij,ij->i", normals, origins)
         with np.errstate(divide="ignore", invalid="ignore"):
             t /= n_dot_d
         np.fmax(t, 0.0, out=t)  # misses are 0 / 0 = nan, which fmax turns into 0
