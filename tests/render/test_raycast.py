@@ -2,10 +2,14 @@
 
 import numpy as np
 import pytest
+from PIL import Image
 
+from vpnav.cli import main
 from vpnav.cli.render import panorama_sheet
 from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer
+from vpnav.world.graph import NavGraph, save_graph
+from vpnav.world.meshio import save_scene
 from vpnav.world.scene import LABEL_ID, Floor, Scene
 
 X_MIN, X_MAX, Y_MIN, Y_MAX, Z_TOP = -3.0, 3.0, -4.0, 5.0, 2.5
@@ -183,3 +187,17 @@ def test_panorama_sheet_layout(renderer):
     assert (sheet[32:34] == 255).all()
     labelled = panorama_sheet(rgb)
     assert labelled.shape == sheet.shape and not np.array_equal(labelled, sheet)
+
+
+def test_render_command_writes_the_sheet(tmp_path, capsys):
+    scene = box_room()
+    save_scene(scene, tmp_path / "scenes")
+    save_graph(NavGraph("box", ["vp"], [CAMERA], [1.5], np.zeros((1, 1), bool)), tmp_path / "connectivity")
+    out = tmp_path / "pano.png"
+    args = ["render", "--data", str(tmp_path), "--scan", "box", "--viewpoint", "vp", "--size", "40"]
+    assert main([*args, "--out", str(out)]) == 0
+    with Image.open(out) as im:
+        assert im.size == (12 * 40 + 11 * 2, 3 * 40 + 2 * 2)
+    assert main([*args[:-4], "--viewpoint", "nope", "--out", str(tmp_path / "x.png")]) == 2
+    assert "viewpoint nope is not in scan box" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()

@@ -140,4 +140,3 @@ def test_node2pix_uses_the_pixel_holding_the_viewpoint():
 def test_scene_without_graph_is_refused(tmp_path):
     with pytest.raises(VpnavError, match="no navigation graph"):
         write_scene_maps(two_storey_house(with_graph=False), tmp_path)
-
