@@ -16,8 +16,8 @@ Encoders see pixels only, the RGB image and the depth image (a sensor image too)
       map shows) and the ceiling or wall tops;
     * the mean log depth of the whole view and its fraction of pixels without a hit (2).
   Lab is used because distances in it follow perceived colour differences better than RGB. Every group is
-  standardised with fixed constants (about zero mean and unit spread on house interiors), so a feature
-  never depends on other views or on a data set.
+  standardised with fixed constants (about zero mean and unit spread on generated house interiors, measured
+  once), so a feature never depends on other views or on the data set being built.
 - "vit-b16": the CLS token of the last layer of a ViT-B/16 (768-D), e.g. a local copy of
   google/vit-base-patch16-224-in21k, loaded from a folder with local files only (nothing is downloaded).
   Views are resized to the model's input size and normalised as its preprocessor_config.json says
@@ -155,6 +155,7 @@ class FeatureStore:
         return array
 
     def __contains__(self, key: str) -> bool:
+        """Whether the file holds dataset `key` (a feature_key(scan, viewpoint))."""
         return key in self.file
 
     def __len__(self) -> int:
@@ -206,6 +207,13 @@ class PixStatsEncoder:
     HIST_BINS = 4
     STRIP = 8  # the floor and ceiling strips are the bottom and top 1 / STRIP of the image
     dim = GRID * GRID * 5 + HIST_BINS**3 + 6 + 2
+    # Standardisation: centre and scale of each group, measured once on generated (mp3d-style) house interiors.
+    LAB_CENTER = np.array([60.0, 0.0, 6.0])
+    LAB_SCALE = np.array([16.0, 6.0, 7.0])
+    SPREAD_CENTER, SPREAD_SCALE = 6.0, 5.0  # lightness standard deviation within a cell
+    LOG_DEPTH_CENTER, LOG_DEPTH_SCALE = 1.0, 0.35  # log(1 + depth in metres)
+    HIST_CENTER, HIST_SCALE = 0.04, 0.12  # square root of a bin's pixel fraction
+    MISS_SCALE = 0.25  # fraction of pixels without a hit
 
     def encode(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
         rgb, depth = np.asarray(rgb), np.asarray(depth, dtype=np.float32)
@@ -217,18 +225,19 @@ class PixStatsEncoder:
         cells = self._cell_means(channels)  # (n, 4, 4, 5)
         lightness_spread = np.sqrt(np.maximum(cells[..., 3] - cells[..., 0] ** 2, 0.0))
         grid = np.concatenate([
-            (cells[..., :1] - 50.0) / 25.0,
-            cells[..., 1:3] / 25.0,
-            lightness_spread[..., None] / 10.0,
-            (cells[..., 4:5] - 1.2) / 0.6,
+            (cells[..., :3] - self.LAB_CENTER) / self.LAB_SCALE,
+            (lightness_spread[..., None] - self.SPREAD_CENTER) / self.SPREAD_SCALE,
+            (cells[..., 4:5] - self.LOG_DEPTH_CENTER) / self.LOG_DEPTH_SCALE,
         ], -1).reshape(n, -1)
         strip = max(h // self.STRIP, 1)
         floor = lab[:, -strip:].mean((1, 2))
         ceiling = lab[:, :strip].mean((1, 2))
         strips = np.concatenate([floor, ceiling], 1)
-        strips = (strips - np.tile([50.0, 0.0, 0.0], 2)) / 25.0
-        overall = np.column_stack([(log_depth.mean((1, 2)) - 1.2) / 0.6, (depth <= 0).mean((1, 2)) * 4.0 - 1.0])
-        features = np.concatenate([grid, self._histogram(rgb) * 4.0 - 0.5, strips, overall], 1)
+        strips = (strips - np.tile(self.LAB_CENTER, 2)) / np.tile(self.LAB_SCALE, 2)
+        overall = np.column_stack([(log_depth.mean((1, 2)) - self.LOG_DEPTH_CENTER) / self.LOG_DEPTH_SCALE,
+                                   (depth <= 0).mean((1, 2)) / self.MISS_SCALE])
+        histogram = (self._histogram(rgb) - self.HIST_CENTER) / self.HIST_SCALE
+        features = np.concatenate([grid, histogram, strips, overall], 1)
         return features.astype(np.float32)
 
     def _cell_means(self, channels: np.ndarray) -> np.ndarray:
