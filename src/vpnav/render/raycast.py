@@ -10,7 +10,8 @@ in metres; 0 where a ray hits nothing. Rays leave the camera with direction forw
 
 Shading is deterministic and cheap: face colour x (ambient + (1 - ambient) |cos|) / (1 + (r / d0)^2),
 where cos is the angle between the face normal and the ray (a head light at the camera) and r the
-distance along the ray; the background is black. Everything is cast in one Embree call per batch.
+distance along the ray. The factor is at most 1, so the product is truncated to uint8 without clipping.
+The background is black. Everything is cast in one Embree call per batch.
 """
 
 from __future__ import annotations
