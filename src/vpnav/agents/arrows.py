@@ -42,6 +42,8 @@ NOISE_FRACTION = 0.01  # more pure-white pixels than this: the image carries sal
 TAIL_BIAS = 1.25  # the half-mass crossing lies this many map px beyond the true tail (round caps) ...
 HEAD_BIAS = 1.7  # ... and beyond the true tip (the wings' caps); measured on clean prompts
 JOINT_PULL = 0.05  # weight of the a = b pull on the joints
+ASPECTS = (1.4, 2.0, 2.8, 4.0, 5.6, 8.0)  # axis shrinks tried on stretched prompts
+GOOD_SHAPE = 0.02  # a parse whose shape cost is below this is kept without trying the shrinks
 STROKE_WIDTH = 3.3  # a 2 px anti-aliased stroke's mass per unit length, in map px (measured on clean prompts)
 
 
@@ -132,34 +134,104 @@ def stroke_components(weight: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]
     return out
 
 
-def _split_bends(pts: np.ndarray, w: np.ndarray, depth: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Split a component at sharp bends (touching arrows) into straight parts, recursively."""
-    strong = w >= 0.3 * w.max()
-    centre = np.average(pts, axis=0, weights=w)
-    axis = _principal_axis(pts - centre, w)
-    t = (pts - centre) @ axis
-    a, b = pts[np.argmin(np.where(strong, t, np.inf))], pts[np.argmax(np.where(strong, t, -np.inf))]
-    chord = b - a
-    length = float(np.hypot(*chord))
-    if length < 6.0 or depth >= 5:
+def _stroke_half_width(pts: np.ndarray, w: np.ndarray) -> float:
+    """Half-width of a component's strokes: the distance transform's high values on its solid pixels."""
+    lo = pts.min(0).astype(np.int64)
+    size = pts.max(0).astype(np.int64) - lo + 3
+    mask = np.zeros((size[1], size[0]), np.uint8)
+    ij = pts.astype(np.int64) - lo + 1
+    mask[ij[:, 1], ij[:, 0]] = w >= 0.3
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
+    ridge = dist[ij[:, 1], ij[:, 0]]
+    return max(float(np.percentile(ridge[ridge > 0], 90)) if (ridge > 0).any() else 1.0, 0.75)
+
+
+def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Split a component into its arrows (touching or crossing ones), each with its head's wings.
+
+    Straight runs are peeled off one at a time: the weighted Hough peak gives a line, its band of pixels
+    (half a stroke width either side) the longest contiguous run along it. A run is a wing, not an arrow,
+    when it is short against an arrow found before it, starts at that arrow's end and folds back at about
+    45 degrees; wings and leftover pixels join the nearest arrow.
+    """
+    half = _stroke_half_width(pts, w)
+    angles = np.radians(np.arange(0.0, 180.0, 1.0))
+    bin_px = half / 2.0
+    normals = np.stack([np.cos(angles), np.sin(angles)], 1)
+    remaining = np.ones(len(pts), bool)
+    shafts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (pixel mask, end a, end b)
+    total = float(w.sum())
+    for _ in range(12):
+        if w[remaining].sum() < 0.12 * total:
+            break
+        idx = np.flatnonzero(remaining)
+        rho = pts[idx] @ normals.T  # (k, A)
+        offset = rho.min()
+        bins = np.floor((rho - offset) / bin_px).astype(np.int64)
+        votes = np.zeros((len(angles), int(bins.max()) + 4))
+        np.add.at(votes, (np.broadcast_to(np.arange(len(angles)), bins.shape), bins), w[idx, None] ** 2)
+        votes = sum(np.roll(votes, k, axis=1) for k in range(3))  # a band three bins (1.5 half-widths) wide
+        a, b = np.unravel_index(np.argmax(votes), votes.shape)
+        centre = offset + (b - 0.5) * bin_px
+        band = np.abs(rho[:, a] - centre) <= 0.9 * half
+        direction = np.array([-normals[a, 1], normals[a, 0]])
+        t = pts[idx] @ direction
+        run = _longest_run(t, band, max(2.0, 1.5 * half))
+        if not run.any():
+            break
+        members = idx[run]
+        tt = t[run]
+        end_a, end_b = pts[members[np.argmin(tt)]], pts[members[np.argmax(tt)]]
+        length = float(tt.max() - tt.min())
+        remaining[members] = False
+        remaining &= _segment_distance(pts, end_a, end_b) > 1.5 * half  # the run's rims
+        if length < 2.5 * half:
+            continue
+        if not _is_wing(end_a, end_b, length, shafts, half):
+            mask = np.zeros(len(pts), bool)
+            mask[members] = True
+            shafts.append((mask, end_a, end_b))
+    if len(shafts) <= 1:
         return [(pts, w)]
-    normal = np.array([-chord[1], chord[0]]) / length
-    dist = np.abs((pts - a) @ normal)
-    corner_index = int(np.argmax(np.where(strong, dist, -np.inf)))
-    # the stroke's half-width from its mass (a straight arrow's mass is about 1.3 x width x length, the wings
-    # adding 0.3); its wings stand off the axis by about 0.11 of its length plus that half-width
-    half_width = float(w.sum()) / (2.6 * length)
-    if dist[corner_index] <= max(2.0 * half_width + 1.5, 0.22 * length + 1.5 * half_width):
-        return [(pts, w)]
-    corner = pts[corner_index]
-    to_first = _segment_distance(pts, a, corner)
-    to_second = _segment_distance(pts, corner, b)
-    first = to_first <= to_second
-    parts = []
-    for mask in (first, ~first):
-        if w[mask].sum() >= MIN_MASS:
-            parts.extend(_split_bends(pts[mask], w[mask], depth + 1))
-    return parts
+    dist = np.stack([_segment_distance(pts, ea, eb) for _, ea, eb in shafts], 1)
+    owner = np.argmin(dist, 1)
+    for k, (mask, _, _) in enumerate(shafts):
+        owner[mask] = k
+    return [(pts[owner == k], w[owner == k]) for k in range(len(shafts)) if w[owner == k].sum() >= MIN_MASS]
+
+
+def _longest_run(t: np.ndarray, band: np.ndarray, max_gap: float) -> np.ndarray:
+    """Mask of the band's points forming the longest run along t without a gap above max_gap."""
+    idx = np.flatnonzero(band)
+    if idx.size == 0:
+        return band
+    order = idx[np.argsort(t[idx])]
+    ts = t[order]
+    breaks = np.flatnonzero(np.diff(ts) > max_gap)
+    starts = np.concatenate([[0], breaks + 1])
+    stops = np.concatenate([breaks + 1, [len(ts)]])
+    k = int(np.argmax(ts[stops - 1] - ts[starts]))
+    run = np.zeros_like(band)
+    run[order[starts[k]:stops[k]]] = True
+    return run
+
+
+def _is_wing(end_a: np.ndarray, end_b: np.ndarray, length: float,
+             shafts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], half: float) -> bool:
+    """Whether a run is the wing of an arrow found before: short, touching its end, folding back."""
+    for _, sa, sb in shafts:
+        shaft_length = float(np.hypot(*(sb - sa)))
+        if length > 0.3 * shaft_length + 2.0 * half:
+            continue
+        for tip, tail in ((sa, sb), (sb, sa)):
+            near, far = (end_a, end_b) if np.hypot(*(end_a - tip)) <= np.hypot(*(end_b - tip)) else (end_b, end_a)
+            if np.hypot(*(near - tip)) > 4.0 * half + 1.0 or np.hypot(*(far - tip)) > 0.25 * shaft_length + 4 * half:
+                continue
+            back = (tail - tip) / max(shaft_length, 1e-9)
+            out = (far - near) / max(float(np.hypot(*(far - near))), 1e-9)
+            if 0.25 < float(back @ out) < 0.98:
+                return True
+    return False
 
 
 def _segment_distance(pts: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -284,14 +356,14 @@ def _joint(first: Arrow, second: Arrow) -> tuple[np.ndarray, float, float]:
     gap = second.tail - first.head
     # minimise |a u + b v - gap|^2 + JOINT_PULL (a - b)^2
     m = np.array([[1.0 + JOINT_PULL, u @ v - JOINT_PULL], [u @ v - JOINT_PULL, 1.0 + JOINT_PULL]])
-    a, b = np.linalg.solve(m, np.array([u @ gap, v @ gap]))
+    (a, b), *_ = np.linalg.lstsq(m, np.array([u @ gap, v @ gap]), rcond=None)
     a, b = max(a, 0.0), max(b, 0.0)
     point = 0.5 * (first.head + a * u + second.tail - b * v)
     return point, a, b
 
 
 def estimate_scale(arrows: Sequence[Arrow], cuts: Sequence[tuple[np.ndarray, float, float]],
-                   lower: float) -> np.ndarray:
+                   lower: np.ndarray | float) -> np.ndarray:
     """Per-axis prompt px per map px (sx, sy) that best explains the arrows, by a grid search in log scale.
 
     Evidence, each a residual in log units:
@@ -301,11 +373,12 @@ def estimate_scale(arrows: Sequence[Arrow], cuts: Sequence[tuple[np.ndarray, flo
     - the crop rule's lower bound (no axis is scaled less), and weak pulls to equal axes and to the bound,
       which is the exact scale when the tight crop removed nothing.
     """
-    grid = np.log(lower) + np.linspace(np.log(0.8), np.log(12.0), 141)
-    lx, ly = np.meshgrid(grid, grid, indexing="ij")
+    bound = np.log(np.broadcast_to(np.asarray(lower, dtype=np.float64), (2,)))
+    steps = np.linspace(np.log(0.8), np.log(12.0), 141)
+    lx, ly = np.meshgrid(bound[0] + steps, bound[1] + steps, indexing="ij")
     sx, sy = np.exp(lx), np.exp(ly)
-    cost = ((lx - ly) / 0.7) ** 2 + ((lx - np.log(lower)) / 1.0) ** 2 + ((ly - np.log(lower)) / 1.0) ** 2
-    cost += (np.minimum(lx - np.log(lower), 0) / 0.03) ** 2 + (np.minimum(ly - np.log(lower), 0) / 0.03) ** 2
+    cost = ((lx - ly) / 0.7) ** 2 + ((lx - bound[0]) / 1.0) ** 2 + ((ly - bound[1]) / 1.0) ** 2
+    cost += (np.minimum(lx - bound[0], 0) / 0.03) ** 2 + (np.minimum(ly - bound[1], 0) / 0.03) ** 2
     for d, c, length in cuts:
         if c <= 0.5 or c > 0.4 * length:
             continue
@@ -328,35 +401,83 @@ def _end_cut(arrow: Arrow, scale: np.ndarray) -> float:
     return min(nine, arrow.length / 2.0)
 
 
-def parse_prompt(image: np.ndarray, floor: int = 0) -> ParsedPrompt:
-    """Parse one prompt image (H x W x 3 uint8 RGB) into its ordered waypoints; see the module docstring."""
-    height, width = image.shape[:2]
+@dataclass(frozen=True)
+class _Parse:
+    waypoints: np.ndarray
+    arrows: list[Arrow]
+    scale: np.ndarray
+    lower: float
+    confidence: float
+    shape_cost: float
+
+
+def _parse_weight(weight: np.ndarray, shrink: tuple[float, float]) -> _Parse | None:
+    """Parse a greenness map after shrinking its axes by `shrink` (x, y); results in the unshrunk pixels.
+
+    `shape_cost` says how well the strokes look like strokes of one width at one scale in the shrunk image
+    (every shaft's width and every joint's cut agreeing): small when the shrink undid the tight crop's
+    stretch.
+    """
+    height, width = weight.shape
+    if shrink != (1.0, 1.0):
+        size_xy = (max(int(round(width / shrink[0])), 8), max(int(round(height / shrink[1])), 8))
+        weight = cv2.resize(weight, size_xy, interpolation=cv2.INTER_AREA)
+    factor = np.array([width / weight.shape[1], height / weight.shape[0]])
     size = float(max(height, width))
-    parts = [p for pts, w in stroke_components(green_weight(image)) for p in _split_bends(pts, w)]
-    if not parts:
-        return ParsedPrompt(floor, (height, width), np.zeros((0, 2)), (), PromptScale(np.ones(2), 0.0, False), 0.0)
-    if len(parts) == 1 and _is_ring(*parts[0]):
-        centre = np.average(parts[0][0], axis=0, weights=parts[0][1])
+    components = stroke_components(weight)
+    if not components:
+        return None
+    if len(components) == 1 and _is_ring(*components[0]):
+        centre = (np.average(components[0][0], axis=0, weights=components[0][1]) + 0.5) * factor - 0.5
         iso = size / CROP_MARGIN_PX
-        return ParsedPrompt(floor, (height, width), centre[None], (), PromptScale(np.full(2, iso), iso, False), 1.0)
+        return _Parse(centre[None], [], np.full(2, iso), iso, 1.0, 0.0)
+    parts = [p for pts, w in components for p in _split_lines(pts, w)]
     arrows, confidence = _chain([fit_arrow(pts, w) for pts, w in parts])
     interior, cuts = [], []
     for first, second in zip(arrows[:-1], arrows[1:], strict=True):
         point, a, b = _joint(first, second)
         interior.append(point)
         cuts += [(first.direction, a, first.length), (second.direction, b, second.length)]
+    evidence = [np.log(a.density / STROKE_WIDTH) for a in arrows if a.length >= 6.0 and a.density > 0]
+    evidence += [np.log(c / CUT_MAP_PX) for _, c, length in cuts if 0.5 < c <= 0.4 * length]
+    evidence = np.array(evidence)
+    shape_cost = float(np.mean((evidence - np.median(evidence)) ** 2)) if len(evidence) > 1 else 0.0
+    shape_cost += 0.01 * float(np.log(factor).sum() ** 2)
     # crop rule: the waypoints' extent e (prompt px) of an S px image is E S / (E + 60) without a tight crop,
     # so s = (S - e) / 60 there, and no axis is ever scaled less. e includes the end cuts: solve for s.
-    extent_arrows = np.ptp(np.array([[a.tail, a.head] for a in arrows]).reshape(-1, 2), axis=0)
+    extent_arrows = np.ptp(np.array([[a.tail, a.head] for a in arrows]).reshape(-1, 2), axis=0) * factor
     first_d, last_d = np.abs(arrows[0].direction), np.abs(arrows[-1].direction)
     lower = float(np.min((size - extent_arrows) / (CROP_MARGIN_PX + CUT_MAP_PX * (first_d + last_d))))
     lower = max(lower, 1e-3)
-    scale = estimate_scale(arrows, cuts, lower)
+    scale = estimate_scale(arrows, cuts, lower / factor)
     start = arrows[0].tail - _end_cut(arrows[0], scale) * arrows[0].direction
     end = arrows[-1].head + _end_cut(arrows[-1], scale) * arrows[-1].direction
-    waypoints = np.vstack([start, *interior, end]) if interior else np.vstack([start, end])
-    return ParsedPrompt(floor, (height, width), waypoints, tuple(arrows),
-                        PromptScale(scale, lower, True), confidence)
+    waypoints = np.vstack([start, *interior, end])
+    unshrunk = [Arrow((a.tail + 0.5) * factor - 0.5, (a.head + 0.5) * factor - 0.5, a.head_vote,
+                      a.density * factor.prod() / float(np.hypot(*(a.direction * factor)))) for a in arrows]
+    return _Parse((waypoints + 0.5) * factor - 0.5, unshrunk, scale * factor, lower, confidence, shape_cost)
+
+
+def parse_prompt(image: np.ndarray, floor: int = 0) -> ParsedPrompt:
+    """Parse one prompt image (H x W x 3 uint8 RGB) into its ordered waypoints; see the module docstring.
+
+    A tight crop can stretch one axis several times over (a straight corridor on a schematic map), which
+    turns arrows into blobs; when the strokes do not look like strokes of one width (see `_parse_weight`),
+    the image is parsed again with either axis shrunk by each of ASPECTS and the most consistent parse wins.
+    """
+    height, width = image.shape[:2]
+    weight = green_weight(image)
+    best = _parse_weight(weight, (1.0, 1.0))
+    if best is not None and best.shape_cost > GOOD_SHAPE:
+        for k in ASPECTS:
+            for shrink in ((k, 1.0), (1.0, k)):
+                other = _parse_weight(weight, shrink)
+                if other is not None and other.shape_cost < best.shape_cost:
+                    best = other
+    if best is None:
+        return ParsedPrompt(floor, (height, width), np.zeros((0, 2)), (), PromptScale(np.ones(2), 0.0, False), 0.0)
+    return ParsedPrompt(floor, (height, width), best.waypoints, tuple(best.arrows),
+                        PromptScale(best.scale, best.lower, bool(best.arrows)), best.confidence)
 
 
 def parse_prompts(prompts: Sequence) -> list[ParsedPrompt]:
