@@ -6,7 +6,8 @@ it, so boxes stay axis-aligned. A room is furnished by a short program (beds and
 a toilet, sink and bathtub in bathrooms, ...): each step puts one piece against a wall, beside or in front of
 a piece already placed, or in the middle of the room. A placement is kept only if it stays out of the
 room's keep-out zones (the clear floor in front of doors, stairs and stair holes) and if the room stays
-navigable for an agent of radius AGENT_RADIUS: on a 0.1 m grid of the room, every anchor point (just inside
+navigable for an agent of radius AGENT_RADIUS: on a GRID_RES grid of the room, with obstacles and walls grown
+by CLEARANCE (the radius plus one cell, so gaps are not overrated), every anchor point (just inside
 each door, the foot and head of stairs) stays in one connected piece of the free space, and most of the
 free floor remains.
 """
@@ -22,6 +23,7 @@ from scipy import ndimage
 Color = tuple[int, int, int]
 AGENT_RADIUS = 0.3
 GRID_RES = 0.1
+CLEARANCE = AGENT_RADIUS + GRID_RES  # obstacles are grown by this much, so the grid never overrates a gap
 MIN_FREE_FRACTION = 0.45  # share of the empty room's free space that must stay free and reachable
 WALL_GAP = 0.02  # furniture stands this far off the wall
 
@@ -452,7 +454,7 @@ class _FreeSpace:
         ny = max(1, int(np.ceil(interior.depth / GRID_RES)))
         self.xs = interior.x0 + (np.arange(nx) + 0.5) * GRID_RES
         self.ys = interior.y0 + (np.arange(ny) + 0.5) * GRID_RES
-        r = AGENT_RADIUS
+        r = CLEARANCE
         inside_x = (self.xs >= interior.x0 + r) & (self.xs <= interior.x1 - r)
         inside_y = (self.ys >= interior.y0 + r) & (self.ys <= interior.y1 - r)
         self.free = inside_y[:, None] & inside_x[None, :]
@@ -464,7 +466,7 @@ class _FreeSpace:
 
     def without(self, rect: Rect) -> np.ndarray:
         """The free mask once `rect` is an obstacle."""
-        grown = rect.inset(-AGENT_RADIUS)
+        grown = rect.inset(-CLEARANCE)
         bx = (self.xs > grown.x0) & (self.xs < grown.x1)
         by = (self.ys > grown.y0) & (self.ys < grown.y1)
         return self.free & ~(by[:, None] & bx[None, :])

@@ -305,7 +305,7 @@ class Flight:
     steps: int
     rise: float
     tread: float
-    hole: Rect  # in the slab of floor lower + 1
+    holes: list[Rect]  # the opening in the slab of floor lower + 1, as disjoint rectangles
 
     @property
     def footprint(self) -> Rect:
@@ -544,27 +544,40 @@ def _stair_plan(rng: np.random.Generator, st: HouseStyle, storey: float, n_floor
     open_from = (first_open - 1) * tread - 0.1  # distance from the first step to the hole's edge
     x0 = inner.x0 + RAIL_T
     # With a third storey the middle one's hole reaches the back wall, so no pocket is cut off behind it.
-    hole = Rect(inner.x0, inner.y0 if n_floors == 3 else start + open_from, x0 + width + RAIL_T + 0.05, end)
-    flights = [Flight(0, x0, x0 + width, start, end, +1, steps, rise, tread, hole)]
-    if n_floors == 3:
-        x1 = inner.x1 - RAIL_T
-        hole = Rect(x1 - width - RAIL_T - 0.05, start, inner.x1, end - open_from)
-        flights.append(Flight(1, x1 - width, x1, start, end, -1, steps, rise, tread, hole))
-    return well, flights, depth
+    if n_floors == 2:
+        holes = [Rect(inner.x0, start + open_from, x0 + width + RAIL_T + 0.05, end)]
+        return well, [Flight(0, x0, x0 + width, start, end, +1, steps, rise, tread, holes)], depth
+    # With a third storey the middle one's hole also spans the whole bottom landing, else the floor behind the
+    # hole, boxed in by the second flight's top steps, could not be reached.
+    holes = [Rect(inner.x0, inner.y0, x0 + width + RAIL_T + 0.05, end)]
+    holes.append(Rect(holes[0].x1, inner.y0, inner.x1, start))
+    x1 = inner.x1 - RAIL_T
+    second = [Rect(x1 - width - RAIL_T - 0.05, start, inner.x1, end - open_from)]
+    return well, [Flight(0, x0, x0 + width, start, end, +1, steps, rise, tread, holes),
+                  Flight(1, x1 - width, x1, start, end, -1, steps, rise, tread, second)], depth
 
 
-def _hole_railings(hole: Rect, inner: Rect, arrival: int) -> list[Rect]:
-    """Railing strips just outside the open sides of a slab hole: not along walls, not on the arrival side
-    (arrival: +1 = the y1 side, -1 = the y0 side)."""
+def _hole_railings(holes: list[Rect], inner: Rect, arrival: int) -> list[Rect]:
+    """Railing strips just outside the open edges of a slab hole made of disjoint rectangles: not along
+    walls, not between two of its rectangles, not on the arrival side (+1 = the y1 sides, -1 = the y0 sides)."""
     strips = []
-    if hole.x0 > inner.x0 + 1e-6:
-        strips.append(Rect(hole.x0 - RAIL_T, hole.y0, hole.x0, hole.y1))
-    if hole.x1 < inner.x1 - 1e-6:
-        strips.append(Rect(hole.x1, hole.y0, hole.x1 + RAIL_T, hole.y1))
-    if hole.y0 > inner.y0 + 1e-6 and arrival != -1:
-        strips.append(Rect(hole.x0 - RAIL_T, hole.y0 - RAIL_T, hole.x1 + RAIL_T, hole.y0))
-    if hole.y1 < inner.y1 - 1e-6 and arrival != +1:
-        strips.append(Rect(hole.x0 - RAIL_T, hole.y1, hole.x1 + RAIL_T, hole.y1 + RAIL_T))
+    for h in holes:
+        others = [o for o in holes if o is not h]
+        for vertical, line, outward in ((True, h.x0, -1), (True, h.x1, +1), (False, h.y0, -1), (False, h.y1, +1)):
+            bound = (inner.x0, inner.x1) if vertical else (inner.y0, inner.y1)
+            if abs(line - bound[(outward + 1) // 2]) < 1e-6 or (not vertical and outward == arrival):
+                continue
+            lo, hi = (h.y0, h.y1) if vertical else (h.x0, h.x1)
+            spans = [(lo, hi)]
+            for o in others:
+                o_lo, o_hi, o_near = (o.y0, o.y1, o.x1 if outward < 0 else o.x0) if vertical else \
+                    (o.x0, o.x1, o.y1 if outward < 0 else o.y0)
+                if abs(o_near - line) < 1e-6:
+                    spans = [piece for a, b in spans for piece in ((a, min(b, o_lo)), (max(a, o_hi), b))
+                             if piece[1] - piece[0] > 1e-6]
+            for a, b in spans:
+                near, far = sorted((line, line + outward * RAIL_T))
+                strips.append(Rect(near, a, far, b) if vertical else Rect(a - RAIL_T, near, b + RAIL_T, far))
     inner_strips = [Rect(max(s.x0, inner.x0), max(s.y0, inner.y0), min(s.x1, inner.x1), min(s.y1, inner.y1))
                     for s in strips]
     return [s for s in inner_strips if s.width > 1e-6 and s.depth > 1e-6]
@@ -626,8 +639,8 @@ def _stairwell_room(floor: int, well: Rect, flights: list[Flight], st: HouseStyl
             room.clear.append(low_zone)
             room.anchors.append(bottom)
         elif f.lower + 1 == floor:
-            room.blocked.append(f.hole)
-            room.blocked += _hole_railings(f.hole, inner, f.direction)
+            room.blocked += f.holes
+            room.blocked += _hole_railings(f.holes, inner, f.direction)
             room.clear.append(high_zone)
             room.anchors.append(top)
     return room
@@ -653,7 +666,7 @@ class _Painter:
         return floor * self.plan.storey
 
     def holes(self, floor: int) -> list[Rect]:
-        return [f.hole for f in self.plan.flights if f.lower + 1 == floor]
+        return [h for f in self.plan.flights if f.lower + 1 == floor for h in f.holes]
 
     def paint(self) -> None:
         n_floors = len(self.plan.rooms)
@@ -824,7 +837,7 @@ class _Painter:
                                 np.column_stack([np.full(len(picks), xc + 0.02), centers + 0.02, rail_z]),
                                 self.st.railing, railing, room)
         inner = self.plan.stairwell.inset(self.half_t)
-        self.flat_railings(_hole_railings(f.hole, inner, f.direction), self.z(f.lower + 1))
+        self.flat_railings(_hole_railings(f.holes, inner, f.direction), self.z(f.lower + 1))
 
     def flat_railings(self, strips: list[Rect], z: float) -> None:
         """Railings along plan strips on a floor at height z: posts, a mid rail and a top rail."""
@@ -899,9 +912,9 @@ def generate_house(seed: int, style: str = "mp3d", scan: str | None = None) -> S
 
     scan defaults to "synth_{style}_{seed:05d}". metadata holds "rooms" ({floor, type, bbox [x0, y0, x1, y1]}),
     "doors" ({floor, rooms (indices into rooms), segment [[x, y], [x, y]] on the wall's centre line, width,
-    height, open_plan}), "stairs" ({from_floor, to_floor, bbox, hole, bottom [x, y, z] and top [x, y, z]: the
-    standing points 0.5 m before the first and beyond the last step, steps, rise, tread, width}), "objects"
-    ({floor, category, bbox}), the footprint and the storey height.
+    height, open_plan}), "stairs" ({from_floor, to_floor, bbox, hole (a list of bboxes), bottom [x, y, z] and
+    top [x, y, z]: the standing points 0.5 m before the first and beyond the last step, steps, rise, tread,
+    width}), "objects" ({floor, category, bbox}), the footprint and the storey height.
     """
     st = get_style(style)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
@@ -962,7 +975,7 @@ def _metadata(plan: Plan, objects: list[dict], to_world) -> dict:
     for f in plan.flights:
         bottom, top = f.ends(0.5)
         stairs.append({"from_floor": f.lower, "to_floor": f.lower + 1, "bbox": bbox(f.footprint),
-                       "hole": bbox(f.hole), "bottom": point(bottom, f.lower * plan.storey),
+                       "hole": [bbox(h) for h in f.holes], "bottom": point(bottom, f.lower * plan.storey),
                        "top": point(top, (f.lower + 1) * plan.storey), "steps": f.steps,
                        "rise": round(f.rise, 4), "tread": round(f.tread, 4), "width": round(f.x1 - f.x0, 4)})
     return {
