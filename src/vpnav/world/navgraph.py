@@ -43,6 +43,9 @@ from vpnav.world.scene import LABEL_ID, Scene
 WALKABLE_LABELS = ("floor", "stairs")
 GRID_STEP = 0.2  # candidate column spacing (m)
 NUM_SPOKES = 24  # directions of the clearance fan and of the outer support ring
+# Spokes reach this multiple of the clearance, so that no right-angled corner closer than the clearance can
+# poke in between two neighbouring spokes (of rays or of probes) unseen.
+SPOKE_REACH = 1.0 / (np.cos(np.pi / NUM_SPOKES) - np.sin(np.pi / NUM_SPOKES))
 NUM_INNER_PROBES = 8  # support probes at half the clearance radius
 NUM_BODY_HEIGHTS = 3  # heights of the clearance fan, from LOWEST_BODY_HEIGHT to camera height
 HORIZONTAL_NZ = 0.9  # |n_z| above which a face counts as horizontal
@@ -161,7 +164,7 @@ def _free_candidates(
     """Indices of the candidates with headroom, support and clearance, and whether each stands on steps."""
     _, headroom = caster.first_hit(points + [0.0, 0.0, _EPS], np.broadcast_to(_UP, points.shape))
     idx = np.flatnonzero(headroom >= camera_height + HEADROOM_MARGIN)
-    outer = clearance * _spokes(NUM_SPOKES)
+    outer = clearance * SPOKE_REACH * _spokes(NUM_SPOKES)
     inner = 0.5 * clearance * _spokes(NUM_INNER_PROBES)
     support: list[np.ndarray] = []  # surface heights under each ring, rows aligned with idx
     for ring in (outer, inner):
@@ -203,11 +206,15 @@ def _free_space_graph(points: np.ndarray) -> csr_matrix:
     return coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
 
 
-def _bridge(free_space: csr_matrix, points: np.ndarray, chosen: np.ndarray, labels: np.ndarray) -> int | None:
+def _bridge(
+    free_space: csr_matrix, points: np.ndarray, chosen: np.ndarray, labels: np.ndarray, bridges: list[int],
+    radius: float,
+) -> int | None:
     """A free candidate between the largest viewpoint component and the nearest other one it can walk to.
 
     It is the point of the shortest free-space path between them that lies farthest from every viewpoint
-    (a doorway, the middle of a flight); None when no other component is reachable through free space.
+    (a doorway, a gap in a flight), at least `radius` from the earlier bridges so that none hides another;
+    None when there is no such point.
     """
     main = labels == np.argmax(np.bincount(labels))
     dist, pred, _ = dijkstra(free_space, directed=False, indices=chosen[main], min_only=True,
@@ -216,12 +223,16 @@ def _bridge(free_space: csr_matrix, points: np.ndarray, chosen: np.ndarray, labe
     reachable = others[np.isfinite(dist[others])]
     if len(reachable) == 0:
         return None
-    node = reachable[np.argmin(dist[reachable])]
-    path = [node]
+    path = [reachable[np.argmin(dist[reachable])]]
     while pred[path[-1]] >= 0:
         path.append(pred[path[-1]])
+    path = np.asarray(path)
+    if bridges:
+        path = path[cKDTree(points[bridges]).query(points[path])[0] >= radius]
+        if len(path) == 0:
+            return None
     gap, _ = cKDTree(points[chosen]).query(points[path])
-    return int(path[int(np.argmax(gap))])
+    return int(path[np.argmax(gap)])
 
 
 def _edges(
@@ -255,7 +266,7 @@ def _edges(
     ok = smooth & on_floor
     pairs, profile = pairs[ok], profile[ok] + [0.0, 0.0, EDGE_LOW_HEIGHT]
     low = caster.blocked(profile[:, :-1].reshape(-1, 3), profile[:, 1:].reshape(-1, 3))
-    return pairs[~low.reshape(len(pairs), -1).any(1)]
+    return pairs[~low.reshape(len(pairs), samples + 1).any(1)]
 
 
 def _floor_index(surface_z: np.ndarray, scene: Scene) -> np.ndarray:
@@ -307,16 +318,18 @@ def build_navgraph(
         raise VpnavError(f"navigation graph of scan {scene.scan}: no free walking space for viewpoints")
     points = points[free]
     free_space = _free_space_graph(points)
-    order = np.lexsort((rng.permutation(len(points)), ~stepped))
+    # stepped candidates first, from the bottom of each flight up, so that a flight gets an evenly spaced chain
+    order = np.lexsort((rng.permutation(len(points)), np.where(stepped, points[:, 2], 0.0), ~stepped))
+    radius = POISSON_FACTOR * spacing
     bridges: list[int] = []
     while True:
-        chosen = _poisson_disk(points, POISSON_FACTOR * spacing, np.concatenate([bridges, order]).astype(np.int64))
+        chosen = _poisson_disk(points, radius, np.concatenate([bridges, order]).astype(np.int64))
         pairs = _edges(points[chosen], caster, walkable, clearance, camera_height, max_edge)
         n = len(chosen)
         graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
         _, labels = connected_components(graph, directed=False)
-        bridge = _bridge(free_space, points, chosen, labels) if labels.max() > 0 else None
-        if bridge is None or bridge in bridges or len(bridges) == MAX_BRIDGES:
+        bridge = _bridge(free_space, points, chosen, labels, bridges, radius) if labels.max() > 0 else None
+        if bridge is None or len(bridges) == MAX_BRIDGES:
             break
         bridges.append(bridge)
     surface = points[chosen]
