@@ -105,10 +105,14 @@ def _build_scene(job: tuple) -> tuple[str, float]:
 
 def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> dict:
     """Build (or finish) a VPN-Synth dataset in `out`; returns the manifest."""
-    if cfg.style not in STYLES or cfg.aug_out_style not in STYLES:
-        raise VpnavError(f"unknown style: choose from {', '.join(STYLES)}")
+    for style in (cfg.style, cfg.aug_out_style):
+        if style not in STYLES:
+            raise VpnavError(f"unknown style {style!r}: choose from {', '.join(STYLES)}")
     if cfg.train_scenes < 1 or cfg.val_unseen_scenes < 1:
         raise VpnavError("a build needs at least one train scene and one val-unseen scene")
+    if not 8 <= cfg.view_size <= 1024:
+        raise VpnavError(f"view size {cfg.view_size} px is out of range (8 to 1024)")
+    get_encoder(cfg.encoder, cfg.encoder_weights)  # fail now, not in a worker, on a bad encoder or weights
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"

@@ -1,0 +1,106 @@
+"""The VPN-Synth builder: layout, consistency between its files, determinism, resume and bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from vpnav.cli import main
+from vpnav.data.episodes import load_episodes, validate_episodes
+from vpnav.data.features import FeatureStore
+from vpnav.data.maps import MapStore
+from vpnav.data.synth import SPLIT_FILES, SynthConfig, build_synth
+from vpnav.errors import VpnavError
+from vpnav.world.graph import GraphStore
+
+TINY = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=1, aug_out_scenes=1, view_size=16,
+            episodes_per_scene={"train": 6, "val_seen": 2, "val_unseen": 6, "test": 4, "aug_in": 8, "aug_out": 4})
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "world"
+    manifest = build_synth(out, SynthConfig(**TINY), workers=1)
+    return out, manifest
+
+
+def test_layout_and_manifest(tiny_world):
+    out, manifest = tiny_world
+    for name in SPLIT_FILES:
+        assert (out / f"R2R_{name}.json").is_file()
+    assert manifest["complete"] is True
+    assert manifest["config"]["seed"] == 3
+    assert {g: len(s) for g, s in manifest["scenes"].items()} == {"train": 2, "val_unseen": 1, "test": 1,
+                                                                  "aug_out": 1}
+    assert manifest["counts"]["episodes"]["train"] == 12
+    saved = json.loads((out / "manifest.json").read_text())
+    assert saved["counts"] == manifest["counts"]
+    for scans in manifest["scenes"].values():
+        for scan in scans:
+            assert (out / "scenes" / f"{scan}.ply").is_file()
+            assert (out / "connectivity" / f"{scan}_connectivity.json").is_file()
+
+
+def test_files_agree_with_each_other(tiny_world):
+    out, manifest = tiny_world
+    graphs = GraphStore(out / "connectivity")
+    maps = MapStore(out / "maps")
+    features = FeatureStore(out / "features.h5")
+    assert features.dim == manifest["counts"]["feature_dim"]
+    total = 0
+    for scan in graphs.scans():
+        graph = graphs[scan]
+        assert graph.num_components() == 1
+        scan_maps = maps[scan]
+        assert set(scan_maps.node2pix) == set(graph.ids)
+        for floor in scan_maps.floors:
+            image = scan_maps.floor_image(floor["index"])
+            assert image.shape == (scan_maps.frame.height, scan_maps.frame.width, 3)
+        for vp in graph.ids:
+            assert features.get(scan, vp).shape == (36, features.dim)
+        total += len(graph)
+    assert total == manifest["counts"]["viewpoints"]
+    for name in SPLIT_FILES:
+        episodes = load_episodes(out / f"R2R_{name}.json")
+        assert validate_episodes(episodes, graphs) == []
+        assert all(4 <= len(e.path) <= 7 for e in episodes)
+    train_scans = set(manifest["scenes"]["train"])
+    assert {e.scan for e in load_episodes(out / "R2R_val_seen.json")} <= train_scans
+    assert not {e.scan for e in load_episodes(out / "R2R_val_unseen.json")} & train_scans
+
+
+def test_same_seed_same_world_and_resume_redoes_only_what_is_missing(tiny_world, tmp_path):
+    out, manifest = tiny_world
+    again = tmp_path / "again"
+    build_synth(again, SynthConfig(**TINY), workers=1)
+    for name in ["R2R_train.json", "R2R_val_unseen.json", "maps/allScans_Node2pix.json"]:
+        assert (again / name).read_bytes() == (out / name).read_bytes()
+    scan = manifest["scenes"]["train"][0]
+    graph_file = again / "connectivity" / f"{scan}_connectivity.json"
+    assert graph_file.read_bytes() == (out / "connectivity" / graph_file.name).read_bytes()
+
+    kept = again / "connectivity" / f"{manifest['scenes']['train'][1]}_connectivity.json"
+    kept_mtime = kept.stat().st_mtime_ns
+    os.remove(again / "parts" / f"{scan}.json")  # as if the build had been interrupted on this scan
+    graph_file.unlink()
+    build_synth(again, SynthConfig(**TINY), workers=1)
+    assert graph_file.read_bytes() == (out / "connectivity" / graph_file.name).read_bytes()
+    assert kept.stat().st_mtime_ns == kept_mtime
+
+
+def test_a_folder_with_other_parameters_is_refused(tiny_world):
+    out, _ = tiny_world
+    with pytest.raises(VpnavError, match="other parameters"):
+        build_synth(out, SynthConfig(**{**TINY, "seed": 4}), workers=1)
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["synth", "build", "--out", str(tmp_path / "w"), "--style", "castle"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "castle" in err[0]
+    with pytest.raises(SystemExit) as exc:
+        main(["synth", "build", "--out", str(tmp_path / "w"), "--train-scenes", "0"])
+    assert exc.value.code == 2
+    assert not (tmp_path / "w" / "manifest.json").exists()
