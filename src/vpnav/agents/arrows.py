@@ -350,8 +350,9 @@ def _chain(arrows: list[Arrow]) -> tuple[list[Arrow], float]:
     return ordered, float(np.clip(votes.mean(), 0.0, 1.0))
 
 
-def _joint(first: Arrow, second: Arrow) -> tuple[np.ndarray, float, float]:
-    """The waypoint between two chained arrows and the cuts (prompt px) beyond the head and before the tail."""
+def _joint(first: Arrow, second: Arrow) -> tuple[np.ndarray, float, float, float]:
+    """The waypoint between two chained arrows, the cuts (prompt px) beyond the head and before the tail, and
+    how far the two arrows' lines miss each other there (0 for a clean joint)."""
     u, v = first.direction, second.direction
     gap = second.tail - first.head
     # minimise |a u + b v - gap|^2 + JOINT_PULL (a - b)^2
@@ -359,7 +360,7 @@ def _joint(first: Arrow, second: Arrow) -> tuple[np.ndarray, float, float]:
     (a, b), *_ = np.linalg.lstsq(m, np.array([u @ gap, v @ gap]), rcond=None)
     a, b = max(a, 0.0), max(b, 0.0)
     point = 0.5 * (first.head + a * u + second.tail - b * v)
-    return point, a, b
+    return point, a, b, float(np.hypot(*(first.head + a * u - second.tail + b * v)))
 
 
 def estimate_scale(arrows: Sequence[Arrow], cuts: Sequence[tuple[np.ndarray, float, float]],
@@ -433,15 +434,22 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float]) -> _Parse | N
         return _Parse(centre[None], [], np.full(2, iso), iso, 1.0, 0.0)
     parts = [p for pts, w in components for p in _split_lines(pts, w)]
     arrows, confidence = _chain([fit_arrow(pts, w) for pts, w in parts])
-    interior, cuts = [], []
+    interior, cuts, misses = [], [], []
     for first, second in zip(arrows[:-1], arrows[1:], strict=True):
-        point, a, b = _joint(first, second)
+        point, a, b, miss = _joint(first, second)
         interior.append(point)
+        misses.append(miss)
         cuts += [(first.direction, a, first.length), (second.direction, b, second.length)]
-    evidence = [np.log(a.density / STROKE_WIDTH) for a in arrows if a.length >= 6.0 and a.density > 0]
-    evidence += [np.log(c / CUT_MAP_PX) for _, c, length in cuts if 0.5 < c <= 0.4 * length]
-    evidence = np.array(evidence)
+    density = np.array([max(a.density, 1e-3) for a in arrows])
+    lengths = np.array([a.length for a in arrows])
+    evidence = np.concatenate([np.log(density / STROKE_WIDTH),
+                               [np.log(c / CUT_MAP_PX) for _, c, length in cuts if 0.5 < c <= 0.4 * length]])
     shape_cost = float(np.mean((evidence - np.median(evidence)) ** 2)) if len(evidence) > 1 else 0.0
+    # an arrow is longer than its stroke is wide (a blob says the image is stretched across it)
+    shape_cost += float(np.mean(np.maximum(np.log(1.5 * density / np.maximum(lengths, 1e-3)), 0.0) ** 2))
+    # chained arrows meet where their lines cross (a gap across them says they are not arrows)
+    if misses:
+        shape_cost += float(np.mean((np.array(misses) / np.median(density)) ** 2))
     shape_cost += 0.01 * float(np.log(factor).sum() ** 2)
     # crop rule: the waypoints' extent e (prompt px) of an S px image is E S / (E + 60) without a tight crop,
     # so s = (S - e) / 60 there, and no axis is ever scaled less. e includes the end cuts: solve for s.
@@ -469,11 +477,17 @@ def parse_prompt(image: np.ndarray, floor: int = 0) -> ParsedPrompt:
     weight = green_weight(image)
     best = _parse_weight(weight, (1.0, 1.0))
     if best is not None and best.shape_cost > GOOD_SHAPE:
-        for k in ASPECTS:
-            for shrink in ((k, 1.0), (1.0, k)):
-                other = _parse_weight(weight, shrink)
-                if other is not None and other.shape_cost < best.shape_cost:
-                    best = other
+        shrinks = [(k, 1.0) for k in ASPECTS] + [(1.0, k) for k in ASPECTS]
+        for shrink in shrinks:
+            other = _parse_weight(weight, shrink)
+            if other is not None and other.shape_cost < best.shape_cost:
+                best = other
+        # one more parse at the stretch the best parse measured, between the grid's steps
+        ratio = float(best.scale[0] / best.scale[1])
+        if abs(np.log(ratio)) > np.log(1.2):
+            other = _parse_weight(weight, (ratio, 1.0) if ratio > 1 else (1.0, 1.0 / ratio))
+            if other is not None and other.shape_cost < best.shape_cost:
+                best = other
     if best is None:
         return ParsedPrompt(floor, (height, width), np.zeros((0, 2)), (), PromptScale(np.ones(2), 0.0, False), 0.0)
     return ParsedPrompt(floor, (height, width), best.waypoints, tuple(best.arrows),

@@ -60,6 +60,7 @@ class Frame:
     waypoint: int
     options: list[tuple[str, Fit]]
     index: int = 0
+    via: bool = False  # the options pass by on the way to the next waypoint instead of matching this one
 
     @property
     def node(self) -> str:
@@ -76,7 +77,7 @@ class EpisodeState:
     positions: dict[str, np.ndarray] = field(default_factory=dict)  # every seen viewpoint, episode frame
     neighbours: dict[str, tuple[str, ...]] = field(default_factory=dict)  # of visited viewpoints
     stack: list[Frame] = field(default_factory=list)
-    finished: bool = False
+    best: tuple[int, float, str] | None = None  # (waypoints matched, -fit cost, viewpoint): the fallback
 
 
 class Follower:
@@ -84,11 +85,12 @@ class Follower:
 
     `mpp`: the maps' metres per pixel. `drop_first`: the prompts lack their first arrow (None: detect it).
     `pixel_sigma`: expected error of a parsed waypoint (prompt px); `scale_sigma`: relative trust in the scale
-    read from the arrows; `max_cost`: the worst fit cost an option may have.
+    read from the arrows; `max_cost`: the worst fit cost an option may have; `max_steps`: the environment's
+    step limit (with one move left the follower goes to its best match so far).
     """
 
     def __init__(self, mpp: float = DEFAULT_MPP, drop_first: bool | None = None, pixel_sigma: float = 2.5,
-                 scale_sigma: float = 0.3, max_cost: float = 20.0):
+                 scale_sigma: float = 0.5, max_cost: float = 20.0, max_steps: int | None = None):
         if mpp <= 0:
             raise ValueError(f"metres per pixel must be positive, got {mpp}")
         self.mpp = mpp
@@ -96,6 +98,7 @@ class Follower:
         self.pixel_sigma = pixel_sigma
         self.scale_sigma = scale_sigma
         self.max_cost = max_cost
+        self.max_steps = max_steps
         self._states: list[EpisodeState] = []
 
     # --- protocol ---------------------------------------------------------------------------------------
@@ -128,21 +131,37 @@ class Follower:
         state.neighbours[obs.viewpoint] = tuple(obs.candidate_ids)
 
     def _decide(self, state: EpisodeState, obs: Observation) -> Action:
-        while state.stack:
+        last_move = self.max_steps is not None and obs.step >= self.max_steps - 1
+        while state.stack and not last_move:
             top = state.stack[-1]
             if top.node != obs.viewpoint:
                 # the option being tried is elsewhere: go there (a neighbour, or through the known graph)
                 return Action.move(top.node)
+            self._remember(state, top)
             nxt = self._next_slot(state, top)
             if nxt is None:
-                state.finished = True
                 return Action.stop()
             options = self._options(state, obs, *nxt)
             if options:
                 state.stack.append(Frame(nxt[0], nxt[1], options))
                 return Action.move(options[0][0])
+            via = self._via_options(state, obs, top, *nxt)
+            if via:
+                state.stack.append(Frame(top.image, top.waypoint, via, via=True))
+                return Action.move(via[0][0])
             self._backtrack(state)
+        # nothing left to try (or no time): end at the viewpoint that matched the most waypoints
+        if state.best is not None and state.best[2] != obs.viewpoint:
+            target = state.best[2]
+            state.stack = []
+            return Action.move(target)
         return Action.stop()
+
+    def _remember(self, state: EpisodeState, top: Frame) -> None:
+        matched = sum(len(p.waypoints) for p in state.prompts[: top.image]) + top.waypoint
+        key = (matched, -top.fit.cost, top.node)
+        if not top.via and (state.best is None or key[:2] > state.best[:2]):
+            state.best = key
 
     def _backtrack(self, state: EpisodeState) -> None:
         while state.stack:
@@ -208,6 +227,22 @@ class Follower:
         options.sort(key=lambda o: o[1].cost)
         return options
 
+    def _via_options(self, state: EpisodeState, obs: Observation, top: Frame, image: int,
+                     waypoint: int) -> list[tuple[str, Fit]]:
+        """When no neighbour matches waypoint `waypoint` (a waypoint the parse missed), the neighbours that
+        bring the agent closer to where the last fit puts it, nearest first (never twice in a row, and only
+        once the orientation is known)."""
+        if waypoint == 0 or top.via or (obs.heading is None and image == 0 and waypoint == 1):
+            return []
+        run = state.prompts[image]
+        anchor, _ = self._matches(state, image)
+        target = anchor[:2] + self._to_frame(run.waypoints[waypoint: waypoint + 1] - run.waypoints[:1], top.fit)[0]
+        here = float(np.hypot(*(state.positions[obs.viewpoint][:2] - target)))
+        used = {f.node for f in state.stack}
+        ranked = sorted((float(np.hypot(*(state.positions[vp][:2] - target))), vp) for vp in obs.candidate_ids
+                        if vp not in used)
+        return [(vp, top.fit) for d, vp in ranked if d < here - 0.5][:2]
+
     def _theta_choices(self, obs: Observation, image: int, waypoint: int, theta: float) -> np.ndarray:
         if obs.heading is not None:
             return np.zeros(1)
@@ -229,7 +264,7 @@ class Follower:
         """The run's anchor position (its first waypoint's viewpoint) and the viewpoints matched after it."""
         frames = [f for f in state.stack if f.image == image]
         anchor = state.positions[frames[0].node]
-        return anchor, [f.node for f in frames[1:]]
+        return anchor, [f.node for f in frames[1:] if not f.via]
 
     def _prior_scale(self, run: ParsedPrompt) -> np.ndarray:
         return np.asarray(run.scale.xy, dtype=np.float64)
@@ -265,6 +300,6 @@ class Follower:
 
 
 def follower_agent(env: DiscreteEnv, mpp: float = DEFAULT_MPP, drop_first: bool | None = None) -> Follower:
-    """The registry's factory: a Follower (the environment is not consulted: the follower reads only its
-    observations)."""
-    return Follower(mpp=mpp, drop_first=drop_first)
+    """The registry's factory: a Follower; of the environment it reads only the step limit (the follower
+    reads nothing but its observations)."""
+    return Follower(mpp=mpp, drop_first=drop_first, max_steps=env.max_steps)
