@@ -1,28 +1,33 @@
 """MP3D-style navigation graphs for any scene mesh, built by Embree ray casting.
 
-The method, every step a batch of rays:
+The method; every test is one batch of rays:
 
-1. Walking surfaces. A grid of vertical columns (0.2 m, offset by the seed) is cast downward through every
-   layer of the mesh. A hit is a walking-surface candidate when its face is horizontal (|n_z| > 0.9), labelled
-   floor or stairs when the scene has labels (so furniture tops are never walked on), and lies between the
-   lowest floor and the top floor's ceiling (so a roof is not a floor).
-2. Free space. A candidate keeps its place when
-   - headroom: the column above it is free up to camera height + 0.2 m;
-   - support: a disc of downward probes (radii clearance / 2 and clearance, 24 spokes) lands on walkable
-     faces within 0.45 m of its height (no furniture, no step higher than two risers, no drop into a stairwell
-     or off a balcony within the clearance radius);
-   - clearance: 24 spokes of length `clearance` at four body heights (0.25 m up to camera height) are free.
-     Each spoke ends above its probe's surface, so on stairs the spokes follow the slope of the flight.
-3. Viewpoints. A maximal Poisson-disk subset of the free candidates (radius 0.7 x spacing, 3D distances),
-   taken in a seeded random order with stepped surfaces (stairs) first and narrow places (doors, corridors)
-   next, so flights and doorways always get viewpoints. Neighbours then lie between 0.7 and 1.4 x spacing.
-4. Edges. Two viewpoints within `max_edge` are joined when (a) segments between them at 0.3 m, mid-body and
-   camera height above each endpoint's own surface (so they follow a flight's slope), plus two at mid-body
-   height offset sideways by clearance / 2 (the body's width), hit nothing and (b) downward samples every
-   <= 0.2 m along the way land on walkable faces with no jump above 0.35 m between consecutive samples
-   (nothing connects across a stairwell hole or a balcony edge).
-5. The largest connected component is kept; a floor of the scene without a viewpoint in it is an error.
-   `visible` is the line of sight between camera centres within 15 m.
+1. Walking surfaces. A grid of vertical columns (0.2 m apart, offset by the seed) is cast downward through
+   every layer of the mesh. A hit is a candidate when its face is horizontal (|n_z| > 0.9), labelled floor or
+   stairs when the scene has labels (so furniture tops are never walked on; an unlabelled scan is judged by
+   its normals alone), and lies between the lowest floor and the top floor's ceiling (a roof is no floor).
+2. Free space. A candidate is free when
+   - headroom: the column above it is clear up to camera height + 0.2 m;
+   - support: downward probes from camera height on a ring of radius ~clearance (48 spokes) and on a ring of
+     half that radius (8) land on walkable faces within 0.45 m of its height: no furniture or railing within
+     reach, no step higher than two risers, no drop into a stairwell or off a landing;
+   - clearance: 48 spokes at three body heights (0.25 m, above a riser, up to camera height) reach the outer
+     ring unobstructed; each ends above its probe's surface, so on stairs the spokes follow the flight.
+   Spokes reach clearance / (cos(pi/48) - sin(pi/48)), so no right-angled corner nearer than the clearance
+   hides between two of them.
+3. Viewpoints. A maximal Poisson-disk subset of the free candidates (radius 0.7 x spacing, 3D distances):
+   candidates on or beside steps first, from the bottom of each flight up (an evenly spaced chain along the
+   flight), then the others in seeded random order. Nearest neighbours lie between 0.7 and 1.4 x spacing.
+4. Edges. Two viewpoints within `max_edge` are joined when (a) straight segments between them at 0.5 m,
+   mid-body and camera height above each endpoint's own surface (so they follow a flight's slope) hit
+   nothing, (b) downward samples every <= 0.2 m along the way land on walkable faces with no jump above
+   0.35 m from one to the next (nothing joins across a stairwell hole or a landing's edge), and (c) the
+   segments 0.3 m above those samples, which follow the walked profile, hit nothing either.
+5. Bridges. When the graph falls apart although free space joins the parts (a doorway, a flight whose chain
+   missed a link), the candidate of the shortest free-space path between them that lies farthest from every
+   viewpoint is forced into the Poisson disk and the viewpoints are drawn again.
+6. The largest connected component is kept; a floor of the scene without a viewpoint in it is a VpnavError.
+   `visible` is the line of sight between camera centres, tested up to 15 m.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from vpnav.world.scene import LABEL_ID, Scene
 
 WALKABLE_LABELS = ("floor", "stairs")
 GRID_STEP = 0.2  # candidate column spacing (m)
-NUM_SPOKES = 24  # directions of the clearance fan and of the outer support ring
+NUM_SPOKES = 48  # directions of the clearance fan and of the outer support ring
 # Spokes reach this multiple of the clearance, so that no right-angled corner closer than the clearance can
 # poke in between two neighbouring spokes (of rays or of probes) unseen.
 SPOKE_REACH = 1.0 / (np.cos(np.pi / NUM_SPOKES) - np.sin(np.pi / NUM_SPOKES))
@@ -236,23 +241,17 @@ def _bridge(
 
 
 def _edges(
-    surface: np.ndarray, caster: RayCaster, walkable: np.ndarray, clearance: float, camera_height: float,
-    max_edge: float,
+    surface: np.ndarray, caster: RayCaster, walkable: np.ndarray, camera_height: float, max_edge: float
 ) -> np.ndarray:
     """(E, 2) viewpoint pairs joined by an unobstructed, continuously walkable straight segment."""
     pairs = cKDTree(surface).query_pairs(max_edge, output_type="ndarray")
     if len(pairs) == 0:
         return pairs.reshape(0, 2)
     a, b = surface[pairs[:, 0]], surface[pairs[:, 1]]
-    horizontal = (b - a) * [1.0, 1.0, 0.0]
-    side = np.column_stack([-horizontal[:, 1], horizontal[:, 0], np.zeros(len(a))])
-    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
-    up = np.array([0.0, 0.0, 1.0])
     heights = np.linspace(EDGE_STRAIGHT_HEIGHT, camera_height, 3)
-    offsets = [h * up for h in heights] + [heights[1] * up + s * 0.5 * clearance * side for s in (-1.0, 1.0)]
-    starts = np.concatenate([a + o for o in offsets])
-    ends = np.concatenate([b + o for o in offsets])
-    ok = ~caster.blocked(starts, ends).reshape(len(offsets), len(pairs)).any(0)
+    starts = np.concatenate([a + h * _UP for h in heights])
+    ends = np.concatenate([b + h * _UP for h in heights])
+    ok = ~caster.blocked(starts, ends).reshape(len(heights), len(pairs)).any(0)
     pairs, a, b = pairs[ok], a[ok], b[ok]
 
     samples = int(np.ceil(max_edge / PATH_SAMPLE_STEP))
@@ -324,7 +323,7 @@ def build_navgraph(
     bridges: list[int] = []
     while True:
         chosen = _poisson_disk(points, radius, np.concatenate([bridges, order]).astype(np.int64))
-        pairs = _edges(points[chosen], caster, walkable, clearance, camera_height, max_edge)
+        pairs = _edges(points[chosen], caster, walkable, camera_height, max_edge)
         n = len(chosen)
         graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
         _, labels = connected_components(graph, directed=False)
