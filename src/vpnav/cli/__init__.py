@@ -12,10 +12,12 @@ from vpnav.errors import VpnavError
 COMMAND_MODULES = (
     "vpnav.cli.synth",
     "vpnav.cli.bench",
+    "vpnav.cli.demo",
     "vpnav.cli.metrics",
     "vpnav.cli.eval",
     "vpnav.cli.prompts",
     "vpnav.cli.render",
+    "vpnav.cli.train",
 )
 
 

@@ -1,0 +1,141 @@
+"""`vpnav demo`: the whole pipeline on VPN-Synth, from an empty folder to DIR/report.md.
+
+Stages: build the default world, render a panorama, build prompts, train VPNet `small`, evaluate the
+baselines and VPNet on val_seen and val_unseen, and write a report with the metrics table, the learning
+curves and trajectory pictures. Every stage is an ordinary vpnav command, so the report lists the commands
+that reproduce it; finished stages are skipped when the demo is run again on the same folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import shutil
+import time
+from pathlib import Path
+
+from vpnav.cli.args import positive_int
+from vpnav.errors import VpnavError
+from vpnav.fileio import atomic_path, read_json
+
+SPLITS = ("val_seen", "val_unseen")
+BASELINES = ("random", "follower", "oracle")
+METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("demo", help="run the whole pipeline on VPN-Synth and write DIR/report.md")
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    parser.add_argument("--train-scenes", type=positive_int, default=60)
+    parser.add_argument("--val-unseen-scenes", type=positive_int, default=10)
+    parser.add_argument("--iters", type=positive_int, default=None, help="VPNet training iterations "
+                        "(default: the small config's)")
+    parser.add_argument("--no-vpnet", action="store_true", help="skip training and evaluating VPNet")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.set_defaults(func=run)
+
+
+class Stages:
+    """Runs vpnav commands in-process, timing each and remembering the command line for the report."""
+
+    def __init__(self) -> None:
+        self.log: list[tuple[str, str, float]] = []
+
+    def run(self, name: str, argv: list[str], done: bool = False) -> None:
+        from vpnav.cli import main
+
+        command = shlex.join(["vpnav", *argv])
+        if done:
+            self.log.append((name, command, 0.0))
+            return
+        print(f"== {name}: {command}", flush=True)
+        start = time.perf_counter()
+        if main(argv) != 0:
+            raise VpnavError(f"demo stage '{name}' failed (command: {command})")
+        self.log.append((name, command, time.perf_counter() - start))
+
+
+def run(args: argparse.Namespace) -> int:
+    out: Path = args.out
+    world, evals = out / "world", out / "eval"
+    stages = Stages()
+    start = time.perf_counter()
+
+    manifest = world / "manifest.json"
+    built = manifest.exists() and read_json(manifest, "manifest").get("complete", False)
+    stages.run("build the world", ["synth", "build", "--out", str(world), "--seed", str(args.seed),
+                                   "--train-scenes", str(args.train_scenes),
+                                   "--val-unseen-scenes", str(args.val_unseen_scenes)], done=built)
+    scans = read_json(manifest, "manifest")["scenes"]
+    scan = scans["val_unseen"][0]
+    viewpoint = read_json(world / "connectivity" / f"{scan}_connectivity.json", "graph")[0]["image_id"]
+    stages.run("render a panorama", ["render", "--data", str(world), "--scan", scan, "--viewpoint", viewpoint,
+                                     "--out", str(out / "panorama.png")])
+    for split in SPLITS:
+        stages.run(f"prompts of {split}", ["prompts", "build", "--data", str(world), "--split", split],
+                   done=(world / "prompts" / "e_224" / split / "index.json").exists())
+    first = read_json(world / "R2R_val_unseen.json", "episodes")[0]["path_id"]
+    stages.run("show one prompt", ["prompts", "show", "--data", str(world), "--split", "val_unseen",
+                                   "--episode", str(first), "--out", str(out / "prompt.png")])
+
+    agents: list[tuple[str, list[str]]] = [(name, []) for name in BASELINES]
+    run_dir = out / "vpnet"
+    if not args.no_vpnet:
+        train = ["train", "--data", str(world), "--config", "small", "--out", str(run_dir)]
+        if args.iters:
+            train += ["--iters", str(args.iters)]
+        stages.run("train VPNet small", train, done=(run_dir / "best.pt").exists())
+        agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
+
+    results: dict[tuple[str, str], dict] = {}
+    for name, extra in agents:
+        for split in SPLITS:
+            target = evals / f"{name}_{split}"
+            stages.run(f"evaluate {name} on {split}", ["eval", "--data", str(world), "--split", split,
+                                                        "--agent", name, "--out", str(target), *extra])
+            results[name, split] = _averages(target)
+    report = write_report(out, stages, results, run_dir if not args.no_vpnet else None,
+                          time.perf_counter() - start)
+    print(f"wrote {report}")
+    print(json.dumps({f"{name}/{split}": {k: round(v[k], 2) for k in ("SR", "SPL")}
+                      for (name, split), v in results.items()}))
+    return 0
+
+
+def _averages(eval_dir: Path) -> dict:
+    rows = read_json(eval_dir / "metrics_per_episode.json", "per-episode metrics")
+    from vpnav.eval.metrics import average_metrics
+
+    return average_metrics(rows)
+
+
+def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None, seconds: float) -> Path:
+    """DIR/report.md: the metrics table, pictures and the commands that made them."""
+    lines = ["# vpnav demo report", "",
+             f"Whole pipeline on VPN-Synth in {seconds / 60:.1f} minutes (stages skipped when already done).", "",
+             "## Results", "",
+             "| agent | split | " + " | ".join(METRIC_KEYS) + " | episodes |",
+             "|---|---|" + "---|" * (len(METRIC_KEYS) + 1)]
+    for (name, split), avg in results.items():
+        cells = " | ".join(f"{avg[k]:.2f}" for k in METRIC_KEYS)
+        lines.append(f"| {name} | {split} | {cells} | {int(avg['episodes'])} |")
+    lines += ["", "SR, OSR, SPL, nDTW, SDTW, CLS in percent; TL and NE in metres; success within 3 m.", ""]
+    lines += ["## What the agent sees", "", "A 36-view panorama (rows: +30, 0, -30 degrees elevation):", "",
+              "![panorama](panorama.png)", "", "A visual prompt (the route drawn on the floor map):", "",
+              "![prompt](prompt.png)", ""]
+    if run_dir is not None and (run_dir / "curves.png").exists():
+        shutil.copyfile(run_dir / "curves.png", out / "curves.png")
+        lines += ["## VPNet learning curves", "", "![curves](curves.png)", ""]
+    lines += ["## Trajectories", "", "Reference and predicted paths on the floor map, val_unseen:", ""]
+    for name in {n for n, _ in results}:
+        pictures = sorted((out / "eval" / f"{name}_val_unseen" / "trajectories").glob("*.png"))[:2]
+        for picture in pictures:
+            lines.append(f"![{name} {picture.stem}]({picture.relative_to(out).as_posix()})")
+    lines += ["", "## Commands", "", "| stage | seconds | command |", "|---|---|---|"]
+    for name, command, took in stages.log:
+        lines.append(f"| {name} | {took:.0f} | `{command}` |")
+    path = out / "report.md"
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return path
