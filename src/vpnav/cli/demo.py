@@ -128,7 +128,7 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
         shutil.copyfile(run_dir / "curves.png", out / "curves.png")
         lines += ["## VPNet learning curves", "", "![curves](curves.png)", ""]
     lines += ["## Trajectories", "", "Reference and predicted paths on the floor map, val_unseen:", ""]
-    for name in {n for n, _ in results}:
+    for name in dict.fromkeys(n for n, _ in results):
         pictures = sorted((out / "eval" / f"{name}_val_unseen" / "trajectories").glob("*.png"))[:2]
         for picture in pictures:
             lines.append(f"![{name} {picture.stem}]({picture.relative_to(out).as_posix()})")
