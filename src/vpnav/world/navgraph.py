@@ -35,11 +35,11 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
-import trimesh
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
-from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from vpnav.errors import VpnavError
 from vpnav.world.graph import NavGraph
@@ -58,6 +58,7 @@ HEADROOM_MARGIN = 0.2  # free space required above the camera (m)
 MAX_SUPPORT_STEP = 0.45  # height change tolerated between a viewpoint's surface and its support probes (m)
 MAX_PATH_STEP = 0.35  # height change tolerated between consecutive surface samples along an edge (m)
 PATH_SAMPLE_STEP = 0.2  # longest horizontal gap between surface samples along an edge (m)
+PATH_SAMPLE_DEPTH = 1.0  # a surface sample deeper than this under the straight line between endpoints is a drop (m)
 LOWEST_BODY_HEIGHT = 0.25  # lowest clearance spoke, above one stair riser (m)
 EDGE_STRAIGHT_HEIGHT = 0.5  # lowest straight segment between the endpoints above their surfaces (m)
 EDGE_LOW_HEIGHT = 0.3  # height of the low segments that follow the walked surface profile (m)
@@ -71,48 +72,73 @@ _UP = np.array([0.0, 0.0, 1.0])
 
 
 class RayCaster:
-    """First-hit queries on a scene mesh through Embree; the acceleration structure is built once."""
+    """Embree ray queries on a scene mesh; the acceleration structure is built once.
+
+    Coordinates are taken relative to the mesh's centre before the float32 conversion Embree needs, and every
+    query takes a maximum distance, so short rays (spokes, segments) stop early.
+    """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
-        mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
-        self._intersector = RayMeshIntersector(mesh)
-        triangles = mesh.vertices[mesh.faces]
+        vertices = np.asarray(vertices, np.float64)
+        faces = np.asarray(faces, np.int64)
+        self._centre = 0.5 * (vertices.min(0) + vertices.max(0))
+        self._embree = rtcore_scene.EmbreeScene()
+        TriangleMesh(self._embree, (vertices - self._centre).astype(np.float32), faces.astype(np.int32))
+        triangles = vertices[faces]
         normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        self.normals = normals
-        self._plane = np.einsum("ij,ij->i", normals, triangles[:, 0])
+        self.normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        self._plane = np.einsum("ij,ij->i", self.normals, triangles[:, 0])
 
-    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Face index (-1 = miss) and distance (inf = miss) of the first hit of rays with unit directions."""
+    def _run(self, origins: np.ndarray, directions: np.ndarray, max_dist: np.ndarray | float, **query):
         origins = np.asarray(origins, np.float64).reshape(-1, 3)
-        directions = np.asarray(directions, np.float64).reshape(-1, 3)
+        n = len(origins)
+        return self._embree.run(
+            (origins - self._centre).astype(np.float32),
+            np.ascontiguousarray(np.broadcast_to(directions, (n, 3)), np.float32),
+            dists=np.ascontiguousarray(np.broadcast_to(max_dist, n), np.float32),
+            **query,
+        )
+
+    def first_hit(
+        self, origins: np.ndarray, directions: np.ndarray, max_dist: np.ndarray | float = np.inf
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Face index (-1 = miss) and distance (inf = miss) of the first hit of rays with unit directions.
+
+        Embree finds the face; the distance is recomputed in float64 from the face's plane.
+        """
+        origins = np.asarray(origins, np.float64).reshape(-1, 3)
         if len(origins) == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        face = np.asarray(self._intersector.intersects_first(origins, directions), np.int64)
-        dist = np.full(len(face), np.inf)
-        hit = face >= 0
-        n = self.normals[face[hit]]
+        face = self._run(origins, directions, max_dist, output=1)["primID"].astype(np.int64)
+        hit = np.flatnonzero(face >= 0)
+        normal = self.normals[face[hit]]
+        along = np.einsum("ij,ij->i", normal, np.broadcast_to(directions, origins.shape)[hit])
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (self._plane[face[hit]] - np.einsum("ij,ij->i", n, origins[hit])) / np.einsum(
-                "ij,ij->i", n, directions[hit]
-            )
+            t = (self._plane[face[hit]] - np.einsum("ij,ij->i", normal, origins[hit])) / along
+        dist = np.full(len(face), np.inf)
         dist[hit] = np.maximum(np.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
         return face, dist
 
     def blocked(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """(n,) True where the straight segment from start to end hits the mesh."""
+        """(n,) True where the straight segment from start to end (less its last millimetre) hits the mesh."""
         starts = np.asarray(starts, np.float64).reshape(-1, 3)
+        if len(starts) == 0:
+            return np.zeros(0, bool)
         delta = np.asarray(ends, np.float64).reshape(-1, 3) - starts
         length = np.linalg.norm(delta, axis=1)
         directions = delta / np.maximum(length, 1e-12)[:, None]
-        _, dist = self.first_hit(starts, directions)
-        return dist < length - _EPS
+        return self._run(starts, directions, np.maximum(length - _EPS, 0.0), query="OCCLUDED") != -1
 
-    def down(self, origins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def down(self, origins: np.ndarray, max_dist: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
         """Face and height of the first surface straight below each origin (-1 and -inf on a miss)."""
         origins = np.asarray(origins, np.float64).reshape(-1, 3)
-        face, dist = self.first_hit(origins, np.broadcast_to([0.0, 0.0, -1.0], origins.shape))
+        face, dist = self.first_hit(origins, -_UP, max_dist)
         return face, origins[:, 2] - dist
+
+    def clear_above(self, origins: np.ndarray, height: float) -> np.ndarray:
+        """(n,) True where nothing lies within `height` straight above each origin."""
+        origins = np.asarray(origins, np.float64).reshape(-1, 3)
+        return self._run(origins, _UP, height, query="OCCLUDED") == -1
 
     def all_hits_down(self, xy: np.ndarray, z_top: float, max_layers: int = 64) -> tuple[np.ndarray, ...]:
         """Every surface crossed by vertical rays from z_top down: (column index, face, z), column-major order."""
@@ -167,14 +193,13 @@ def _free_candidates(
     points: np.ndarray, caster: RayCaster, walkable: np.ndarray, clearance: float, camera_height: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the candidates with headroom, support and clearance, and whether each stands on steps."""
-    _, headroom = caster.first_hit(points + [0.0, 0.0, _EPS], np.broadcast_to(_UP, points.shape))
-    idx = np.flatnonzero(headroom >= camera_height + HEADROOM_MARGIN)
+    idx = np.flatnonzero(caster.clear_above(points + _EPS * _UP, camera_height + HEADROOM_MARGIN))
     outer = clearance * SPOKE_REACH * _spokes(NUM_SPOKES)
     inner = 0.5 * clearance * _spokes(NUM_INNER_PROBES)
     support: list[np.ndarray] = []  # surface heights under each ring, rows aligned with idx
     for ring in (outer, inner):
         origins = points[idx, None, :] + ring[None] + [0.0, 0.0, camera_height]
-        face, z = caster.down(origins.reshape(-1, 3))
+        face, z = caster.down(origins.reshape(-1, 3), camera_height + MAX_SUPPORT_STEP)
         face, z = face.reshape(len(idx), -1), z.reshape(len(idx), -1)
         ok = (face >= 0) & walkable[face] & (np.abs(z - points[idx, 2:3]) <= MAX_SUPPORT_STEP)
         keep = ok.all(1)
@@ -257,10 +282,11 @@ def _edges(
     samples = int(np.ceil(max_edge / PATH_SAMPLE_STEP))
     frac = np.arange(1, samples + 1) / (samples + 1)
     line = a[:, None, :] + frac[None, :, None] * (b - a)[:, None, :]
-    face, z = caster.down((line + [0.0, 0.0, camera_height]).reshape(-1, 3))
+    face, z = caster.down((line + camera_height * _UP).reshape(-1, 3), camera_height + PATH_SAMPLE_DEPTH)
     face, z = face.reshape(len(pairs), samples), z.reshape(len(pairs), samples)
     profile = np.concatenate([a[:, None], np.concatenate([line[..., :2], z[..., None]], -1), b[:, None]], 1)
-    smooth = (np.abs(np.diff(profile[..., 2], axis=1)) <= MAX_PATH_STEP).all(1)
+    with np.errstate(invalid="ignore"):  # a sample that missed is -inf; it fails on_floor anyway
+        smooth = (np.abs(np.diff(profile[..., 2], axis=1)) <= MAX_PATH_STEP).all(1)
     on_floor = ((face >= 0) & walkable[np.maximum(face, 0)]).all(1)
     ok = smooth & on_floor
     pairs, profile = pairs[ok], profile[ok] + [0.0, 0.0, EDGE_LOW_HEIGHT]
