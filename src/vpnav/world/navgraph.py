@@ -294,6 +294,30 @@ def _edges(
     return pairs[~low.reshape(len(pairs), samples + 1).any(1)]
 
 
+def _connected_viewpoints(
+    points: np.ndarray, stepped: np.ndarray, caster: RayCaster, walkable: np.ndarray, radius: float,
+    camera_height: float, max_edge: float, rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poisson-disk viewpoints among free candidates, with bridges forced in until no component can be joined.
+
+    Returns the viewpoints' walking-surface points, their edges (E, 2) and their component labels.
+    """
+    free_space = _free_space_graph(points)
+    # stepped candidates first, from the bottom of each flight up, so that a flight gets an evenly spaced chain
+    order = np.lexsort((rng.permutation(len(points)), np.where(stepped, points[:, 2], 0.0), ~stepped))
+    bridges: list[int] = []
+    while True:
+        chosen = _poisson_disk(points, radius, np.concatenate([bridges, order]).astype(np.int64))
+        pairs = _edges(points[chosen], caster, walkable, camera_height, max_edge)
+        n = len(chosen)
+        graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        _, labels = connected_components(graph, directed=False)
+        bridge = _bridge(free_space, points, chosen, labels, bridges, radius) if labels.max() > 0 else None
+        if bridge is None or len(bridges) == MAX_BRIDGES:
+            return points[chosen], pairs, labels
+        bridges.append(bridge)
+
+
 def _floor_index(surface_z: np.ndarray, scene: Scene) -> np.ndarray:
     """Floor index of walking-surface heights: the highest floor with z_floor <= z + FLOOR_SLACK."""
     if not scene.floors:
@@ -341,34 +365,21 @@ def build_navgraph(
     free, stepped = _free_candidates(points, caster, walkable, clearance, camera_height)
     if len(free) == 0:
         raise VpnavError(f"navigation graph of scan {scene.scan}: no free walking space for viewpoints")
-    points = points[free]
-    free_space = _free_space_graph(points)
-    # stepped candidates first, from the bottom of each flight up, so that a flight gets an evenly spaced chain
-    order = np.lexsort((rng.permutation(len(points)), np.where(stepped, points[:, 2], 0.0), ~stepped))
-    radius = POISSON_FACTOR * spacing
-    bridges: list[int] = []
-    while True:
-        chosen = _poisson_disk(points, radius, np.concatenate([bridges, order]).astype(np.int64))
-        pairs = _edges(points[chosen], caster, walkable, camera_height, max_edge)
-        n = len(chosen)
-        graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-        _, labels = connected_components(graph, directed=False)
-        bridge = _bridge(free_space, points, chosen, labels, bridges, radius) if labels.max() > 0 else None
-        if bridge is None or len(bridges) == MAX_BRIDGES:
-            break
-        bridges.append(bridge)
-    surface = points[chosen]
+    surface, pairs, labels = _connected_viewpoints(
+        points[free], stepped, caster, walkable, POISSON_FACTOR * spacing, camera_height, max_edge, rng
+    )
     kept = np.flatnonzero(labels == np.argmax(np.bincount(labels)))
-
     floor = _floor_index(surface[kept, 2], scene)
-    missing = sorted({f.index for f in scene.floors} - set(floor.tolist()))
-    if missing:
-        raise VpnavError(
-            f"navigation graph of scan {scene.scan}: floor {missing[0]} has no viewpoint connected to the rest "
-            f"(largest component: {len(kept)} of {n} viewpoints)"
-        )
+    for f in sorted(scene.floors, key=lambda f: f.index):
+        if f.index not in floor:
+            anywhere = f.index in _floor_index(surface[:, 2], scene)
+            raise VpnavError(
+                f"navigation graph of scan {scene.scan}: floor {f.index} has "
+                + ("no viewpoint connected to the rest" if anywhere else "no free walking space for viewpoints")
+                + f" (largest component: {len(kept)} of {len(surface)} viewpoints)"
+            )
     kept = kept[np.lexsort((surface[kept, 1], surface[kept, 0], floor))]
-    remap = np.full(n, -1)
+    remap = np.full(len(surface), -1)
     remap[kept] = np.arange(len(kept))
     pairs = remap[pairs]
     pairs = pairs[(pairs >= 0).all(1)]
