@@ -42,6 +42,7 @@ NOISE_FRACTION = 0.01  # more pure-white pixels than this: the image carries sal
 TAIL_BIAS = 1.25  # the half-mass crossing lies this many map px beyond the true tail (round caps) ...
 HEAD_BIAS = 1.7  # ... and beyond the true tip (the wings' caps); measured on clean prompts
 JOINT_PULL = 0.05  # weight of the a = b pull on the joints
+CUT_PULL = 0.02  # weight of the pull of a joint's cuts towards the width-based guess
 ASPECTS = (1.4, 2.0, 2.8, 4.0, 5.6, 8.0)  # axis shrinks tried on stretched prompts
 GOOD_SHAPE = 0.02  # a parse whose shape cost is below this is kept without trying the shrinks
 STROKE_WIDTH = 3.3  # a 2 px anti-aliased stroke's mass per unit length, in map px (measured on clean prompts)
@@ -151,8 +152,8 @@ def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.nd
 
     Straight runs are peeled off one at a time: the weighted Hough peak gives a line, its band of pixels
     (half a stroke width either side) the longest contiguous run along it. A run is a wing, not an arrow,
-    when it is short against an arrow found before it, starts at that arrow's end and folds back at about
-    45 degrees; wings and leftover pixels join the nearest arrow.
+    when it is short against an arrow found before it and lies beside that arrow's tip without pointing on
+    past it; wings and leftover pixels join the nearest arrow.
     """
     half = _stroke_half_width(pts, w)
     angles = np.radians(np.arange(0.0, 180.0, 1.0))
@@ -218,18 +219,19 @@ def _longest_run(t: np.ndarray, band: np.ndarray, max_gap: float) -> np.ndarray:
 
 def _is_wing(end_a: np.ndarray, end_b: np.ndarray, length: float,
              shafts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], half: float) -> bool:
-    """Whether a run is the wing of an arrow found before: short, touching its end, folding back."""
+    """Whether a run is the wing of an arrow found before: short, within reach of its tip, not going on."""
     for _, sa, sb in shafts:
         shaft_length = float(np.hypot(*(sb - sa)))
         if length > 0.3 * shaft_length + 2.0 * half:
             continue
         for tip, tail in ((sa, sb), (sb, sa)):
             near, far = (end_a, end_b) if np.hypot(*(end_a - tip)) <= np.hypot(*(end_b - tip)) else (end_b, end_a)
-            if np.hypot(*(near - tip)) > 4.0 * half + 1.0 or np.hypot(*(far - tip)) > 0.25 * shaft_length + 4 * half:
+            reach = 0.1 * shaft_length + 4.0 * half + 1.0
+            if np.hypot(*(near - tip)) > reach or np.hypot(*(far - tip)) > 0.25 * shaft_length + reach:
                 continue
             back = (tail - tip) / max(shaft_length, 1e-9)
             out = (far - near) / max(float(np.hypot(*(far - near))), 1e-9)
-            if 0.25 < float(back @ out) < 0.98:
+            if float(back @ out) > -0.3:  # not pointing on past the tip (what is left of a wing may bend)
                 return True
     return False
 
@@ -355,9 +357,13 @@ def _joint(first: Arrow, second: Arrow) -> tuple[np.ndarray, float, float, float
     how far the two arrows' lines miss each other there (0 for a clean joint)."""
     u, v = first.direction, second.direction
     gap = second.tail - first.head
-    # minimise |a u + b v - gap|^2 + JOINT_PULL (a - b)^2
-    m = np.array([[1.0 + JOINT_PULL, u @ v - JOINT_PULL], [u @ v - JOINT_PULL, 1.0 + JOINT_PULL]])
-    (a, b), *_ = np.linalg.lstsq(m, np.array([u @ gap, v @ gap]), rcond=None)
+    # the cut the strokes' width suggests (9 map px at the scale across the strokes), for hairpins whose
+    # nearly opposite lines leave a + b open
+    expected = CUT_MAP_PX * 0.5 * (first.density + second.density) / STROKE_WIDTH
+    # minimise |a u + b v - gap|^2 + JOINT_PULL (a - b)^2 + CUT_PULL ((a - expected)^2 + (b - expected)^2)
+    m = np.array([[1.0 + JOINT_PULL + CUT_PULL, u @ v - JOINT_PULL], [u @ v - JOINT_PULL, 1.0 + JOINT_PULL + CUT_PULL]])
+    rhs = np.array([u @ gap, v @ gap]) + CUT_PULL * expected
+    (a, b), *_ = np.linalg.lstsq(m, rhs, rcond=None)
     a, b = max(a, 0.0), max(b, 0.0)
     point = 0.5 * (first.head + a * u + second.tail - b * v)
     return point, a, b, float(np.hypot(*(first.head + a * u - second.tail + b * v)))
@@ -412,7 +418,7 @@ class _Parse:
     shape_cost: float
 
 
-def _parse_weight(weight: np.ndarray, shrink: tuple[float, float]) -> _Parse | None:
+def _parse_weight(weight: np.ndarray, shrink: tuple[float, float], cropped: bool = True) -> _Parse | None:
     """Parse a greenness map after shrinking its axes by `shrink` (x, y); results in the unshrunk pixels.
 
     `shape_cost` says how well the strokes look like strokes of one width at one scale in the shrunk image
@@ -456,6 +462,8 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float]) -> _Parse | N
     extent_arrows = np.ptp(np.array([[a.tail, a.head] for a in arrows]).reshape(-1, 2), axis=0) * factor
     first_d, last_d = np.abs(arrows[0].direction), np.abs(arrows[-1].direction)
     lower = float(np.min((size - extent_arrows) / (CROP_MARGIN_PX + CUT_MAP_PX * (first_d + last_d))))
+    if not cropped:  # no crop rule: the grid of scales starts well below what the strokes' width says
+        lower = 0.3 * float(np.median(density)) / STROKE_WIDTH
     lower = max(lower, 1e-3)
     scale = estimate_scale(arrows, cuts, lower / factor)
     start = arrows[0].tail - _end_cut(arrows[0], scale) * arrows[0].direction
@@ -466,8 +474,11 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float]) -> _Parse | N
     return _Parse((waypoints + 0.5) * factor - 0.5, unshrunk, scale * factor, lower, confidence, shape_cost)
 
 
-def parse_prompt(image: np.ndarray, floor: int = 0) -> ParsedPrompt:
+def parse_prompt(image: np.ndarray, floor: int = 0, cropped: bool = True) -> ParsedPrompt:
     """Parse one prompt image (H x W x 3 uint8 RGB) into its ordered waypoints; see the module docstring.
+
+    `cropped`: the image is a trajectory crop (forms b-e), so the crop rule bounds the scale; form a shows the
+    whole floor map, where only the arrows tell the scale.
 
     A tight crop can stretch one axis several times over (a straight corridor on a schematic map), which
     turns arrows into blobs; when the strokes do not look like strokes of one width (see `_parse_weight`),
@@ -475,17 +486,17 @@ def parse_prompt(image: np.ndarray, floor: int = 0) -> ParsedPrompt:
     """
     height, width = image.shape[:2]
     weight = green_weight(image)
-    best = _parse_weight(weight, (1.0, 1.0))
+    best = _parse_weight(weight, (1.0, 1.0), cropped)
     if best is not None and best.shape_cost > GOOD_SHAPE:
         shrinks = [(k, 1.0) for k in ASPECTS] + [(1.0, k) for k in ASPECTS]
         for shrink in shrinks:
-            other = _parse_weight(weight, shrink)
+            other = _parse_weight(weight, shrink, cropped)
             if other is not None and other.shape_cost < best.shape_cost:
                 best = other
         # one more parse at the stretch the best parse measured, between the grid's steps
         ratio = float(best.scale[0] / best.scale[1])
         if abs(np.log(ratio)) > np.log(1.2):
-            other = _parse_weight(weight, (ratio, 1.0) if ratio > 1 else (1.0, 1.0 / ratio))
+            other = _parse_weight(weight, (ratio, 1.0) if ratio > 1 else (1.0, 1.0 / ratio), cropped)
             if other is not None and other.shape_cost < best.shape_cost:
                 best = other
     if best is None:
@@ -494,6 +505,6 @@ def parse_prompt(image: np.ndarray, floor: int = 0) -> ParsedPrompt:
                         PromptScale(best.scale, best.lower, bool(best.arrows)), best.confidence)
 
 
-def parse_prompts(prompts: Sequence) -> list[ParsedPrompt]:
+def parse_prompts(prompts: Sequence, cropped: bool = True) -> list[ParsedPrompt]:
     """Parse an episode's prompt images (objects with `.image` and `.floor`), keeping their order."""
-    return [parse_prompt(p.image, int(p.floor)) for p in prompts]
+    return [parse_prompt(p.image, int(p.floor), cropped) for p in prompts]
