@@ -86,11 +86,13 @@ class Follower:
     `mpp`: the maps' metres per pixel. `drop_first`: the prompts lack their first arrow (None: detect it).
     `pixel_sigma`: expected error of a parsed waypoint (prompt px); `scale_sigma`: relative trust in the scale
     read from the arrows; `max_cost`: the worst fit cost an option may have; `max_steps`: the environment's
-    step limit (with one move left the follower goes to its best match so far).
+    step limit (with one move left the follower goes to its best match so far); `cropped`: False for prompts
+    of form a (the whole floor map, so no crop rule bounds the scale).
     """
 
     def __init__(self, mpp: float = DEFAULT_MPP, drop_first: bool | None = None, pixel_sigma: float = 2.5,
-                 scale_sigma: float = 0.5, max_cost: float = 20.0, max_steps: int | None = None):
+                 scale_sigma: float = 0.5, max_cost: float = 20.0, max_steps: int | None = None,
+                 cropped: bool = True):
         if mpp <= 0:
             raise ValueError(f"metres per pixel must be positive, got {mpp}")
         self.mpp = mpp
@@ -99,6 +101,7 @@ class Follower:
         self.scale_sigma = scale_sigma
         self.max_cost = max_cost
         self.max_steps = max_steps
+        self.cropped = cropped
         self._states: list[EpisodeState] = []
 
     # --- protocol ---------------------------------------------------------------------------------------
@@ -106,8 +109,7 @@ class Follower:
     def reset(self, observations: list[Observation]) -> None:
         self._states = []
         for obs in observations:
-            prompts = [p for p in parse_prompts(obs.prompts)]
-            state = EpisodeState(prompts)
+            state = EpisodeState(parse_prompts(obs.prompts, self.cropped))
             self._observe(state, obs)
             state.stack = [Frame(0, 0, self._start_options(state, obs))]
             self._states.append(state)
@@ -191,19 +193,31 @@ class Follower:
         return ahead if self.drop_first else here
 
     def _rank_drop_first(self, state: EpisodeState, obs: Observation) -> list[str]:
-        """The start's neighbours as the first drawn waypoint, those whose drawn continuation hits more seen
-        viewpoints first (with the compass; without it, in the order observed)."""
+        """The start's neighbours as the first drawn waypoint, most likely first (with the compass; without it,
+        in the order observed).
+
+        The crop is centred on every waypoint of the run, the undrawn start included: a neighbour is likely
+        when the start, placed where it would be drawn if that neighbour were the first drawn waypoint, brings
+        the waypoints' box centre to the image centre (exact without a tight crop). Ties go to neighbours
+        whose drawn continuation meets more seen viewpoints.
+        """
         ids = list(obs.candidate_ids)
         if obs.heading is None:
             return ids
         run = state.prompts[0]
-        offsets = self._to_frame(run.waypoints[1:] - run.waypoints[:1], Fit(0.0, self._prior_scale(run), 0.0))
+        fit = Fit(0.0, self._prior_scale(run), 0.0)
+        offsets = self._to_frame(run.waypoints[1:] - run.waypoints[:1], fit)
         seen = np.array([state.positions[v][:2] for v in state.positions])
+        centre = (np.array(run.size[::-1], dtype=np.float64) - 1.0) / 2.0
         scores = []
         for vp in ids:
+            start = -state.positions[vp][:2]  # the agent's start relative to the neighbour, metres
+            drawn_start = run.waypoints[0] + np.array([start[0], -start[1]]) / self.mpp * fit.scale
+            box = np.vstack([run.waypoints, drawn_start])
+            off_centre = float(np.hypot(*((box.min(0) + box.max(0)) / 2 - centre)))
             predicted = state.positions[vp][:2] + offsets
             dist = np.linalg.norm(predicted[:, None] - seen[None], axis=-1).min(1) if len(predicted) else np.zeros(0)
-            scores.append(float(np.minimum(dist, 1.5).sum()))
+            scores.append(off_centre + float(np.minimum(dist, 1.5).sum()))
         return [ids[i] for i in np.argsort(scores, kind="stable")]
 
     def _options(self, state: EpisodeState, obs: Observation, image: int, waypoint: int) -> list[tuple[str, Fit]]:
@@ -299,7 +313,8 @@ class Follower:
         return np.column_stack([c * east - s * north, s * east + c * north])
 
 
-def follower_agent(env: DiscreteEnv, mpp: float = DEFAULT_MPP, drop_first: bool | None = None) -> Follower:
+def follower_agent(env: DiscreteEnv, mpp: float = DEFAULT_MPP, drop_first: bool | None = None,
+                   form: str = "e") -> Follower:
     """The registry's factory: a Follower; of the environment it reads only the step limit (the follower
     reads nothing but its observations)."""
-    return Follower(mpp=mpp, drop_first=drop_first, max_steps=env.max_steps)
+    return Follower(mpp=mpp, drop_first=drop_first, max_steps=env.max_steps, cropped=form != "a")
