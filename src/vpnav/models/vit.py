@@ -134,36 +134,48 @@ class ViT(nn.Module):
         return self.encoder(self.drop(x))  # (M, T, D)
 
 
-def load_hf_vit_state(vit: ViT, hf_state: dict[str, Tensor]) -> None:
-    """Copy a ``transformers.ViTModel`` state dict (keys without the ``vit.`` prefix) into ``vit``.
+# Per-layer parameter names of transformers.ViTModel: transformers 4.x, then the 5.x layout.
+_HF_LAYER_LAYOUTS = (
+    dict(layer="encoder.layer.{i}.", q="attention.attention.query", k="attention.attention.key",
+         v="attention.attention.value", proj="attention.output.dense", ln_attn="layernorm_before",
+         ln_mlp="layernorm_after", fc1="intermediate.dense", fc2="output.dense"),
+    dict(layer="layers.{i}.", q="attention.q_proj", k="attention.k_proj", v="attention.v_proj",
+         proj="attention.o_proj", ln_attn="layernorm_before", ln_mlp="layernorm_after", fc1="mlp.fc1", fc2="mlp.fc2"),
+)
 
-    Raises KeyError for a missing key and ValueError for a shape mismatch (e.g. another image or patch size).
-    """
-    get = {k.removeprefix("vit."): v for k, v in hf_state.items()}.__getitem__
+# (layout role, our module) pairs copied as they are.
+_SAME_SHAPE_MODULES = (("proj", "attn.proj"), ("ln_attn", "ln_attn"), ("ln_mlp", "ln_mlp"), ("fc1", "mlp.fc1"),
+                       ("fc2", "mlp.fc2"))
+
+
+def load_hf_vit_state(vit: ViT, hf_state: dict[str, Tensor]) -> None:
+    """Copy a ``transformers.ViTModel`` state dict (4.x or 5.x parameter names, optional ``vit.`` prefix) into
+    ``vit``. Raises KeyError for a missing key and ValueError for another depth, image or patch size."""
+    src = {k.removeprefix("vit."): v for k, v in hf_state.items()}
+    names = next((n for n in _HF_LAYER_LAYOUTS if n["layer"].format(i=0) + n["q"] + ".weight" in src), None)
+    if names is None:
+        raise KeyError("no ViT encoder layers in the checkpoint")
+    extra = names["layer"].format(i=vit.cfg.n_layers) + names["q"] + ".weight"
+    if extra in src:
+        raise ValueError(f"the checkpoint has more than the model's {vit.cfg.n_layers} layers")
     mapping: dict[str, Tensor] = {
-        "patch.weight": get("embeddings.patch_embeddings.projection.weight"),
-        "patch.bias": get("embeddings.patch_embeddings.projection.bias"),
-        "cls_token": get("embeddings.cls_token"),
-        "pos_embed": get("embeddings.position_embeddings"),
-        "encoder.ln_out.weight": get("layernorm.weight"),
-        "encoder.ln_out.bias": get("layernorm.bias"),
+        "patch.weight": src["embeddings.patch_embeddings.projection.weight"],
+        "patch.bias": src["embeddings.patch_embeddings.projection.bias"],
+        "cls_token": src["embeddings.cls_token"],
+        "pos_embed": src["embeddings.position_embeddings"],
+        "encoder.ln_out.weight": src["layernorm.weight"],
+        "encoder.ln_out.bias": src["layernorm.bias"],
     }
     for i in range(vit.cfg.n_layers):
-        hf, ours = f"encoder.layer.{i}.", f"encoder.blocks.{i}."
-        att = hf + "attention.attention."
+        hf, ours = names["layer"].format(i=i), f"encoder.blocks.{i}."
         for part in ("weight", "bias"):
-            mapping[ours + f"attn.q.{part}"] = get(att + f"query.{part}")
-            mapping[ours + f"attn.kv.{part}"] = torch.cat([get(att + f"key.{part}"), get(att + f"value.{part}")], 0)
-            mapping[ours + f"attn.proj.{part}"] = get(hf + f"attention.output.dense.{part}")
-            mapping[ours + f"ln_attn.{part}"] = get(hf + f"layernorm_before.{part}")
-            mapping[ours + f"ln_mlp.{part}"] = get(hf + f"layernorm_after.{part}")
-            mapping[ours + f"mlp.fc1.{part}"] = get(hf + f"intermediate.dense.{part}")
-            mapping[ours + f"mlp.fc2.{part}"] = get(hf + f"output.dense.{part}")
+            mapping[ours + f"attn.q.{part}"] = src[hf + names["q"] + f".{part}"]
+            mapping[ours + f"attn.kv.{part}"] = torch.cat([src[hf + names["k"] + f".{part}"],
+                                                           src[hf + names["v"] + f".{part}"]], 0)
+            for role, module in _SAME_SHAPE_MODULES:
+                mapping[ours + f"{module}.{part}"] = src[hf + names[role] + f".{part}"]
     own = vit.state_dict()
     for key, value in mapping.items():
         if own[key].shape != value.shape:
             raise ValueError(f"{key}: checkpoint shape {tuple(value.shape)} != model shape {tuple(own[key].shape)}")
-    missing = set(own) - set(mapping)
-    if missing:
-        raise KeyError(f"no checkpoint value for {sorted(missing)}")
     vit.load_state_dict(mapping)

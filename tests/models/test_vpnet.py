@@ -1,0 +1,317 @@
+"""VPNet: presets, shapes, masks, floor handling, the local-to-global mapping, gradients and a small learning check."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
+
+from vpnav.errors import VpnavError
+from vpnav.models.vpnet import (
+    EpisodeGraph,
+    NodeFeatureBank,
+    PromptMemory,
+    StepInputs,
+    VPNet,
+    VPNetConfig,
+    angle_features,
+    build_vpnet,
+    collate_steps,
+    load_pretrained_vit,
+    panorama_tokens,
+)
+
+TINY = dict(hidden=32, n_heads=2, dropout=0.0, image_size=32, patch_size=16, prompt_layers=1, pano_layers=1,
+            graph_layers=1, local_layers=1, view_feature_dim=8)
+V = 6  # view tokens per panorama in the tiny tests
+
+
+@pytest.fixture
+def one_thread():
+    """Small ops on a shared 2-core machine run far faster on one intra-op thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny(seed: int = 0, **overrides) -> VPNet:
+    return build_vpnet("small", seed=seed, **{**TINY, **overrides}).eval()
+
+
+def random_graph(gen: torch.Generator, hidden: int, n: int, visited: int) -> EpisodeGraph:
+    """n known nodes, the first ``visited`` of them visited (the last of those is current); the current node's
+    first views lead to the unvisited nodes and to the previous node."""
+    steps = torch.zeros(n, dtype=torch.long)
+    steps[:visited] = torch.arange(1, visited + 1)
+    current = visited - 1
+    view_nodes = torch.full((V,), -1)
+    unvisited = torch.arange(visited, n)[: V - 1]
+    view_nodes[: len(unvisited)] = unvisited
+    if current > 0:
+        view_nodes[V - 1] = current - 1
+    return EpisodeGraph(node_feats=torch.randn(n, hidden, generator=gen), node_step_ids=steps,
+                        node_xyz=torch.randn(n, 3, generator=gen) * 3, pair_dist=torch.rand(n, n, generator=gen) * 8,
+                        current=current, heading=0.4, view_embeds=torch.randn(V, hidden, generator=gen),
+                        view_nodes=view_nodes)
+
+
+def batch(model: VPNet, sizes=((5, 1), (7, 3), (4, 2)), floors=(1, 2, 1), seed: int = 0):
+    """Random prompts (B, K, 3, S, S), floor mask, a collated step and its episode graphs for len(sizes) episodes."""
+    gen = torch.Generator().manual_seed(seed)
+    S = model.cfg.image_size
+    K = max(floors)
+    images = torch.rand(len(floors), K, 3, S, S, generator=gen)
+    floor_mask = torch.arange(K)[None, :] < torch.tensor(floors)[:, None]
+    graphs = [random_graph(gen, model.cfg.hidden, n, visited) for n, visited in sizes]
+    return images, floor_mask, collate_steps(graphs), graphs
+
+
+def run(model: VPNet, images, floor_mask, step: StepInputs):
+    with torch.no_grad():
+        return model(model.encode_prompts(images, floor_mask), step)
+
+
+def test_presets_and_parameter_counts():
+    with torch.device("meta"):
+        paper = build_vpnet("paper")
+    assert 150e6 < paper.num_parameters() < 200e6  # 178.65 M; the reference implementation has 178.7 M
+    assert (paper.cfg.prompt_layers, paper.cfg.pano_layers, paper.cfg.graph_layers, paper.cfg.local_layers) == (
+        12, 2, 4, 4)
+    small = build_vpnet("small")
+    assert small.num_parameters() < 5e6
+    assert build_vpnet("small", hidden=64).cfg.hidden == 64
+    with pytest.raises(VpnavError, match="unknown VPNet config 'huge'"):
+        VPNetConfig.preset("huge")
+    with pytest.raises(VpnavError, match="layerz"):
+        VPNetConfig.preset("small", layerz=3)
+
+
+def test_small_preset_shapes():
+    model = build_vpnet("small").eval()
+    cfg = model.cfg
+    images, floor_mask, *_ = batch(model, floors=(1, 2, 1))
+    prompt = model.encode_prompts(images, floor_mask)
+    T = cfg.vit_config().n_tokens
+    assert prompt.tokens.shape == (3, 2 * T, cfg.hidden) and prompt.mask.shape == (3, 2 * T)
+    assert prompt.mask.sum(1).tolist() == [T, 2 * T, T]
+    views = model.encode_panorama(torch.randn(3, 36, cfg.view_feature_dim), torch.randn(3, 36, 4),
+                                  torch.randint(0, 2, (3, 36)))
+    assert views.shape == (3, 36, cfg.hidden)
+    gen = torch.Generator().manual_seed(1)
+    graphs = [random_graph(gen, cfg.hidden, n, 1) for n in (4, 9, 6)]
+    for g, v in zip(graphs, views, strict=True):
+        g.view_embeds, g.view_nodes = v, F.pad(g.view_nodes, (0, 36 - V), value=-1)
+    out = model(prompt, collate_steps(graphs))
+    for logits in (out.global_logits, out.local_logits, out.fused_logits):
+        assert logits.shape == (3, 10)
+    assert out.sigma.shape == (3, 1) and bool(((out.sigma > 0) & (out.sigma < 1)).all())
+    assert out.view_logits.shape == (3, 37)
+
+
+def test_masks_visited_current_padding_and_stop():
+    model = tiny()
+    images, floor_mask, step, graphs = batch(model, sizes=((5, 1), (7, 3), (4, 2)))
+    out = run(model, images, floor_mask, step)
+    allowed = step.node_mask & ~step.visited_mask
+    assert bool(allowed[:, 0].all())  # stop is a real, unvisited node
+    for logits in (out.global_logits, out.local_logits, out.fused_logits):
+        assert bool(torch.isfinite(logits[allowed]).all())
+        assert bool(torch.isneginf(logits[~allowed]).all())
+    # Episode 1 has visited nodes 1..3 (current = 3) and padding after its 7 nodes is absent; episode 0 pads 6, 7.
+    assert torch.isneginf(out.fused_logits[1, 1:4]).all() and torch.isneginf(out.fused_logits[0, 6:]).all()
+    # Non-navigable views get -inf in the local view scores, stop never.
+    navigable = F.pad(step.view_to_node > 0, (1, 0), value=True)
+    assert bool(torch.isneginf(out.view_logits[~navigable]).all()) and bool(torch.isfinite(out.view_logits[:, 0]).all())
+    probs = out.fused_logits.softmax(-1)
+    assert torch.allclose(probs.sum(-1), torch.ones(3))
+
+
+def test_padded_floor_and_padded_nodes_change_nothing():
+    model = tiny()
+    images, floor_mask, step, graphs = batch(model, floors=(1, 2, 1))
+    base = run(model, images, floor_mask, step).fused_logits
+    # A third, padded floor image (random pixels) for every episode.
+    extra = torch.cat([images, torch.rand(images[:, :1].shape, generator=torch.Generator().manual_seed(9))], dim=1)
+    padded = run(model, extra, F.pad(floor_mask, (0, 1)), step).fused_logits
+    torch.testing.assert_close(padded, base, rtol=1e-5, atol=1e-5)
+    # An episode alone gives the same scores as inside a padded batch.
+    alone = run(model, images[:1, :1], floor_mask[:1, :1], collate_steps(graphs[:1])).fused_logits
+    torch.testing.assert_close(alone[0], base[0, :6], rtol=1e-5, atol=1e-5)
+
+
+def test_floor_order_matters_and_max_floors_keeps_the_last():
+    model = tiny()
+    images, floor_mask, step, _ = batch(model, floors=(2, 2, 2))
+    allowed = step.node_mask & ~step.visited_mask
+    with torch.no_grad():  # order embeddings as large as after training; at init (std 0.02) the effect is ~1e-6
+        model.floor_order.weight.copy_(torch.randn(model.floor_order.weight.shape,
+                                                   generator=torch.Generator().manual_seed(0)))
+    with torch.no_grad():  # Eq. 1: a floor's tokens are ViT(P_k) + b_k with k its place in the order
+        ab = model.encode_prompts(images, floor_mask).tokens
+        ba = model.encode_prompts(images.flip(1), floor_mask).tokens
+    T = model.cfg.vit_config().n_tokens
+    order = model.floor_order.weight
+    torch.testing.assert_close(ab[:, :T] - ba[:, T:], (order[0] - order[1]).expand(3, T, -1), rtol=1e-5, atol=1e-5)
+    base = run(model, images, floor_mask, step).fused_logits
+    swapped = run(model, images.flip(1), floor_mask, step).fused_logits
+    assert float((base - swapped)[allowed].abs().max()) > 1e-5  # float noise is ~1e-7 (attention nearly uniform)
+    with torch.no_grad():  # without order embeddings the floors are an unordered set of tokens
+        model.floor_order.weight.zero_()
+    torch.testing.assert_close(run(model, images.flip(1), floor_mask, step).fused_logits,
+                               run(model, images, floor_mask, step).fused_logits, rtol=1e-5, atol=1e-5)
+    last_only = tiny(max_floors=1)
+    kept = run(last_only, images, floor_mask, step).fused_logits
+    torch.testing.assert_close(kept, run(last_only, images[:, 1:], floor_mask[:, 1:], step).fused_logits)
+    with pytest.raises(ValueError, match="real images first"):
+        model.encode_prompts(images, torch.tensor([[False, True]] * 3))
+
+
+def test_determinism_by_seed():
+    images, floor_mask, step, graphs = batch(tiny())
+    first = run(tiny(seed=3), images, floor_mask, step).fused_logits
+    torch.testing.assert_close(run(tiny(seed=3), images, floor_mask, step).fused_logits, first, rtol=0, atol=0)
+    assert not torch.allclose(run(tiny(seed=4), images, floor_mask, step).fused_logits, first)
+
+
+def test_local_scores_map_to_the_global_space_with_backtracking():
+    # Nodes: 0 stop, 1 previous (visited), 2 current (visited), 3-4 unvisited neighbours, 5 unvisited elsewhere.
+    view_scores = torch.tensor([[0.5, 2.0, 3.0, -1.0, 7.0, 9.0]])  # stop, then 5 view tokens
+    view_to_node = torch.tensor([[3, 4, 1, 0, 1]])  # two views lead back to node 1, one leads nowhere
+    visited = torch.tensor([[False, True, True, False, False, False]])
+    mapped = VPNet._map_local_to_global(view_scores, view_to_node, visited, 6)
+    backtrack = -1.0 + 9.0  # the sum over the views that lead to visited neighbours (Eq. 11, DUET)
+    assert mapped[0, 0] == 0.5 and mapped[0, 3] == 2.0 and mapped[0, 4] == 3.0 and mapped[0, 5] == backtrack
+
+
+def test_node_feature_bank_and_collate():
+    bank = NodeFeatureBank(hidden=2)
+    views = torch.tensor([[1.0, 0.0], [3.0, 0.0], [0.0, 6.0]])
+    bank.visit(0, views, torch.tensor([1, 2, -1]), num_nodes=3)  # node 0 visited, sees nodes 1 and 2
+    bank.visit(1, torch.tensor([[5.0, 5.0], [7.0, 1.0]]), torch.tensor([0, 2]), num_nodes=3)
+    feats = bank.features()
+    torch.testing.assert_close(feats[0], views.mean(0))  # visited: all its views, not the later partial view
+    torch.testing.assert_close(feats[1], torch.tensor([6.0, 3.0]))  # visited at the second visit
+    torch.testing.assert_close(feats[2], torch.tensor([5.0, 0.5]))  # mean of the partial views [3, 0], [7, 1]
+
+    graph = EpisodeGraph(node_feats=feats, node_step_ids=torch.tensor([1, 2, 0]),
+                         node_xyz=torch.tensor([[0.0, 0.0, 0.0], [0.0, 2.0, 0.0], [3.0, 2.0, 0.0]]),
+                         pair_dist=torch.tensor([[0.0, 2.0, 5.0], [2.0, 0.0, 3.0], [5.0, 3.0, 0.0]]), current=1,
+                         heading=0.0, view_embeds=torch.zeros(2, 2), view_nodes=torch.tensor([0, 2]))
+    step = collate_steps([graph, EpisodeGraph(feats[:1], torch.tensor([1]), torch.zeros(1, 3), torch.zeros(1, 1), 0,
+                                              0.0, torch.zeros(1, 2), torch.tensor([-1]))])
+    assert step.node_feats.shape == (2, 4, 2) and step.view_embeds.shape == (2, 2, 2)
+    assert step.node_mask.tolist() == [[True] * 4, [True, True, False, False]]
+    assert step.visited_mask.tolist() == [[False, True, True, False], [False, True, False, False]]
+    assert step.view_to_node.tolist() == [[1, 3], [0, 0]] and step.view_mask.tolist() == [[True, True], [True, False]]
+    torch.testing.assert_close(step.pair_dist[0, 1:, 1:], graph.pair_dist)
+    assert float(step.pair_dist[0, 0].abs().sum()) == 0.0
+    # Node 3 (row 2) is 3 m to the right of the current node (agent faces +y): heading +90 deg, path 3 m.
+    torch.testing.assert_close(step.node_pos[0, 3], torch.tensor([1.0, 0.0, 0.0, 1.0, 3.0, 3.0]), atol=1e-6, rtol=0)
+
+
+def test_panorama_tokens_keep_one_token_per_candidate():
+    feats = np.arange(36, dtype=np.float32)[:, None] * np.ones((1, 3), np.float32)
+    headings = np.linspace(-np.pi, np.pi, 36, endpoint=False)
+    tokens, angles, nav_types, cand = panorama_tokens(feats, headings, np.zeros(36), np.array([14, 14, 20]),
+                                                      np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, 0.1]))
+    assert tokens.shape == (36 + 3 - 2, 3) and angles.shape == (37, 4)
+    assert tokens[:3, 0].tolist() == [14, 14, 20] and 14 not in tokens[3:, 0] and 20 not in tokens[3:, 0]
+    assert nav_types.tolist() == [1, 1, 1] + [0] * 34 and cand[:4].tolist() == [0, 1, 2, -1]
+    np.testing.assert_allclose(angles[1], [np.sin(0.2), np.cos(0.2), 0.0, 1.0], atol=1e-6)
+
+
+def test_gradient_reaches_every_parameter_through_the_whole_pipeline():
+    model = tiny().train()
+    cfg = model.cfg
+    gen = torch.Generator().manual_seed(0)
+    images, floor_mask, *_ = batch(model, floors=(2, 1))
+    prompt = model.encode_prompts(images, floor_mask)
+    graphs = []
+    for b in range(2):
+        bank = NodeFeatureBank(cfg.hidden)
+        nav_types = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0]])
+        views = model.encode_panorama(torch.randn(2, V, cfg.view_feature_dim, generator=gen),
+                                      angle_features(torch.rand(2, V, generator=gen) * 6, torch.zeros(2, V)), nav_types)
+        bank.visit(0, views[0], torch.tensor([1, 2, -1, -1, -1, -1]), num_nodes=3)
+        bank.visit(1, views[1], torch.tensor([0, 3, 4, -1, -1, -1]), num_nodes=5)
+        dist = torch.rand(5, 5, generator=gen) * 5
+        graphs.append(EpisodeGraph(bank.features(), torch.tensor([1, 2, 0, 0, 0]), torch.randn(5, 3, generator=gen),
+                                   dist + dist.T, current=1, heading=0.1 * b, view_embeds=views[1],
+                                   view_nodes=torch.tensor([0, 3, 4, -1, -1, -1])))
+    out = model(prompt, collate_steps(graphs))
+    loss = F.cross_entropy(out.fused_logits, torch.tensor([3, 0]))
+    loss.backward()
+    silent = [name for name, p in model.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
+    assert silent == []
+
+
+def test_bf16_autocast_forward():
+    model = tiny()
+    images, floor_mask, step, graphs = batch(model)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(model.encode_prompts(images, floor_mask), step)
+    allowed = step.node_mask & ~step.visited_mask
+    assert bool(torch.isfinite(out.fused_logits[allowed]).all())
+    assert bool(torch.isneginf(out.fused_logits[~allowed]).all())
+
+
+def test_learns_to_pick_the_node_the_prompt_points_at(one_thread):
+    """Each prompt is tinted with one of four colours; each graph's four unvisited nodes carry four fixed codes
+    in a random order, and the target is the node whose code belongs to the prompt's colour. Every graph appears
+    with two prompts, so the scores must come from the prompt, not from memorising graphs."""
+    gen = torch.Generator().manual_seed(0)
+    model = tiny(seed=0).train()
+    H, S = model.cfg.hidden, model.cfg.image_size
+    codes = torch.randn(4, H, generator=gen)
+    palette = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 0.0]])
+    graphs, images, targets = [], [], []
+    for _ in range(4):
+        order = torch.randperm(4, generator=gen)  # node row 1 + i carries code order[i]
+        graph = random_graph(gen, H, 5, 1)  # row 0 is the current node (global index 1)
+        graph.node_feats = torch.cat([torch.randn(1, H, generator=gen), codes[order]])
+        graph.view_embeds = torch.cat([codes[order], torch.randn(V - 4, H, generator=gen)])
+        graph.view_nodes = torch.tensor([1, 2, 3, 4, -1, -1])
+        for code in torch.randperm(4, generator=gen)[:2].tolist():
+            graphs.append(graph)
+            images.append(torch.rand(3, S, S, generator=gen) * 0.3 + palette[code][:, None, None] * 0.7)
+            targets.append(2 + int((order == code).nonzero()))  # node rows 1..4 are global indices 2..5
+    images = torch.stack(images)[:, None]
+    floor_mask = torch.ones(len(images), 1, dtype=torch.bool)
+    step, targets = collate_steps(graphs), torch.tensor(targets)
+    first = None
+    optimiser = torch.optim.Adam(model.parameters(), lr=2e-3)
+    for _ in range(200):  # converges in about 60 updates
+        out = model(model.encode_prompts(images, floor_mask), step)
+        loss = F.cross_entropy(out.fused_logits, targets)
+        first = loss.item() if first is None else first
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if loss.item() < 0.05:
+            break
+    assert first > 1.0 and loss.item() < 0.05
+    assert torch.equal(out.fused_logits.argmax(-1), targets)
+
+
+def test_load_pretrained_vit_from_a_local_folder(tmp_path):
+    transformers = pytest.importorskip("transformers")
+    hf_cfg = transformers.ViTConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=128,
+                                    image_size=32, patch_size=16, hidden_act="gelu", layer_norm_eps=1e-6)
+    torch.manual_seed(0)  # the Hugging Face model initialises from the global generator
+    hf = transformers.ViTModel(hf_cfg, add_pooling_layer=False).eval()
+    hf.save_pretrained(tmp_path / "vit")
+    model = tiny()
+    load_pretrained_vit(model, tmp_path / "vit")
+    images = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        expected = hf(pixel_values=images * 2 - 1).last_hidden_state
+        torch.testing.assert_close(model.vit(images), expected, rtol=1e-4, atol=1e-4)
+    with pytest.raises(VpnavError, match="no ViT checkpoint"):
+        load_pretrained_vit(model, tmp_path / "missing")
+    with pytest.raises(VpnavError, match="does not fit"):
+        load_pretrained_vit(tiny(image_size=48), tmp_path / "vit")
+
+
+def test_prompt_memory_select():
+    memory = PromptMemory(torch.arange(12.0).view(3, 2, 2), torch.ones(3, 2, dtype=torch.bool))
+    assert memory.select(torch.tensor([2, 0])).tokens[:, 0, 0].tolist() == [8.0, 0.0]
