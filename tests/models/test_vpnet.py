@@ -25,9 +25,9 @@ TINY = dict(hidden=32, n_heads=2, dropout=0.0, image_size=32, patch_size=16, pro
 V = 6  # view tokens per panorama in the tiny tests
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
 def one_thread():
-    """Small ops on a shared 2-core machine run far faster on one intra-op thread."""
+    """Tiny ops run far faster on one intra-op thread when the (2-core) machine is shared."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
@@ -255,7 +255,7 @@ def test_bf16_autocast_forward():
     assert bool(torch.isneginf(out.fused_logits[~allowed]).all())
 
 
-def test_learns_to_pick_the_node_the_prompt_points_at(one_thread):
+def test_learns_to_pick_the_node_the_prompt_points_at():
     """Each prompt is tinted with one of four colours; each graph's four unvisited nodes carry four fixed codes
     in a random order, and the target is the node whose code belongs to the prompt's colour. Every graph appears
     with two prompts, so the scores must come from the prompt, not from memorising graphs."""
