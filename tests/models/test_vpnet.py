@@ -9,7 +9,6 @@ from vpnav.errors import VpnavError
 from vpnav.models.vpnet import (
     EpisodeGraph,
     NodeFeatureBank,
-    PromptMemory,
     StepInputs,
     VPNet,
     VPNetConfig,
@@ -313,5 +312,11 @@ def test_load_pretrained_vit_from_a_local_folder(tmp_path):
 
 
 def test_prompt_memory_select():
-    memory = PromptMemory(torch.arange(12.0).view(3, 2, 2), torch.ones(3, 2, dtype=torch.bool))
-    assert memory.select(torch.tensor([2, 0])).tokens[:, 0, 0].tolist() == [8.0, 0.0]
+    model = tiny()
+    images, floor_mask, step, graphs = batch(model)
+    with torch.no_grad():
+        memory = model.encode_prompts(images, floor_mask)
+        some = memory.select(torch.tensor([2, 0]))
+        torch.testing.assert_close(model(some, collate_steps([graphs[2], graphs[0]])).fused_logits[:, :5],
+                                   model(memory, step).fused_logits[[2, 0], :5], rtol=1e-5, atol=1e-5)
+    assert len(some.graph_kv) == model.cfg.graph_layers and some.local_kv[0].shape[0] == 2

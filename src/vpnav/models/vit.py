@@ -21,6 +21,8 @@ class Attention(nn.Module):
     """Multi-head attention of ``x`` over ``context`` (itself when None).
 
     ``mask`` is broadcastable to (B, h, L, S): bool (True = may attend) or float (added to the logits).
+    ``kv`` = ``self.kv(context)`` precomputed (B, S, 2D) replaces ``context`` when a context is reused across
+    calls (VPNet's prompt tokens at every navigation step).
     """
 
     def __init__(self, dim: int, n_heads: int, dropout: float = 0.0, context_dim: int | None = None):
@@ -33,13 +35,15 @@ class Attention(nn.Module):
         self.kv = nn.Linear(context_dim or dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, context: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, context: Tensor | None = None, mask: Tensor | None = None,
+                kv: Tensor | None = None) -> Tensor:
         B, L, D = x.shape
-        ctx = x if context is None else context
-        S = ctx.shape[1]
+        if kv is None:
+            kv = self.kv(x if context is None else context)  # (B, S, 2D)
+        S = kv.shape[1]
         h = self.n_heads
         q = self.q(x).view(B, L, h, D // h).transpose(1, 2)  # (B, h, L, d)
-        k, v = self.kv(ctx).view(B, S, 2, h, D // h).permute(2, 0, 3, 1, 4)  # 2 x (B, h, S, d)
+        k, v = kv.view(B, S, 2, h, D // h).permute(2, 0, 3, 1, 4)  # 2 x (B, h, S, d)
         if mask is not None and mask.dtype != torch.bool:
             mask = mask.to(q.dtype)  # SDPA wants an additive mask in the query's dtype (bf16 under autocast)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)

@@ -107,14 +107,18 @@ PRESETS: dict[str, VPNetConfig] = {
 
 @dataclass
 class PromptMemory:
-    """Encoded visual prompts of a batch of episodes (computed once per episode)."""
+    """Encoded visual prompts of a batch of episodes (computed once per episode), with every cross-modal layer's
+    key/value projection of them, so a navigation step never touches the prompt tokens again."""
 
     tokens: Tensor  # (B, L, H) floor tokens in traversal order, order embeddings added
     mask: Tensor  # (B, L) bool, True = a real floor's token
+    graph_kv: tuple[Tensor, ...]  # per graph-aware layer: (B, L, 2H) keys and values of the prompt tokens
+    local_kv: tuple[Tensor, ...]  # per local layer: (B, L, 2H)
 
     def select(self, index: Tensor) -> PromptMemory:
         """The episodes at ``index`` (a (B',) long tensor), e.g. those still running."""
-        return PromptMemory(self.tokens[index], self.mask[index])
+        return PromptMemory(self.tokens[index], self.mask[index], tuple(kv[index] for kv in self.graph_kv),
+                            tuple(kv[index] for kv in self.local_kv))
 
 
 @dataclass
@@ -233,7 +237,9 @@ class EpisodeGraph:
 
 
 def collate_steps(graphs: Sequence[EpisodeGraph]) -> StepInputs:
-    """Pad a batch of episode graphs into StepInputs (stop node prepended at index 0, padding masked)."""
+    """Pad a batch of episode graphs into StepInputs (stop node prepended at index 0, padding masked).
+
+    All tensors of the graphs are expected on one device (the model's); visited = a step id above 0."""
     if not graphs:
         raise ValueError("collate_steps needs at least one episode")
     sizes = [g.node_feats.shape[0] for g in graphs]
@@ -241,10 +247,13 @@ def collate_steps(graphs: Sequence[EpisodeGraph]) -> StepInputs:
     ref = graphs[0].node_feats
     node_feats = pad_sequence([F.pad(g.node_feats, (0, 0, 1, 0)) for g in graphs], batch_first=True)
     step_ids = pad_sequence([F.pad(g.node_step_ids.long(), (1, 0)) for g in graphs], batch_first=True)
-    node_pos = pad_sequence([F.pad(relative_position_features(g.node_xyz.to(ref.dtype),
-                                                              g.node_xyz[g.current].to(ref.dtype), g.heading,
-                                                              g.pair_dist[g.current].to(ref.dtype)), (0, 0, 1, 0))
-                             for g in graphs], batch_first=True)
+
+    def positions(g: EpisodeGraph) -> Tensor:  # (1 + n, P), zeros for the stop node
+        xyz = g.node_xyz.to(ref.dtype)
+        return F.pad(relative_position_features(xyz, xyz[g.current], g.heading, g.pair_dist[g.current].to(ref.dtype)),
+                     (0, 0, 1, 0))
+
+    node_pos = pad_sequence([positions(g) for g in graphs], batch_first=True)
     pair_dist = ref.new_zeros(B, N, N)
     for b, g in enumerate(graphs):
         pair_dist[b, 1:sizes[b] + 1, 1:sizes[b] + 1] = g.pair_dist
@@ -298,8 +307,8 @@ class CrossModalLayer(nn.Module):
         self.mlp = MLP(dim, int(dim * mlp_ratio), dropout)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, prompt: Tensor, prompt_mask: Tensor, self_mask: Tensor) -> Tensor:
-        x = x + self.drop(self.cross(self.ln_cross(x), prompt, prompt_mask))  # (B, Q, H) attends (B, L, H)
+    def forward(self, x: Tensor, prompt_kv: Tensor, prompt_mask: Tensor, self_mask: Tensor) -> Tensor:
+        x = x + self.drop(self.cross(self.ln_cross(x), mask=prompt_mask, kv=prompt_kv))  # (B, Q, H) attends L
         x = x + self.drop(self.self_attn(self.ln_self(x), mask=self_mask))  # (B, Q, H)
         return x + self.mlp(self.ln_mlp(x))
 
@@ -312,9 +321,13 @@ class CrossModalEncoder(nn.Module):
         self.layers = nn.ModuleList(CrossModalLayer(dim, n_heads, mlp_ratio, dropout) for _ in range(n_layers))
         self.ln_out = nn.LayerNorm(dim, eps=LN_EPS)
 
-    def forward(self, x: Tensor, prompt: Tensor, prompt_mask: Tensor, self_mask: Tensor) -> Tensor:
-        for layer in self.layers:
-            x = layer(x, prompt, prompt_mask, self_mask)
+    def project_prompt(self, prompt: Tensor) -> tuple[Tensor, ...]:
+        """Each layer's key/value projection (B, L, 2H) of the prompt tokens (B, L, H)."""
+        return tuple(layer.cross.kv(prompt) for layer in self.layers)
+
+    def forward(self, x: Tensor, prompt_kv: Sequence[Tensor], prompt_mask: Tensor, self_mask: Tensor) -> Tensor:
+        for layer, kv in zip(self.layers, prompt_kv, strict=True):
+            x = layer(x, kv, prompt_mask, self_mask)
         return self.ln_out(x)
 
 
@@ -417,7 +430,9 @@ class VPNet(nn.Module):
         tokens[flat_mask] = real
         order = self.floor_order.weight[:K].to(real.dtype)  # (K, H): b_k
         tokens = tokens.view(B, K, T, H) + order[None, :, None, :] * floor_mask[:, :, None, None]  # Eq. 1
-        return PromptMemory(tokens.reshape(B, K * T, H), floor_mask.repeat_interleave(T, dim=1))  # Eq. 2
+        tokens = tokens.reshape(B, K * T, H)  # Eq. 2
+        return PromptMemory(tokens, floor_mask.repeat_interleave(T, dim=1), self.graph_encoder.project_prompt(tokens),
+                            self.local_encoder.project_prompt(tokens))
 
     # --- stage 2: panoramas (once per visit) ------------------------------------------------------------------
 
@@ -451,13 +466,13 @@ class VPNet(nn.Module):
         dist = (step.pair_dist / self.cfg.distance_scale).unsqueeze(-1)  # (B, N, N, 1)
         graph_bias = self.graph_dist(dist).permute(0, 3, 1, 2)  # (B, h, N, N): E W_d
         graph_bias = graph_bias.masked_fill(~step.node_mask[:, None, None, :], -math.inf)
-        nodes = self.graph_encoder(x, prompt.tokens, prompt_mask, graph_bias)  # (B, N, H)
+        nodes = self.graph_encoder(x, prompt.graph_kv, prompt_mask, graph_bias)  # (B, N, H)
         global_scores = self.global_head(nodes)  # (B, N)
 
         # Local branch: the current node's views (stop token first) against the prompt.
         views = torch.cat([self.stop_view.to(step.view_embeds.dtype).expand(B, 1, H), step.view_embeds], 1)
         view_valid = F.pad(step.view_mask, (1, 0), value=True)  # (B, 1 + V)
-        views = self.local_encoder(views, prompt.tokens, prompt_mask, view_valid[:, None, None, :])
+        views = self.local_encoder(views, prompt.local_kv, prompt_mask, view_valid[:, None, None, :])
         view_scores = self.local_head(views)  # (B, 1 + V)
         navigable = F.pad(step.view_to_node > 0, (1, 0), value=True) & view_valid  # (B, 1 + V), stop navigable
         local_scores = self._map_local_to_global(view_scores, step.view_to_node, step.visited_mask, N)  # Eq. 11
