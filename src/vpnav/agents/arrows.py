@@ -35,7 +35,7 @@ import numpy as np
 CUT_MAP_PX = 9.0  # the arrows' pull-back at each end, in map pixels
 CROP_MARGIN_PX = 60.0  # crop side = extent + 60 map pixels
 SHORT_STEP_PX = 36.0  # steps shorter than this are pulled back by a quarter of their length instead
-CORE_EXCESS = 100  # G - max(R, B) of a stroke's core pixels
+CORE_EXCESS = 150  # G - max(R, B) of a stroke's core pixels (furniture plants reach about 130)
 EDGE_EXCESS = 30  # ... of the faintest rim pixels kept
 MIN_MASS = 2.5  # components lighter than this (summed weight) are noise
 NOISE_FRACTION = 0.01  # more pure-white pixels than this: the image carries salt-and-pepper noise
