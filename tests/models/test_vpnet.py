@@ -107,6 +107,14 @@ def test_small_preset_shapes():
     assert out.view_logits.shape == (3, 37)
 
 
+def test_geometry_only_views_without_visual_features():
+    model = tiny(view_feature_dim=0)
+    angles = angle_features(torch.linspace(-3, 3, V).expand(2, V), torch.zeros(2, V))
+    views = model.encode_panorama(torch.zeros(2, V, 0), angles, torch.tensor([[1, 0, 0, 0, 0, 0]] * 2))
+    assert views.shape == (2, V, model.cfg.hidden) and bool(torch.isfinite(views).all())
+    assert model.view_proj is None
+
+
 def test_masks_visited_current_padding_and_stop():
     model = tiny()
     images, floor_mask, step, graphs = batch(model, sizes=((5, 1), (7, 3), (4, 2)))
