@@ -30,8 +30,10 @@ Search. The follower matches waypoints to viewpoints one at a time, depth first,
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from vpnav.agents.arrows import ParsedPrompt, parse_prompts
@@ -41,6 +43,8 @@ DEFAULT_MPP = 0.05
 THETA_GRID = np.radians(np.arange(0.0, 360.0, 1.0))
 REFINE_WINDOW = np.radians(np.arange(-12.0, 12.5, 1.0))
 MIN_STAIR_RISE = 0.25  # metres of height change that make a move a floor change
+SAME_LEVEL = 1.0  # viewpoints within this height of a run's anchor are on its floor map
+MAP_WEIGHT = 4.0  # fit cost of each seen viewpoint that a fit puts on the map's black
 
 
 @dataclass
@@ -74,6 +78,7 @@ class Frame:
 @dataclass
 class EpisodeState:
     prompts: list[ParsedPrompt]
+    walkable: list[np.ndarray]  # per prompt image: pixels of the map's walkable (non-black) region
     positions: dict[str, np.ndarray] = field(default_factory=dict)  # every seen viewpoint, episode frame
     neighbours: dict[str, tuple[str, ...]] = field(default_factory=dict)  # of visited viewpoints
     stack: list[Frame] = field(default_factory=list)
@@ -109,7 +114,8 @@ class Follower:
     def reset(self, observations: list[Observation]) -> None:
         self._states = []
         for obs in observations:
-            state = EpisodeState(parse_prompts(obs.prompts, self.cropped))
+            masks = [walkable_mask(p.image) for p in obs.prompts]
+            state = EpisodeState([_with_a_waypoint(p) for p in parse_prompts(obs.prompts, self.cropped)], masks)
             self._observe(state, obs)
             state.stack = [Frame(0, 0, self._start_options(state, obs))]
             self._states.append(state)
@@ -235,7 +241,7 @@ class Follower:
                 continue
             pts = np.array([state.positions[v][:2] for v in matches] + [state.positions[vp][:2]]) - anchor[:2]
             thetas = self._theta_choices(obs, image, waypoint, previous.theta)
-            fit = self._fit(drawn, pts, self._prior_scale(run), thetas)
+            fit = self._fit(drawn, pts, self._prior_scale(run), thetas, self._context(state, image, anchor))
             if fit.cost <= self.max_cost:
                 options.append((vp, fit))
         options.sort(key=lambda o: o[1].cost)
@@ -280,14 +286,25 @@ class Follower:
         anchor = state.positions[frames[0].node]
         return anchor, [f.node for f in frames[1:] if not f.via]
 
+    def _context(self, state: EpisodeState, image: int, anchor: np.ndarray) -> tuple:
+        """The map evidence for fits of run `image`: its walkable mask, first waypoint and the seen
+        viewpoints at its anchor's height (relative to the anchor)."""
+        seen = np.array(list(state.positions.values()))
+        level = np.abs(seen[:, 2] - anchor[2]) < SAME_LEVEL
+        return state.walkable[image], state.prompts[image].waypoints[0], seen[level, :2] - anchor[:2]
+
     def _prior_scale(self, run: ParsedPrompt) -> np.ndarray:
         return np.asarray(run.scale.xy, dtype=np.float64)
 
-    def _fit(self, drawn: np.ndarray, positions: np.ndarray, prior: np.ndarray, thetas: np.ndarray) -> Fit:
+    def _fit(self, drawn: np.ndarray, positions: np.ndarray, prior: np.ndarray, thetas: np.ndarray,
+             context: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Fit:
         """Best (theta, sx, sy) over `thetas` for drawn offsets (n, 2) prompt px and positions (n, 2) metres.
 
         For each theta the scales are the closed-form minimum of sum |D - s * Q|^2 / sigma^2 plus the prior
         ((s - prior) / (scale_sigma prior))^2, Q the positions rotated into the map's axes in map px.
+        `context` = (walkable mask of the prompt image, first waypoint's pixel, other seen viewpoints (m, 2)
+        relative to the run's anchor): every viewpoint lies on the map's walkable (non-black) pixels, so each
+        one a fit would put on black adds MAP_WEIGHT to its cost.
         """
         c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
         x, y = positions[:, 0][None], positions[:, 1][None]
@@ -302,6 +319,14 @@ class Follower:
         resid = ((drawn[:, 0][None] - sx[:, None] * qx) ** 2 + (drawn[:, 1][None] - sy[:, None] * qy) ** 2).sum(1)
         cost = resid / sigma2 + ((sx - prior[0]) / (self.scale_sigma * prior[0])) ** 2 \
             + ((sy - prior[1]) / (self.scale_sigma * prior[1])) ** 2
+        if context is not None and len(context[2]):
+            walkable, origin, others = context
+            ox, oy = others[:, 0][None], others[:, 1][None]
+            u = np.round(origin[0] + sx[:, None] * (c * ox + s * oy) / self.mpp).astype(np.int64)
+            v = np.round(origin[1] - sy[:, None] * (-s * ox + c * oy) / self.mpp).astype(np.int64)
+            inside = (u >= 0) & (v >= 0) & (u < walkable.shape[1]) & (v < walkable.shape[0])
+            on_black = inside & ~walkable[np.clip(v, 0, walkable.shape[0] - 1), np.clip(u, 0, walkable.shape[1] - 1)]
+            cost = cost + MAP_WEIGHT * on_black.sum(1)
         best = int(np.argmin(cost))
         return Fit(float(np.mod(thetas[best], 2 * np.pi)), np.array([sx[best], sy[best]]), float(cost[best]))
 
@@ -311,6 +336,22 @@ class Follower:
         north = -drawn[:, 1] / fit.scale[1] * self.mpp
         c, s = np.cos(fit.theta), np.sin(fit.theta)
         return np.column_stack([c * east - s * north, s * east + c * north])
+
+
+def _with_a_waypoint(parsed: ParsedPrompt) -> ParsedPrompt:
+    """An image without arrows (drop-first took a run's only arrow) stands for one waypoint at its centre,
+    where the crop puts the run."""
+    if len(parsed.waypoints):
+        return parsed
+    centre = (np.array(parsed.size[::-1], dtype=np.float64) - 1.0) / 2.0
+    return dataclasses.replace(parsed, waypoints=centre[None])
+
+
+def walkable_mask(image: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the prompt's non-black pixels (after a 3 x 3 median against salt-and-pepper), grown by
+    two pixels so a viewpoint a little off its drawn position still counts as on the map."""
+    grey = cv2.medianBlur(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), 3)
+    return cv2.dilate((grey > 1).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
 
 
 def follower_agent(env: DiscreteEnv, mpp: float = DEFAULT_MPP, drop_first: bool | None = None,
