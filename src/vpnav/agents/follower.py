@@ -15,7 +15,10 @@ Search. The follower matches waypoints to viewpoints one at a time, depth first,
 - the options for waypoint k are the neighbours of the viewpoint matched to waypoint k - 1 (consecutive
   waypoints of a reference path are graph neighbours); each option is scored by a fit of (theta, sx, sy) to
   all matches of the run so far (per-axis least squares with a prior on the scales read from the arrows), and
-  kept when the fit is good, best first;
+  kept when the fit is good, best first; the fit also counts the seen viewpoints it would put on the map's
+  black (every viewpoint stands on the walkable map), which tells rotations and scales apart early;
+- when no neighbour matches (the parse missed a waypoint where two arrows touch), the follower passes by
+  the neighbour nearest to where the last fit puts the waypoint, once, and tries again from there;
 - the first step of the first run without the compass leaves theta free: each neighbour that fits defines
   its own theta (the one whose fitted scales agree best with the prior), so the rotation hypotheses are the
   neighbours; the steps after it confirm one (its fit stays good) or refute it (no neighbour fits), and the
@@ -25,7 +28,8 @@ Search. The follower matches waypoints to viewpoints one at a time, depth first,
 - with drop-first noise (the first arrow missing) the agent's start is not the first drawn waypoint but one
   step before it: when no match of the drawn start fits (or when told `drop_first`), the start's neighbours
   become the candidates for the first drawn waypoint;
-- the follower stops when the last waypoint of the last image is matched (or when nothing is left to try).
+- the follower stops when the last waypoint of the last image is matched; when nothing is left to try, or
+  with one move left before the step limit, it goes to the viewpoint that matched the most waypoints.
 """
 
 from __future__ import annotations
