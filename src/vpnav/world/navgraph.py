@@ -33,6 +33,7 @@ The method; every test is one batch of rays:
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 
 import numpy as np
 from embreex import rtcore_scene
@@ -62,7 +63,9 @@ PATH_SAMPLE_DEPTH = 1.0  # a surface sample deeper than this under the straight 
 LOWEST_BODY_HEIGHT = 0.25  # lowest clearance spoke, above one stair riser (m)
 EDGE_STRAIGHT_HEIGHT = 0.5  # lowest straight segment between the endpoints above their surfaces (m)
 EDGE_LOW_HEIGHT = 0.3  # height of the low segments that follow the walked surface profile (m)
-STEPPED_RANGE = 0.1  # surface height range in the support disc that marks stairs (m)
+STEP_HEIGHT = 0.1  # a support probe this much higher or lower than the centre sees a step (m)
+# priority classes of free candidates in the Poisson disk
+ON_FLIGHT, BESIDE_STEPS, FLAT = 0, 1, 2
 VISIBLE_RANGE = 15.0  # line-of-sight pairs are tested up to this distance (m)
 POISSON_FACTOR = 0.7  # Poisson-disk radius = POISSON_FACTOR * spacing
 MAX_BRIDGES = 32  # viewpoints forced into passages to join components, at most
@@ -192,7 +195,11 @@ def _surface_candidates(scene: Scene, caster: RayCaster, walkable: np.ndarray, r
 def _free_candidates(
     points: np.ndarray, caster: RayCaster, walkable: np.ndarray, clearance: float, camera_height: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of the candidates with headroom, support and clearance, and whether each stands on steps."""
+    """Indices of the candidates with headroom, support and clearance, and their priority class.
+
+    A candidate with steps both above and below it within reach stands ON_FLIGHT; one with steps on one side
+    only (a landing, the floor beside a flight) is BESIDE_STEPS; the others are FLAT.
+    """
     idx = np.flatnonzero(caster.clear_above(points + _EPS * _UP, camera_height + HEADROOM_MARGIN))
     outer = clearance * SPOKE_REACH * _spokes(NUM_SPOKES)
     inner = 0.5 * clearance * _spokes(NUM_INNER_PROBES)
@@ -210,8 +217,9 @@ def _free_candidates(
         ends = np.concatenate([rim, support[0][..., None] + h], -1).reshape(-1, 3)
         keep = ~caster.blocked(starts, ends).reshape(len(idx), NUM_SPOKES).any(1)
         idx, support = idx[keep], [s[keep] for s in support]
-    stepped = np.ptp(np.column_stack([points[idx, 2], *support]), axis=1) > STEPPED_RANGE
-    return idx, stepped
+    rise = np.column_stack(support) - points[idx, 2:3]
+    up, down = (rise > STEP_HEIGHT).any(1), (rise < -STEP_HEIGHT).any(1)
+    return idx, np.where(up & down, ON_FLIGHT, np.where(up | down, BESIDE_STEPS, FLAT))
 
 
 def _poisson_disk(points: np.ndarray, radius: float, order: np.ndarray) -> np.ndarray:
@@ -236,24 +244,66 @@ def _free_space_graph(points: np.ndarray) -> csr_matrix:
     return coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
 
 
+@dataclass
+class _Walker:
+    """Tells which pairs of walking-surface points a straight walk joins (see step 4 of the module docstring)."""
+
+    caster: RayCaster
+    walkable: np.ndarray
+    camera_height: float
+    max_edge: float
+
+    def joinable(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(n,) True where the segment from a[k] to b[k] (surface points, <= max_edge apart) is walkable."""
+        ok = np.zeros(len(a), bool)
+        heights = np.linspace(EDGE_STRAIGHT_HEIGHT, self.camera_height, 3)
+        starts = np.concatenate([a + h * _UP for h in heights])
+        ends = np.concatenate([b + h * _UP for h in heights])
+        open_ = np.flatnonzero(~self.caster.blocked(starts, ends).reshape(len(heights), len(a)).any(0))
+        a, b = a[open_], b[open_]
+
+        samples = int(np.ceil(self.max_edge / PATH_SAMPLE_STEP))
+        frac = np.arange(1, samples + 1) / (samples + 1)
+        line = a[:, None, :] + frac[None, :, None] * (b - a)[:, None, :]
+        origins = (line + self.camera_height * _UP).reshape(-1, 3)
+        face, z = self.caster.down(origins, self.camera_height + PATH_SAMPLE_DEPTH)
+        face, z = face.reshape(len(a), samples), z.reshape(len(a), samples)
+        profile = np.concatenate([a[:, None], np.concatenate([line[..., :2], z[..., None]], -1), b[:, None]], 1)
+        with np.errstate(invalid="ignore"):  # a sample that missed is -inf; it fails on_floor anyway
+            smooth = (np.abs(np.diff(profile[..., 2], axis=1)) <= MAX_PATH_STEP).all(1)
+        on_floor = ((face >= 0) & self.walkable[face]).all(1)
+        walked = np.flatnonzero(smooth & on_floor)
+        profile = profile[walked] + EDGE_LOW_HEIGHT * _UP
+        low = self.caster.blocked(profile[:, :-1].reshape(-1, 3), profile[:, 1:].reshape(-1, 3))
+        ok[open_[walked[~low.reshape(len(walked), samples + 1).any(1)]]] = True
+        return ok
+
+    def edges(self, surface: np.ndarray) -> np.ndarray:
+        """(E, 2) index pairs of the surface points within max_edge that a straight walk joins."""
+        pairs = cKDTree(surface).query_pairs(self.max_edge, output_type="ndarray").reshape(-1, 2)
+        return pairs[self.joinable(surface[pairs[:, 0]], surface[pairs[:, 1]])]
+
+
 def _bridge(
     free_space: csr_matrix, points: np.ndarray, chosen: np.ndarray, labels: np.ndarray, bridges: list[int],
-    radius: float,
+    radius: float, walker: _Walker,
 ) -> int | None:
     """A free candidate between the largest viewpoint component and the nearest other one it can walk to.
 
-    It is the point of the shortest free-space path between them that lies farthest from every viewpoint
-    (a doorway, a gap in a flight), at least `radius` from the earlier bridges so that none hides another;
-    None when there is no such point.
+    It lies on the shortest free-space path between them, at least `radius` from the earlier bridges (so that
+    none hides another). Preferred are points a straight walk joins to viewpoints of both components that
+    stay (>= radius away); among equals, the point farthest from every viewpoint (a doorway, a gap in a
+    flight). None when there is no such point.
     """
     main = labels == np.argmax(np.bincount(labels))
     dist, pred, _ = dijkstra(free_space, directed=False, indices=chosen[main], min_only=True,
                              return_predecessors=True)
-    others = chosen[~main]
-    reachable = others[np.isfinite(dist[others])]
-    if len(reachable) == 0:
+    others = np.flatnonzero(~main)
+    others = others[np.isfinite(dist[chosen[others]])]
+    if len(others) == 0:
         return None
-    path = [reachable[np.argmin(dist[reachable])]]
+    target = others[np.argmin(dist[chosen[others]])]
+    path = [chosen[target]]
     while pred[path[-1]] >= 0:
         path.append(pred[path[-1]])
     path = np.asarray(path)
@@ -261,59 +311,41 @@ def _bridge(
         path = path[cKDTree(points[bridges]).query(points[path])[0] >= radius]
         if len(path) == 0:
             return None
-    gap, _ = cKDTree(points[chosen]).query(points[path])
-    return int(path[np.argmax(gap)])
-
-
-def _edges(
-    surface: np.ndarray, caster: RayCaster, walkable: np.ndarray, camera_height: float, max_edge: float
-) -> np.ndarray:
-    """(E, 2) viewpoint pairs joined by an unobstructed, continuously walkable straight segment."""
-    pairs = cKDTree(surface).query_pairs(max_edge, output_type="ndarray")
-    if len(pairs) == 0:
-        return pairs.reshape(0, 2)
-    a, b = surface[pairs[:, 0]], surface[pairs[:, 1]]
-    heights = np.linspace(EDGE_STRAIGHT_HEIGHT, camera_height, 3)
-    starts = np.concatenate([a + h * _UP for h in heights])
-    ends = np.concatenate([b + h * _UP for h in heights])
-    ok = ~caster.blocked(starts, ends).reshape(len(heights), len(pairs)).any(0)
-    pairs, a, b = pairs[ok], a[ok], b[ok]
-
-    samples = int(np.ceil(max_edge / PATH_SAMPLE_STEP))
-    frac = np.arange(1, samples + 1) / (samples + 1)
-    line = a[:, None, :] + frac[None, :, None] * (b - a)[:, None, :]
-    face, z = caster.down((line + camera_height * _UP).reshape(-1, 3), camera_height + PATH_SAMPLE_DEPTH)
-    face, z = face.reshape(len(pairs), samples), z.reshape(len(pairs), samples)
-    profile = np.concatenate([a[:, None], np.concatenate([line[..., :2], z[..., None]], -1), b[:, None]], 1)
-    with np.errstate(invalid="ignore"):  # a sample that missed is -inf; it fails on_floor anyway
-        smooth = (np.abs(np.diff(profile[..., 2], axis=1)) <= MAX_PATH_STEP).all(1)
-    on_floor = ((face >= 0) & walkable[np.maximum(face, 0)]).all(1)
-    ok = smooth & on_floor
-    pairs, profile = pairs[ok], profile[ok] + [0.0, 0.0, EDGE_LOW_HEIGHT]
-    low = caster.blocked(profile[:, :-1].reshape(-1, 3), profile[:, 1:].reshape(-1, 3))
-    return pairs[~low.reshape(len(pairs), samples + 1).any(1)]
+    viewpoints = points[chosen]
+    gap, _ = cKDTree(viewpoints).query(points[path])
+    near = cKDTree(points[path]).sparse_distance_matrix(cKDTree(viewpoints), walker.max_edge, output_type="ndarray")
+    near = near[near["v"] >= radius]
+    joined = walker.joinable(points[path[near["i"]]], viewpoints[near["j"]])
+    to_main = np.zeros(len(path), bool)
+    to_target = np.zeros(len(path), bool)
+    to_main[near["i"][joined & main[near["j"]]]] = True
+    to_target[near["i"][joined & (labels[near["j"]] == labels[target])]] = True
+    return int(path[np.lexsort((-gap, ~(to_main & to_target)))[0]])
 
 
 def _connected_viewpoints(
-    points: np.ndarray, stepped: np.ndarray, caster: RayCaster, walkable: np.ndarray, radius: float,
-    camera_height: float, max_edge: float, rng: np.random.Generator,
+    points: np.ndarray, priority: np.ndarray, walker: _Walker, radius: float, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poisson-disk viewpoints among free candidates, with bridges forced in until no component can be joined.
 
     Returns the viewpoints' walking-surface points, their edges (E, 2) and their component labels.
     """
     free_space = _free_space_graph(points)
-    # stepped candidates first, from the bottom of each flight up, so that a flight gets an evenly spaced chain
-    order = np.lexsort((rng.permutation(len(points)), np.where(stepped, points[:, 2], 0.0), ~stepped))
+    # flights first, each from its lowest step up (an evenly spaced chain anchored on the bottom step), then
+    # landings and the floor beside flights, then the rest in seeded random order
+    height = np.where(priority == FLAT, 0.0, points[:, 2])
+    order = np.lexsort((rng.permutation(len(points)), height, priority))
     bridges: list[int] = []
     while True:
         chosen = _poisson_disk(points, radius, np.concatenate([bridges, order]).astype(np.int64))
-        pairs = _edges(points[chosen], caster, walkable, camera_height, max_edge)
+        pairs = walker.edges(points[chosen])
         n = len(chosen)
         graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
         _, labels = connected_components(graph, directed=False)
-        bridge = _bridge(free_space, points, chosen, labels, bridges, radius) if labels.max() > 0 else None
-        if bridge is None or len(bridges) == MAX_BRIDGES:
+        bridge = None
+        if labels.max() > 0 and len(bridges) < MAX_BRIDGES:
+            bridge = _bridge(free_space, points, chosen, labels, bridges, radius, walker)
+        if bridge is None:
             return points[chosen], pairs, labels
         bridges.append(bridge)
 
@@ -362,12 +394,11 @@ def build_navgraph(
     walkable = _walkable_faces(scene, caster)
 
     points = _surface_candidates(scene, caster, walkable, rng)
-    free, stepped = _free_candidates(points, caster, walkable, clearance, camera_height)
+    free, priority = _free_candidates(points, caster, walkable, clearance, camera_height)
     if len(free) == 0:
         raise VpnavError(f"navigation graph of scan {scene.scan}: no free walking space for viewpoints")
-    surface, pairs, labels = _connected_viewpoints(
-        points[free], stepped, caster, walkable, POISSON_FACTOR * spacing, camera_height, max_edge, rng
-    )
+    walker = _Walker(caster, walkable, camera_height, max_edge)
+    surface, pairs, labels = _connected_viewpoints(points[free], priority, walker, POISSON_FACTOR * spacing, rng)
     kept = np.flatnonzero(labels == np.argmax(np.bincount(labels)))
     floor = _floor_index(surface[kept, 2], scene)
     for f in sorted(scene.floors, key=lambda f: f.index):
