@@ -11,6 +11,7 @@ from scenes_for_tests import (
     UPPER_Z,
     WALL,
     Box,
+    grid_house_scene,
     ray_parameters,
     scene_from_boxes,
     segment_hits,
@@ -139,6 +140,21 @@ def test_stairs_join_the_floors_and_no_edge_crosses_the_hole():
         over_hole = ((xy[..., 0] > HOLE_X[0]) & (xy[..., 0] < HOLE_X[1])
                      & (xy[..., 1] > HOLE_Y[0]) & (xy[..., 1] < HOLE_Y[1]))
         assert not over_hole.any()
+
+
+def test_every_room_of_a_two_storey_grid_house_is_reached():
+    """16 rooms a storey joined by 1 m doors: the single component holds viewpoints in every room."""
+    scene = grid_house_scene(size=20.0, rooms=4, storeys=2)
+    graph = build_navgraph(scene, seed=0)
+    assert graph.num_components() == 1
+    floor = floor_of_viewpoints(graph, scene)
+    cell = np.floor(graph.positions[:, :2] / 5.0).astype(int)
+    rooms = {(int(f), int(i), int(j)) for f, (i, j) in zip(floor, cell, strict=True)}
+    double_room = {(f, 1, 0) for f in (0, 1)}  # the stair room spans cells (0, 0) and (1, 0)
+    expected = {(f, i, j) for f in (0, 1) for i in range(4) for j in range(4)}
+    assert expected - double_room <= rooms
+    ij = edges(graph)
+    assert not segment_hits(triangles(scene), graph.positions[ij[:, 0]], graph.positions[ij[:, 1]]).any()
 
 
 def test_floor_of_viewpoints_follows_the_walking_surface():
