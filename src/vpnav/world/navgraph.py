@@ -15,17 +15,19 @@ The method; every test is one batch of rays:
      ring unobstructed; each ends above its probe's surface, so on stairs the spokes follow the flight.
    Spokes reach clearance / (cos(pi/48) - sin(pi/48)), so no right-angled corner nearer than the clearance
    hides between two of them.
-3. Viewpoints. A maximal Poisson-disk subset of the free candidates (radius 0.7 x spacing, 3D distances):
-   candidates on or beside steps first, from the bottom of each flight up (an evenly spaced chain along the
-   flight), then the others in seeded random order. Nearest neighbours lie between 0.7 and 1.4 x spacing.
+3. Viewpoints. A maximal Poisson-disk subset of the free candidates (radius 0.7 x spacing, 3D distances),
+   taken greedily: candidates on a flight (steps above and below within reach) first, lowest first, so each
+   flight gets an evenly spaced chain anchored on its bottom step; then landings and the floor beside flights;
+   then the rest in seeded random order. Nearest neighbours lie between 0.7 and about 1.4 x spacing.
 4. Edges. Two viewpoints within `max_edge` are joined when (a) straight segments between them at 0.5 m,
    mid-body and camera height above each endpoint's own surface (so they follow a flight's slope) hit
    nothing, (b) downward samples every <= 0.2 m along the way land on walkable faces with no jump above
    0.35 m from one to the next (nothing joins across a stairwell hole or a landing's edge), and (c) the
    segments 0.3 m above those samples, which follow the walked profile, hit nothing either.
 5. Bridges. When the graph falls apart although free space joins the parts (a doorway, a flight whose chain
-   missed a link), the candidate of the shortest free-space path between them that lies farthest from every
-   viewpoint is forced into the Poisson disk and the viewpoints are drawn again.
+   missed a link), a candidate on the shortest free-space path between them is forced into the Poisson disk
+   (preferably one that straight walks join to both parts, else the one farthest from every viewpoint) and
+   the viewpoints are drawn again.
 6. The largest connected component is kept; a floor of the scene without a viewpoint in it is a VpnavError.
    `visible` is the line of sight between camera centres, tested up to 15 m.
 """
