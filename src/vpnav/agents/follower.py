@@ -24,7 +24,8 @@ Search. The follower matches waypoints to viewpoints one at a time, depth first,
   neighbours; the steps after it confirm one (its fit stays good) or refute it (no neighbour fits), and the
   follower then returns (the global planner moves to any seen viewpoint) to try the next;
 - between floor runs (the next prompt image) the options are the neighbours that go up or down, as the floor
-  indices say, steepest first; the new run starts there with its own scales and the same theta;
+  indices say, steepest first; the new run starts there with its own scales and the same theta (or a few
+  stair viewpoints further, when its first step fits nowhere);
 - with drop-first noise (the first arrow missing) the agent's start is not the first drawn waypoint but one
   step before it: when no match of the drawn start fits (or when told `drop_first`), the start's neighbours
   become the candidates for the first drawn waypoint;
@@ -47,6 +48,7 @@ DEFAULT_MPP = 0.05
 THETA_GRID = np.radians(np.arange(0.0, 360.0, 1.0))
 REFINE_WINDOW = np.radians(np.arange(-12.0, 12.5, 1.0))
 MIN_STAIR_RISE = 0.25  # metres of height change that make a move a floor change
+MAX_CLIMB = 4  # stair viewpoints tried, one above the other, as the start of a floor run
 SAME_LEVEL = 1.0  # viewpoints within this height of a run's anchor are on its floor map
 MAP_WEIGHT = 4.0  # fit cost of each seen viewpoint that a fit puts on the map's black
 
@@ -157,6 +159,10 @@ class Follower:
             if options:
                 state.stack.append(Frame(nxt[0], nxt[1], options))
                 return Action.move(options[0][0])
+            climb = self._climb_options(state, obs, top, *nxt)
+            if climb:
+                state.stack.append(Frame(top.image, 0, climb))
+                return Action.move(climb[0][0])
             via = self._via_options(state, obs, top, *nxt)
             if via:
                 state.stack.append(Frame(top.image, top.waypoint, via, via=True))
@@ -251,6 +257,17 @@ class Follower:
         options.sort(key=lambda o: o[1].cost)
         return options
 
+    def _climb_options(self, state: EpisodeState, obs: Observation, top: Frame, image: int,
+                       waypoint: int) -> list[tuple[str, Fit]]:
+        """When a floor run's first step fits nowhere from the stair viewpoint it started at, the run may start
+        further up (or down) the stairs: stair viewpoints the parse could not draw apart. Up to MAX_CLIMB."""
+        if waypoint != 1 or top.waypoint != 0 or top.image == 0:
+            return []
+        if sum(f.image == top.image for f in state.stack) >= MAX_CLIMB:
+            return []
+        used = {f.node for f in state.stack}
+        return [o for o in self._stair_options(state, obs, top.image, top.fit.theta) if o[0] not in used]
+
     def _via_options(self, state: EpisodeState, obs: Observation, top: Frame, image: int,
                      waypoint: int) -> list[tuple[str, Fit]]:
         """When no neighbour matches waypoint `waypoint` (a waypoint the parse missed), the neighbours that
@@ -287,8 +304,9 @@ class Follower:
     def _matches(self, state: EpisodeState, image: int) -> tuple[np.ndarray, list[str]]:
         """The run's anchor position (its first waypoint's viewpoint) and the viewpoints matched after it."""
         frames = [f for f in state.stack if f.image == image]
-        anchor = state.positions[frames[0].node]
-        return anchor, [f.node for f in frames[1:] if not f.via]
+        start = max(k for k, f in enumerate(frames) if f.waypoint == 0 and not f.via)
+        anchor = state.positions[frames[start].node]
+        return anchor, [f.node for f in frames[start + 1:] if not f.via]
 
     def _context(self, state: EpisodeState, image: int, anchor: np.ndarray) -> tuple:
         """The map evidence for fits of run `image`: its walkable mask, first waypoint and the seen
