@@ -5,24 +5,27 @@ carrying a drawn route. One episode step runs in three stages:
 
 1. ``encode_prompts`` (once per episode): a ViT encodes each floor image, the tokens of the k-th floor image
    get an order embedding b_k, and all floors are concatenated (Order-Aware Floor Concatenation, Eq. 1-2)
-   -> ``PromptMemory`` (B, L = K*T, H) with a padding mask.
+   -> ``PromptMemory`` (B, L = K*T, H) with a padding mask, plus each cross-modal layer's key/value projection
+   of these tokens, so no step projects the prompt again.
 2. ``encode_panorama`` (once per visited node): each view token is LN(Linear(feature) + Linear(direction) +
    navigability type embedding) and a small transformer contextualises the node's views (Eq. 3-4).
 3. ``forward`` (every step): the node embeddings of the agent's known graph (Eq. 5) go through the
    graph-aware cross-modal encoder (cross-attention to the prompt, then self-attention whose logits add a
    learned function of the pairwise graph distances, Eq. 6-7) and a global score head (Eq. 8); the current
    node's views go through the local cross-modal encoder and a local score head; the local scores are mapped
-   into the global action space with the backtrack score (Eq. 11) and fused with a learned sigma (Eq. 12).
+   into the global action space with the backtrack score (Eq. 11) and fused with sigma = sigmoid(FFN([global
+   stop token; local stop token])) (Eq. 12; a 2-layer FFN as in DUET, which gives the reference's 178.7 M).
 
 The agent's known graph lives outside the model: ``NodeFeatureBank`` keeps the Eq. 5 view averages of one
 episode, ``EpisodeGraph`` is what a graph memory hands over at a step, and ``collate_steps`` pads a batch of
 them into ``StepInputs``, so the model's forward is pure tensors with no Python loop over nodes or episodes.
 
-Conventions. Node index 0 of every per-step tensor is the stop node; nodes 1..n are the known graph. Views are
-DUET's layout: one token per view, optionally one token per candidate (so two neighbours seen in the same view
-keep separate tokens) with a padding mask. Angles are radians relative to the agent's heading; distances are
-metres. All blocks are pre-norm (LN before attention and MLP, a final LN per encoder): it trains from scratch
-without warm-up and matches the ViT checkpoint layout. Logits are masked with -inf (not a large negative number)
+Conventions. Node index 0 of every per-step tensor is the stop node; nodes 1..n are the known graph. View
+tokens are either the 36 views or DUET's layout (``panorama_tokens``: one token per candidate, so two neighbours
+seen in the same view keep separate tokens, then the other views), padded with a mask. Angles are radians
+relative to the agent's heading; distances are metres. All blocks are pre-norm (LN before attention and MLP, a
+final LN per encoder), unlike DUET's post-norm BERT layers: pre-norm is the stabler choice from scratch and is
+the layout of the ViT checkpoints. Logits are masked with -inf (not a large negative number)
 so that masked actions have probability exactly 0.
 
 Shapes: B episodes, K floor images, T tokens per image, L = K*T prompt tokens, V view tokens per panorama,
