@@ -1,0 +1,51 @@
+"""`vpnav train`: train VPNet (BC + DAgger) on a dataset folder into a run folder."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from vpnav.cli.args import existing_dir, positive_int
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "train", help="train VPNet with behaviour cloning and DAgger",
+        description="Train VPNet on DIR (VPN-Synth layout). Writes RUN/config.json, RUN/log.csv, RUN/curves.png, "
+                    "RUN/last.pt (for --resume) and RUN/best.pt (best SPL on val_unseen; use it with "
+                    "`vpnav eval --agent vpnet --ckpt RUN/best.pt`). Under torchrun every process trains a shard of "
+                    "each batch.")
+    parser.add_argument("--data", type=existing_dir, required=True, help="dataset folder")
+    parser.add_argument("--config", default=None, help="preset: small (default; a 2-core CPU) or paper")
+    parser.add_argument("--out", type=Path, required=True, help="run folder")
+    parser.add_argument("--iters", type=positive_int, help="total iterations (default: the preset's)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field, e.g. --set lr=3e-4 --set model.hidden=192 (repeatable)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from vpnav.errors import VpnavError
+    from vpnav.train.config import apply_overrides, preset
+    from vpnav.train.loop import resume_config, train
+
+    if args.resume:
+        cfg = resume_config(args.out, args.overrides, args.iters)
+        if args.config is not None and args.config != cfg.preset:
+            raise VpnavError(f"--resume: the run in {args.out} uses config {cfg.preset}, not {args.config}")
+    else:
+        cfg = apply_overrides(preset(args.config or "small"), args.overrides)
+        if args.iters is not None:
+            cfg = replace(cfg, iters=args.iters)
+    result = train(cfg, args.data, args.out, resume=args.resume, device=args.device)
+    best = result.best
+    print(f"wrote {args.out}/last.pt, best.pt, log.csv, curves.png, config.json")
+    print(json.dumps({"iterations": result.iteration, "best_val_spl": round(best["spl"], 2),
+                      "best_val_sr": None if best["sr"] is None else round(best["sr"], 2),
+                      "best_iteration": best["iteration"]}))
+    return 0

@@ -1,0 +1,170 @@
+"""Training configurations: the ``TrainConfig`` dataclass, its presets and ``--set key=value`` overrides.
+
+A config holds everything that decides a training run (the model's sizes included, as ``model``), so a
+checkpoint that stores it can be resumed or evaluated without any other input. Overrides are typed by the
+dataclass fields: ``--set lr=3e-4 --set prompt_rotation=false --set model.hidden=192 --set
+model.max_floors=none``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field, fields, replace
+from types import NoneType, UnionType
+from typing import Any
+
+from vpnav.data.prompts import FORMS
+from vpnav.errors import VpnavError
+from vpnav.models.vpnet import VPNetConfig
+
+SCHEDULES = ("constant", "cosine")
+
+
+@dataclass
+class TrainConfig:
+    """One training run of VPNet (BC + DAgger, paper Eq. 9-10); see the presets for the standard values."""
+
+    preset: str = "small"  # the preset this config started from (informative)
+    model: VPNetConfig = field(default_factory=lambda: VPNetConfig.preset("small"))
+    iters: int = 3000  # optimiser updates
+    batch_size: int = 16  # episodes per update (split across DDP ranks)
+    lr: float = 5e-4
+    weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, embeddings of size 1)
+    schedule: str = "cosine"  # learning rate after warm-up: constant or cosine decay to 0
+    warmup_iters: int = 100  # linear learning-rate warm-up
+    grad_clip: float = 5.0  # max gradient norm, 0 = off
+    bc_weight: float = 0.5  # lambda of L = lambda L_BC + (1 - lambda) L_DAG
+    bc_only_iters: int = 0  # behaviour-cloning warm-up: lambda = 1 for the first iterations
+    branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
+    max_steps: int = 15  # moves per episode before a forced stop
+    prompt_form: str = "e"  # prompt form a-e; prompts are drawn at the model's image size
+    prompt_rotation: bool = True  # view-level augmentation: rotate an episode's prompts by 0/90/180/270
+    random_heading: bool = True  # view-level augmentation: initial agent heading uniform in [0, 2 pi)
+    aug_in_ratio: float = 0.0  # trajectory-level augmentation: fraction of a batch from R2R_aug_in.json
+    aug_out_ratio: float = 0.0  # ... and from R2R_aug_out.json
+    val_every: int = 250  # validation on val_unseen every N iterations (and at the end)
+    val_episodes: int = 200  # val_unseen episodes scored (a fixed seeded subset), 0 = all
+    ckpt_every: int = 250  # RUN/last.pt every N iterations (and at the end)
+    log_every: int = 10  # RUN/log.csv row every N iterations
+    seed: int = 0
+    threads: int = 1  # torch CPU threads per process (0 = torch default); 1 is fastest for small models
+    amp: bool = True  # bf16 autocast on GPU (CPU runs in fp32)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The config saved by ``to_dict``; unknown or missing fields raise VpnavError."""
+        try:
+            values = dict(data)
+            model = VPNetConfig(**values.pop("model"))
+            return cls(model=model, **values)
+        except (TypeError, KeyError, AttributeError) as e:
+            raise VpnavError(f"not a vpnav training config ({e})") from None
+
+    def validate(self) -> TrainConfig:
+        """Raise VpnavError on values no run can use; returns self."""
+        checks = [
+            (self.iters >= 1, "iters must be at least 1"),
+            (self.batch_size >= 1, "batch_size must be at least 1"),
+            (self.lr > 0, "lr must be positive"),
+            (self.weight_decay >= 0, "weight_decay must be non-negative"),
+            (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
+            (self.warmup_iters >= 0 and self.bc_only_iters >= 0, "warmup_iters and bc_only_iters must be >= 0"),
+            (self.grad_clip >= 0, "grad_clip must be non-negative"),
+            (0.0 <= self.bc_weight <= 1.0, "bc_weight must lie in [0, 1]"),
+            (self.branch_loss_weight >= 0, "branch_loss_weight must be non-negative"),
+            (self.max_steps >= 1, "max_steps must be at least 1"),
+            (self.prompt_form in FORMS, f"prompt_form must be one of {', '.join(FORMS)}"),
+            (self.aug_in_ratio >= 0 and self.aug_out_ratio >= 0 and self.aug_in_ratio + self.aug_out_ratio < 1,
+             "aug_in_ratio and aug_out_ratio must be >= 0 and sum to less than 1"),
+            (min(self.val_every, self.ckpt_every, self.log_every) >= 1,
+             "val_every, ckpt_every and log_every must be at least 1"),
+            (self.val_episodes >= 0 and self.threads >= 0, "val_episodes and threads must be >= 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise VpnavError(f"bad training config: {message}")
+        return self
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # A 2-core CPU within the demo budget (about 8-10 minutes of training); see docs/results.md.
+    "small": TrainConfig(),
+    # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768.
+    "paper": TrainConfig(preset="paper", model=VPNetConfig.preset("paper"), iters=400_000, batch_size=10, lr=1.5e-5,
+                         schedule="constant", warmup_iters=0, grad_clip=40.0, val_every=2000, val_episodes=0,
+                         ckpt_every=2000, log_every=100, threads=0),
+}
+
+
+def preset(name: str) -> TrainConfig:
+    """A copy of a named preset; an unknown name raises VpnavError."""
+    if name not in PRESETS:
+        raise VpnavError(f"unknown training config {name!r}; choose one of {', '.join(PRESETS)}")
+    base = PRESETS[name]
+    return replace(base, model=replace(base.model))
+
+
+def _parse_value(text: str, kind: Any, key: str) -> Any:
+    """``text`` as a value of the annotated type ``kind`` (int, float, bool, str, or an Optional of one)."""
+    options = typing.get_args(kind) if typing.get_origin(kind) in (typing.Union, UnionType) else (kind,)
+    if NoneType in options and text.strip().lower() in ("none", "null"):
+        return None
+    for option in (o for o in options if o is not NoneType):
+        try:
+            if option is bool:
+                lowered = text.strip().lower()
+                if lowered in ("1", "true", "yes", "on"):
+                    return True
+                if lowered in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(text)
+            if option is int:
+                return int(text)
+            if option is float:
+                return float(text)
+            if option is str:
+                return text
+        except ValueError:
+            continue
+    names = " or ".join("None" if o is NoneType else getattr(o, "__name__", str(o)) for o in options)
+    raise VpnavError(f"--set {key}={text}: expected {names}")
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in fields(cls)}
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """A copy of ``cfg`` with ``key=value`` overrides (``model.KEY`` for the model's fields), typed by the
+    dataclass fields; an unknown key or a value of the wrong type raises VpnavError naming it."""
+    top: dict[str, Any] = {}
+    nested: dict[str, Any] = {}
+    top_types, model_types = _field_types(TrainConfig), _field_types(VPNetConfig)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise VpnavError(f"--set expects key=value, got {item!r}")
+        if key.startswith("model."):
+            name = key.removeprefix("model.")
+            if name not in model_types:
+                raise VpnavError(f"unknown config key {key!r} (model keys: {', '.join(model_types)})")
+            nested[name] = _parse_value(text, model_types[name], key)
+        elif key in top_types and key != "model":
+            top[key] = _parse_value(text, top_types[key], key)
+        else:
+            known = ", ".join(k for k in top_types if k != "model")
+            raise VpnavError(f"unknown config key {key!r} (keys: {known}, model.KEY)")
+    return replace(cfg, model=replace(cfg.model, **nested), **top)
+
+
+def config_differences(a: TrainConfig, b: TrainConfig) -> list[str]:
+    """The keys (``model.KEY`` for the model) whose values differ between two configs."""
+    da, db = a.to_dict(), b.to_dict()
+    keys = [f"model.{k}" for k in da["model"] if da["model"][k] != db["model"][k]]
+    return [k for k in da if k != "model" and da[k] != db[k]] + keys

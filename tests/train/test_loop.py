@@ -1,0 +1,177 @@
+"""VPNet training: a real overfit check, exact resume, config overrides, batches and the `vpnav train` command."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from vpnav.agents.vpnet_agent import VPNetAgent
+from vpnav.cli import main
+from vpnav.data.episodes import load_episodes, save_episodes
+from vpnav.data.prompts import DrawnPrompts
+from vpnav.data.synth import SynthConfig, build_synth
+from vpnav.env.discrete import DiscreteEnv
+from vpnav.errors import VpnavError
+from vpnav.eval.runner import run_agent, score
+from vpnav.models.vpnet import VPNet
+from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
+from vpnav.train.loop import Batch, EpisodeSampler, draw_batch, load_train_data, resume_config, train
+
+WORLD = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=1, view_size=16,
+             episodes_per_scene={"train": 6, "val_seen": 2, "val_unseen": 6, "test": 0, "aug_in": 8, "aug_out": 4})
+TINY_MODEL = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1",
+              "model.pano_layers=1", "model.graph_layers=1", "model.local_layers=1"]
+
+
+def tiny_config(*overrides: str) -> TrainConfig:
+    return apply_overrides(preset("small"), [*TINY_MODEL, "batch_size=4", "warmup_iters=2", "val_episodes=4",
+                                             "log_every=2", *overrides])
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small models on a shared 2-core machine run fastest on one thread (torch's pool contends otherwise)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "world"
+    build_synth(out, SynthConfig(**WORLD), workers=1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def four_episodes(world, tmp_path_factory):
+    """A dataset whose train and val_unseen splits are the same four episodes (for overfitting)."""
+    out = tmp_path_factory.mktemp("train") / "four"
+    out.mkdir()
+    for name in ("connectivity", "maps", "features.h5"):
+        os.symlink(world / name, out / name)
+    episodes = load_episodes(world / "R2R_train.json")[:4]
+    save_episodes(out / "R2R_train.json", episodes)
+    save_episodes(out / "R2R_val_unseen.json", episodes)
+    return out
+
+
+def greedy_sr(model: VPNet, data_dir, cfg: TrainConfig) -> float:
+    data = load_train_data(data_dir, cfg)
+    env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, "e", cfg.model.image_size), max_steps=15)
+    predictions = run_agent(env, VPNetAgent(model), data.val)
+    return score(data.val, predictions, data.graphs).averages["SR"]
+
+
+def test_overfits_a_handful_of_episodes(four_episodes, tmp_path):
+    cfg = tiny_config("model.dropout=0", "iters=60", "lr=3e-3", "warmup_iters=0", "schedule=constant",
+                      "prompt_rotation=false", "random_heading=false", "val_every=20", "ckpt_every=60")
+    untrained = VPNet(cfg.model.__class__(**{**cfg.model.__dict__, "view_feature_dim": 152}), seed=cfg.seed)
+    assert greedy_sr(untrained, four_episodes, cfg) < 100
+    result = train(cfg, four_episodes, tmp_path / "run", progress=False)
+    assert result.losses[-1] < result.losses[0] / 3
+    assert greedy_sr(result.model, four_episodes, cfg) == 100.0
+    assert result.best["sr"] == 100.0
+
+
+def test_resume_continues_exactly(world, tmp_path):
+    # Dropout, both view augmentations and a second pool exercise every random state a checkpoint keeps.
+    cfg = tiny_config("iters=6", "ckpt_every=3", "val_every=3", "aug_in_ratio=0.5", "model.dropout=0.2")
+    whole = train(cfg, world, tmp_path / "whole", progress=False)
+    first = train(cfg, world, tmp_path / "parts", stop_after=3, progress=False)
+    assert first.iteration == 3 and len(first.losses) == 3
+    with pytest.raises(VpnavError, match="already holds a run"):
+        train(cfg, world, tmp_path / "parts", progress=False)
+    second = train(cfg, world, tmp_path / "parts", resume=True, progress=False)
+    assert first.losses + second.losses == whole.losses
+    for a, b in zip(whole.model.parameters(), second.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    timeless = [[{k: v for k, v in row.items() if k != "elapsed_s"} for row in run.history] for run in (whole, second)]
+    assert timeless[0] == timeless[1]
+    with pytest.raises(VpnavError, match="cannot change lr"):
+        resume_config(tmp_path / "parts", ["lr=1e-3"])
+    assert resume_config(tmp_path / "parts", ["val_every=5"], iters=9).iters == 9
+
+
+def test_overrides_are_typed_and_checked():
+    cfg = apply_overrides(preset("small"), ["lr=3e-4", "batch_size=8", "prompt_rotation=off", "model.hidden=64",
+                                            "model.max_floors=none", "prompt_form=d"])
+    assert (cfg.lr, cfg.batch_size, cfg.prompt_rotation, cfg.model.hidden, cfg.prompt_form) == (3e-4, 8, False, 64,
+                                                                                              "d")
+    assert cfg.model.max_floors is None
+    assert apply_overrides(cfg, ["model.max_floors=2"]).model.max_floors == 2
+    assert set(config_differences(preset("small"), cfg)) == {"lr", "batch_size", "prompt_rotation", "prompt_form",
+                                                            "model.hidden"}
+    with pytest.raises(VpnavError, match="unknown config key 'learning_rate'"):
+        apply_overrides(cfg, ["learning_rate=1"])
+    with pytest.raises(VpnavError, match="unknown config key 'model.width'"):
+        apply_overrides(cfg, ["model.width=1"])
+    with pytest.raises(VpnavError, match="batch_size=eight: expected int"):
+        apply_overrides(cfg, ["batch_size=eight"])
+    with pytest.raises(VpnavError, match="expected bool"):
+        apply_overrides(cfg, ["amp=maybe"])
+    with pytest.raises(VpnavError, match="key=value"):
+        apply_overrides(cfg, ["lr"])
+    with pytest.raises(VpnavError, match="bc_weight"):
+        apply_overrides(cfg, ["bc_weight=2"]).validate()
+    with pytest.raises(VpnavError, match="unknown training config 'large'"):
+        preset("large")
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    paper = preset("paper")
+    assert (paper.lr, paper.batch_size, paper.iters, paper.model.hidden) == (1.5e-5, 10, 400_000, 768)
+
+
+def test_batches_mix_pools_and_augment(world):
+    cfg = tiny_config("aug_in_ratio=0.3", "aug_out_ratio=0.2", "batch_size=40")
+    data = load_train_data(world, cfg)
+    sampler = EpisodeSampler(data.pools, {"train": 0.5, "aug_in": 0.3, "aug_out": 0.2}, seed=0)
+    batch = draw_batch(sampler, cfg, 0)
+    ids = [e.path_id for e in batch.episodes]
+    in_pool = {name: {e.path_id for e in pool} for name, pool in data.pools.items()}
+    counts = {name: sum(pid in pool for pid in ids) for name, pool in in_pool.items()}
+    assert all(count > 0 for count in counts.values()) and sum(counts.values()) == 40
+    assert set(batch.rotations) <= {0, 90, 180, 270} and len(set(batch.rotations)) > 1
+    originals = {e.path_id: e.heading for pool in data.pools.values() for e in pool}
+    assert all(e.heading != originals[e.path_id] for e in batch.episodes)
+    # Within an epoch a pool hands out every episode once.
+    taken = sampler.state_dict()
+    assert taken == counts
+    plain = draw_batch(EpisodeSampler(data.pools, {"train": 1.0}, 0), tiny_config("prompt_rotation=false",
+                                                                                 "random_heading=false",
+                                                                                 "batch_size=12"), 0)
+    assert sorted(e.path_id for e in plain.episodes) == sorted(in_pool["train"]) and set(plain.rotations) == {0}
+    halves = [batch.shard(r, 2) for r in range(2)]
+    assert isinstance(halves[0], Batch) and len(halves[0].episodes) == 20
+    assert not {id(e) for e in halves[0].episodes} & {id(e) for e in halves[1].episodes}
+
+
+def test_train_command_writes_the_run_folder(world, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["train", "--data", str(world), "--out", str(run), "--iters", "2"]
+    for item in [*TINY_MODEL, "batch_size=2", "val_every=2", "val_episodes=2", "log_every=1"]:
+        args += ["--set", item]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["iterations"] == 2
+    for name in ("config.json", "log.csv", "curves.png", "last.pt", "best.pt"):
+        assert (run / name).is_file()
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["model"]["hidden"] == 32 and saved["model"]["view_feature_dim"] == 152
+    with open(run / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["iteration"] for r in rows] == ["1", "2"] and rows[1]["val_sr"] != "" and rows[0]["val_sr"] == ""
+    assert np.isfinite(float(rows[1]["loss"]))
+    assert main(args) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["train", "--data", str(world), "--out", str(run), "--resume", "--iters", "3"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["iterations"] == 3
+    assert main(["train", "--data", str(world), "--out", str(run), "--resume", "--set", "lr=1"]) == 2
+    assert "cannot change lr" in capsys.readouterr().err
+    assert main(["train", "--data", str(world), "--out", str(tmp_path / "x"), "--set", "model.wide=1"]) == 2
+    assert "unknown config key 'model.wide'" in capsys.readouterr().err
