@@ -1,0 +1,71 @@
+"""Two-process DistributedDataParallel training on CPU (gloo): ranks stay in sync and match one process."""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from vpnav.data.synth import SynthConfig, build_synth
+from vpnav.train.checkpoint import load_checkpoint
+from vpnav.train.config import TrainConfig, apply_overrides, preset
+from vpnav.train.loop import train
+
+WORLD = dict(seed=4, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
+             episodes_per_scene={"train": 8, "val_seen": 0, "val_unseen": 2, "test": 0, "aug_in": 0, "aug_out": 0})
+# Behaviour cloning only and no dropout: the rollouts do not depend on any rank's random draws, so two ranks
+# with half a batch each must take the same steps as one process with the whole batch.
+CONFIG = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1", "model.pano_layers=1",
+          "model.graph_layers=1", "model.local_layers=1", "model.dropout=0", "bc_weight=1", "batch_size=4", "iters=2",
+          "val_every=2", "val_episodes=2", "ckpt_every=2", "log_every=1", "lr=1e-3", "warmup_iters=0"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _worker(rank: int, world: int, port: int, config: dict, data: str, out: str) -> None:
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    result = train(TrainConfig.from_dict(config), data, out, device="cpu", progress=False)
+    torch.save({name: p.detach() for name, p in result.model.named_parameters()}, Path(out) / f"rank{rank}.pt")
+    dist.destroy_process_group()
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ddp") / "world"
+    build_synth(out, SynthConfig(**WORLD), workers=1)
+    return out
+
+
+def test_two_ranks_stay_in_sync_and_match_one_process(world, tmp_path):
+    cfg = apply_overrides(preset("small"), CONFIG)
+    out = tmp_path / "ddp"
+    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(out)), nprocs=2, join=True)
+    ranks = [torch.load(out / f"rank{r}.pt") for r in range(2)]
+    for name, value in ranks[0].items():
+        assert torch.equal(value, ranks[1][name]), name
+    # Rank 0 wrote the run folder.
+    assert {p.name for p in out.iterdir()} >= {"config.json", "log.csv", "curves.png", "last.pt", "best.pt"}
+    assert load_checkpoint(out / "last.pt")["iteration"] == 2
+
+    threads = torch.get_num_threads()
+    try:
+        train(cfg, world, tmp_path / "single", device="cpu", progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    # The first update sees the same batch and weights: the loss (the mean of the ranks' shard losses) agrees.
+    rows = [load_checkpoint(run / "last.pt")["history"] for run in (out, tmp_path / "single")]
+    assert rows[0][0]["loss"] == pytest.approx(rows[1][0]["loss"], rel=1e-5)
+    # ... and so does the second, after one update each (Adam may turn float rounding in near-zero gradients into
+    # different steps of up to lr, hence the looser tolerance).
+    assert rows[0][1]["loss"] == pytest.approx(rows[1][1]["loss"], rel=1e-2)
+    assert rows[0][1]["loss"] != rows[0][0]["loss"]
