@@ -272,7 +272,7 @@ def validate(model: VPNet, data: TrainData, episodes: list[Episode], cfg: TrainC
     was_training = model.training
     agent = VPNetAgent(model, device)
     try:
-        with _autocast(device, cfg.amp):
+        with autocast_for(device, cfg.amp):
             predictions = run_agent(env, agent, episodes, batch, desc="validation")
     finally:
         model.train(was_training)
@@ -345,7 +345,7 @@ def setup_distributed(device: str | None) -> Distributed:
     return Distributed(rank, world, target)
 
 
-def _autocast(device: torch.device, amp: bool):
+def autocast_for(device: torch.device, amp: bool):
     """bf16 autocast on GPU when enabled; CPU runs in full precision."""
     return torch.autocast("cuda", dtype=torch.bfloat16) if amp and device.type == "cuda" else nullcontext()
 
@@ -496,7 +496,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
         batch = draw_batch(sampler, cfg, iteration).shard(ddp.rank, ddp.world)
         generator = torch.Generator().manual_seed(_seed_of(cfg.seed, iteration, ddp.rank))
         bc_weight = 1.0 if iteration < cfg.bc_only_iters else cfg.bc_weight
-        with _autocast(ddp.device, cfg.amp):
+        with autocast_for(ddp.device, cfg.amp):
             result = rollout(batch, bc_weight, generator)
         optimizer.zero_grad(set_to_none=True)
         result["loss"].backward()

@@ -1,0 +1,131 @@
+"""`vpnav bench train`: VPNet training episodes per second (small and paper), peak memory, matmul fraction.
+
+The synthetic world of `vpnav bench infer` (a 6 x 7 viewpoint grid, random features and prompts, episodes of
+``--steps`` viewpoints) feeds the real training iteration of ``vpnav.train.loop``: a BC rollout and a DAgger
+rollout of every episode (lambda 0.5, at most ``--steps`` steps each), the backward pass and an AdamW step.
+Training episodes per second = batch / iteration time.
+
+The fraction of the machine is the iteration's floating-point rate against a large fp32 matmul measured in the
+same run (same threads, same device); the iteration's FLOPs are counted with torch.utils.flop_counter
+(matmuls, convolutions and attention, forward and backward).
+
+For each config the issue's reference comparison follows (issue 5, `paper` at batch 10 on a 2-core CPU: 1.38 s
+to encode 10 single-floor prompts, 0.37 s per step, 3.86 s for encoding plus 7 steps without gradients, 13.7 s
+and 7.5 GiB for one behaviour-cloning iteration; the targets are half of each time and 0.7 x the memory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from vpnav.bench.infer import (
+    GIB,
+    PeakMemory,
+    SyntheticWorld,
+    autocast,
+    bench_model,
+    best_time,
+    configs_of,
+    machine_line,
+    measure_inference,
+    resolve_device,
+)
+from vpnav.bench.infer import add_arguments as add_inference_arguments
+from vpnav.train.config import preset
+from vpnav.train.loop import Batch, RolloutLoss, make_optimizer
+
+REFERENCE = {"encode_s": 1.38, "step_s": 0.37, "episode_s": 3.86, "bc_iteration_s": 13.7, "bc_peak_gib": 7.5}
+TARGET_TIME, TARGET_MEMORY = 0.5, 0.7
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_inference_arguments(parser)
+    parser.add_argument("--matmul", type=int, default=2048, help="side of the reference fp32 matmul (default 2048)")
+
+
+def matmul_flops_per_s(device: torch.device, side: int = 2048, repeats: int = 5) -> float:
+    """Floating-point operations per second of a (side x side) @ (side x side) fp32 matmul."""
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(side, side, generator=generator).to(device)
+    b = torch.randn(side, side, generator=generator).to(device)
+    seconds = best_time(lambda: a @ b, repeats, device)
+    return 2.0 * side**3 / seconds
+
+
+def measure_training(config: str, batch: int, steps: int, repeats: int, device: torch.device, seed: int = 0,
+                     matmul_side: int = 2048) -> dict[str, float]:
+    """Training numbers of one preset (see the module docstring)."""
+    cfg = preset(config)
+    model = bench_model(config, device, seed).train()
+    world = SyntheticWorld(model.cfg.view_feature_dim, model.cfg.image_size, seed)
+    loss_module = RolloutLoss(model, world.env(max_steps=steps), cfg.branch_loss_weight)
+    optimizer, _ = make_optimizer(model, cfg)
+    episodes = world.episodes(batch, steps)
+    generator = torch.Generator().manual_seed(seed)
+
+    def iteration(bc_weight: float) -> None:
+        with autocast(device):
+            loss = loss_module(Batch(episodes, [0] * batch), bc_weight, generator)["loss"]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    with PeakMemory(device) as bc_memory:
+        bc_s = best_time(lambda: iteration(1.0), repeats, device)
+    with PeakMemory(device) as memory:
+        iteration_s = best_time(lambda: iteration(cfg.bc_weight), repeats, device)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        iteration(cfg.bc_weight)
+    flops = float(counter.get_total_flops())
+    peak_rate = matmul_flops_per_s(device, matmul_side)
+    return {"config": config, "parameters": model.num_parameters(), "batch": batch, "steps": steps,
+            "episodes_per_s": batch / iteration_s, "iteration_s": iteration_s, "peak_gib": memory.peak_bytes / GIB,
+            "gflop": flops / 1e9, "gflops_per_s": flops / iteration_s / 1e9, "matmul_gflops_per_s": peak_rate / 1e9,
+            "fraction": flops / iteration_s / peak_rate, "bc_iteration_s": bc_s,
+            "bc_peak_gib": bc_memory.peak_bytes / GIB}
+
+
+def _verdict(value: float, reference: float, share: float) -> str:
+    return f"{value / reference:.2f} x ({'meets' if value <= share * reference else 'misses'} the {share} x target)"
+
+
+def run(args: argparse.Namespace) -> int:
+    device = resolve_device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(machine_line(device))
+    started = time.perf_counter()
+    results = []
+    print("| config | parameters | batch | steps | training episodes/s | iteration (s) | peak memory (GiB) "
+          "| GFLOP / iteration | GFLOP/s | fp32 matmul GFLOP/s | fraction of matmul |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for config in configs_of(args.config):
+        t = measure_training(config, args.batch, args.steps, args.repeats, device, args.seed, args.matmul)
+        i = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed)
+        results.append((t, i))
+        print(f"| {config} | {t['parameters'] / 1e6:.1f} M | {t['batch']} | {t['steps']} | {t['episodes_per_s']:.2f} "
+              f"| {t['iteration_s']:.3f} | {t['peak_gib']:.2f} | {t['gflop']:.1f} | {t['gflops_per_s']:.1f} "
+              f"| {t['matmul_gflops_per_s']:.1f} | {100 * t['fraction']:.1f} % |", flush=True)
+    print()
+    print(f"Reference comparison (issue 5; reference: `paper`, batch 10, 2-core CPU; batch here {args.batch}, "
+          f"steps {args.steps}):")
+    print("| config | quantity | here | reference | here / reference |")
+    print("|---|---|---:|---:|---|")
+    for t, i in results:
+        rows = [(f"encode {args.batch} single-floor prompts (s)", i["encode_s"], "encode_s", TARGET_TIME),
+                ("one navigation step, no gradients (s)", i["step_s"], "step_s", TARGET_TIME),
+                (f"prompt encoding + {args.steps} steps, no gradients (s)", i["episode_s"], "episode_s", TARGET_TIME),
+                ("one behaviour-cloning iteration (s)", t["bc_iteration_s"], "bc_iteration_s", TARGET_TIME),
+                ("peak memory of a BC iteration (GiB)", t["bc_peak_gib"], "bc_peak_gib", TARGET_MEMORY)]
+        for label, value, key, share in rows:
+            verdict = _verdict(value, REFERENCE[key], share) if t["config"] == "paper" else "-"
+            print(f"| {t['config']} | {label} | {value:.3f} | {REFERENCE[key]} | {verdict} |")
+    print(f"\n(benchmark took {time.perf_counter() - started:.0f} s; {np.__name__} {np.__version__}, "
+          f"torch {torch.__version__})")
+    return 0
