@@ -27,8 +27,9 @@ Search. The follower matches waypoints to viewpoints one at a time, depth first,
   indices say, steepest first; the new run starts there with its own scales and the same theta (or a few
   stair viewpoints further, when its first step fits nowhere);
 - with drop-first noise (the first arrow missing) the agent's start is not the first drawn waypoint but one
-  step before it: when no match of the drawn start fits (or when told `drop_first`), the start's neighbours
-  become the candidates for the first drawn waypoint;
+  step before it: the start's neighbours become candidates for the first drawn waypoint, tried first when
+  told `drop_first`, else only after every match from the drawn start failed (the crop centres the run with
+  its start, which ranks them);
 - the follower stops when the last waypoint of the last image is matched; when nothing is left to try, or
   with one move left before the step limit, it goes to the viewpoint that matched the most waypoints.
 """
@@ -203,7 +204,8 @@ class Follower:
         here = [(obs.viewpoint, prior)]
         if not obs.candidate_ids or not state.prompts:
             return here
-        ahead = [(vp, prior) for vp in self._rank_drop_first(state, obs)]
+        ranked = self._rank_drop_first(state, obs)
+        ahead = [(vp, prior) for vp in ranked]
         if self.drop_first is None:
             return here + ahead
         return ahead if self.drop_first else here
