@@ -150,3 +150,23 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
     assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet",
                  "--out", str(tmp_path / "e3")]) == 2
     assert "needs a checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("compass", [True, False])
+def test_with_the_compass_the_inputs_are_allocentric(world, compass):
+    """Turning the agent in place by whole view steps changes nothing the model sees when it has the compass
+    (angles relative to the maps' up), and changes its egocentric inputs without it."""
+    from dataclasses import replace
+
+    env, episodes = make_env(world, compass=compass)
+    model = VPNet(TINY).eval()
+    turned = [replace(episodes[0], heading=0.0), replace(episodes[0], heading=np.pi / 2)]
+    navigator = Navigator(model)
+    observations = env.reset(turned)
+    with torch.no_grad():
+        navigator.start(observations)
+        logits = navigator.step(observations, [0, 1]).fused_logits
+    if compass:
+        torch.testing.assert_close(logits[0], logits[1], rtol=1e-4, atol=1e-4)
+    else:
+        assert not torch.allclose(logits[0], logits[1], atol=1e-3)

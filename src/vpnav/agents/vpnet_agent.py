@@ -9,7 +9,9 @@ Two pieces are shared with training (vpnav.train.loop), so that both run one cod
 - ``Navigator`` turns a batch of observations into VPNet inputs: it encodes the prompts once at ``start``,
   then at every ``step`` encodes the panoramas of the running episodes in one batch, updates their memories,
   collates the known graphs and runs the model. Logit k >= 1 of an episode is row k - 1 of its memory; 0 is
-  stop. The environment's global planner walks to a chosen node that is not a neighbour.
+  stop. The environment's global planner walks to a chosen node that is not a neighbour. The model's angles
+  (views, node directions) are egocentric, relative to the agent's heading, as in DUET; with the compass
+  (``Observation.heading`` set) they are relative to the world's +y instead, the up direction of the maps.
 
 ``VPNetAgent`` drives a Navigator greedily (argmax of the fused logits) without gradients; ``vpnet_agent``
 is the factory the agent registry names ("vpnet"), loading a checkpoint written by ``vpnav train``.
@@ -51,7 +53,7 @@ class GraphMemory:
         self.dist = np.zeros((0, 0))  # (n, n) shortest paths over the known edges, metres
         self.step_ids = np.zeros(0, np.int64)  # (n,) visit order, 1 = start, 0 = not visited
         self.current = -1
-        self.heading = 0.0
+        self.heading = 0.0  # the heading the model's angles are relative to (see Navigator)
         self.bank = NodeFeatureBank(hidden)
 
     def __len__(self) -> int:
@@ -84,7 +86,8 @@ class GraphMemory:
         self.step_ids = np.pad(self.step_ids, (0, n - len(self.step_ids)))
         if self.step_ids[current] == 0:
             self.step_ids[current] = self.step_ids.max() + 1
-        self.current, self.heading = current, float(obs.frame_heading)
+        self.current = current
+        self.heading = 0.0 if obs.heading is not None else float(obs.frame_heading)
         return neighbours
 
     def viewpoint(self, logit_index: int) -> str | None:
@@ -156,10 +159,12 @@ class Navigator:
         tokens = []
         for i in active:
             obs = observations[i]
-            neighbours = self.memories[i].observe(obs)
+            memory = self.memories[i]
+            neighbours = memory.observe(obs)
+            turn = obs.frame_heading - memory.heading  # 0 without a compass
             feats, angles, nav_types, candidate = panorama_tokens(
-                obs.view_features, obs.view_headings, obs.view_elevations, obs.candidate_views,
-                obs.candidate_headings, obs.candidate_elevations)
+                obs.view_features, obs.view_headings + turn, obs.view_elevations, obs.candidate_views,
+                obs.candidate_headings + turn, obs.candidate_elevations)
             tokens.append((feats, angles, nav_types, np.append(neighbours, -1)[candidate]))
         views, counts = self._encode_panoramas(tokens)
         graphs = []

@@ -38,6 +38,7 @@ class TrainConfig:
     bc_only_iters: int = 0  # behaviour-cloning warm-up: lambda = 1 for the first iterations
     branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
     max_steps: int = 15  # moves per episode before a forced stop
+    compass: bool = False  # give the agent its absolute heading (episode frame aligned with the world, as maps)
     prompt_form: str = "e"  # prompt form a-e; prompts are drawn at the model's image size
     prompt_rotation: bool = True  # view-level augmentation: rotate an episode's prompts by 0/90/180/270
     random_heading: bool = True  # view-level augmentation: initial agent heading uniform in [0, 2 pi)

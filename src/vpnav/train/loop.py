@@ -268,7 +268,8 @@ def validate(model: VPNet, data: TrainData, episodes: list[Episode], cfg: TrainC
              batch: int = 32) -> dict[str, float]:
     """Greedy VPNet on ``episodes`` (their own headings, unrotated prompts): the averaged R2R metrics."""
     prompts = DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size)
-    env = DiscreteEnv(data.graphs, data.features, prompts, max_steps=cfg.max_steps, seed=cfg.seed)
+    env = DiscreteEnv(data.graphs, data.features, prompts, max_steps=cfg.max_steps, compass=cfg.compass,
+                      seed=cfg.seed)
     was_training = model.training
     agent = VPNetAgent(model, device)
     try:
@@ -478,7 +479,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
         random.seed(_seed_of(cfg.seed, ddp.rank, 1))
 
     env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size),
-                      max_steps=cfg.max_steps, seed=cfg.seed)
+                      max_steps=cfg.max_steps, compass=cfg.compass, seed=cfg.seed)
     rollout: nn.Module = RolloutLoss(model, env, cfg.branch_loss_weight)
     if ddp.world > 1:
         rollout = nn.parallel.DistributedDataParallel(
