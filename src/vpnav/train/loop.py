@@ -286,8 +286,7 @@ def write_log(path: Path, rows: list[dict[str, Any]]) -> None:
         writer = csv.DictWriter(f, fieldnames=LOG_COLUMNS)
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: ("" if row.get(k) is None or (isinstance(row[k], float) and math.isnan(row[k]))
-                                 else row[k]) for k in LOG_COLUMNS})
+            writer.writerow({k: "" if row.get(k) is None else row[k] for k in LOG_COLUMNS})
 
 
 def write_curves(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -306,7 +305,8 @@ def write_curves(path: Path, rows: list[dict[str, Any]]) -> None:
     val = [r for r in rows if r.get("val_sr") is not None]
     for key, label in (("val_sr", "val_unseen SR"), ("val_spl", "val_unseen SPL")):
         ax_val.plot([r["iteration"] for r in val], [r[key] for r in val], marker="o", label=label)
-    ax_val.plot(it, [r["train_sr"] for r in rows], alpha=0.5, label="train SR (DAgger rollouts)")
+    ax_val.plot(it, [math.nan if r["train_sr"] is None else r["train_sr"] for r in rows], alpha=0.5,
+                label="train SR (DAgger rollouts)")
     ax_val.set(xlabel="iteration", ylabel="%", ylim=(0, 100), title="success")
     ax_val.legend()
     fig.tight_layout()
@@ -517,7 +517,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
             mean = _mean_across_ranks(torch.stack(window).nanmean(0), ddp.world).tolist()
             window = []
             row = {"iteration": done, "loss": round(mean[0], 5), "loss_bc": round(mean[1], 5),
-                   "loss_dag": round(mean[2], 5), "train_sr": round(mean[3], 2),
+                   "loss_dag": round(mean[2], 5), "train_sr": None if math.isnan(mean[3]) else round(mean[3], 2),
                    "lr": scheduler.get_last_lr()[0], "val_sr": None, "val_spl": None, "val_ne": None,
                    "elapsed_s": round(elapsed_before + time.perf_counter() - clock, 1)}
             if done % cfg.val_every == 0 or done == cfg.iters:
