@@ -175,11 +175,19 @@ def bench_model(config: str, device: torch.device, seed: int = 0) -> VPNet:
     return VPNet(preset(config).model, seed=seed).to(device)
 
 
-def autocast(device: torch.device):
-    """bf16 autocast on GPU, as training and evaluation run there; full precision on CPU."""
+def autocast(config: str, device: torch.device):
+    """The precision a preset trains and evaluates in on ``device`` (bf16 autocast or full precision)."""
+    from vpnav.train.config import preset
     from vpnav.train.loop import autocast_for
 
-    return autocast_for(device, amp=True)
+    return autocast_for(device, preset(config).amp)
+
+
+def uses_bf16(config: str, device: torch.device) -> bool:
+    from vpnav.train.config import preset
+    from vpnav.train.loop import bf16_is_fast
+
+    return preset(config).amp and bf16_is_fast(device)
 
 
 def rollout_no_grad(navigator: Navigator, env: DiscreteEnv, episodes: list[Episode],
@@ -218,14 +226,14 @@ def measure_inference(config: str, batch: int, steps: int, repeats: int, device:
     images, floor_mask = images.to(device), torch.ones(batch, 1, dtype=torch.bool, device=device)
 
     def encode() -> None:
-        with torch.inference_mode(), autocast(device):
+        with torch.inference_mode(), autocast(config, device):
             model.encode_prompts(images, floor_mask)
 
     step_times: list[float] = []
 
     def episode() -> None:
         step_times.clear()
-        with autocast(device):
+        with autocast(config, device):
             rollout_no_grad(navigator, env, episodes, step_times.append)
 
     with PeakMemory(device) as memory:
@@ -234,7 +242,8 @@ def measure_inference(config: str, batch: int, steps: int, repeats: int, device:
     return {"config": config, "parameters": model.num_parameters(), "batch": batch, "steps": steps,
             "episodes_per_s": batch / episode_s, "encode_s": encode_s, "step_s": float(np.mean(step_times)),
             "episode_s": episode_s, "peak_gib": memory.peak_bytes / GIB,
-            "nodes": float(np.mean([len(m) for m in navigator.memories]))}
+            "nodes": float(np.mean([len(m) for m in navigator.memories])),
+            "precision": "bf16" if uses_bf16(config, device) else "fp32"}
 
 
 def configs_of(choice: str) -> list[str]:
@@ -252,12 +261,12 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(machine_line(device))
-    print(f"| config | parameters | batch | steps | inference episodes/s | encode {args.batch} prompts (s) "
+    print(f"| config | parameters | precision | batch | steps | inference episodes/s | encode {args.batch} prompts (s) "
           f"| one step (s) | encode + {args.steps} steps (s) | known nodes at the end (mean) | peak memory (GiB) |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for config in configs_of(args.config):
         r = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed)
-        print(f"| {config} | {r['parameters'] / 1e6:.1f} M | {r['batch']} | {r['steps']} | {r['episodes_per_s']:.2f} "
-              f"| {r['encode_s']:.3f} | {r['step_s']:.3f} | {r['episode_s']:.3f} | {r['nodes']:.1f} "
-              f"| {r['peak_gib']:.2f} |", flush=True)
+        print(f"| {config} | {r['parameters'] / 1e6:.1f} M | {r['precision']} | {r['batch']} | {r['steps']} "
+              f"| {r['episodes_per_s']:.2f} | {r['encode_s']:.3f} | {r['step_s']:.3f} | {r['episode_s']:.3f} "
+              f"| {r['nodes']:.1f} | {r['peak_gib']:.2f} |", flush=True)
     return 0

@@ -5,9 +5,11 @@ The synthetic world of `vpnav bench infer` (a 6 x 7 viewpoint grid, random featu
 rollout of every episode (lambda 0.5, at most ``--steps`` steps each), the backward pass and an AdamW step.
 Training episodes per second = batch / iteration time.
 
-The fraction of the machine is the iteration's floating-point rate against a large fp32 matmul measured in the
-same run (same threads, same device); the iteration's FLOPs are counted with torch.utils.flop_counter
-(matmuls, convolutions and attention, forward and backward).
+The fraction of the machine is the iteration's floating-point rate against a large matmul measured in the same
+run (same threads, same device) in the precision the preset trains in: fp32, or bf16 where the preset enables
+autocast and bf16 is fast (GPUs, CPUs with AMX; see vpnav.train.loop.bf16_is_fast); the fp32 rate is always
+printed too. The iteration's FLOPs are counted with torch.utils.flop_counter (matmuls, convolutions and
+attention, forward and backward).
 
 For each config the issue's reference comparison follows (issue 5, `paper` at batch 10 on a 2-core CPU: 1.38 s
 to encode 10 single-floor prompts, 0.37 s per step, 3.86 s for encoding plus 7 steps without gradients, 13.7 s
@@ -34,6 +36,7 @@ from vpnav.bench.infer import (
     machine_line,
     measure_inference,
     resolve_device,
+    uses_bf16,
 )
 from vpnav.bench.infer import add_arguments as add_inference_arguments
 from vpnav.train.config import preset
@@ -45,14 +48,15 @@ TARGET_TIME, TARGET_MEMORY = 0.5, 0.7
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_inference_arguments(parser)
-    parser.add_argument("--matmul", type=int, default=2048, help="side of the reference fp32 matmul (default 2048)")
+    parser.add_argument("--matmul", type=int, default=2048, help="side of the reference matmul (default 2048)")
 
 
-def matmul_flops_per_s(device: torch.device, side: int = 2048, repeats: int = 5) -> float:
-    """Floating-point operations per second of a (side x side) @ (side x side) fp32 matmul."""
+def matmul_flops_per_s(device: torch.device, side: int = 2048, repeats: int = 5,
+                       dtype: torch.dtype = torch.float32) -> float:
+    """Floating-point operations per second of a (side x side) @ (side x side) matmul in ``dtype``."""
     generator = torch.Generator().manual_seed(0)
-    a = torch.randn(side, side, generator=generator).to(device)
-    b = torch.randn(side, side, generator=generator).to(device)
+    a = torch.randn(side, side, generator=generator).to(device, dtype)
+    b = torch.randn(side, side, generator=generator).to(device, dtype)
     seconds = best_time(lambda: a @ b, repeats, device)
     return 2.0 * side**3 / seconds
 
@@ -69,7 +73,7 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     generator = torch.Generator().manual_seed(seed)
 
     def iteration(bc_weight: float) -> None:
-        with autocast(device):
+        with autocast(config, device):
             loss = loss_module(Batch(episodes, [0] * batch), bc_weight, generator)["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -83,10 +87,13 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     with counter:
         iteration(cfg.bc_weight)
     flops = float(counter.get_total_flops())
-    peak_rate = matmul_flops_per_s(device, matmul_side)
-    return {"config": config, "parameters": model.num_parameters(), "batch": batch, "steps": steps,
-            "episodes_per_s": batch / iteration_s, "iteration_s": iteration_s, "peak_gib": memory.peak_bytes / GIB,
-            "gflop": flops / 1e9, "gflops_per_s": flops / iteration_s / 1e9, "matmul_gflops_per_s": peak_rate / 1e9,
+    bf16 = uses_bf16(config, device)
+    fp32_rate = matmul_flops_per_s(device, matmul_side)
+    peak_rate = matmul_flops_per_s(device, matmul_side, dtype=torch.bfloat16) if bf16 else fp32_rate
+    return {"config": config, "parameters": model.num_parameters(), "precision": "bf16" if bf16 else "fp32",
+            "batch": batch, "steps": steps, "episodes_per_s": batch / iteration_s, "iteration_s": iteration_s,
+            "peak_gib": memory.peak_bytes / GIB, "gflop": flops / 1e9, "gflops_per_s": flops / iteration_s / 1e9,
+            "fp32_matmul_gflops_per_s": fp32_rate / 1e9, "matmul_gflops_per_s": peak_rate / 1e9,
             "fraction": flops / iteration_s / peak_rate, "bc_iteration_s": bc_s,
             "bc_peak_gib": bc_memory.peak_bytes / GIB}
 
@@ -102,16 +109,18 @@ def run(args: argparse.Namespace) -> int:
     print(machine_line(device))
     started = time.perf_counter()
     results = []
-    print("| config | parameters | batch | steps | training episodes/s | iteration (s) | peak memory (GiB) "
-          "| GFLOP / iteration | GFLOP/s | fp32 matmul GFLOP/s | fraction of matmul |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| config | parameters | precision | batch | steps | training episodes/s | iteration (s) "
+          "| peak memory (GiB) | GFLOP / iteration | GFLOP/s | fp32 matmul GFLOP/s | matmul GFLOP/s in its precision "
+          "| fraction of that |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for config in configs_of(args.config):
         t = measure_training(config, args.batch, args.steps, args.repeats, device, args.seed, args.matmul)
         i = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed)
         results.append((t, i))
-        print(f"| {config} | {t['parameters'] / 1e6:.1f} M | {t['batch']} | {t['steps']} | {t['episodes_per_s']:.2f} "
-              f"| {t['iteration_s']:.3f} | {t['peak_gib']:.2f} | {t['gflop']:.1f} | {t['gflops_per_s']:.1f} "
-              f"| {t['matmul_gflops_per_s']:.1f} | {100 * t['fraction']:.1f} % |", flush=True)
+        print(f"| {config} | {t['parameters'] / 1e6:.1f} M | {t['precision']} | {t['batch']} | {t['steps']} "
+              f"| {t['episodes_per_s']:.2f} | {t['iteration_s']:.3f} | {t['peak_gib']:.2f} | {t['gflop']:.1f} "
+              f"| {t['gflops_per_s']:.1f} | {t['fp32_matmul_gflops_per_s']:.1f} | {t['matmul_gflops_per_s']:.1f} "
+              f"| {100 * t['fraction']:.1f} % |", flush=True)
     print()
     print(f"Reference comparison (issue 5; reference: `paper`, batch 10, 2-core CPU; batch here {args.batch}, "
           f"steps {args.steps}):")

@@ -50,7 +50,7 @@ class TrainConfig:
     log_every: int = 10  # RUN/log.csv row every N iterations
     seed: int = 0
     threads: int = 1  # torch CPU threads per process (0 = torch default); 1 is fastest for small models
-    amp: bool = True  # bf16 autocast on GPU (CPU runs in fp32)
+    amp: bool = True  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.train.loop.bf16_is_fast)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -93,7 +93,8 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     # A 2-core CPU within the demo budget (about 8-10 minutes of training); see docs/results.md.
-    "small": TrainConfig(),
+    # Its matrices are too small to gain from bf16 on a CPU (1.35 s against 1.16 s per iteration with AMX).
+    "small": TrainConfig(amp=False),
     # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768.
     "paper": TrainConfig(preset="paper", model=VPNetConfig.preset("paper"), iters=400_000, batch_size=10, lr=1.5e-5,
                          schedule="constant", warmup_iters=0, grad_clip=40.0, val_every=2000, val_episodes=0,

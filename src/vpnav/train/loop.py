@@ -346,9 +346,20 @@ def setup_distributed(device: str | None) -> Distributed:
     return Distributed(rank, world, target)
 
 
+def bf16_is_fast(device: torch.device) -> bool:
+    """Whether bf16 matrix products beat fp32 on ``device``: GPUs, and CPUs with AMX tiles (several times faster
+    there); elsewhere bf16 would only add conversions."""
+    if device.type == "cuda":
+        return True
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return bool(probe is not None and probe())
+
+
 def autocast_for(device: torch.device, amp: bool):
-    """bf16 autocast on GPU when enabled; CPU runs in full precision."""
-    return torch.autocast("cuda", dtype=torch.bfloat16) if amp and device.type == "cuda" else nullcontext()
+    """bf16 autocast when enabled and fast on ``device`` (see bf16_is_fast); otherwise full precision."""
+    if amp and bf16_is_fast(device):
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()
 
 
 def _seed_of(*key: int) -> int:
