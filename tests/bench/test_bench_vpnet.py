@@ -36,4 +36,4 @@ def test_bench_commands_print_their_tables(capsys):
     finally:
         torch.set_num_threads(threads)
     assert "inference episodes/s" in infer and " | fp32 | 2 | 3 | " in infer.splitlines()[-1]
-    assert "fraction of matmul" in train and "| small | one behaviour-cloning iteration (s) |" in train
+    assert "fraction of that" in train and "| small | one behaviour-cloning iteration (s) |" in train
