@@ -86,6 +86,18 @@ def test_path_that_turns_back_keeps_direction_and_order():
     assert (np.abs(reversed_parse.waypoints - expected[::-1]) <= tolerance[::-1]).all()
 
 
+def test_short_arrows_touching_at_a_sharp_turn_stay_two():
+    """A real R2R start (val_unseen path 3649): steps of 12-18 map px turn by 90 degrees, so two arrows, each
+    barely longer than its stroke is wide, touch only by their faint rims; they are two arrows, not one."""
+    floor_image = grey_map()
+    points = np.array([[216.7, 269.2], [198.9, 265.2], [185.1, 259.8], [188.5, 247.9], [189.2, 235.6],
+                       [186.9, 204.2], [157.2, 201.1]])
+    prompt = draw_prompt({0: floor_image}, [(0, tuple(p)) for p in points])[0]
+    parsed = parse_prompt(prompt.image)
+    assert parsed.waypoints.shape == points.shape
+    assert np.abs(parsed.waypoints - expected_pixels(floor_image, points)).max() <= 4.5
+
+
 def test_multi_floor_images_in_order():
     maps = {0: grey_map(seed=1), 1: grey_map(seed=2)}
     waypoints = [(0, (100.0, 100.0)), (0, (200.0, 120.0)), (0, (260.0, 200.0)), (1, (270.0, 220.0)),

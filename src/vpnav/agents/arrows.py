@@ -45,6 +45,8 @@ JOINT_PULL = 0.05  # weight of the a = b pull on the joints
 CUT_PULL = 0.02  # weight of the pull of a joint's cuts towards the width-based guess
 ASPECTS = (1.4, 2.0, 2.8, 4.0, 5.6, 8.0)  # axis shrinks tried on stretched prompts
 GOOD_SHAPE = 0.02  # a parse whose shape cost is below this is kept without trying the shrinks
+NECK_PIECE = 0.2  # a component's solid piece at least this share of its mass may be an arrow of its own
+NECK_ANGLE = np.radians(25.0)  # solid pieces within this angle of one line are one stroke
 STROKE_WIDTH = 3.3  # a 2 px anti-aliased stroke's mass per unit length, in map px (measured on clean prompts)
 
 
@@ -145,6 +147,42 @@ def _stroke_half_width(pts: np.ndarray, w: np.ndarray) -> float:
     dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
     ridge = dist[ij[:, 1], ij[:, 0]]
     return max(float(np.percentile(ridge[ridge > 0], 90)) if (ridge > 0).any() else 1.0, 0.75)
+
+
+def _split_at_necks(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Split a component where only faint rim pixels join its solid parts: two short arrows meeting at a sharp
+    turn touch by their anti-aliased rims, and wide strokes leave the line search no room to tell them apart.
+
+    The parts are the component's core pixels' connected pieces, each pixel going to the nearest; a piece
+    lighter than NECK_PIECE of the component joins its neighbour (a wing, a stroke's end), and pieces that
+    continue one another along one line (a thin stroke whose core breaks) stay together.
+    """
+    lo = pts.min(0).astype(np.int64)
+    size = pts.max(0).astype(np.int64) - lo + 3
+    ij = pts.astype(np.int64) - lo + 1
+    core = np.zeros((size[1], size[0]), np.uint8)
+    core[ij[:, 1], ij[:, 0]] = w >= CORE_EXCESS / 255.0
+    count, labels = cv2.connectedComponents(core, connectivity=8)
+    if count <= 2:
+        return [(pts, w)]
+    dist = np.stack([cv2.distanceTransform((labels != k).astype(np.uint8), cv2.DIST_L2, 3)[ij[:, 1], ij[:, 0]]
+                     for k in range(1, count)], 1)
+    owner = np.argmin(dist, 1)
+    mass = np.bincount(owner, weights=w, minlength=count - 1)
+    big = np.flatnonzero(mass >= NECK_PIECE * w.sum())
+    if len(big) < 2:
+        return [(pts, w)]
+    owner = big[np.argmin(dist[:, big], 1)]
+    pieces = [(pts[owner == k], w[owner == k]) for k in big]
+    centres = [np.average(p, axis=0, weights=pw) for p, pw in pieces]
+    axes = [_principal_axis(p - c, pw) for (p, pw), c in zip(pieces, centres, strict=True)]
+    for i in range(len(pieces)):
+        for j in range(i + 1, len(pieces)):
+            join = centres[j] - centres[i]
+            join = join / max(float(np.hypot(*join)), 1e-9)
+            if min(abs(axes[i] @ axes[j]), abs(axes[i] @ join), abs(axes[j] @ join)) > np.cos(NECK_ANGLE):
+                return [(pts, w)]
+    return pieces
 
 
 def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -438,7 +476,7 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float], cropped: bool
         centre = (np.average(components[0][0], axis=0, weights=components[0][1]) + 0.5) * factor - 0.5
         iso = size / CROP_MARGIN_PX
         return _Parse(centre[None], [], np.full(2, iso), iso, 1.0, 0.0)
-    parts = [p for pts, w in components for p in _split_lines(pts, w)]
+    parts = [p for pts, w in components for piece in _split_at_necks(pts, w) for p in _split_lines(*piece)]
     arrows, confidence = _chain([fit_arrow(pts, w) for pts, w in parts])
     interior, cuts, misses = [], [], []
     for first, second in zip(arrows[:-1], arrows[1:], strict=True):
