@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -29,8 +30,8 @@ TINY_MODEL = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "mode
 
 
 def tiny_config(*overrides: str) -> TrainConfig:
-    return apply_overrides(preset("small"), [*TINY_MODEL, "batch_size=4", "warmup_iters=2", "val_episodes=4",
-                                             "log_every=2", *overrides])
+    return apply_overrides(preset("small"), [*TINY_MODEL, "batch_size=4", "warmup_iters=2", "bc_only_iters=0",
+                                             "val_episodes=4", "log_every=2", *overrides])
 
 
 @pytest.fixture(autouse=True)
@@ -70,9 +71,10 @@ def greedy_sr(model: VPNet, data_dir, cfg: TrainConfig) -> float:
 
 
 def test_overfits_a_handful_of_episodes(four_episodes, tmp_path):
-    cfg = tiny_config("model.dropout=0", "iters=60", "lr=3e-3", "warmup_iters=0", "schedule=constant",
-                      "prompt_rotation=false", "random_heading=false", "val_every=20", "ckpt_every=60")
-    untrained = VPNet(cfg.model.__class__(**{**cfg.model.__dict__, "view_feature_dim": 152}), seed=cfg.seed)
+    cfg = tiny_config("model.dropout=0", "iters=60", "bc_only_iters=20", "lr=3e-3", "warmup_iters=0",
+                      "schedule=constant", "prompt_rotation=false", "random_heading=false", "val_every=20",
+                      "ckpt_every=60")
+    untrained = VPNet(replace(cfg.model, view_feature_dim=152), seed=cfg.seed)
     assert greedy_sr(untrained, four_episodes, cfg) < 100
     result = train(cfg, four_episodes, tmp_path / "run", progress=False)
     assert result.losses[-1] < result.losses[0] / 3
@@ -95,7 +97,7 @@ def test_resume_continues_exactly(world, tmp_path):
     timeless = [[{k: v for k, v in row.items() if k != "elapsed_s"} for row in run.history] for run in (whole, second)]
     assert timeless[0] == timeless[1]
     with pytest.raises(VpnavError, match="cannot change lr"):
-        resume_config(tmp_path / "parts", ["lr=1e-3"])
+        resume_config(tmp_path / "parts", ["lr=0.05"])
     assert resume_config(tmp_path / "parts", ["val_every=5"], iters=9).iters == 9
 
 

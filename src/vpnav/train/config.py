@@ -26,16 +26,16 @@ class TrainConfig:
     """One training run of VPNet (BC + DAgger, paper Eq. 9-10); see the presets for the standard values."""
 
     preset: str = "small"  # the preset this config started from (informative)
-    model: VPNetConfig = field(default_factory=lambda: VPNetConfig.preset("small"))
-    iters: int = 3000  # optimiser updates
+    model: VPNetConfig = field(default_factory=lambda: VPNetConfig.preset("small", dropout=0.0))
+    iters: int = 700  # optimiser updates
     batch_size: int = 16  # episodes per update (split across DDP ranks)
-    lr: float = 5e-4
+    lr: float = 1e-3
     weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, embeddings of size 1)
     schedule: str = "cosine"  # learning rate after warm-up: constant or cosine decay to 0
-    warmup_iters: int = 100  # linear learning-rate warm-up
+    warmup_iters: int = 50  # linear learning-rate warm-up
     grad_clip: float = 5.0  # max gradient norm, 0 = off
     bc_weight: float = 0.5  # lambda of L = lambda L_BC + (1 - lambda) L_DAG
-    bc_only_iters: int = 0  # behaviour-cloning warm-up: lambda = 1 for the first iterations
+    bc_only_iters: int = 500  # behaviour-cloning warm-up: lambda = 1 for the first iterations
     branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
     max_steps: int = 15  # moves per episode before a forced stop
     compass: bool = False  # give the agent its absolute heading (episode frame aligned with the world, as maps)
@@ -46,7 +46,7 @@ class TrainConfig:
     aug_out_ratio: float = 0.0  # ... and from R2R_aug_out.json
     val_every: int = 250  # validation on val_unseen every N iterations (and at the end)
     val_episodes: int = 200  # val_unseen episodes scored (a fixed seeded subset), 0 = all
-    ckpt_every: int = 250  # RUN/last.pt every N iterations (and at the end)
+    ckpt_every: int = 100  # RUN/last.pt every N iterations (and at the end)
     log_every: int = 10  # RUN/log.csv row every N iterations
     seed: int = 0
     threads: int = 1  # torch CPU threads per process (0 = torch default); 1 is fastest for small models
@@ -92,12 +92,15 @@ class TrainConfig:
 
 
 PRESETS: dict[str, TrainConfig] = {
-    # A 2-core CPU within the demo budget (about 8-10 minutes of training); see docs/results.md.
-    # Its matrices are too small to gain from bf16 on a CPU (1.35 s against 1.16 s per iteration with AMX).
+    # A 2-core CPU within the demo budget: about 0.55 s per BC-only iteration and 1.2 s with DAgger (one thread,
+    # batch 16), so about 9 minutes. No dropout: a few hundred updates underfit. Its matrices are too small to
+    # gain from bf16 on a CPU (1.35 s against 1.16 s per iteration with AMX).
     "small": TrainConfig(amp=False),
-    # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768.
+    # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768, DUET's
+    # lambda = 0.5 from the start.
     "paper": TrainConfig(preset="paper", model=VPNetConfig.preset("paper"), iters=400_000, batch_size=10, lr=1.5e-5,
-                         schedule="constant", warmup_iters=0, grad_clip=40.0, val_every=2000, val_episodes=0,
+                         schedule="constant", warmup_iters=0, grad_clip=40.0, bc_only_iters=0, val_every=2000,
+                         val_episodes=0,
                          ckpt_every=2000, log_every=100, threads=0),
 }
 
