@@ -43,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
         if args.iters is not None:
             cfg = replace(cfg, iters=args.iters)
     result = train(cfg, args.data, args.out, resume=args.resume, device=args.device)
+    if result.rank != 0:
+        return 0
     best = result.best
     print(f"wrote {args.out}/last.pt, best.pt, log.csv, curves.png, config.json")
     print(json.dumps({"iterations": result.iteration, "best_val_spl": round(best["spl"], 2),

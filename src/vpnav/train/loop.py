@@ -427,6 +427,7 @@ class TrainResult:
     history: list[dict[str, Any]]  # the log rows
     best: dict[str, Any]  # {"spl", "sr", "iteration"} of best.pt (spl -1 before any validation)
     losses: list[float] = dataclasses.field(default_factory=list)  # every iteration's loss of this session
+    rank: int = 0  # this process's rank (0 wrote the run folder)
 
 
 def resume_config(out: str | os.PathLike, overrides: list[str] = (), iters: int | None = None) -> TrainConfig:
@@ -562,4 +563,4 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
             if ddp.world > 1:
                 dist.barrier()
     bar.close()
-    return TrainResult(model, max(start, end), history, best, losses)
+    return TrainResult(model, max(start, end), history, best, losses, ddp.rank)
