@@ -98,6 +98,17 @@ def test_short_arrows_touching_at_a_sharp_turn_stay_two():
     assert np.abs(parsed.waypoints - expected_pixels(floor_image, points)).max() <= 4.5
 
 
+def test_short_arrow_into_a_hairpin_is_no_wing():
+    """A real R2R floor run (val_unseen path 4504): a short step east, then a long one back west-northwest; the
+    short arrow's head touches the long arrow's tail, where it looks like a wing but is too long for one."""
+    floor_image = grey_map()
+    points = np.array([[121.2, 194.6], [144.6, 187.9], [168.3, 185.9], [111.2, 158.4]])
+    prompt = draw_prompt({0: floor_image}, [(0, tuple(p)) for p in points])[0]
+    parsed = parse_prompt(prompt.image)
+    assert parsed.waypoints.shape == points.shape
+    assert np.abs(parsed.waypoints - expected_pixels(floor_image, points)).max() <= 4.5
+
+
 def test_multi_floor_images_in_order():
     maps = {0: grey_map(seed=1), 1: grey_map(seed=2)}
     waypoints = [(0, (100.0, 100.0)), (0, (200.0, 120.0)), (0, (260.0, 200.0)), (1, (270.0, 220.0)),

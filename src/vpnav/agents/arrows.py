@@ -7,9 +7,10 @@ both ends; the map crop is then resized to S x S, possibly with different scales
 1. Greenness: G - max(R, B) of each pixel (the maps hold no saturated green), scaled to a [0, 1] weight.
    Pure white / pure black pixels, when there are many of them (salt-and-pepper noise), are re-estimated from
    their valid 3 x 3 neighbours (normalised convolution), so noise neither breaks nor thins a stroke.
-2. Strokes: connected components of the weak mask that hold a strong (core) pixel. A component that bends
-   (two arrows touching at a sharp turn) is split recursively at the pixel farthest from its chord
-   (Douglas-Peucker), so each part is one straight arrow.
+2. Strokes: connected components of the weak mask that hold a strong (core) pixel. A component whose solid
+   pieces only touch by faint rims (short arrows at a sharp turn) is cut between them; a component that
+   bends (arrows touching at a turn or a hairpin) is split into straight runs along weighted Hough lines,
+   a short run beside a tip being that arrow's wing, so each part is one straight arrow.
 3. Each arrow: its axis from the weighted principal direction, its two end points where the mass profile
    along the axis falls to half of the shaft's level, and a head vote: the head is the end whose neighbourhood
    holds the wings' extra mass away from the axis.
@@ -48,6 +49,7 @@ GOOD_SHAPE = 0.02  # a parse whose shape cost is below this is kept without tryi
 NECK_PIECE = 0.2  # a component's solid piece at least this share of its mass may be an arrow of its own
 NECK_ANGLE = np.radians(25.0)  # solid pieces within this angle of one line are one stroke
 STROKE_WIDTH = 3.3  # a 2 px anti-aliased stroke's mass per unit length, in map px (measured on clean prompts)
+WING_LENGTH = 0.2  # a wing is at most this share of its shaft (the tip is 0.15 of the arrow), plus the caps
 
 
 @dataclass(frozen=True)
@@ -260,7 +262,7 @@ def _is_wing(end_a: np.ndarray, end_b: np.ndarray, length: float,
     """Whether a run is the wing of an arrow found before: short, within reach of its tip, not going on."""
     for _, sa, sb in shafts:
         shaft_length = float(np.hypot(*(sb - sa)))
-        if length > 0.3 * shaft_length + 2.0 * half:
+        if length > WING_LENGTH * shaft_length + 2.0 * half:
             continue
         for tip, tail in ((sa, sb), (sb, sa)):
             near, far = (end_a, end_b) if np.hypot(*(end_a - tip)) <= np.hypot(*(end_b - tip)) else (end_b, end_a)
