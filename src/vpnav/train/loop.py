@@ -235,12 +235,13 @@ class RolloutLoss(nn.Module):
             observations, _, _ = env.step(actions)
             active = [i for i, obs in enumerate(observations) if not obs.done]
         losses = {mode: slot_loss[k * B:(k + 1) * B].sum() / B for k, mode in enumerate(modes)}
-        zero = slot_loss.new_zeros(())
-        loss_bc, loss_dag = losses.get("bc", zero), losses.get("dag", zero)
+        loss = sum(weight * losses[mode] for mode, weight in (("bc", bc_weight), ("dag", 1.0 - bc_weight))
+                   if mode in losses)
         explored = [i for i in range(B * copies) if not teacher[i]]
         success = [env.distance_to_goal(i) < THRESHOLD for i in explored]
-        return {"loss": bc_weight * loss_bc + (1.0 - bc_weight) * loss_dag, "loss_bc": loss_bc.detach(),
-                "loss_dag": loss_dag.detach(),
+        absent = slot_loss.new_tensor(math.nan)  # a rollout this iteration did not run (logged as empty)
+        return {"loss": loss, "loss_bc": losses.get("bc", absent).detach(),
+                "loss_dag": losses.get("dag", absent).detach(),
                 "train_sr": torch.tensor(100.0 * float(np.mean(success)) if success else math.nan, device=device)}
 
     def _label(self, i: int, step: int, teacher: bool) -> str | None:
@@ -299,7 +300,7 @@ def write_curves(path: Path, rows: list[dict[str, Any]]) -> None:
     it = [r["iteration"] for r in rows]
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(11, 4))
     for key, label in (("loss", "L"), ("loss_bc", "L_BC"), ("loss_dag", "L_DAG")):
-        ax_loss.plot(it, [r[key] for r in rows], label=label)
+        ax_loss.plot(it, [math.nan if r[key] is None else r[key] for r in rows], label=label)
     ax_loss.set(xlabel="iteration", ylabel="loss (sum over steps)", title="training loss")
     ax_loss.legend()
     val = [r for r in rows if r.get("val_sr") is not None]
@@ -360,6 +361,11 @@ def autocast_for(device: torch.device, amp: bool):
     if amp and bf16_is_fast(device):
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return nullcontext()
+
+
+def _rounded(value: float, digits: int) -> float | None:
+    """A logged number; None (an empty CSV cell) for NaN, a quantity the iterations did not measure."""
+    return None if math.isnan(value) else round(value, digits)
 
 
 def _seed_of(*key: int) -> int:
@@ -529,8 +535,8 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
         if done % cfg.log_every == 0 or done % cfg.val_every == 0 or done == cfg.iters:
             mean = _mean_across_ranks(torch.stack(window).nanmean(0), ddp.world).tolist()
             window = []
-            row = {"iteration": done, "loss": round(mean[0], 5), "loss_bc": round(mean[1], 5),
-                   "loss_dag": round(mean[2], 5), "train_sr": None if math.isnan(mean[3]) else round(mean[3], 2),
+            row = {"iteration": done, "loss": _rounded(mean[0], 5), "loss_bc": _rounded(mean[1], 5),
+                   "loss_dag": _rounded(mean[2], 5), "train_sr": _rounded(mean[3], 2),
                    "lr": scheduler.get_last_lr()[0], "val_sr": None, "val_spl": None, "val_ne": None,
                    "elapsed_s": round(elapsed_before + time.perf_counter() - clock, 1)}
             if done % cfg.val_every == 0 or done == cfg.iters:
