@@ -31,14 +31,6 @@ TINY = VPNetConfig.preset("small", hidden=32, n_heads=2, dropout=0.0, image_size
                           graph_layers=1, local_layers=1, view_feature_dim=152)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small models on a shared 2-core machine run fastest on one thread (torch's pool contends otherwise)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):

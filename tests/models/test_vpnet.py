@@ -24,14 +24,6 @@ TINY = dict(hidden=32, n_heads=2, dropout=0.0, image_size=32, patch_size=16, pro
 V = 6  # view tokens per panorama in the tiny tests
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny ops run far faster on one intra-op thread when the (2-core) machine is shared."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 def tiny(seed: int = 0, **overrides) -> VPNet:
     return build_vpnet("small", seed=seed, **{**TINY, **overrides}).eval()

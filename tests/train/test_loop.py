@@ -34,14 +34,6 @@ def tiny_config(*overrides: str) -> TrainConfig:
                                              "val_episodes=4", "log_every=2", *overrides])
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small models on a shared 2-core machine run fastest on one thread (torch's pool contends otherwise)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
