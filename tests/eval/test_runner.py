@@ -140,3 +140,25 @@ def test_bad_input_is_one_line_and_exit_2(dataset, tmp_path, capsys, argv, messa
     code, _, err = run_cli(capsys, "eval", "--data", str(dataset), "--out", str(tmp_path / "x"), *argv)
     assert code == 2 and message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "x" / "preds.json").exists()
+
+
+def test_agents_get_the_maps_scale_and_the_prompt_form(dataset):
+    from types import SimpleNamespace
+
+    from vpnav.agents.base import make_agent
+    from vpnav.env.discrete import DiscreteEnv
+    from vpnav.errors import VpnavError
+    from vpnav.eval.runner import prompt_scale
+
+    episodes = [SimpleNamespace(scan="a"), SimpleNamespace(scan="b")]
+    one = SimpleNamespace(meta={"a": {"mpp": 0.1}, "b": {"mpp": 0.1}}, root=Path("maps"))
+    assert prompt_scale(SimpleNamespace(maps=one, episodes=episodes)) == {"mpp": 0.1}
+    assert prompt_scale(SimpleNamespace(maps=SimpleNamespace(meta={}, root=Path("m")), episodes=episodes)) == {}
+    mixed = SimpleNamespace(meta={"a": {"mpp": 0.1}, "b": {"mpp": 0.05}}, root=Path("maps"))
+    with pytest.raises(VpnavError, match="several metres-per-pixel"):
+        prompt_scale(SimpleNamespace(maps=mixed, episodes=episodes))
+
+    env = DiscreteEnv({})
+    follower = make_agent("follower", env, seed=0, mpp=0.1, form="e")
+    assert follower.mpp == 0.1
+    make_agent("random", env, seed=0, mpp=0.1, form="e")  # offered options an agent does not take are dropped

@@ -27,8 +27,9 @@ class Agent(Protocol):
 
 # name -> "module:factory"; a factory is called as factory(env, **options) and returns an Agent.
 # The options in OFFERED_OPTIONS go to every agent whose factory takes them (an agent without randomness need
-# not take a seed); any other option is the agent's own and an error when its factory does not take it.
-OFFERED_OPTIONS = ("seed",)
+# not take a seed; `mpp` and `form` describe the prompts: the maps' metres per pixel and the prompt form);
+# any other option is the agent's own and an error when its factory does not take it.
+OFFERED_OPTIONS = ("seed", "mpp", "form")
 AGENTS = {
     "random": "vpnav.agents.baselines:random_agent",
     "oracle": "vpnav.agents.baselines:oracle_agent",

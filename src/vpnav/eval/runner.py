@@ -157,7 +157,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
     data = load_eval_data(cfg)
     env = DiscreteEnv(data.graphs, data.features, data.prompts, max_steps=cfg.max_steps, compass=cfg.compass,
                       seed=cfg.seed)
-    agent = make_agent(cfg.agent, env, seed=cfg.seed, **cfg.agent_options)
+    agent = make_agent(cfg.agent, env, seed=cfg.seed, form=cfg.form, **prompt_scale(data), **cfg.agent_options)
     predictions = run_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}")
     scores = score(data.episodes, predictions, data.graphs)
     out = Path(cfg.out)
@@ -167,6 +167,15 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
                            options=_options(cfg))
     write_pictures(out / "trajectories", data, predictions, cfg.pictures, cfg.seed)
     return scores.averages
+
+
+def prompt_scale(data: EvalData) -> dict[str, float]:
+    """{"mpp": metres per pixel} when the maps' meta.json gives one value for every scan evaluated, else {}."""
+    values = {data.maps.meta[scan]["mpp"] for scan in {e.scan for e in data.episodes} if scan in data.maps.meta}
+    if len(values) > 1:
+        raise VpnavError(f"maps {data.maps.root} mix several metres-per-pixel values ({sorted(values)}); "
+                         "evaluate scans of one resolution at a time")
+    return {"mpp": float(values.pop())} if values else {}
 
 
 def write_pictures(directory: Path, data: EvalData, predictions: Sequence[dict], count: int, seed: int) -> list[Path]:
