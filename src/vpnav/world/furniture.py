@@ -189,12 +189,18 @@ def _bathtub(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.Ge
     s.cylinder(w / 2 - 0.15, d - 0.04, h, h + 0.12, 0.025, METAL)
 
 
+def _seat_back_and_arms(s: Shape, w: float, d: float, h: float, c: Color, arm: float, back: float, seat: float,
+                        seat_shade: float) -> None:
+    """The upholstered frame of a sofa or an armchair: seat block, full-height back, two 0.6 m arms."""
+    s.box(-w / 2 + arm, 0.02, 0, w / 2 - arm, d - back, seat, _shade(c, seat_shade))
+    s.box(-w / 2, d - back, 0, w / 2, d, h, c)
+    s.box(-w / 2, 0, 0, -w / 2 + arm, d - back, 0.6, c)
+    s.box(w / 2 - arm, 0, 0, w / 2, d - back, 0.6, c)
+
+
 def _sofa(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.Generator) -> None:
     arm = 0.18
-    s.box(-w / 2 + arm, 0.02, 0, w / 2 - arm, d - 0.2, 0.38, _shade(c, 0.9))
-    s.box(-w / 2, d - 0.2, 0, w / 2, d, h, c)
-    s.box(-w / 2, 0, 0, -w / 2 + arm, d - 0.2, 0.6, c)
-    s.box(w / 2 - arm, 0, 0, w / 2, d - 0.2, 0.6, c)
+    _seat_back_and_arms(s, w, d, h, c, arm=arm, back=0.2, seat=0.38, seat_shade=0.9)
     seats = 3 if w > 2.0 else 2
     cw = (w - 2 * arm) / seats
     for k in range(seats):
@@ -215,11 +221,7 @@ def _chair(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.Gene
 
 
 def _armchair(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.Generator) -> None:
-    arm = 0.14
-    s.box(-w / 2 + arm, 0.02, 0, w / 2 - arm, d - 0.16, 0.45, _shade(c, 1.1))
-    s.box(-w / 2, d - 0.16, 0, w / 2, d, h, c)
-    s.box(-w / 2, 0, 0, -w / 2 + arm, d - 0.16, 0.6, c)
-    s.box(w / 2 - arm, 0, 0, w / 2, d - 0.16, 0.6, c)
+    _seat_back_and_arms(s, w, d, h, c, arm=0.14, back=0.16, seat=0.45, seat_shade=1.1)
 
 
 def _desk(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.Generator) -> None:
