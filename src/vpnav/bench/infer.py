@@ -256,11 +256,17 @@ def machine_line(device: torch.device) -> str:
     return f"device: CPU, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}"
 
 
-def run(args: argparse.Namespace) -> int:
+def start_bench(args: argparse.Namespace) -> torch.device:
+    """The device and thread count the options ask for, announced in one line; shared by bench train."""
     device = resolve_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     print(machine_line(device))
+    return device
+
+
+def run(args: argparse.Namespace) -> int:
+    device = start_bench(args)
     print(f"| config | parameters | precision | batch | steps | inference episodes/s | encode {args.batch} prompts (s) "
           f"| one step (s) | encode + {args.steps} steps (s) | known nodes at the end (mean) | peak memory (GiB) |")
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")

@@ -33,9 +33,8 @@ from vpnav.bench.infer import (
     bench_model,
     best_time,
     configs_of,
-    machine_line,
     measure_inference,
-    resolve_device,
+    start_bench,
     uses_bf16,
 )
 from vpnav.bench.infer import add_arguments as add_inference_arguments
@@ -103,10 +102,7 @@ def _verdict(value: float, reference: float, share: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    device = resolve_device(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    print(machine_line(device))
+    device = start_bench(args)
     started = time.perf_counter()
     results = []
     print("| config | parameters | precision | batch | steps | training episodes/s | iteration (s) "
