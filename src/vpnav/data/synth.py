@@ -13,6 +13,7 @@ interrupted build resumes with the scans still missing; the merged files are rew
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import multiprocessing as mp
 import os
@@ -76,6 +77,12 @@ def _short(group: str) -> str:
     return {"train": "tr", "val_unseen": "vu", "test": "te", "aug_out": "ao"}[group]
 
 
+@functools.lru_cache(maxsize=2)
+def _encoder(name: str, weights: str | None):
+    """One encoder per worker process, not one per scene (a ViT's weights load once)."""
+    return get_encoder(name, weights)
+
+
 def _build_scene(job: tuple) -> tuple[str, float]:
     """Generate, graph, map and featurise one scan; returns (scan, seconds). Runs in a worker process."""
     out, scan, style, house_seed, cfg_dict = job
@@ -95,7 +102,7 @@ def _build_scene(job: tuple) -> tuple[str, float]:
     save_scene(scene, out / "scenes")
     save_graph(scene.graph, out / "connectivity")
     frame, floors, node2pix = write_scene_maps(scene, out / "maps", mpp=cfg.mpp)
-    encoder = get_encoder(cfg.encoder, cfg.encoder_weights)
+    encoder = _encoder(cfg.encoder, cfg.encoder_weights)
     encode_scene_panoramas(scene, encoder, size=cfg.view_size, out_path=out / "parts" / f"{scan}.h5")
     write_json(out / "parts" / f"{scan}.json",
                {"scan": scan, "style": style, "house_seed": house_seed, "frame": asdict(frame), "floors": floors,
