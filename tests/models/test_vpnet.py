@@ -320,3 +320,18 @@ def test_prompt_memory_select():
         torch.testing.assert_close(model(some, collate_steps([graphs[2], graphs[0]])).fused_logits[:, :5],
                                    model(memory, step).fused_logits[[2, 0], :5], rtol=1e-5, atol=1e-5)
     assert len(some.graph_kv) == model.cfg.graph_layers and some.local_kv[0].shape[0] == 2
+
+
+def test_route_reader_appends_route_tokens_and_reads_logits():
+    model = tiny(route_tokens=3)
+    images, floor_mask, step, _ = batch(model)
+    with torch.no_grad():
+        memory = model.encode_prompts(images, floor_mask)
+        out = model(memory, step)
+    T = (model.cfg.image_size // model.cfg.patch_size) ** 2 + 1
+    assert memory.tokens.shape == (3, 2 * T + 3, model.cfg.hidden)
+    assert memory.route_logits.shape == (3, 3, 9)
+    assert memory.mask[:, -3:].all() and not memory.mask[0, T:2 * T].any()  # episode 0 has one floor
+    assert memory.select(torch.tensor([1])).route_logits.shape == (1, 3, 9)
+    assert torch.isfinite(out.fused_logits[:, 0]).all()
+    assert tiny().encode_prompts(images, floor_mask).route_logits is None

@@ -19,9 +19,19 @@ from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent, score
-from vpnav.models.vpnet import VPNet
+from vpnav.models.vpnet import ROUTE_END, VPNet
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
-from vpnav.train.loop import Batch, EpisodeSampler, draw_batch, load_train_data, resume_config, train
+from vpnav.train.loop import (
+    IGNORE,
+    Batch,
+    EpisodeSampler,
+    draw_batch,
+    load_train_data,
+    resume_config,
+    route_targets,
+    train,
+)
+from vpnav.world.graph import NavGraph
 
 WORLD = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=1, view_size=16,
              episodes_per_scene={"train": 6, "val_seen": 2, "val_unseen": 6, "test": 0, "aug_in": 8, "aug_out": 4})
@@ -76,7 +86,8 @@ def test_overfits_a_handful_of_episodes(four_episodes, tmp_path):
 
 def test_resume_continues_exactly(world, tmp_path):
     # Dropout, both view augmentations and a second pool exercise every random state a checkpoint keeps.
-    cfg = tiny_config("iters=6", "ckpt_every=3", "val_every=3", "aug_in_ratio=0.5", "model.dropout=0.2")
+    cfg = tiny_config("iters=6", "ckpt_every=3", "val_every=3", "aug_in_ratio=0.5", "model.dropout=0.2",
+                      "model.route_tokens=2", "route_loss_weight=0.5")
     whole = train(cfg, world, tmp_path / "whole", progress=False)
     first = train(cfg, world, tmp_path / "parts", stop_after=3, progress=False)
     assert first.iteration == 3 and len(first.losses) == 3
@@ -169,3 +180,14 @@ def test_train_command_writes_the_run_folder(world, tmp_path, capsys):
     assert "cannot change lr" in capsys.readouterr().err
     assert main(["train", "--data", str(world), "--out", str(tmp_path / "x"), "--set", "model.wide=1"]) == 2
     assert "unknown config key 'model.wide'" in capsys.readouterr().err
+
+
+def test_route_targets_follow_the_prompt_rotation():
+    # Moves +y (up on the map), +x (right), then a climb to another floor; headings in 45-degree bins, 0 = up.
+    graph = NavGraph("s", ["a", "b", "c", "d"], np.array([[0, 0, 1.5], [0, 2, 1.5], [2, 2, 1.5], [2, 3, 4.5]]),
+                     np.full(4, 1.5), np.eye(4, dtype=bool))
+    path = ["a", "b", "c", "d"]
+    assert route_targets(graph, path, 0, 5).tolist() == [0, 2, IGNORE, ROUTE_END, ROUTE_END]
+    assert route_targets(graph, path, 90, 2).tolist() == [6, 0]  # rotated counter-clockwise: up turns left
+    with pytest.raises(VpnavError, match="route_loss_weight"):
+        apply_overrides(preset("small"), ["route_loss_weight=1"]).validate()

@@ -51,6 +51,8 @@ from vpnav.models.vit import LN_EPS, MLP, Attention, TransformerEncoder, ViT, Vi
 POS_DIM = 6  # node position features: sin/cos heading, sin/cos elevation, straight-line and path distance
 ANGLE_DIM = 4  # view direction features: sin/cos heading, sin/cos elevation
 NUM_NAV_TYPES = 2  # 0 = the view leads nowhere, 1 = the view sees a navigable neighbour
+ROUTE_BINS = 8  # route reader classes: the move's direction in the prompt image in 45-degree bins, then ...
+ROUTE_END = ROUTE_BINS  # ... one class for "the route has no move of this index"
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -77,6 +79,8 @@ class VPNetConfig:
     max_floor_positions: int = 8  # size of the order embedding table b_k
     max_steps: int = 100  # size of the step embedding table; later steps share the last entry
     distance_scale: float = 30.0  # metres per unit in distance features (DUET divides by 30 m)
+    route_tokens: int = 0  # learned route queries read from the prompt and appended to it (0 = off, as the paper)
+    route_layers: int = 1  # cross-modal layers of the route reader
 
     @classmethod
     def preset(cls, name: str, **overrides: object) -> VPNetConfig:
@@ -113,15 +117,17 @@ class PromptMemory:
     """Encoded visual prompts of a batch of episodes (computed once per episode), with every cross-modal layer's
     key/value projection of them, so a navigation step never touches the prompt tokens again."""
 
-    tokens: Tensor  # (B, L, H) floor tokens in traversal order, order embeddings added
+    tokens: Tensor  # (B, L, H) floor tokens in traversal order, order embeddings added, then the route tokens
     mask: Tensor  # (B, L) bool, True = a real floor's token
     graph_kv: tuple[Tensor, ...]  # per graph-aware layer: (B, L, 2H) keys and values of the prompt tokens
     local_kv: tuple[Tensor, ...]  # per local layer: (B, L, 2H)
+    route_logits: Tensor | None = None  # (B, R, ROUTE_BINS + 1) the route reader's guess of each move
 
     def select(self, index: Tensor) -> PromptMemory:
         """The episodes at ``index`` (a (B',) long tensor), e.g. those still running."""
+        route = None if self.route_logits is None else self.route_logits[index]
         return PromptMemory(self.tokens[index], self.mask[index], tuple(kv[index] for kv in self.graph_kv),
-                            tuple(kv[index] for kv in self.local_kv))
+                            tuple(kv[index] for kv in self.local_kv), route)
 
 
 @dataclass
@@ -310,7 +316,7 @@ class CrossModalLayer(nn.Module):
         self.mlp = MLP(dim, int(dim * mlp_ratio), dropout)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, prompt_kv: Tensor, prompt_mask: Tensor, self_mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, prompt_kv: Tensor, prompt_mask: Tensor, self_mask: Tensor | None) -> Tensor:
         x = x + self.drop(self.cross(self.ln_cross(x), mask=prompt_mask, kv=prompt_kv))  # (B, Q, H) attends L
         x = x + self.drop(self.self_attn(self.ln_self(x), mask=self_mask))  # (B, Q, H)
         return x + self.mlp(self.ln_mlp(x))
@@ -328,7 +334,8 @@ class CrossModalEncoder(nn.Module):
         """Each layer's key/value projection (B, L, 2H) of the prompt tokens (B, L, H)."""
         return tuple(layer.cross.kv(prompt) for layer in self.layers)
 
-    def forward(self, x: Tensor, prompt_kv: Sequence[Tensor], prompt_mask: Tensor, self_mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, prompt_kv: Sequence[Tensor], prompt_mask: Tensor,
+                self_mask: Tensor | None) -> Tensor:
         for layer, kv in zip(self.layers, prompt_kv, strict=True):
             x = layer(x, kv, prompt_mask, self_mask)
         return self.ln_out(x)
@@ -356,6 +363,11 @@ class VPNet(nn.Module):
         # Visual prompt encoder (Eq. 1-2).
         self.vit = ViT(cfg.vit_config())
         self.floor_order = nn.Embedding(cfg.max_floor_positions, H)
+        # Route reader (beyond the paper, off in `paper`): R queries read the floor tokens (R, H) -> route tokens.
+        if cfg.route_tokens > 0:
+            self.route_queries = nn.Parameter(torch.zeros(cfg.route_tokens, H))
+            self.route_reader = CrossModalEncoder(H, cfg.route_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout)
+            self.route_head = nn.Linear(H, ROUTE_BINS + 1)
         # Panoramic view encoder (Eq. 3-4).
         self.view_proj = nn.Linear(cfg.view_feature_dim, H) if cfg.view_feature_dim > 0 else None
         self.view_dir = nn.Linear(ANGLE_DIM, H)
@@ -434,8 +446,17 @@ class VPNet(nn.Module):
         order = self.floor_order.weight[:K].to(real.dtype)  # (K, H): b_k
         tokens = tokens.view(B, K, T, H) + order[None, :, None, :] * floor_mask[:, :, None, None]  # Eq. 1
         tokens = tokens.reshape(B, K * T, H)  # Eq. 2
-        return PromptMemory(tokens, floor_mask.repeat_interleave(T, dim=1), self.graph_encoder.project_prompt(tokens),
-                            self.local_encoder.project_prompt(tokens))
+        mask = floor_mask.repeat_interleave(T, dim=1)  # (B, K*T)
+        route_logits = None
+        if self.cfg.route_tokens > 0:
+            queries = self.route_queries.to(tokens.dtype).expand(B, -1, -1)  # (B, R, H)
+            route = self.route_reader(queries, self.route_reader.project_prompt(tokens), mask[:, None, None, :],
+                                      None)  # (B, R, H)
+            route_logits = self.route_head(route)  # (B, R, ROUTE_BINS + 1)
+            tokens = torch.cat([tokens, route], dim=1)  # (B, K*T + R, H)
+            mask = F.pad(mask, (0, self.cfg.route_tokens), value=True)
+        return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens),
+                            self.local_encoder.project_prompt(tokens), route_logits)
 
     # --- stage 2: panoramas (once per visit) ------------------------------------------------------------------
 

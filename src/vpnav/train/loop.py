@@ -36,6 +36,7 @@ import math
 import os
 import random
 import time
+from collections.abc import Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -58,16 +59,18 @@ from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
 from vpnav.fileio import atomic_path, write_json
-from vpnav.models.vpnet import VPNet
+from vpnav.models.vpnet import ROUTE_BINS, ROUTE_END, VPNet
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences
+from vpnav.world.graph import NavGraph
 
 POOLS = ("train", "aug_in", "aug_out")
 RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
-LOG_COLUMNS = ("iteration", "loss", "loss_bc", "loss_dag", "train_sr", "lr", "val_sr", "val_spl", "val_ne",
-               "elapsed_s")
+LOG_COLUMNS = ("iteration", "loss", "loss_bc", "loss_dag", "loss_route", "train_sr", "lr", "val_sr", "val_spl",
+               "val_ne", "elapsed_s")
 IGNORE = -100  # cross-entropy target of a step left out
+FLOOR_CHANGE_M = 1.0  # a move climbing more than this joins two floors (no arrow in the prompt)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -183,6 +186,20 @@ def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int) -> Bat
     return Batch(episodes, [int(r) for r in rotations])
 
 
+def route_targets(graph: NavGraph, path: Sequence[str], rotation: int, count: int) -> Tensor:
+    """(count,) long labels of the route reader: the direction of move m of ``path`` as it appears in the prompt
+    image rotated counter-clockwise by ``rotation`` degrees (heading in 45-degree bins, 0 = up), ROUTE_END past the
+    last move, IGNORE for a move between floors (no arrow shows it)."""
+    xyz = graph.positions[[graph.idx(v) for v in path]]  # (n, 3)
+    delta = np.diff(xyz, axis=0)[:count]  # (moves, 3)
+    heading = np.arctan2(delta[:, 0], delta[:, 1]) - np.deg2rad(rotation)
+    bins = np.round(heading / (2 * np.pi / ROUTE_BINS)).astype(np.int64) % ROUTE_BINS
+    bins[np.abs(delta[:, 2]) > FLOOR_CHANGE_M] = IGNORE
+    labels = np.full(count, ROUTE_END, np.int64)
+    labels[:len(bins)] = bins
+    return torch.from_numpy(labels)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # One iteration's loss: BC and DAgger rollouts
 # --------------------------------------------------------------------------------------------------------------
@@ -195,11 +212,13 @@ class RolloutLoss(nn.Module):
     iteration, however many steps the rollouts take.
     """
 
-    def __init__(self, vpnet: VPNet, env: DiscreteEnv, branch_loss_weight: float = 0.0):
+    def __init__(self, vpnet: VPNet, env: DiscreteEnv, branch_loss_weight: float = 0.0,
+                 route_loss_weight: float = 0.0):
         super().__init__()
         self.vpnet = vpnet
         self.env = env
         self.branch_loss_weight = branch_loss_weight
+        self.route_loss_weight = route_loss_weight
 
     def forward(self, batch: Batch, bc_weight: float, generator: torch.Generator) -> dict[str, Tensor]:
         B = len(batch.episodes)
@@ -237,11 +256,18 @@ class RolloutLoss(nn.Module):
         losses = {mode: slot_loss[k * B:(k + 1) * B].sum() / B for k, mode in enumerate(modes)}
         loss = sum(weight * losses[mode] for mode, weight in (("bc", bc_weight), ("dag", 1.0 - bc_weight))
                    if mode in losses)
+        absent = slot_loss.new_tensor(math.nan)  # a loss this iteration did not compute (logged as empty)
+        route_loss = absent
+        if self.route_loss_weight > 0:
+            targets = torch.stack([route_targets(self.env.graphs[e.scan], e.path, r, self.vpnet.cfg.route_tokens)
+                                   for e, r in zip(batch.episodes, batch.rotations, strict=True)]).to(device)
+            logits = navigator.prompt.route_logits[:B].float()  # (B, R, ROUTE_BINS + 1)
+            route_loss = F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=IGNORE)
+            loss = loss + self.route_loss_weight * route_loss
         explored = [i for i in range(B * copies) if not teacher[i]]
         success = [env.distance_to_goal(i) < THRESHOLD for i in explored]
-        absent = slot_loss.new_tensor(math.nan)  # a rollout this iteration did not run (logged as empty)
         return {"loss": loss, "loss_bc": losses.get("bc", absent).detach(),
-                "loss_dag": losses.get("dag", absent).detach(),
+                "loss_dag": losses.get("dag", absent).detach(), "loss_route": route_loss.detach(),
                 "train_sr": torch.tensor(100.0 * float(np.mean(success)) if success else math.nan, device=device)}
 
     def _label(self, i: int, step: int, teacher: bool) -> str | None:
@@ -299,8 +325,8 @@ def write_curves(path: Path, rows: list[dict[str, Any]]) -> None:
 
     it = [r["iteration"] for r in rows]
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(11, 4))
-    for key, label in (("loss", "L"), ("loss_bc", "L_BC"), ("loss_dag", "L_DAG")):
-        ax_loss.plot(it, [math.nan if r[key] is None else r[key] for r in rows], label=label)
+    for key, label in (("loss", "L"), ("loss_bc", "L_BC"), ("loss_dag", "L_DAG"), ("loss_route", "L_route")):
+        ax_loss.plot(it, [math.nan if r.get(key) is None else r[key] for r in rows], label=label)
     ax_loss.set(xlabel="iteration", ylabel="loss (sum over steps)", title="training loss")
     ax_loss.legend()
     val = [r for r in rows if r.get("val_sr") is not None]
@@ -499,7 +525,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
 
     env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size),
                       max_steps=cfg.max_steps, compass=cfg.compass, seed=cfg.seed)
-    rollout: nn.Module = RolloutLoss(model, env, cfg.branch_loss_weight)
+    rollout: nn.Module = RolloutLoss(model, env, cfg.branch_loss_weight, cfg.route_loss_weight)
     if ddp.world > 1:
         rollout = nn.parallel.DistributedDataParallel(
             rollout, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None)
@@ -525,7 +551,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
         optimizer.step()
         scheduler.step()
         stats = torch.stack([result["loss"].detach().float(), result["loss_bc"].float(), result["loss_dag"].float(),
-                             result["train_sr"].float()])
+                             result["loss_route"].float(), result["train_sr"].float()])
         window.append(stats)
         losses.append(float(stats[0]))
         done = iteration + 1
@@ -536,7 +562,8 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
             mean = _mean_across_ranks(torch.stack(window).nanmean(0), ddp.world).tolist()
             window = []
             row = {"iteration": done, "loss": _rounded(mean[0], 5), "loss_bc": _rounded(mean[1], 5),
-                   "loss_dag": _rounded(mean[2], 5), "train_sr": _rounded(mean[3], 2),
+                   "loss_dag": _rounded(mean[2], 5), "loss_route": _rounded(mean[3], 5),
+                   "train_sr": _rounded(mean[4], 2),
                    "lr": scheduler.get_last_lr()[0], "val_sr": None, "val_spl": None, "val_ne": None,
                    "elapsed_s": round(elapsed_before + time.perf_counter() - clock, 1)}
             if done % cfg.val_every == 0 or done == cfg.iters:
