@@ -11,6 +11,7 @@ from vpnav.errors import VpnavError
 # Each module defines register(subparsers), adding its subcommand(s) with set_defaults(func=...).
 COMMAND_MODULES = (
     "vpnav.cli.synth",
+    "vpnav.cli.ablate",
     "vpnav.cli.bench",
     "vpnav.cli.demo",
     "vpnav.cli.metrics",

@@ -1,0 +1,49 @@
+"""`vpnav ablate`: the paper's VPNet ablation grid (train and evaluate every setting), written up as a table."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vpnav.cli.args import existing_dir, positive_int
+
+GROUPS = {"view": "view augmentation", "trajectory": "trajectory augmentation", "form": "prompt form",
+          "noise": "noise", "floors": "floor fusion"}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "ablate", help="train and evaluate VPNet over the paper's ablation grid",
+        description="Train VPNet small once per distinct setting of the ablation grid (view augmentation, "
+                    "trajectory augmentation, prompt forms, noise, floor fusion) and evaluate each row's best "
+                    "checkpoint. Writes OUT/runs/, OUT/eval/, OUT/logs/ and the table OUT/ablations.md (with "
+                    "OUT/ablations.json). Finished runs and evaluations are kept, so running it again resumes.")
+    parser.add_argument("--data", type=existing_dir, required=True, help="dataset folder (VPN-Synth layout)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--iters", type=positive_int, default=400, help="iterations per training run (default 400)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override applied to every run, e.g. --set bc_only_iters=250 (repeatable)")
+    parser.add_argument("--groups", default=",".join(GROUPS),
+                        help=f"comma-separated groups to run (default all: {','.join(GROUPS)})")
+    parser.add_argument("--split", default="val_unseen", help="split every row is evaluated on (default val_unseen)")
+    parser.add_argument("--jobs", type=positive_int, default=1, help="runs at the same time (default 1)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vpnav.errors import VpnavError
+    from vpnav.eval.ablations import paper_grid, run_grid
+    from vpnav.train.config import apply_overrides, preset
+
+    chosen = [g.strip() for g in args.groups.split(",") if g.strip()]
+    unknown = sorted(set(chosen) - set(GROUPS))
+    if unknown or not chosen:
+        raise VpnavError(f"unknown group(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(GROUPS)}")
+    if not (args.data / f"R2R_{args.split}.json").is_file():
+        raise VpnavError(f"unknown split {args.split!r}: no {args.data / f'R2R_{args.split}.json'}")
+    rows = [row for row in paper_grid() if row.group in {GROUPS[g] for g in chosen}]
+    for row in rows:  # every run's config must be valid before hours of training start
+        apply_overrides(preset("small"), [*args.overrides, *row.overrides]).validate()
+    table = run_grid(rows, args.data, args.out, args.iters, args.overrides, args.split, args.jobs)
+    print(f"wrote {table}")
+    return 0

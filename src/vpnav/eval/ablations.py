@@ -1,0 +1,150 @@
+"""The paper's VPNet ablations as one grid of `vpnav train` and `vpnav eval` runs, written up as a table.
+
+Every row is a training run (``--set`` overrides on top of a common base) and an evaluation of its best
+checkpoint on one split (with extra `vpnav eval` options for the noise rows). Rows that train the same config
+share one run, so the base run is trained once for all the groups it appears in. Each run and evaluation is an
+ordinary command line, executed as a subprocess (``jobs`` at a time) and skipped when its output exists, so an
+interrupted grid continues where it stopped; the table lists the command of every row.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from vpnav.errors import VpnavError
+from vpnav.fileio import atomic_path
+
+TABLE_KEYS = ("SR", "SPL", "nDTW", "NE")
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """One row: a group of the paper's ablation table, the setting's label, its training overrides, its extra
+    evaluation options."""
+
+    group: str
+    setting: str
+    overrides: tuple[str, ...] = ()
+    eval_options: tuple[str, ...] = ()
+
+    @property
+    def run_name(self) -> str:
+        """The training run's folder: one per distinct override set."""
+        return "base" if not self.overrides else "_".join(o.replace("=", "-").replace(".", "-") for o in
+                                                          sorted(self.overrides))
+
+    @property
+    def eval_name(self) -> str:
+        extra = "_".join(o.strip("-").replace(":", "-") for o in self.eval_options)
+        return self.run_name + (f"__{extra}" if extra else "")
+
+
+def paper_grid() -> list[Ablation]:
+    """The ablations of issue 5 / the paper's tables, relative to the base (both view augmentations, train
+    episodes only, prompt form e, all floors, clean prompts)."""
+    rows = [
+        Ablation("view augmentation", "none", ("prompt_rotation=false", "random_heading=false")),
+        Ablation("view augmentation", "agent heading", ("prompt_rotation=false",)),
+        Ablation("view augmentation", "prompt rotation", ("random_heading=false",)),
+        Ablation("view augmentation", "both"),
+        Ablation("trajectory augmentation", "train only"),
+        Ablation("trajectory augmentation", "+ aug_in", ("aug_in_ratio=0.5",)),
+        Ablation("trajectory augmentation", "+ aug_in + aug_out", ("aug_in_ratio=0.4", "aug_out_ratio=0.2")),
+    ]
+    rows += [Ablation("prompt form", form, (f"prompt_form={form}",), ("--form", form)) for form in "abcd"]
+    rows.append(Ablation("prompt form", "e"))
+    rows += [Ablation("noise", "clean"),
+             Ablation("noise", "salt-and-pepper 0.2", eval_options=("--noise", "salt-pepper:0.2")),
+             Ablation("noise", "first step removed", eval_options=("--noise", "drop-first")),
+             Ablation("floor fusion", "all floors, ordered"),
+             Ablation("floor fusion", "last map only", ("model.max_floors=1",))]
+    return rows
+
+
+def _vpnav(*words: str) -> list[str]:
+    return [sys.executable, "-m", "vpnav", *words]
+
+
+def train_command(row: Ablation, data: Path, out: Path, iters: int, base: Sequence[str]) -> list[str]:
+    words = ["train", "--data", str(data), "--config", "small", "--out", str(out / "runs" / row.run_name),
+             "--iters", str(iters)]
+    for item in (*base, *row.overrides):
+        words += ["--set", item]
+    return words
+
+
+def eval_command(row: Ablation, data: Path, out: Path, split: str, compass: bool, size: int) -> list[str]:
+    words = ["eval", "--data", str(data), "--split", split, "--agent", "vpnet",
+             "--ckpt", str(out / "runs" / row.run_name / "best.pt"), "--size", str(size), "--pictures", "0",
+             "--out", str(out / "eval" / row.eval_name), *row.eval_options]
+    return words + (["--compass"] if compass else [])
+
+
+def _run(words: list[str], log: Path) -> None:
+    """Run `vpnav WORDS` quietly, its output in ``log``; a failure raises VpnavError naming the command."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as handle:
+        done = subprocess.run(_vpnav(*words), stdout=handle, stderr=subprocess.STDOUT,
+                              env={**os.environ, "TQDM_DISABLE": "1"})
+    if done.returncode != 0:
+        raise VpnavError(f"`vpnav {shlex.join(words)}` failed (exit {done.returncode}); see {log}")
+
+
+def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str] = (),
+             split: str = "val_unseen", jobs: int = 1) -> Path:
+    """Train every distinct run, evaluate every row, write OUT/ablations.md and OUT/ablations.json."""
+    runs = {row.run_name: row for row in rows}
+    todo = [r for r in runs.values() if not (out / "runs" / r.run_name / "best.pt").exists()]
+    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(todo), desc="train", unit="run") as bar:
+        for _ in pool.map(lambda r: _run(train_command(r, data, out, iters, base),
+                                         out / "logs" / f"train_{r.run_name}.log"), todo):
+            bar.update()
+
+    def evaluate(row: Ablation) -> None:
+        if not (out / "eval" / row.eval_name / "metrics_per_episode.json").exists():
+            config = json.loads((out / "runs" / row.run_name / "config.json").read_text())
+            _run(eval_command(row, data, out, split, config["compass"], config["model"]["image_size"]),
+                 out / "logs" / f"eval_{row.eval_name}.log")
+
+    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(rows), desc="eval", unit="row") as bar:
+        for _ in pool.map(evaluate, rows):
+            bar.update()
+    return write_table(rows, data, out, iters, base, split)
+
+
+def write_table(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str],
+                split: str) -> Path:
+    from vpnav.eval.metrics import average_metrics
+
+    results = []
+    lines = [f"# VPNet ablations on {split}", "",
+             f"Each run: `vpnav train --config small --iters {iters}` with the base overrides "
+             f"{', '.join(f'`{b}`' for b in base) or '(none)'} and the row's own; evaluated greedily with its "
+             "best checkpoint (best val_unseen SPL during training).", "",
+             "| group | setting | " + " | ".join(TABLE_KEYS) + " | train overrides | eval options |",
+             "|---|---|" + "---:|" * len(TABLE_KEYS) + "---|---|"]
+    for row in rows:
+        per_episode = json.loads((out / "eval" / row.eval_name / "metrics_per_episode.json").read_text())
+        averages = average_metrics(per_episode)
+        results.append({"group": row.group, "setting": row.setting, "overrides": list(row.overrides),
+                        "eval_options": list(row.eval_options), **{k: averages[k] for k in TABLE_KEYS},
+                        "train_command": shlex.join(["vpnav", *train_command(row, data, out, iters, base)])})
+        cells = " | ".join(f"{averages[k]:.2f}" for k in TABLE_KEYS)
+        lines.append(f"| {row.group} | {row.setting} | {cells} | {' '.join(row.overrides) or '-'} | "
+                     f"{' '.join(row.eval_options) or '-'} |")
+    lines += ["", "SR, SPL, nDTW in percent, NE in metres."]
+    for path, text in ((out / "ablations.json", json.dumps(results, indent=1)),
+                       (out / "ablations.md", "\n".join(lines) + "\n")):
+        with atomic_path(path) as tmp:
+            tmp.write_text(text)
+    return out / "ablations.md"

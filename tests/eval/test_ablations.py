@@ -1,0 +1,41 @@
+"""`vpnav ablate`: a two-row grid trains one shared run, evaluates both rows and writes the table."""
+
+import json
+
+from vpnav.cli import main
+from vpnav.data.synth import SynthConfig, build_synth
+from vpnav.eval.ablations import Ablation, paper_grid
+
+WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
+             episodes_per_scene={"train": 4, "val_seen": 0, "val_unseen": 3, "test": 0, "aug_in": 0, "aug_out": 0})
+TINY = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1", "model.pano_layers=1",
+        "model.graph_layers=1", "model.local_layers=1", "batch_size=2", "val_every=2", "val_episodes=2",
+        "bc_only_iters=1", "warmup_iters=0"]
+
+
+def test_grid_rows_share_runs_and_cover_the_paper_groups():
+    rows = paper_grid()
+    assert {r.group for r in rows} == {"view augmentation", "trajectory augmentation", "prompt form", "noise",
+                                       "floor fusion"}
+    assert len({r.run_name for r in rows}) == 11  # the base run serves five rows
+    assert len({r.eval_name for r in rows}) == 13  # plus the two noisy evaluations of the base run
+    assert Ablation("g", "s", ("b=1", "a=2")).run_name == Ablation("g", "t", ("a=2", "b=1")).run_name
+
+
+def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys):
+    world = tmp_path / "world"
+    build_synth(world, SynthConfig(**WORLD), workers=1)
+    out = tmp_path / "ablate"
+    args = ["ablate", "--data", str(world), "--out", str(out), "--iters", "2", "--groups", "noise"]
+    for item in TINY:
+        args += ["--set", item]
+    assert main(args) == 0
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["base"]
+    rows = json.loads((out / "ablations.json").read_text())
+    assert [r["setting"] for r in rows] == ["clean", "salt-and-pepper 0.2", "first step removed"]
+    assert all(0 <= r["SR"] <= 100 for r in rows) and "--iters 2" in rows[0]["train_command"]
+    table = (out / "ablations.md").read_text()
+    assert "| noise | first step removed |" in table and "--noise drop-first" in table
+    assert main(args) == 0  # everything exists: nothing runs again
+    assert main(["ablate", "--data", str(world), "--out", str(out), "--groups", "colour"]) == 2
+    assert "unknown group(s) colour" in capsys.readouterr().err
