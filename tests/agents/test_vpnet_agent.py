@@ -126,8 +126,9 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
     predictions = json.loads((out / "preds.json").read_text())
     assert len(predictions) == 6 and all(len(p["trajectory"]) <= 1 + 15 * 30 for p in predictions)
     assert (out / "metrics.md").is_file()
-    # The same agent twice gives the same trajectories (greedy decoding).
-    env, episodes = make_env(world, size=224)
+    # The same agent twice gives the same trajectories (greedy decoding), with prompts drawn at the size the
+    # checkpoint was trained at (eval's default for vpnet).
+    env, episodes = make_env(world, size=TINY.image_size)
     agent = make_agent("vpnet", env, seed=3, ckpt=ckpt)
     observations = env.reset(episodes)
     agent.reset(observations)

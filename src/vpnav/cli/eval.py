@@ -25,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--compass", action="store_true", help="give the agent its absolute heading")
     parser.add_argument("--noise", help="prompt noise: salt-pepper:P, drop-first or jitter:SIGMA (comma-separated)")
     parser.add_argument("--form", choices=FORM_CHOICES, default="e", help="prompt form (default e: lines only)")
-    parser.add_argument("--size", type=positive_int, default=224, help="prompt image side in pixels (default 224)")
+    parser.add_argument("--size", type=positive_int, help="prompt image side in pixels (default: the size a vpnet "
+                        "checkpoint was trained at, else 224)")
     parser.add_argument("--connectivity", type=existing_dir, help="graphs folder (default DIR/connectivity)")
     parser.add_argument("--episodes", type=existing_file, help="R2R-schema episode file (default DIR/R2R_{split}.json)")
     parser.add_argument("--maps", type=existing_dir, help="LED-layout map folder (default DIR/maps)")
@@ -50,9 +51,19 @@ def command_line(args: argparse.Namespace) -> str:
     return shlex.join(words)
 
 
+def trained_prompt_size(ckpt: Path) -> int:
+    """The prompt image side a VPNet checkpoint was trained at: prompts drawn at that size match training."""
+    from vpnav.train.checkpoint import load_checkpoint
+
+    return load_checkpoint(ckpt)["config"].model.image_size
+
+
 def run(args: argparse.Namespace) -> int:
+    from vpnav.data.prompts import DEFAULT_SIZE
     from vpnav.eval.runner import EvalConfig, evaluate
 
+    if args.size is None:
+        args.size = trained_prompt_size(args.ckpt) if args.agent == "vpnet" and args.ckpt else DEFAULT_SIZE
     options = {"ckpt": args.ckpt} if args.ckpt else {}
     cfg = EvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
                      connectivity=args.connectivity, episodes=args.episodes, maps=args.maps, compass=args.compass,
