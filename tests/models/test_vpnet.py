@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 
 from vpnav.errors import VpnavError
+from vpnav.models.vit import explicit_attention
 from vpnav.models.vpnet import (
     EpisodeGraph,
     NodeFeatureBank,
@@ -335,3 +336,33 @@ def test_route_reader_appends_route_tokens_and_reads_logits():
     assert memory.select(torch.tensor([1])).route_logits.shape == (1, 3, 9)
     assert torch.isfinite(out.fused_logits[:, 0]).all()
     assert tiny().encode_prompts(images, floor_mask).route_logits is None
+
+
+def test_explicit_attention_matches_fused_attention():
+    gen = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 3, n, 8, generator=gen) for n in (5, 7, 7))
+    keep = torch.rand(2, 1, 1, 7, generator=gen) > 0.3
+    keep[..., 0] = True
+    additive = torch.randn(2, 3, 5, 7, generator=gen)
+    for mask in (None, keep, additive):
+        expected = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        assert torch.allclose(explicit_attention(q, k, v, mask), expected, atol=1e-5)
+
+
+def test_gradient_checkpointing_gives_the_same_loss_and_gradients():
+    """With dropout on, so the recomputed forward pass must replay the same dropout masks."""
+    results = []
+    for checkpointed in (False, True):
+        model = tiny(dropout=0.2, grad_checkpoint=checkpointed).train()
+        images, floor_mask, step, _ = batch(model)
+        torch.manual_seed(3)
+        out = model(model.encode_prompts(images, floor_mask), step)
+        loss = F.cross_entropy(out.fused_logits, torch.tensor([1, 4, 2]))
+        loss.backward()
+        results.append((loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (loss_plain, grads_plain), (loss_ckpt, grads_ckpt) = results
+    assert model.vit.encoder.checkpoint and model.graph_encoder.checkpoint
+    assert torch.equal(loss_plain, loss_ckpt)
+    assert grads_plain.keys() == grads_ckpt.keys() and len(grads_plain) > 10
+    for name, grad in grads_plain.items():
+        assert torch.allclose(grad, grads_ckpt[name], atol=1e-6), name

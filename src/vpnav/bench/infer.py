@@ -18,7 +18,7 @@ import os
 import resource
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +31,7 @@ from vpnav.data.prompts import PromptImage
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNet, VPNetConfig
+from vpnav.train.config import TrainConfig, apply_overrides, preset
 from vpnav.world.graph import NavGraph
 
 GRID = (6, 7)
@@ -47,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's choice)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a field of the preset, e.g. --set model.grad_checkpoint=true (repeatable)")
 
 
 # --- the synthetic world ------------------------------------------------------------------------------------
@@ -168,26 +171,27 @@ def resolve_device(device: str | None) -> torch.device:
     return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
 
 
-def bench_model(config: str, device: torch.device, seed: int = 0) -> VPNet:
-    """A freshly initialised VPNet of a preset (weights do not change the timings)."""
-    from vpnav.train.config import preset
-
-    return VPNet(preset(config).model, seed=seed).to(device)
+def bench_config(config: str, overrides: Sequence[str] = ()) -> TrainConfig:
+    """A preset with ``--set`` overrides applied."""
+    return apply_overrides(preset(config), list(overrides))
 
 
-def autocast(config: str, device: torch.device):
-    """The precision a preset trains and evaluates in on ``device`` (bf16 autocast or full precision)."""
-    from vpnav.train.config import preset
+def bench_model(cfg: TrainConfig, device: torch.device, seed: int = 0) -> VPNet:
+    """A freshly initialised VPNet of a config (weights do not change the timings)."""
+    return VPNet(cfg.model, seed=seed).to(device)
+
+
+def autocast(cfg: TrainConfig, device: torch.device):
+    """The precision a config trains and evaluates in on ``device`` (bf16 autocast or full precision)."""
     from vpnav.train.loop import autocast_for
 
-    return autocast_for(device, preset(config).amp)
+    return autocast_for(device, cfg.amp)
 
 
-def uses_bf16(config: str, device: torch.device) -> bool:
-    from vpnav.train.config import preset
+def uses_bf16(cfg: TrainConfig, device: torch.device) -> bool:
     from vpnav.train.loop import bf16_is_fast
 
-    return preset(config).amp and bf16_is_fast(device)
+    return cfg.amp and bf16_is_fast(device)
 
 
 def rollout_no_grad(navigator: Navigator, env: DiscreteEnv, episodes: list[Episode],
@@ -213,9 +217,10 @@ def rollout_no_grad(navigator: Navigator, env: DiscreteEnv, episodes: list[Episo
 
 
 def measure_inference(config: str, batch: int, steps: int, repeats: int, device: torch.device,
-                      seed: int = 0) -> dict[str, float]:
+                      seed: int = 0, overrides: Sequence[str] = ()) -> dict[str, float]:
     """Inference numbers of one preset: episodes/s, prompt encoding, step and episode times, peak memory."""
-    model = bench_model(config, device, seed).eval()
+    train_cfg = bench_config(config, overrides)
+    model = bench_model(train_cfg, device, seed).eval()
     cfg: VPNetConfig = model.cfg
     world = SyntheticWorld(cfg.view_feature_dim, cfg.image_size, seed)
     env = world.env(max_steps=steps)
@@ -226,14 +231,14 @@ def measure_inference(config: str, batch: int, steps: int, repeats: int, device:
     images, floor_mask = images.to(device), torch.ones(batch, 1, dtype=torch.bool, device=device)
 
     def encode() -> None:
-        with torch.inference_mode(), autocast(config, device):
+        with torch.inference_mode(), autocast(train_cfg, device):
             model.encode_prompts(images, floor_mask)
 
     step_times: list[float] = []
 
     def episode() -> None:
         step_times.clear()
-        with autocast(config, device):
+        with autocast(train_cfg, device):
             rollout_no_grad(navigator, env, episodes, step_times.append)
 
     with PeakMemory(device) as memory:
@@ -243,7 +248,7 @@ def measure_inference(config: str, batch: int, steps: int, repeats: int, device:
             "episodes_per_s": batch / episode_s, "encode_s": encode_s, "step_s": float(np.mean(step_times)),
             "episode_s": episode_s, "peak_gib": memory.peak_bytes / GIB,
             "nodes": float(np.mean([len(m) for m in navigator.memories])),
-            "precision": "bf16" if uses_bf16(config, device) else "fp32"}
+            "precision": "bf16" if uses_bf16(train_cfg, device) else "fp32"}
 
 
 def configs_of(choice: str) -> list[str]:
@@ -271,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
           f"| one step (s) | encode + {args.steps} steps (s) | known nodes at the end (mean) | peak memory (GiB) |")
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for config in configs_of(args.config):
-        r = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed)
+        r = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed, args.overrides)
         print(f"| {config} | {r['parameters'] / 1e6:.1f} M | {r['precision']} | {r['batch']} | {r['steps']} "
               f"| {r['episodes_per_s']:.2f} | {r['encode_s']:.3f} | {r['step_s']:.3f} | {r['episode_s']:.3f} "
               f"| {r['nodes']:.1f} | {r['peak_gib']:.2f} |", flush=True)

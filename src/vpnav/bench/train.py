@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -30,6 +31,7 @@ from vpnav.bench.infer import (
     PeakMemory,
     SyntheticWorld,
     autocast,
+    bench_config,
     bench_model,
     best_time,
     configs_of,
@@ -38,7 +40,6 @@ from vpnav.bench.infer import (
     uses_bf16,
 )
 from vpnav.bench.infer import add_arguments as add_inference_arguments
-from vpnav.train.config import preset
 from vpnav.train.loop import Batch, RolloutLoss, make_optimizer
 
 REFERENCE = {"encode_s": 1.38, "step_s": 0.37, "episode_s": 3.86, "bc_iteration_s": 13.7, "bc_peak_gib": 7.5}
@@ -61,10 +62,10 @@ def matmul_flops_per_s(device: torch.device, side: int = 2048, repeats: int = 5,
 
 
 def measure_training(config: str, batch: int, steps: int, repeats: int, device: torch.device, seed: int = 0,
-                     matmul_side: int = 2048) -> dict[str, float]:
+                     matmul_side: int = 2048, overrides: Sequence[str] = ()) -> dict[str, float]:
     """Training numbers of one preset (see the module docstring)."""
-    cfg = preset(config)
-    model = bench_model(config, device, seed).train()
+    cfg = bench_config(config, overrides)
+    model = bench_model(cfg, device, seed).train()
     world = SyntheticWorld(model.cfg.view_feature_dim, model.cfg.image_size, seed)
     loss_module = RolloutLoss(model, world.env(max_steps=steps), cfg.branch_loss_weight)
     optimizer, _ = make_optimizer(model, cfg)
@@ -72,7 +73,7 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     generator = torch.Generator().manual_seed(seed)
 
     def iteration(bc_weight: float) -> None:
-        with autocast(config, device):
+        with autocast(cfg, device):
             loss = loss_module(Batch(episodes, [0] * batch), bc_weight, generator)["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -86,7 +87,7 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     with counter:
         iteration(cfg.bc_weight)
     flops = float(counter.get_total_flops())
-    bf16 = uses_bf16(config, device)
+    bf16 = uses_bf16(cfg, device)
     fp32_rate = matmul_flops_per_s(device, matmul_side)
     peak_rate = matmul_flops_per_s(device, matmul_side, dtype=torch.bfloat16) if bf16 else fp32_rate
     return {"config": config, "parameters": model.num_parameters(), "precision": "bf16" if bf16 else "fp32",
@@ -110,8 +111,9 @@ def run(args: argparse.Namespace) -> int:
           "| fraction of that |")
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for config in configs_of(args.config):
-        t = measure_training(config, args.batch, args.steps, args.repeats, device, args.seed, args.matmul)
-        i = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed)
+        t = measure_training(config, args.batch, args.steps, args.repeats, device, args.seed, args.matmul,
+                             args.overrides)
+        i = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed, args.overrides)
         results.append((t, i))
         print(f"| {config} | {t['parameters'] / 1e6:.1f} M | {t['precision']} | {t['batch']} | {t['steps']} "
               f"| {t['episodes_per_s']:.2f} | {t['iteration_s']:.3f} | {t['peak_gib']:.2f} | {t['gflop']:.1f} "

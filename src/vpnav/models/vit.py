@@ -1,18 +1,22 @@
 """Transformer building blocks and a plain-torch Vision Transformer (pre-norm, the layout of HF's ViTModel).
 
 Shapes: B batch, L query tokens, S context tokens, D width, h heads, d = D / h per-head width.
-All attention goes through torch.nn.functional.scaled_dot_product_attention (fused kernels on CPU and GPU).
+Attention goes through torch.nn.functional.scaled_dot_product_attention (fused kernels), except on a CPU while
+autograd records: there the fused CPU kernel's backward and its dropout fallback are several times slower than
+the two batched matmuls and a softmax of ``explicit_attention`` at VPNet's sequence lengths (37 to 197 tokens).
 The ViT keeps the parameter layout of ``transformers.ViTModel`` closely enough that
 ``load_hf_vit_state`` can copy a Hugging Face checkpoint (e.g. google/vit-base-patch16-224-in21k) into it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 LN_EPS = 1e-6
 
@@ -46,8 +50,31 @@ class Attention(nn.Module):
         k, v = kv.view(B, S, 2, h, D // h).permute(2, 0, 3, 1, 4)  # 2 x (B, h, S, d)
         if mask is not None and mask.dtype != torch.bool:
             mask = mask.to(q.dtype)  # SDPA wants an additive mask in the query's dtype (bf16 under autocast)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        dropout = self.dropout if self.training else 0.0
+        if q.device.type == "cpu" and torch.is_grad_enabled():
+            out = explicit_attention(q, k, v, mask, dropout)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
         return self.proj(out.transpose(1, 2).reshape(B, L, D))  # (B, L, D)
+
+
+def run_layer(layer: nn.Module, checkpointed: bool, *args: Tensor | None) -> Tensor:
+    """``layer(*args)``; with ``checkpointed`` while autograd records, under gradient checkpointing: the layer's
+    activations are recomputed in the backward pass instead of kept (same dropout masks and autocast, so the
+    same loss and gradients, for about one more forward pass of the layer)."""
+    if checkpointed and torch.is_grad_enabled():
+        return checkpoint(layer, *args, use_reentrant=False)
+    return layer(*args)
+
+
+def explicit_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None, dropout: float = 0.0) -> Tensor:
+    """softmax(q k^T / sqrt(d) + mask) v with SDPA's arguments ((B, h, L, d) queries, (B, h, S, d) keys and
+    values, a bool or additive mask broadcastable to (B, h, L, S), dropout on the weights); the softmax in fp32."""
+    scores = (q * (1.0 / math.sqrt(q.shape[-1]))) @ k.transpose(-2, -1)  # (B, h, L, S)
+    if mask is not None:
+        scores = scores.masked_fill(~mask, -math.inf) if mask.dtype == torch.bool else scores + mask
+    weights = F.dropout(scores.float().softmax(-1).to(v.dtype), dropout)
+    return weights @ v
 
 
 class MLP(nn.Module):
@@ -80,16 +107,19 @@ class TransformerBlock(nn.Module):
 
 
 class TransformerEncoder(nn.Module):
-    """A stack of pre-norm blocks with a final LayerNorm."""
+    """A stack of pre-norm blocks with a final LayerNorm; ``checkpoint``: each block under gradient
+    checkpointing (see run_layer)."""
 
-    def __init__(self, dim: int, n_layers: int, n_heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+    def __init__(self, dim: int, n_layers: int, n_heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0,
+                 checkpoint: bool = False):
         super().__init__()
         self.blocks = nn.ModuleList(TransformerBlock(dim, n_heads, mlp_ratio, dropout) for _ in range(n_layers))
         self.ln_out = nn.LayerNorm(dim, eps=LN_EPS)
+        self.checkpoint = checkpoint
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
         for block in self.blocks:
-            x = block(x, mask)
+            x = run_layer(block, self.checkpoint, x, mask)
         return self.ln_out(x)
 
 
@@ -102,6 +132,7 @@ class ViTConfig:
     n_heads: int = 12
     mlp_ratio: float = 4.0
     dropout: float = 0.0
+    grad_checkpoint: bool = False  # gradient checkpointing of every block (memory for compute)
 
     @property
     def n_tokens(self) -> int:
@@ -126,7 +157,8 @@ class ViT(nn.Module):
         self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, cfg.n_tokens, cfg.dim))
         self.drop = nn.Dropout(cfg.dropout)
-        self.encoder = TransformerEncoder(cfg.dim, cfg.n_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout)
+        self.encoder = TransformerEncoder(cfg.dim, cfg.n_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
+                                          cfg.grad_checkpoint)
 
     def forward(self, images: Tensor) -> Tensor:
         M, _, S, _ = images.shape

@@ -46,7 +46,7 @@ from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
 from vpnav.errors import VpnavError
-from vpnav.models.vit import LN_EPS, MLP, Attention, TransformerEncoder, ViT, ViTConfig, load_hf_vit_state
+from vpnav.models.vit import LN_EPS, MLP, Attention, TransformerEncoder, ViT, ViTConfig, load_hf_vit_state, run_layer
 
 POS_DIM = 6  # node position features: sin/cos heading, sin/cos elevation, straight-line and path distance
 ANGLE_DIM = 4  # view direction features: sin/cos heading, sin/cos elevation
@@ -81,6 +81,7 @@ class VPNetConfig:
     distance_scale: float = 30.0  # metres per unit in distance features (DUET divides by 30 m)
     route_tokens: int = 0  # learned route queries read from the prompt and appended to it (0 = off, as the paper)
     route_layers: int = 1  # cross-modal layers of the route reader
+    grad_checkpoint: bool = False  # gradient checkpointing of the ViT, panorama and cross-modal layers (less memory)
 
     @classmethod
     def preset(cls, name: str, **overrides: object) -> VPNetConfig:
@@ -95,7 +96,7 @@ class VPNetConfig:
 
     def vit_config(self) -> ViTConfig:
         return ViTConfig(self.image_size, self.patch_size, self.hidden, self.prompt_layers, self.n_heads,
-                         self.mlp_ratio, self.dropout)
+                         self.mlp_ratio, self.dropout, self.grad_checkpoint)
 
 
 PRESETS: dict[str, VPNetConfig] = {
@@ -323,12 +324,15 @@ class CrossModalLayer(nn.Module):
 
 
 class CrossModalEncoder(nn.Module):
-    """A stack of CrossModalLayers with a final LayerNorm."""
+    """A stack of CrossModalLayers with a final LayerNorm; ``checkpoint``: each layer under gradient checkpointing
+    (vpnav.models.vit.run_layer)."""
 
-    def __init__(self, dim: int, n_layers: int, n_heads: int, mlp_ratio: float, dropout: float):
+    def __init__(self, dim: int, n_layers: int, n_heads: int, mlp_ratio: float, dropout: float,
+                 checkpoint: bool = False):
         super().__init__()
         self.layers = nn.ModuleList(CrossModalLayer(dim, n_heads, mlp_ratio, dropout) for _ in range(n_layers))
         self.ln_out = nn.LayerNorm(dim, eps=LN_EPS)
+        self.checkpoint = checkpoint
 
     def project_prompt(self, prompt: Tensor) -> tuple[Tensor, ...]:
         """Each layer's key/value projection (B, L, 2H) of the prompt tokens (B, L, H)."""
@@ -337,7 +341,7 @@ class CrossModalEncoder(nn.Module):
     def forward(self, x: Tensor, prompt_kv: Sequence[Tensor], prompt_mask: Tensor,
                 self_mask: Tensor | None) -> Tensor:
         for layer, kv in zip(self.layers, prompt_kv, strict=True):
-            x = layer(x, kv, prompt_mask, self_mask)
+            x = run_layer(layer, self.checkpoint, x, kv, prompt_mask, self_mask)
         return self.ln_out(x)
 
 
@@ -374,17 +378,20 @@ class VPNet(nn.Module):
         self.nav_type = nn.Embedding(NUM_NAV_TYPES, H)
         self.ln_view = nn.LayerNorm(H, eps=LN_EPS)
         self.drop_view = nn.Dropout(cfg.dropout)
-        self.pano_encoder = TransformerEncoder(H, cfg.pano_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout)
+        self.pano_encoder = TransformerEncoder(H, cfg.pano_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
+                                               cfg.grad_checkpoint)
         # Node embeddings (Eq. 5) and the graph-aware cross-modal encoder (Eq. 6-8).
         self.stop_node = nn.Parameter(torch.zeros(H))
         self.step_embed = nn.Embedding(cfg.max_steps, H)
         self.node_pos = nn.Sequential(nn.Linear(POS_DIM, H), nn.LayerNorm(H, eps=LN_EPS))
         self.graph_dist = nn.Linear(1, cfg.n_heads)  # E W_d: an affine function of the distance per head
-        self.graph_encoder = CrossModalEncoder(H, cfg.graph_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout)
+        self.graph_encoder = CrossModalEncoder(H, cfg.graph_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
+                                               cfg.grad_checkpoint)
         self.global_head = ScoreHead(H)
         # Local branch and dynamic fusion (Eq. 11-12).
         self.stop_view = nn.Parameter(torch.zeros(H))
-        self.local_encoder = CrossModalEncoder(H, cfg.local_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout)
+        self.local_encoder = CrossModalEncoder(H, cfg.local_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
+                                               cfg.grad_checkpoint)
         self.local_head = ScoreHead(H)
         self.fuse_head = ScoreHead(H, in_dim=2 * H)
         pos_scale = torch.tensor([1.0] * ANGLE_DIM + [1.0 / cfg.distance_scale] * (POS_DIM - ANGLE_DIM))

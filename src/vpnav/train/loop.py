@@ -65,7 +65,8 @@ from vpnav.train.config import TrainConfig, apply_overrides, config_differences
 from vpnav.world.graph import NavGraph
 
 POOLS = ("train", "aug_in", "aug_out")
-RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads")
+RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads",
+                  "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
 LOG_COLUMNS = ("iteration", "loss", "loss_bc", "loss_dag", "loss_route", "train_sr", "lr", "val_sr", "val_spl",
                "val_ne", "elapsed_s")
