@@ -163,3 +163,20 @@ def test_with_the_compass_the_inputs_are_allocentric(world, compass):
         torch.testing.assert_close(logits[0], logits[1], rtol=1e-4, atol=1e-4)
     else:
         assert not torch.allclose(logits[0], logits[1], atol=1e-3)
+
+
+def test_an_agent_with_bf16_weights_runs_under_autocast_and_agrees_with_fp32(world):
+    env, episodes = make_env(world)
+    model = VPNet(TINY, seed=1).eval()
+    scores = {}
+    for name, weights in (("fp32", model), ("bf16", VPNet(TINY, seed=1).to(torch.bfloat16))):
+        agent = VPNetAgent(weights)
+        observations = env.reset(episodes[:4])
+        agent.reset(observations)
+        with agent._no_grad():
+            scores[name] = agent.navigator.step(observations, [0, 1, 2, 3]).fused_logits.float()
+        assert agent.bf16 == (name == "bf16")
+        assert all(action.is_stop or action.viewpoint for action in agent.act(observations))
+    finite = torch.isfinite(scores["fp32"])
+    assert torch.equal(finite, torch.isfinite(scores["bf16"]))
+    assert torch.allclose(scores["bf16"][finite], scores["fp32"][finite], atol=0.1, rtol=0.05)

@@ -352,8 +352,8 @@ def test_explicit_attention_matches_fused_attention():
 def test_gradient_checkpointing_gives_the_same_loss_and_gradients():
     """With dropout on, so the recomputed forward pass must replay the same dropout masks."""
     results = []
-    for checkpointed in (False, True):
-        model = tiny(dropout=0.2, grad_checkpoint=checkpointed).train()
+    for checkpointed in ("none", "all"):
+        model = tiny(dropout=0.2, prompt_dropout=0.2, grad_checkpoint=checkpointed).train()
         images, floor_mask, step, _ = batch(model)
         torch.manual_seed(3)
         out = model(model.encode_prompts(images, floor_mask), step)
@@ -362,6 +362,10 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients():
         results.append((loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
     (loss_plain, grads_plain), (loss_ckpt, grads_ckpt) = results
     assert model.vit.encoder.checkpoint and model.graph_encoder.checkpoint
+    prompt_only = tiny(grad_checkpoint="prompt")
+    assert prompt_only.vit.encoder.checkpoint and not prompt_only.local_encoder.checkpoint
+    with pytest.raises(VpnavError, match="grad_checkpoint"):
+        VPNetConfig.preset("small", grad_checkpoint="yes")
     assert torch.equal(loss_plain, loss_ckpt)
     assert grads_plain.keys() == grads_ckpt.keys() and len(grads_plain) > 10
     for name, grad in grads_plain.items():

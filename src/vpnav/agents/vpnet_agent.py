@@ -19,6 +19,7 @@ is the factory the agent registry names ("vpnet"), loading a checkpoint written 
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -210,21 +211,30 @@ class Navigator:
 
 
 class VPNetAgent:
-    """Greedy VPNet: each step the action with the highest fused score (stop or a known unvisited node)."""
+    """Greedy VPNet: each step the action with the highest fused score (stop or a known unvisited node). A model
+    whose weights are bf16 runs under bf16 autocast (its inputs stay fp32; layer norms and softmaxes run in fp32)."""
 
     def __init__(self, model: VPNet, device: torch.device | str = "cpu"):
         self.model = model.eval()
         self.navigator = Navigator(model, device)
+        self.bf16 = model.stop_node.dtype == torch.bfloat16
+
+    def _no_grad(self) -> contextlib.AbstractContextManager:
+        stack = contextlib.ExitStack()
+        stack.enter_context(torch.no_grad())
+        if self.bf16:
+            stack.enter_context(torch.autocast(self.navigator.device.type, dtype=torch.bfloat16))
+        return stack
 
     def reset(self, observations: list[Observation]) -> None:
-        with torch.inference_mode():
+        with self._no_grad():
             self.navigator.start(observations)
 
     def act(self, observations: list[Observation]) -> list[Action]:
         actions = [Action.stop()] * len(observations)
         active = [i for i, obs in enumerate(observations) if not obs.done]
         if active:
-            with torch.inference_mode():
+            with self._no_grad():
                 choices = self.navigator.step(observations, active).fused_logits.argmax(-1).tolist()
             for i, choice in zip(active, choices, strict=True):
                 actions[i] = self.navigator.action(i, choice)
@@ -237,9 +247,12 @@ def vpnet_agent(env: DiscreteEnv, seed: int = 0, ckpt: str | os.PathLike | None 
 
     The agent is deterministic (greedy), so ``seed`` changes nothing; it is accepted as every agent's option.
     """
-    from vpnav.train.checkpoint import load_model  # the training package imports this module
+    from vpnav.train.checkpoint import load_trained  # the training package imports this module
+    from vpnav.train.loop import bf16_is_fast
 
     if ckpt is None:
         raise VpnavError("the vpnet agent needs a checkpoint: pass --ckpt RUN/best.pt")
-    model = load_model(Path(ckpt), device=device)
+    model, cfg = load_trained(Path(ckpt), device=device)
+    if cfg.amp and bf16_is_fast(torch.device(device)):
+        model = model.to(torch.bfloat16)  # as it was trained: bf16 matmuls, without a cast of every weight per step
     return VPNetAgent(model, device)

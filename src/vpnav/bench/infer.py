@@ -8,7 +8,8 @@ so exactly ``--steps`` model steps; the known graph grows to about 25 nodes) wit
 
 Also printed for every config: the time to encode ``--batch`` single-floor prompts, the mean time of one
 navigation step and prompt encoding plus ``--steps`` steps, the quantities of the issue's reference
-comparison (issue 5: 1.38 s, 0.37 s and 3.86 s for `paper` at batch 10 on a 2-core CPU).
+comparison (issue 5: 1.38 s, 0.37 s and 3.86 s for `paper` at batch 10 on a 2-core CPU). A preset that trains
+in bf16 (where bf16 is fast) is run with bf16 weights under autocast, as the VPNet agent runs its checkpoints.
 """
 
 from __future__ import annotations
@@ -221,6 +222,8 @@ def measure_inference(config: str, batch: int, steps: int, repeats: int, device:
     """Inference numbers of one preset: episodes/s, prompt encoding, step and episode times, peak memory."""
     train_cfg = bench_config(config, overrides)
     model = bench_model(train_cfg, device, seed).eval()
+    if uses_bf16(train_cfg, device):
+        model = model.to(torch.bfloat16)  # as the VPNet agent runs a checkpoint trained in bf16
     cfg: VPNetConfig = model.cfg
     world = SyntheticWorld(cfg.view_feature_dim, cfg.image_size, seed)
     env = world.env(max_steps=steps)

@@ -48,6 +48,7 @@ from torch.nn.utils.rnn import pad_sequence
 from vpnav.errors import VpnavError
 from vpnav.models.vit import LN_EPS, MLP, Attention, TransformerEncoder, ViT, ViTConfig, load_hf_vit_state, run_layer
 
+CHECKPOINTING = ("none", "prompt", "all")  # VPNetConfig.grad_checkpoint: which encoders recompute in backward
 POS_DIM = 6  # node position features: sin/cos heading, sin/cos elevation, straight-line and path distance
 ANGLE_DIM = 4  # view direction features: sin/cos heading, sin/cos elevation
 NUM_NAV_TYPES = 2  # 0 = the view leads nowhere, 1 = the view sees a navigable neighbour
@@ -67,7 +68,8 @@ class VPNetConfig:
     hidden: int = 768  # width of every encoder (the paper uses 768 throughout)
     n_heads: int = 12
     mlp_ratio: float = 4.0
-    dropout: float = 0.1
+    dropout: float = 0.1  # in the panorama, cross-modal and head layers (DUET's 0.1)
+    prompt_dropout: float = 0.0  # inside the prompt ViT (0, as the config of google/vit-base-patch16-224-in21k)
     image_size: int = 224  # prompt images are S x S
     patch_size: int = 16
     prompt_layers: int = 12  # visual prompt encoder (ViT)
@@ -81,7 +83,7 @@ class VPNetConfig:
     distance_scale: float = 30.0  # metres per unit in distance features (DUET divides by 30 m)
     route_tokens: int = 0  # learned route queries read from the prompt and appended to it (0 = off, as the paper)
     route_layers: int = 1  # cross-modal layers of the route reader
-    grad_checkpoint: bool = False  # gradient checkpointing of the ViT, panorama and cross-modal layers (less memory)
+    grad_checkpoint: str = "none"  # gradient checkpointing: "none", "prompt" (the ViT) or "all" (every encoder)
 
     @classmethod
     def preset(cls, name: str, **overrides: object) -> VPNetConfig:
@@ -94,9 +96,13 @@ class VPNetConfig:
             raise VpnavError(f"unknown VPNet config field(s) {', '.join(unknown)}")
         return replace(PRESETS[name], **overrides)
 
+    def __post_init__(self) -> None:
+        if self.grad_checkpoint not in CHECKPOINTING:
+            raise VpnavError(f"grad_checkpoint must be one of {', '.join(CHECKPOINTING)}, not {self.grad_checkpoint!r}")
+
     def vit_config(self) -> ViTConfig:
         return ViTConfig(self.image_size, self.patch_size, self.hidden, self.prompt_layers, self.n_heads,
-                         self.mlp_ratio, self.dropout, self.grad_checkpoint)
+                         self.mlp_ratio, self.prompt_dropout, self.grad_checkpoint != "none")
 
 
 PRESETS: dict[str, VPNetConfig] = {
@@ -378,20 +384,21 @@ class VPNet(nn.Module):
         self.nav_type = nn.Embedding(NUM_NAV_TYPES, H)
         self.ln_view = nn.LayerNorm(H, eps=LN_EPS)
         self.drop_view = nn.Dropout(cfg.dropout)
+        checkpointed = cfg.grad_checkpoint == "all"
         self.pano_encoder = TransformerEncoder(H, cfg.pano_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
-                                               cfg.grad_checkpoint)
+                                               checkpointed)
         # Node embeddings (Eq. 5) and the graph-aware cross-modal encoder (Eq. 6-8).
         self.stop_node = nn.Parameter(torch.zeros(H))
         self.step_embed = nn.Embedding(cfg.max_steps, H)
         self.node_pos = nn.Sequential(nn.Linear(POS_DIM, H), nn.LayerNorm(H, eps=LN_EPS))
         self.graph_dist = nn.Linear(1, cfg.n_heads)  # E W_d: an affine function of the distance per head
         self.graph_encoder = CrossModalEncoder(H, cfg.graph_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
-                                               cfg.grad_checkpoint)
+                                               checkpointed)
         self.global_head = ScoreHead(H)
         # Local branch and dynamic fusion (Eq. 11-12).
         self.stop_view = nn.Parameter(torch.zeros(H))
         self.local_encoder = CrossModalEncoder(H, cfg.local_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
-                                               cfg.grad_checkpoint)
+                                               checkpointed)
         self.local_head = ScoreHead(H)
         self.fuse_head = ScoreHead(H, in_dim=2 * H)
         pos_scale = torch.tensor([1.0] * ANGLE_DIM + [1.0 / cfg.distance_scale] * (POS_DIM - ANGLE_DIM))

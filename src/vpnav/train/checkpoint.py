@@ -81,10 +81,15 @@ def load_weights(model: VPNet, state: dict[str, Any], path: str | os.PathLike) -
         raise VpnavError(f"checkpoint {path}: the weights do not fit the model ({first_line})") from None
 
 
-def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> VPNet:
-    """The VPNet of a checkpoint (its own config), in eval mode on ``device``."""
+def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[VPNet, TrainConfig]:
+    """The VPNet of a checkpoint, in eval mode on ``device``, and the training config it was trained with."""
     state = load_checkpoint(path, device="cpu")
     cfg: VPNetConfig = state["config"].model
     model = VPNet(cfg)
     load_weights(model, state, path)
-    return model.to(device).eval()
+    return model.to(device).eval(), state["config"]
+
+
+def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> VPNet:
+    """The VPNet of a checkpoint (its own config), in eval mode on ``device``."""
+    return load_trained(path, device)[0]
