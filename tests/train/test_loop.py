@@ -191,3 +191,18 @@ def test_route_targets_follow_the_prompt_rotation():
     assert route_targets(graph, path, 90, 2).tolist() == [6, 0]  # rotated counter-clockwise: up turns left
     with pytest.raises(VpnavError, match="route_loss_weight"):
         apply_overrides(preset("small"), ["route_loss_weight=1"]).validate()
+
+
+def test_the_prompt_encoder_starts_from_local_vit_weights(world, tmp_path):
+    transformers = pytest.importorskip("transformers")
+    hf_cfg = transformers.ViTConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=128,
+                                    image_size=32, patch_size=16, hidden_act="gelu", layer_norm_eps=1e-6)
+    torch.manual_seed(1)
+    transformers.ViTModel(hf_cfg, add_pooling_layer=False).save_pretrained(tmp_path / "vit")
+    hf_state = transformers.ViTModel.from_pretrained(str(tmp_path / "vit"), add_pooling_layer=False).state_dict()
+    cfg = tiny_config(f"prompt_weights={tmp_path / 'vit'}", "model.mlp_ratio=4")
+    model = train(cfg, world, tmp_path / "run", stop_after=0, progress=False).model
+    assert torch.equal(model.vit.pos_embed.detach(), hf_state["embeddings.position_embeddings"])
+    with pytest.raises(VpnavError, match="no ViT checkpoint"):
+        train(tiny_config(f"prompt_weights={tmp_path / 'none'}"), world, tmp_path / "run2", stop_after=0,
+              progress=False)

@@ -52,6 +52,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1  # torch CPU threads per process (0 = torch default); 1 is fastest for small models
     amp: bool = True  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.train.loop.bf16_is_fast)
+    prompt_weights: str | None = None  # local Hugging Face ViT folder the prompt encoder starts from (paper: ViT-B/16)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -59,7 +59,7 @@ from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
 from vpnav.fileio import atomic_path, write_json
-from vpnav.models.vpnet import ROUTE_BINS, ROUTE_END, VPNet
+from vpnav.models.vpnet import ROUTE_BINS, ROUTE_END, VPNet, load_pretrained_vit
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences
 from vpnav.world.graph import NavGraph
@@ -501,7 +501,10 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
     elif last_path.exists():
         raise VpnavError(f"{out} already holds a run (last.pt): pass --resume to continue it or choose a new --out")
 
-    model = VPNet(cfg.model, seed=cfg.seed).to(ddp.device).train()
+    model = VPNet(cfg.model, seed=cfg.seed)
+    if cfg.prompt_weights and state is None:
+        load_pretrained_vit(model, cfg.prompt_weights)
+    model = model.to(ddp.device).train()
     optimizer, scheduler = make_optimizer(model, cfg)
     sampler = EpisodeSampler(data.pools, {"train": 1.0 - cfg.aug_in_ratio - cfg.aug_out_ratio,
                                           "aug_in": cfg.aug_in_ratio, "aug_out": cfg.aug_out_ratio}, cfg.seed)
