@@ -21,8 +21,10 @@ WORLD = dict(seed=4, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out
 # Behaviour cloning only and no dropout: the rollouts do not depend on any rank's random draws, so two ranks
 # with half a batch each must take the same steps as one process with the whole batch.
 CONFIG = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1", "model.pano_layers=1",
-          "model.graph_layers=1", "model.local_layers=1", "model.dropout=0", "bc_weight=1", "batch_size=4", "iters=2",
-          "val_every=2", "val_episodes=2", "ckpt_every=2", "log_every=1", "lr=1e-3", "warmup_iters=0"]
+          "model.graph_layers=1", "model.local_layers=1", "model.dropout=0", "bc_weight=1", "batch_size=4", "iters=3",
+          "val_every=3", "val_episodes=2", "ckpt_every=3", "log_every=1", "lr=1e-3", "warmup_iters=0",
+          "model.route_tokens=2", "route_pretrain_iters=1", "route_pretrain_batch=4"]
+# Iteration 1 is route pretraining (outside the DDP module, gradients averaged by hand), 2 and 3 roll out.
 
 
 def _free_port() -> int:
@@ -55,7 +57,7 @@ def test_two_ranks_stay_in_sync_and_match_one_process(world, tmp_path):
         assert torch.equal(value, ranks[1][name]), name
     # Rank 0 wrote the run folder.
     assert {p.name for p in out.iterdir()} >= {"config.json", "log.csv", "curves.png", "last.pt", "best.pt"}
-    assert load_checkpoint(out / "last.pt")["iteration"] == 2
+    assert load_checkpoint(out / "last.pt")["iteration"] == 3
 
     threads = torch.get_num_threads()
     try:
@@ -65,7 +67,8 @@ def test_two_ranks_stay_in_sync_and_match_one_process(world, tmp_path):
     # The first update sees the same batch and weights: the loss (the mean of the ranks' shard losses) agrees.
     rows = [load_checkpoint(run / "last.pt")["history"] for run in (out, tmp_path / "single")]
     assert rows[0][0]["loss"] == pytest.approx(rows[1][0]["loss"], rel=1e-5)
-    # ... and so does the second, after one update each (Adam may turn float rounding in near-zero gradients into
-    # different steps of up to lr, hence the looser tolerance).
-    assert rows[0][1]["loss"] == pytest.approx(rows[1][1]["loss"], rel=1e-2)
-    assert rows[0][1]["loss"] != rows[0][0]["loss"]
+    # ... and so do the later ones, after updates of the same averaged gradients (Adam may turn float rounding in
+    # near-zero gradients into different steps of up to lr, hence the looser tolerance).
+    for k in (1, 2):
+        assert rows[0][k]["loss"] == pytest.approx(rows[1][k]["loss"], rel=1e-2)
+    assert rows[0][1]["loss_bc"] is not None and rows[0][0]["loss_bc"] is None

@@ -206,3 +206,19 @@ def test_the_prompt_encoder_starts_from_local_vit_weights(world, tmp_path):
     with pytest.raises(VpnavError, match="no ViT checkpoint"):
         train(tiny_config(f"prompt_weights={tmp_path / 'none'}"), world, tmp_path / "run2", stop_after=0,
               progress=False)
+
+
+def test_route_pretraining_trains_only_the_prompt_reader_first(world, tmp_path):
+    cfg = tiny_config("model.route_tokens=3", "route_pretrain_iters=2", "route_pretrain_batch=6", "iters=4",
+                      "val_every=2", "warmup_iters=0")
+    start = VPNet(replace(cfg.model, view_feature_dim=152), seed=cfg.seed).state_dict()
+    pretrained = train(cfg, world, tmp_path / "run", stop_after=2, progress=False)
+    moved = {name for name, value in pretrained.model.state_dict().items() if not torch.equal(value, start[name])}
+    assert moved and all(name.startswith(("vit.", "floor_order", "route_")) for name in moved), moved
+    assert {name.split(".")[0] for name in moved} >= {"vit", "route_reader", "route_head"}
+    result = train(cfg, world, tmp_path / "run", resume=True, progress=False)
+    rows = {row["iteration"]: row for row in result.history}
+    assert rows[2]["loss_bc"] is None and rows[2]["loss_route"] > 0 and rows[2]["val_sr"] is None
+    assert rows[4]["loss_bc"] > 0 and rows[4]["val_sr"] is not None
+    with pytest.raises(VpnavError, match="route_pretrain_iters needs a route reader"):
+        tiny_config("route_pretrain_iters=2").validate()

@@ -38,6 +38,8 @@ class TrainConfig:
     bc_only_iters: int = 500  # behaviour-cloning warm-up: lambda = 1 for the first iterations
     branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
     route_loss_weight: float = 0.0  # auxiliary loss of the route reader (needs model.route_tokens > 0)
+    route_pretrain_iters: int = 0  # first iterations: prompts only, the route reader's loss (no navigation)
+    route_pretrain_batch: int = 64  # episodes' prompts per route-pretraining iteration
     max_steps: int = 15  # moves per episode before a forced stop
     compass: bool = False  # give the agent its absolute heading (episode frame aligned with the world, as maps)
     prompt_form: str = "e"  # prompt form a-e; prompts are drawn at the model's image size
@@ -82,6 +84,10 @@ class TrainConfig:
             (self.route_loss_weight >= 0, "route_loss_weight must be non-negative"),
             (self.route_loss_weight == 0 or self.model.route_tokens > 0,
              "route_loss_weight needs a route reader: set model.route_tokens above 0"),
+            (self.route_pretrain_iters == 0 or self.model.route_tokens > 0,
+             "route_pretrain_iters needs a route reader: set model.route_tokens above 0"),
+            (0 <= self.route_pretrain_iters < self.iters and self.route_pretrain_batch >= 1,
+             "route_pretrain_iters must lie in [0, iters) and route_pretrain_batch be at least 1"),
             (self.max_steps >= 1, "max_steps must be at least 1"),
             (self.prompt_form in FORMS, f"prompt_form must be one of {', '.join(FORMS)}"),
             (self.aug_in_ratio >= 0 and self.aug_out_ratio >= 0 and self.aug_in_ratio + self.aug_out_ratio < 1,

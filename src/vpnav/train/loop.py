@@ -14,6 +14,11 @@ local logits, DUET's ``loss_nav_3``, weighted by ``branch_loss_weight``); a roll
 steps (Eq. 9-10), averaged over episodes, and L = lambda L_BC + (1 - lambda) L_DAG. A label the model cannot
 choose (every seen node already visited, so the pseudo label is a visited one) is left out.
 
+Route pretraining (optional, ``route_pretrain_iters`` > 0, needs the route reader): the first iterations
+train only the prompt encoder and the route reader, on the prompts of ``route_pretrain_batch`` episodes each
+(no rollout): the cross-entropy of the route reader's guess of every move's direction. Reading the arrows is
+what a model trained from scratch learns slowest, and a prompt costs far less than a rollout.
+
 Run folder RUN: config.json, log.csv, curves.png, last.pt (every ``ckpt_every`` iterations, for --resume),
 best.pt (best SPL on val_unseen, greedy decoding, every ``val_every`` iterations).
 
@@ -49,7 +54,7 @@ import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from vpnav.agents.vpnet_agent import Navigator, VPNetAgent
+from vpnav.agents.vpnet_agent import Navigator, VPNetAgent, prompt_tensors
 from vpnav.data.episodes import Episode, load_episodes, validate_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
@@ -176,10 +181,10 @@ class Batch:
         return Batch(self.episodes[rank::world], self.rotations[rank::world])
 
 
-def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int) -> Batch:
-    """The global batch of ``iteration`` (the same on every rank)."""
+def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: int | None = None) -> Batch:
+    """The global batch of ``iteration`` (the same on every rank), of ``size`` episodes (default: batch_size)."""
     rng = np.random.default_rng([cfg.seed, iteration])
-    episodes = sampler.draw(cfg.batch_size, rng)
+    episodes = sampler.draw(cfg.batch_size if size is None else size, rng)
     rotations = rng.choice(ROTATIONS, size=len(episodes)) if cfg.prompt_rotation else np.zeros(len(episodes), int)
     if cfg.random_heading:
         headings = rng.uniform(0.0, 2.0 * np.pi, size=len(episodes))
@@ -199,6 +204,23 @@ def route_targets(graph: NavGraph, path: Sequence[str], rotation: int, count: in
     labels = np.full(count, ROUTE_END, np.int64)
     labels[:len(bins)] = bins
     return torch.from_numpy(labels)
+
+
+def route_loss(logits: Tensor, env: DiscreteEnv, batch: Batch) -> Tensor:
+    """Cross-entropy of route-reader logits (B, R, ROUTE_BINS + 1) against the batch's route_targets."""
+    targets = torch.stack([route_targets(env.graphs[e.scan], e.path, r, logits.shape[1])
+                           for e, r in zip(batch.episodes, batch.rotations, strict=True)]).to(logits.device)
+    return F.cross_entropy(logits.float().flatten(0, 1), targets.flatten(), ignore_index=IGNORE)
+
+
+def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch) -> dict[str, Tensor]:
+    """A route-pretraining iteration's loss (see the module docstring): prompts only, no rollout."""
+    device = model.stop_node.device
+    prompts = [env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
+    images, floor_mask = prompt_tensors(prompts, model.cfg.image_size, device)
+    loss = route_loss(model.encode_prompts(images, floor_mask).route_logits, env, batch)
+    absent = loss.new_tensor(math.nan).detach()
+    return {"loss": loss, "loss_bc": absent, "loss_dag": absent, "loss_route": loss.detach(), "train_sr": absent}
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -221,7 +243,10 @@ class RolloutLoss(nn.Module):
         self.branch_loss_weight = branch_loss_weight
         self.route_loss_weight = route_loss_weight
 
-    def forward(self, batch: Batch, bc_weight: float, generator: torch.Generator) -> dict[str, Tensor]:
+    def forward(self, batch: Batch, bc_weight: float, generator: torch.Generator,
+                prompts_only: bool = False) -> dict[str, Tensor]:
+        if prompts_only:
+            return route_pretrain_loss(self.vpnet, self.env, batch)
         B = len(batch.episodes)
         modes = (["bc"] if bc_weight > 0 else []) + (["dag"] if bc_weight < 1 else [])
         copies = len(modes)
@@ -258,17 +283,14 @@ class RolloutLoss(nn.Module):
         loss = sum(weight * losses[mode] for mode, weight in (("bc", bc_weight), ("dag", 1.0 - bc_weight))
                    if mode in losses)
         absent = slot_loss.new_tensor(math.nan)  # a loss this iteration did not compute (logged as empty)
-        route_loss = absent
+        reading = absent
         if self.route_loss_weight > 0:
-            targets = torch.stack([route_targets(self.env.graphs[e.scan], e.path, r, self.vpnet.cfg.route_tokens)
-                                   for e, r in zip(batch.episodes, batch.rotations, strict=True)]).to(device)
-            logits = navigator.prompt.route_logits[:B].float()  # (B, R, ROUTE_BINS + 1)
-            route_loss = F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=IGNORE)
-            loss = loss + self.route_loss_weight * route_loss
+            reading = route_loss(navigator.prompt.route_logits[:B], env, batch)  # the BC copy's prompts
+            loss = loss + self.route_loss_weight * reading
         explored = [i for i in range(B * copies) if not teacher[i]]
         success = [env.distance_to_goal(i) < THRESHOLD for i in explored]
         return {"loss": loss, "loss_bc": losses.get("bc", absent).detach(),
-                "loss_dag": losses.get("dag", absent).detach(), "loss_route": route_loss.detach(),
+                "loss_dag": losses.get("dag", absent).detach(), "loss_route": reading.detach(),
                 "train_sr": torch.tensor(100.0 * float(np.mean(success)) if success else math.nan, device=device)}
 
     def _label(self, i: int, step: int, teacher: bool) -> str | None:
@@ -531,8 +553,12 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
                       max_steps=cfg.max_steps, compass=cfg.compass, seed=cfg.seed)
     rollout: nn.Module = RolloutLoss(model, env, cfg.branch_loss_weight, cfg.route_loss_weight)
     if ddp.world > 1:
+        # Iterations that leave parameters without a gradient: route pretraining (no navigation layers), and
+        # rollouts of a model whose route head has no loss.
+        unused = cfg.route_pretrain_iters > 0 or (cfg.model.route_tokens > 0 and cfg.route_loss_weight == 0)
         rollout = nn.parallel.DistributedDataParallel(
-            rollout, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None)
+            rollout, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None,
+            find_unused_parameters=unused)
     val_episodes = validation_episodes(data.val, cfg.val_episodes, cfg.seed)
     if ddp.main:
         write_json(out / "config.json", cfg.to_dict(), indent=1)
@@ -543,11 +569,13 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
     latest = {"sr": best["sr"], "spl": None if best["iteration"] is None else best["spl"]}
     bar = tqdm(total=cfg.iters, initial=start, desc="train", unit="it", disable=None if progress and ddp.main else True)
     for iteration in range(start, end):
-        batch = draw_batch(sampler, cfg, iteration).shard(ddp.rank, ddp.world)
+        pretraining = iteration < cfg.route_pretrain_iters
+        batch = draw_batch(sampler, cfg, iteration, cfg.route_pretrain_batch if pretraining else None)
+        batch = batch.shard(ddp.rank, ddp.world)
         generator = torch.Generator().manual_seed(_seed_of(cfg.seed, iteration, ddp.rank))
         bc_weight = 1.0 if iteration < cfg.bc_only_iters else cfg.bc_weight
         with autocast_for(ddp.device, cfg.amp):
-            result = rollout(batch, bc_weight, generator)
+            result = rollout(batch, bc_weight, generator, prompts_only=pretraining)
         optimizer.zero_grad(set_to_none=True)
         result["loss"].backward()
         if cfg.grad_clip > 0:
@@ -570,7 +598,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
                    "train_sr": _rounded(mean[4], 2),
                    "lr": scheduler.get_last_lr()[0], "val_sr": None, "val_spl": None, "val_ne": None,
                    "elapsed_s": round(elapsed_before + time.perf_counter() - clock, 1)}
-            if done % cfg.val_every == 0 or done == cfg.iters:
+            if (done % cfg.val_every == 0 and done > cfg.route_pretrain_iters) or done == cfg.iters:
                 if ddp.main:
                     metrics = validate(model, data, val_episodes, cfg, ddp.device)
                     row.update(val_sr=round(metrics["SR"], 2), val_spl=round(metrics["SPL"], 2),
