@@ -265,7 +265,10 @@ def machine_line(device: torch.device) -> str:
 
 
 def start_bench(args: argparse.Namespace) -> torch.device:
-    """The device and thread count the options ask for, announced in one line; shared by bench train."""
+    """The device and thread count the options ask for, announced in one line; shared by bench train. The
+    ``--set`` overrides are checked first, so a bad one fails before any output."""
+    for config in configs_of(args.config):
+        bench_config(config, args.overrides).validate()
     device = resolve_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
