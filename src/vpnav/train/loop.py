@@ -349,7 +349,9 @@ def write_curves(path: Path, rows: list[dict[str, Any]]) -> None:
     it = [r["iteration"] for r in rows]
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(11, 4))
     for key, label in (("loss", "L"), ("loss_bc", "L_BC"), ("loss_dag", "L_DAG"), ("loss_route", "L_route")):
-        ax_loss.plot(it, [math.nan if r.get(key) is None else r[key] for r in rows], label=label)
+        values = [math.nan if r.get(key) is None else r[key] for r in rows]
+        if not all(math.isnan(v) for v in values):  # a loss this run never computed gets no legend entry
+            ax_loss.plot(it, values, label=label)
     ax_loss.set(xlabel="iteration", ylabel="loss (sum over steps)", title="training loss")
     ax_loss.legend()
     val = [r for r in rows if r.get("val_sr") is not None]
