@@ -72,10 +72,10 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     episodes = world.episodes(batch, steps)
     generator = torch.Generator().manual_seed(seed)
 
-    def iteration(bc_weight: float) -> None:
+    def iteration(bc_weight: float) -> None:  # as vpnav.train.loop.train runs one
+        optimizer.zero_grad(set_to_none=True)
         with autocast(cfg, device):
             loss = loss_module(Batch(episodes, [0] * batch), bc_weight, generator)["loss"]
-        optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
 

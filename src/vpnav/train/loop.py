@@ -576,9 +576,9 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
         batch = batch.shard(ddp.rank, ddp.world)
         generator = torch.Generator().manual_seed(_seed_of(cfg.seed, iteration, ddp.rank))
         bc_weight = 1.0 if iteration < cfg.bc_only_iters else cfg.bc_weight
+        optimizer.zero_grad(set_to_none=True)  # before the forward pass: the old gradients never meet activations
         with autocast_for(ddp.device, cfg.amp):
             result = rollout(batch, bc_weight, generator, prompts_only=pretraining)
-        optimizer.zero_grad(set_to_none=True)
         result["loss"].backward()
         if cfg.grad_clip > 0:
             nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
