@@ -38,7 +38,7 @@ class TrainConfig:
     bc_only_iters: int = 500  # behaviour-cloning warm-up: lambda = 1 for the first iterations
     branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
     route_loss_weight: float = 0.0  # auxiliary loss of the route reader (needs model.route_tokens > 0)
-    route_pretrain_iters: int = 0  # first iterations: prompts only, the route reader's loss (no navigation)
+    route_pretrain_iters: int = 0  # first iterations: prompts only, the route reader's loss (part of iters)
     route_pretrain_batch: int = 64  # episodes' prompts per route-pretraining iteration
     max_steps: int = 15  # moves per episode before a forced stop
     compass: bool = False  # give the agent its absolute heading (episode frame aligned with the world, as maps)
