@@ -219,7 +219,7 @@ class VPNetAgent:
         self.navigator = Navigator(model, device)
         self.bf16 = model.stop_node.dtype == torch.bfloat16
 
-    def _no_grad(self) -> contextlib.AbstractContextManager:
+    def _inference_context(self) -> contextlib.AbstractContextManager:
         stack = contextlib.ExitStack()
         stack.enter_context(torch.no_grad())
         if self.bf16:
@@ -227,14 +227,14 @@ class VPNetAgent:
         return stack
 
     def reset(self, observations: list[Observation]) -> None:
-        with self._no_grad():
+        with self._inference_context():
             self.navigator.start(observations)
 
     def act(self, observations: list[Observation]) -> list[Action]:
         actions = [Action.stop()] * len(observations)
         active = [i for i, obs in enumerate(observations) if not obs.done]
         if active:
-            with self._no_grad():
+            with self._inference_context():
                 choices = self.navigator.step(observations, active).fused_logits.argmax(-1).tolist()
             for i, choice in zip(active, choices, strict=True):
                 actions[i] = self.navigator.action(i, choice)
@@ -248,11 +248,16 @@ def vpnet_agent(env: DiscreteEnv, seed: int = 0, ckpt: str | os.PathLike | None 
     The agent is deterministic (greedy), so ``seed`` changes nothing; it is accepted as every agent's option.
     """
     from vpnav.train.checkpoint import load_trained  # the training package imports this module
-    from vpnav.train.loop import bf16_is_fast
 
     if ckpt is None:
         raise VpnavError("the vpnet agent needs a checkpoint: pass --ckpt RUN/best.pt")
     model, cfg = load_trained(Path(ckpt), device=device)
-    if cfg.amp and bf16_is_fast(torch.device(device)):
-        model = model.to(torch.bfloat16)  # as it was trained: bf16 matmuls, without a cast of every weight per step
-    return VPNetAgent(model, device)
+    return VPNetAgent(inference_precision(model, cfg.amp, device), device)
+
+
+def inference_precision(model: VPNet, amp: bool, device: torch.device | str) -> VPNet:
+    """The model in the precision it runs in for inference: with bf16 weights when it was trained in bf16
+    autocast (``amp``) and bf16 is fast on ``device`` (no cast of every weight at every step), else as it is."""
+    from vpnav.train.loop import bf16_is_fast
+
+    return model.to(torch.bfloat16) if amp and bf16_is_fast(torch.device(device)) else model

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from vpnav.agents.vpnet_agent import Navigator
+from vpnav.agents.vpnet_agent import Navigator, inference_precision
 from vpnav.cli.args import positive_int
 from vpnav.data.episodes import Episode
 from vpnav.data.prompts import PromptImage
@@ -50,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's choice)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a field of the preset, e.g. --set model.grad_checkpoint=true (repeatable)")
+                        help="override a field of the preset, e.g. --set model.grad_checkpoint=all (repeatable)")
 
 
 # --- the synthetic world ------------------------------------------------------------------------------------
@@ -221,9 +221,7 @@ def measure_inference(config: str, batch: int, steps: int, repeats: int, device:
                       seed: int = 0, overrides: Sequence[str] = ()) -> dict[str, float]:
     """Inference numbers of one preset: episodes/s, prompt encoding, step and episode times, peak memory."""
     train_cfg = bench_config(config, overrides)
-    model = bench_model(train_cfg, device, seed).eval()
-    if uses_bf16(train_cfg, device):
-        model = model.to(torch.bfloat16)  # as the VPNet agent runs a checkpoint trained in bf16
+    model = inference_precision(bench_model(train_cfg, device, seed).eval(), train_cfg.amp, device)
     cfg: VPNetConfig = model.cfg
     world = SyntheticWorld(cfg.view_feature_dim, cfg.image_size, seed)
     env = world.env(max_steps=steps)
