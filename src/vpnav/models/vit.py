@@ -69,14 +69,13 @@ def run_layer(layer: nn.Module, checkpointed: bool, *args: Tensor | None) -> Ten
 
 def explicit_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None, dropout: float = 0.0) -> Tensor:
     """softmax(q k^T / sqrt(d) + mask) v with SDPA's arguments ((B, h, L, d) queries, (B, h, S, d) keys and
-    values, a bool or additive mask broadcastable to (B, h, L, S), dropout on the weights). The softmax runs in the
-    scores' dtype (its kernels accumulate in fp32), so autograd keeps one bf16 copy of the weights under autocast
-    instead of an fp32 and a bf16 one."""
+    values, a bool or additive mask broadcastable to (B, h, L, S) in the queries' dtype, dropout on the weights).
+    The softmax runs in the scores' dtype (its kernels accumulate in fp32), so autograd keeps one bf16 copy of the
+    weights under autocast instead of an fp32 and a bf16 one."""
     scores = (q * (1.0 / math.sqrt(q.shape[-1]))) @ k.transpose(-2, -1)  # (B, h, L, S)
     if mask is not None:
-        scores = scores.masked_fill(~mask, -math.inf) if mask.dtype == torch.bool else scores + mask.to(scores.dtype)
-    weights = F.dropout(scores.softmax(-1), dropout)
-    return weights @ v.to(weights.dtype)
+        scores = scores.masked_fill(~mask, -math.inf) if mask.dtype == torch.bool else scores + mask
+    return F.dropout(scores.softmax(-1), dropout) @ v
 
 
 class MLP(nn.Module):

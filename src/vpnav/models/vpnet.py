@@ -110,7 +110,8 @@ PRESETS: dict[str, VPNetConfig] = {
     "small": VPNetConfig(hidden=128, n_heads=4, dropout=0.1, image_size=112, patch_size=16, prompt_layers=3,
                          pano_layers=1, graph_layers=2, local_layers=1, view_feature_dim=256),
     # The paper: ViT-B/16 at 224 px, layers 12 / 2 / 4 / 4, hidden 768, DUET's 768-D ViT view features. The
-    # ViT's activations are recomputed in the backward pass: 0.6 GiB less per batch of 10, about 2 % more time.
+    # ViT's activations are recomputed in the backward pass: 0.35 GiB less at batch 10 on a CPU (5.17 against
+    # 5.52 GiB), the time within run-to-run noise (docs/benchmarks.md).
     "paper": VPNetConfig(grad_checkpoint="prompt"),
 }
 
