@@ -199,6 +199,23 @@ def test_rotating_the_image_equals_drawing_with_rotated_points():
     assert (a & b).sum() / (a | b).sum() > 0.95
 
 
+def test_prompt_points_are_where_the_waypoints_are_drawn():
+    """Form c draws a red dot on every waypoint: its centroid is the point, through crops, resize and rotation."""
+    waypoints = [(0, (60.0, 60.0)), (0, (200.0, 90.0)), (0, (150.0, 210.0)), (1, (210.0, 200.0))]
+    maps = {0: grey_map(), 1: grey_map(300, 500)}
+    for rotation in (0, 90, 270):
+        prompts = draw_prompt(maps, waypoints, "c", size=224, rotation=rotation)
+        assert [len(p.points) for p in prompts] == [3, 1]
+        for prompt in prompts:
+            blobs, labels = cv2.connectedComponents(red_mask(prompt.image).astype(np.uint8))[:2]
+            centroids = np.array([np.argwhere(labels == k)[:, ::-1].mean(0) for k in range(1, blobs)])
+            nearest = np.linalg.norm(prompt.points[:, None] - centroids[None], axis=-1).min(1)
+            assert nearest.max() < 1.0, (rotation, nearest)
+    unrotated = draw_prompt(maps, waypoints, "c", size=224)[0].points
+    quarter = draw_prompt(maps, waypoints, "c", size=224, rotation=90)[0].points
+    np.testing.assert_allclose(quarter, np.stack([unrotated[:, 1], 223 - unrotated[:, 0]], 1))
+
+
 def test_salt_and_pepper_ratio_and_halves():
     image = np.full((224, 224, 3), GREY, np.uint8)
     noisy = salt_and_pepper(image, 0.2, np.random.default_rng(0))

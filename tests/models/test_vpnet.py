@@ -8,8 +8,11 @@ import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from vpnav.errors import VpnavError
 from vpnav.models.vit import explicit_attention
 from vpnav.models.vpnet import (
+    MOVE_ARROW,
+    MOVE_END,
     EpisodeGraph,
     NodeFeatureBank,
+    RouteQueries,
     StepInputs,
     VPNet,
     VPNetConfig,
@@ -323,19 +326,44 @@ def test_prompt_memory_select():
     assert len(some.graph_kv) == model.cfg.graph_layers and some.local_kv[0].shape[0] == 2
 
 
-def test_route_reader_appends_route_tokens_and_reads_logits():
-    model = tiny(route_tokens=3)
+def test_route_reader_appends_route_tokens_and_decodes_a_chain():
+    model = tiny(route_tokens=3, prompt_stem="conv", route_cells=2)
+    reader = model.route_reader
     images, floor_mask, step, _ = batch(model)
     with torch.no_grad():
         memory = model.encode_prompts(images, floor_mask)
         out = model(memory, step)
     T = (model.cfg.image_size // model.cfg.patch_size) ** 2 + 1
+    C = reader.num_cells
+    assert C == 4 * 4  # 2 x 2 patches of 2 x 2 cells
     assert memory.tokens.shape == (3, 2 * T + 3, model.cfg.hidden)
-    assert memory.route_logits.shape == (3, 3, 9)
     assert memory.mask[:, -3:].all() and not memory.mask[0, T:2 * T].any()  # episode 0 has one floor
-    assert memory.select(torch.tensor([1])).route_logits.shape == (1, 3, 9)
+    route = memory.route
+    assert route.start_logits.shape == (3, 2, C) and route.move_logits.shape == (3, 3, C + 2)
+    kinds = route.moves[..., 0].long()
+    ended = torch.cummax((kinds == MOVE_END).long(), dim=1).values.bool()
+    assert (kinds[ended] == MOVE_END).all()  # once the route ends, every later move is the end
+    arrows = route.moves[kinds == MOVE_ARROW]
+    assert torch.all(arrows[:, 1:].abs() <= model.cfg.image_size)
+    assert memory.select(torch.tensor([1])).route.tokens.shape == (1, 3, model.cfg.hidden)
     assert torch.isfinite(out.fused_logits[:, 0]).all()
-    assert tiny().encode_prompts(images, floor_mask).route_logits is None
+    assert torch.equal(reader.cell_of(reader.cell_xy), torch.arange(C))  # cell centres map back to their cells
+    assert tiny().encode_prompts(images, floor_mask).route is None
+
+
+def test_route_reader_teacher_forcing_stands_at_the_given_waypoints():
+    model = tiny(route_tokens=2, prompt_stem="conv")
+    images, floor_mask, _, _ = batch(model)
+    xy = torch.tensor([[[3.0, 4.0], [20.0, 9.0]]]).expand(3, 2, 2)
+    queries = RouteQueries(torch.zeros(3, 2, dtype=torch.long), xy, torch.tensor([[True, False]]).expand(3, 2))
+    with torch.no_grad():
+        route = model.encode_prompts(images, floor_mask, queries).route
+    assert (route.moves[:, 1, 0] == MOVE_END).all()  # past the route's last waypoint
+    arrows = route.moves[:, 0, 0] == MOVE_ARROW
+    landed = xy[:, 0][arrows] + route.moves[:, 0, 1:][arrows]
+    assert torch.all(torch.isclose(landed[:, None], model.route_reader.cell_xy[None]).all(-1).any(-1))
+    with pytest.raises(VpnavError, match="prompt_stem=conv"):
+        tiny(route_tokens=2)
 
 
 def test_explicit_attention_matches_fused_attention():

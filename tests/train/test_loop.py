@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 from dataclasses import replace
 
@@ -14,12 +15,12 @@ import torch
 from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, save_episodes
-from vpnav.data.prompts import DrawnPrompts
+from vpnav.data.prompts import DrawnPrompts, PromptImage
 from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent, score
-from vpnav.models.vpnet import ROUTE_END, VPNet
+from vpnav.models.vpnet import RouteReader, VPNet, VPNetConfig
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
 from vpnav.train.loop import (
     IGNORE,
@@ -28,10 +29,10 @@ from vpnav.train.loop import (
     draw_batch,
     load_train_data,
     resume_config,
-    route_targets,
+    route_supervision,
+    soft_cell_loss,
     train,
 )
-from vpnav.world.graph import NavGraph
 
 WORLD = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=1, view_size=16,
              episodes_per_scene={"train": 6, "val_seen": 2, "val_unseen": 6, "test": 0, "aug_in": 8, "aug_out": 4})
@@ -87,7 +88,7 @@ def test_overfits_a_handful_of_episodes(four_episodes, tmp_path):
 def test_resume_continues_exactly(world, tmp_path):
     # Dropout, both view augmentations and a second pool exercise every random state a checkpoint keeps.
     cfg = tiny_config("iters=6", "ckpt_every=3", "val_every=3", "aug_in_ratio=0.5", "model.dropout=0.2",
-                      "model.route_tokens=2", "route_loss_weight=0.5")
+                      "model.route_tokens=2", "model.prompt_stem=conv", "route_loss_weight=0.5")
     whole = train(cfg, world, tmp_path / "whole", progress=False)
     first = train(cfg, world, tmp_path / "parts", stop_after=3, progress=False)
     assert first.iteration == 3 and len(first.losses) == 3
@@ -182,15 +183,36 @@ def test_train_command_writes_the_run_folder(world, tmp_path, capsys):
     assert "unknown config key 'model.wide'" in capsys.readouterr().err
 
 
-def test_route_targets_follow_the_prompt_rotation():
-    # Moves +y (up on the map), +x (right), then a climb to another floor; headings in 45-degree bins, 0 = up.
-    graph = NavGraph("s", ["a", "b", "c", "d"], np.array([[0, 0, 1.5], [0, 2, 1.5], [2, 2, 1.5], [2, 3, 4.5]]),
-                     np.full(4, 1.5), np.eye(4, dtype=bool))
-    path = ["a", "b", "c", "d"]
-    assert route_targets(graph, path, 0, 5).tolist() == [0, 2, IGNORE, ROUTE_END, ROUTE_END]
-    assert route_targets(graph, path, 90, 2).tolist() == [6, 0]  # rotated counter-clockwise: up turns left
+def test_route_supervision_reads_the_drawn_waypoints():
+    reader = RouteReader(VPNetConfig.preset("small", route_tokens=4, prompt_stem="conv"))  # 112 px, 4 px cells
+    size = 224  # prompts drawn at twice the model's size: points are rescaled
+    first = PromptImage(np.zeros((size, size, 3), np.uint8), 0, np.array([[10.5, 20.5], [100.5, 40.5]]))
+    second = PromptImage(np.zeros((size, size, 3), np.uint8), 1, np.array([[60.5, 60.5]]))
+    sup = route_supervision([[first, second], [first]], reader)
+    C = reader.num_cells
+    to_model = lambda uv: (np.asarray(uv) + 0.5) / 2 - 0.5  # noqa: E731
+    assert torch.allclose(sup.queries.xy[0, :3], torch.tensor(to_model([[10.5, 20.5], [100.5, 40.5], [60.5, 60.5]]),
+                                                               dtype=torch.float32))
+    assert sup.queries.image[0, :3].tolist() == [0, 0, 1] and sup.queries.valid.tolist() == [
+        [True, True, True, False], [True, True, False, False]]
+    next_cell = int(reader.cell_of(torch.tensor(to_model([100.5, 40.5]), dtype=torch.float32)))
+    assert sup.moves.tolist() == [[next_cell, C, C + 1, IGNORE], [next_cell, C + 1, IGNORE, IGNORE]]
+    assert sup.starts[1, 1] == IGNORE and sup.starts[0, 1] == reader.cell_of(torch.tensor(to_model([60.5, 60.5])))
+    with pytest.raises(VpnavError, match="drawn prompts"):
+        route_supervision([[PromptImage(first.image, 0)]], reader)
     with pytest.raises(VpnavError, match="route_loss_weight"):
         apply_overrides(preset("small"), ["route_loss_weight=1"]).validate()
+
+
+def test_soft_cell_loss_spreads_cell_targets_and_ignores_padding():
+    cells = torch.tensor([[0.0, 0.0], [4.0, 0.0], [40.0, 0.0]])
+    logits = torch.tensor([[0.0, 0.0, -9.0, -9.0], [0.0, 0.0, 0.0, 5.0], [1.0, 1.0, 1.0, 1.0]])
+    targets = torch.tensor([0, 3, IGNORE])
+    loss = soft_cell_loss(logits, targets, cells, sigma=4.0)
+    spread = torch.tensor([1.0, math.exp(-0.5), math.exp(-50.0)])
+    spread = torch.cat([spread / spread.sum(), torch.zeros(1)])
+    expected = -(spread * logits[0].log_softmax(-1)).sum() - logits[1].log_softmax(-1)[3]
+    torch.testing.assert_close(loss, expected / 2)
 
 
 def test_the_prompt_encoder_starts_from_local_vit_weights(world, tmp_path):
@@ -209,13 +231,13 @@ def test_the_prompt_encoder_starts_from_local_vit_weights(world, tmp_path):
 
 
 def test_route_pretraining_trains_only_the_prompt_reader_first(world, tmp_path):
-    cfg = tiny_config("model.route_tokens=3", "route_pretrain_iters=2", "route_pretrain_batch=6", "iters=4",
-                      "val_every=2", "warmup_iters=0")
+    cfg = tiny_config("model.route_tokens=3", "model.prompt_stem=conv", "route_pretrain_iters=2",
+                      "route_pretrain_batch=6", "iters=4", "val_every=2", "warmup_iters=0")
     start = VPNet(replace(cfg.model, view_feature_dim=152), seed=cfg.seed).state_dict()
     pretrained = train(cfg, world, tmp_path / "run", stop_after=2, progress=False)
     moved = {name for name, value in pretrained.model.state_dict().items() if not torch.equal(value, start[name])}
     assert moved and all(name.startswith(("vit.", "floor_order", "route_")) for name in moved), moved
-    assert {name.split(".")[0] for name in moved} >= {"vit", "route_reader", "route_head"}
+    assert {name.split(".")[0] for name in moved} >= {"vit", "route_reader"}
     result = train(cfg, world, tmp_path / "run", resume=True, progress=False)
     rows = {row["iteration"]: row for row in result.history}
     assert rows[2]["loss_bc"] is None and rows[2]["loss_route"] > 0 and rows[2]["val_sr"] is None

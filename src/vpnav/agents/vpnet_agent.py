@@ -35,6 +35,7 @@ from vpnav.models.vpnet import (
     EpisodeGraph,
     NodeFeatureBank,
     PromptMemory,
+    RouteQueries,
     VPNet,
     VPNetOutput,
     collate_steps,
@@ -130,11 +131,13 @@ class Navigator:
         self.prompt: PromptMemory | None = None
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
-    def start(self, observations: Sequence[Observation], copies: int = 1) -> None:
+    def start(self, observations: Sequence[Observation], copies: int = 1,
+              route_queries: RouteQueries | None = None) -> None:
         """New episodes: encode their prompts once and start empty memories.
 
         With ``copies`` = k the batch is k repetitions of the same episodes in the same order (training rolls
-        out each episode twice): only the first repetition's prompts are encoded.
+        out each episode twice): only the first repetition's prompts are encoded. ``route_queries`` (training)
+        teacher-force the model's route reader for the first repetition.
         """
         cfg = self.model.cfg
         if len(observations) % copies:
@@ -145,7 +148,7 @@ class Navigator:
                              f"{', '.join(map(str, sorted(dims)))}-D ones (another feature file?)")
         unique = observations[:len(observations) // copies]
         images, floor_mask = prompt_tensors([obs.prompts for obs in unique], cfg.image_size, self.device)
-        prompt = self.model.encode_prompts(images, floor_mask)
+        prompt = self.model.encode_prompts(images, floor_mask, route_queries)
         if copies > 1:
             prompt = prompt.select(torch.arange(len(unique), device=self.device).repeat(copies))
         self.prompt = prompt

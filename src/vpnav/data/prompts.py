@@ -67,10 +67,13 @@ Waypoint = tuple[int, tuple[float, float]]  # (floor index, (u, v) pixel)
 
 @dataclass(frozen=True)
 class PromptImage:
-    """One prompt image: S x S x 3 uint8 RGB, and the floor it shows."""
+    """One prompt image: S x S x 3 uint8 RGB, the floor it shows and, when known, where its run's waypoints lie
+    in it: (n, 2) float (x, y) pixel positions (pixel centres at integers), after any rotation. Drawn prompts know
+    them; prompts read back from PNG files do not (None)."""
 
     image: np.ndarray
     floor: int
+    points: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -164,7 +167,19 @@ def rotate_prompts(prompts: list[PromptImage], rotation: int) -> list[PromptImag
     if rotation == 0:
         return prompts
     code = _CV2_ROTATIONS[rotation]
-    return [PromptImage(cv2.rotate(p.image, code), p.floor) for p in prompts]
+    return [PromptImage(cv2.rotate(p.image, code), p.floor, rotate_points(p.points, rotation, p.image.shape[0]))
+            for p in prompts]
+
+
+def rotate_points(points: np.ndarray | None, rotation: int, size: int) -> np.ndarray | None:
+    """(n, 2) pixel positions in an S x S image -> their positions once the image is rotated counter-clockwise by
+    `rotation` degrees (np.rot90 moves pixel (x, y) to (y, S - 1 - x) per quarter turn)."""
+    if points is None:
+        return None
+    out = np.asarray(points, dtype=np.float64)
+    for _ in range(rotation // 90):
+        out = np.stack([out[:, 1], size - 1 - out[:, 0]], axis=1)
+    return out
 
 
 # cv2.rotate gives the pixels of np.rot90(image, rotation // 90) at a fraction of the cost of copying that view
@@ -223,6 +238,14 @@ def render_floor(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarra
     `full_canvas` draws on a copy of the whole map before cropping (the definition; slower); the default draws
     on the crop plus a margin holding every mark, which gives the same pixels.
     """
+    return render_floor_with_points(floor_image, points, numbers, form, size, skip_first_arrow, full_canvas)[0]
+
+
+def render_floor_with_points(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarray,
+                             form: str = DEFAULT_FORM, size: int = DEFAULT_SIZE, skip_first_arrow: bool = False,
+                             full_canvas: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """`render_floor`'s image and the (n, 2) positions of the waypoints in it (through the crops and the resize,
+    with cv2.resize's pixel-centre mapping x' = (x + 0.5) S / w - 0.5)."""
     height, width = floor_image.shape[:2]
     lines, with_dots = form in ("a", "d", "e"), form in ("c", "d")
     arrows = _shortened_arrows(points) if lines else np.zeros((0, 2, 2))
@@ -243,10 +266,13 @@ def render_floor(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarra
     if len(arrows) or len(rings) or len(dots):
         _draw_marks(canvas, np.array([cx0, cy0], dtype=np.float64), arrows, rings, dots, dot_numbers)
     crop = canvas[box[1] - cy0: box[3] - cy0, box[0] - cx0: box[2] - cx0]
+    origin = np.array(box[:2], dtype=np.float64)
     tight = nonblack_box(crop)
     if tight is not None:
         crop = crop[tight[1]: tight[3], tight[0]: tight[2]]
-    return resize_square(crop, size)
+        origin = origin + tight[:2]
+    scale = size / np.array([crop.shape[1], crop.shape[0]], dtype=np.float64)
+    return resize_square(crop, size), (points - origin + 0.5) * scale - 0.5
 
 
 def draw_prompt(floor_images: dict[int, np.ndarray], waypoints: Sequence[Waypoint], form: str = DEFAULT_FORM,
@@ -281,11 +307,11 @@ def draw_prompt(floor_images: dict[int, np.ndarray], waypoints: Sequence[Waypoin
     first_arrow_run = next((k for k, (_, pts, _) in enumerate(runs) if len(pts) > 1), None)
     prompts = []
     for k, (floor, pts, ix) in enumerate(runs):
-        image = render_floor(floor_images[floor], pts, ix + 1, form, size,
-                             skip_first_arrow=noise.drop_first and k == first_arrow_run)
+        image, uv = render_floor_with_points(floor_images[floor], pts, ix + 1, form, size,
+                                             skip_first_arrow=noise.drop_first and k == first_arrow_run)
         if noise.salt_pepper > 0:
             image = salt_and_pepper(image, noise.salt_pepper, rng)
-        prompts.append(PromptImage(image, floor))
+        prompts.append(PromptImage(image, floor, uv))
     return rotate_prompts(prompts, rotation)
 
 

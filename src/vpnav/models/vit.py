@@ -124,6 +124,33 @@ class TransformerEncoder(nn.Module):
         return self.ln_out(x)
 
 
+STEMS = ("patch", "conv")  # ViTConfig.stem
+
+
+class ConvStem(nn.Module):
+    """A convolutional patch embedding (Xiao et al. 2021, "Early convolutions help transformers see better"):
+    three 3x3 stride-2 convolutions (widths D/4, D/2, D, each GroupNorm + GELU) to a stride-8 map, then a
+    (p/8)-stride convolution to the patch grid. (M, 3, S, S) -> tokens (M, D, S/p, S/p) and the stride-8 map
+    (M, D, S/8, S/8), which readers of fine detail can sample."""
+
+    def __init__(self, dim: int, patch_size: int):
+        super().__init__()
+        if patch_size % 8 or dim % 4:
+            raise ValueError(f"a convolutional stem needs a patch size divisible by 8 and a width by 4, got "
+                             f"{patch_size} and {dim}")
+        layers: list[nn.Module] = []
+        width = 3
+        for out in (dim // 4, dim // 2, dim):
+            layers += [nn.Conv2d(width, out, 3, stride=2, padding=1), nn.GroupNorm(1, out, eps=LN_EPS), nn.GELU()]
+            width = out
+        self.fine = nn.Sequential(*layers)
+        self.coarse = nn.Conv2d(dim, dim, patch_size // 8, stride=patch_size // 8)
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        fine = self.fine(images)  # (M, D, S/8, S/8)
+        return self.coarse(fine), fine
+
+
 @dataclass
 class ViTConfig:
     image_size: int = 224
@@ -134,6 +161,7 @@ class ViTConfig:
     mlp_ratio: float = 4.0
     dropout: float = 0.0
     grad_checkpoint: bool = False  # gradient checkpointing of every block (memory for compute)
+    stem: str = "patch"  # patch embedding: "patch" (one p x p convolution, as ViT-B/16) or "conv" (ConvStem)
 
     @property
     def n_tokens(self) -> int:
@@ -146,15 +174,19 @@ class ViT(nn.Module):
 
     Pixels are normalised with mean 0.5 and std 0.5 per channel, as the in21k ViT checkpoints expect. The class
     token and position embeddings start at zero: the owning model initialises its weights (see VPNet) or copies
-    them from a checkpoint (``load_hf_vit_state``).
+    them from a checkpoint (``load_hf_vit_state``). ``forward_with_fine`` also returns the convolutional stem's
+    stride-8 map (None with the plain patch embedding).
     """
 
     def __init__(self, cfg: ViTConfig):
         super().__init__()
         if cfg.image_size % cfg.patch_size:
             raise ValueError(f"image size {cfg.image_size} is not a multiple of patch size {cfg.patch_size}")
+        if cfg.stem not in STEMS:
+            raise ValueError(f"unknown ViT stem {cfg.stem!r} (expected one of {', '.join(STEMS)})")
         self.cfg = cfg
-        self.patch = nn.Conv2d(3, cfg.dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.patch = (ConvStem(cfg.dim, cfg.patch_size) if cfg.stem == "conv"
+                      else nn.Conv2d(3, cfg.dim, kernel_size=cfg.patch_size, stride=cfg.patch_size))
         self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, cfg.n_tokens, cfg.dim))
         self.drop = nn.Dropout(cfg.dropout)
@@ -162,13 +194,19 @@ class ViT(nn.Module):
                                           cfg.grad_checkpoint)
 
     def forward(self, images: Tensor) -> Tensor:
+        return self.forward_with_fine(images)[0]  # (M, T, D)
+
+    def forward_with_fine(self, images: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Tokens (M, T, D) and the stem's stride-8 map (M, D, S/8, S/8) or None."""
         M, _, S, _ = images.shape
         if S != self.cfg.image_size or images.shape[-1] != S:
             raise ValueError(f"expected {self.cfg.image_size} px square images, got {tuple(images.shape[-2:])}")
-        x = self.patch(images * 2.0 - 1.0)  # (M, D, S/p, S/p)
+        x, fine = self.patch(images * 2.0 - 1.0), None  # (M, D, S/p, S/p)
+        if isinstance(x, tuple):
+            x, fine = x
         x = x.flatten(2).transpose(1, 2)  # (M, P, D)
         x = torch.cat([self.cls_token.expand(M, -1, -1).to(x.dtype), x], dim=1) + self.pos_embed.to(x.dtype)
-        return self.encoder(self.drop(x))  # (M, T, D)
+        return self.encoder(self.drop(x)), fine
 
 
 # Per-layer parameter names of transformers.ViTModel: transformers 4.x, then the 5.x layout.
@@ -188,6 +226,8 @@ _SAME_SHAPE_MODULES = (("proj", "attn.proj"), ("ln_attn", "ln_attn"), ("ln_mlp",
 def load_hf_vit_state(vit: ViT, hf_state: dict[str, Tensor]) -> None:
     """Copy a ``transformers.ViTModel`` state dict (4.x or 5.x parameter names, optional ``vit.`` prefix) into
     ``vit``. Raises KeyError for a missing key and ValueError for another depth, image or patch size."""
+    if vit.cfg.stem != "patch":
+        raise ValueError(f"Hugging Face ViT weights need the plain patch embedding, not the {vit.cfg.stem!r} stem")
     src = {k.removeprefix("vit."): v for k, v in hf_state.items()}
     names = next((n for n in _HF_LAYER_LAYOUTS if n["layer"].format(i=0) + n["q"] + ".weight" in src), None)
     if names is None:

@@ -46,14 +46,25 @@ from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
 from vpnav.errors import VpnavError
-from vpnav.models.vit import LN_EPS, MLP, Attention, TransformerEncoder, ViT, ViTConfig, load_hf_vit_state, run_layer
+from vpnav.models.vit import (
+    LN_EPS,
+    MLP,
+    STEMS,
+    Attention,
+    TransformerEncoder,
+    ViT,
+    ViTConfig,
+    load_hf_vit_state,
+    run_layer,
+)
 
 CHECKPOINTING = ("none", "prompt", "all")  # VPNetConfig.grad_checkpoint: which encoders recompute in backward
 POS_DIM = 6  # node position features: sin/cos heading, sin/cos elevation, straight-line and path distance
 ANGLE_DIM = 4  # view direction features: sin/cos heading, sin/cos elevation
 NUM_NAV_TYPES = 2  # 0 = the view leads nowhere, 1 = the view sees a navigable neighbour
-ROUTE_BINS = 8  # route reader classes: the move's direction in the prompt image in 45-degree bins, then ...
-ROUTE_END = ROUTE_BINS  # ... one class for "the route has no move of this index"
+MOVE_ARROW, MOVE_NEXT_FLOOR, MOVE_END = 0, 1, 2  # route reader: what move r of the drawn route is
+ROUTE_FREQS = 4  # route reader: Fourier frequencies of a patch's offset from the reading point
+GLIMPSE = (-8.0, 0.0, 8.0)  # route reader: sample offsets (px, both axes) of its look at the stem's fine map
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -81,8 +92,9 @@ class VPNetConfig:
     max_floor_positions: int = 8  # size of the order embedding table b_k
     max_steps: int = 100  # size of the step embedding table; later steps share the last entry
     distance_scale: float = 30.0  # metres per unit in distance features (DUET divides by 30 m)
-    route_tokens: int = 0  # learned route queries read from the prompt and appended to it (0 = off, as the paper)
-    route_layers: int = 1  # cross-modal layers of the route reader
+    prompt_stem: str = "patch"  # the ViT's patch embedding: "patch" (ViT-B/16's) or "conv" (vit.ConvStem)
+    route_tokens: int = 0  # route reader (beyond the paper): moves read from the prompt, end included; 0 = off
+    route_cells: int = 4  # route reader: position cells per patch side (16 px patches, 4 -> 4 px cells)
     grad_checkpoint: str = "none"  # gradient checkpointing: "none", "prompt" (the ViT) or "all" (every encoder)
 
     @classmethod
@@ -99,10 +111,16 @@ class VPNetConfig:
     def __post_init__(self) -> None:
         if self.grad_checkpoint not in CHECKPOINTING:
             raise VpnavError(f"grad_checkpoint must be one of {', '.join(CHECKPOINTING)}, not {self.grad_checkpoint!r}")
+        if self.prompt_stem not in STEMS:
+            raise VpnavError(f"prompt_stem must be one of {', '.join(STEMS)}, not {self.prompt_stem!r}")
+        if self.route_tokens > 0 and (self.prompt_stem != "conv" or self.max_floors is not None
+                                      or self.route_cells < 1):
+            raise VpnavError("the route reader (route_tokens > 0) needs prompt_stem=conv (it looks at the stem's fine "
+                             "map), max_floors=None (it reads every floor image) and route_cells >= 1")
 
     def vit_config(self) -> ViTConfig:
         return ViTConfig(self.image_size, self.patch_size, self.hidden, self.prompt_layers, self.n_heads,
-                         self.mlp_ratio, self.prompt_dropout, self.grad_checkpoint != "none")
+                         self.mlp_ratio, self.prompt_dropout, self.grad_checkpoint != "none", self.prompt_stem)
 
 
 PRESETS: dict[str, VPNetConfig] = {
@@ -130,13 +148,35 @@ class PromptMemory:
     mask: Tensor  # (B, L) bool, True = a real floor's token
     graph_kv: tuple[Tensor, ...]  # per graph-aware layer: (B, L, 2H) keys and values of the prompt tokens
     local_kv: tuple[Tensor, ...]  # per local layer: (B, L, 2H)
-    route_logits: Tensor | None = None  # (B, R, ROUTE_BINS + 1) the route reader's guess of each move
+    route: RouteReading | None = None  # what the route reader read (None without one)
 
     def select(self, index: Tensor) -> PromptMemory:
         """The episodes at ``index`` (a (B',) long tensor), e.g. those still running."""
-        route = None if self.route_logits is None else self.route_logits[index]
+        route = None if self.route is None else self.route.select(index)
         return PromptMemory(self.tokens[index], self.mask[index], tuple(kv[index] for kv in self.graph_kv),
                             tuple(kv[index] for kv in self.local_kv), route)
+
+
+@dataclass
+class RouteQueries:
+    """Teacher forcing of the route reader: where waypoint r of each episode's drawn route lies (training)."""
+
+    image: Tensor  # (B, R) long, the floor image holding waypoint r
+    xy: Tensor  # (B, R, 2) float, its pixel position in the model's image size (pixel centres at integers)
+    valid: Tensor  # (B, R) bool, False past the route's last waypoint
+
+
+@dataclass
+class RouteReading:
+    """The route reader's output for a batch of episodes (C position cells per image, R moves)."""
+
+    start_logits: Tensor  # (B, K, C) where each floor image's run of waypoints starts
+    move_logits: Tensor  # (B, R, C + 2) move r: the cell of waypoint r + 1 on the same image, next floor, end
+    moves: Tensor  # (B, R, 3) the moves read: kind (MOVE_*), then dx, dy in pixels (0 unless an arrow)
+    tokens: Tensor  # (B, R, H) one token per move, for the navigation encoders
+
+    def select(self, index: Tensor) -> RouteReading:
+        return RouteReading(self.start_logits[index], self.move_logits[index], self.moves[index], self.tokens[index])
 
 
 @dataclass
@@ -365,6 +405,121 @@ class ScoreHead(nn.Module):
         return self.net(x).squeeze(-1)  # (...,)
 
 
+class RouteReader(nn.Module):
+    """Reads the drawn route from the prompt as a chain of waypoints (beyond the paper; off in `paper`).
+
+    Positions are C = G^2 U^2 cells per image (G patches per side, U cells per patch side). A start head scores
+    the cells of every floor image for the first waypoint drawn on it. Step r stands at waypoint r (pixel p on
+    image k) and scores, for every patch token j of image k, MLP(W_t token_j + W_r fourier(c_j - p) + query_r)
+    -> its U^2 cells as waypoint r + 1, plus "next floor image" and "the route ends" from the max-pooled pair
+    features; query_r = step embedding + a linear look at the stem's stride-8 map on a 3 x 3 grid around p.
+    Training teacher-forces p with the drawn waypoints (RouteQueries); inference decodes greedily from the start
+    head's argmax. Each move becomes a token: MLP(kind, dx, dy, unit direction, length) + query_r + pooled pair.
+    """
+
+    def __init__(self, cfg: VPNetConfig):
+        super().__init__()
+        H, U = cfg.hidden, cfg.route_cells
+        self.size, self.moves = cfg.image_size, cfg.route_tokens
+        grid, patch = cfg.image_size // cfg.patch_size, cfg.patch_size
+        self.num_cells = grid * grid * U * U
+        self.start_head = nn.Sequential(nn.LayerNorm(H, eps=LN_EPS), nn.Linear(H, H), nn.GELU(), nn.Linear(H, U * U))
+        self.token_in = nn.Linear(H, H)
+        self.offset_in = nn.Linear(2 + 4 * ROUTE_FREQS, H)
+        self.step_query = nn.Embedding(cfg.route_tokens, H)
+        self.glimpse = nn.Linear(len(GLIMPSE) ** 2 * H, H)
+        self.pair = nn.Sequential(nn.GELU(), nn.Linear(H, H), nn.GELU())
+        self.cell_head = nn.Linear(H, U * U)
+        self.special_head = nn.Linear(H, 2)  # next floor, end
+        self.move_embed = nn.Sequential(nn.Linear(8, H), nn.GELU(), nn.Linear(H, H))
+        patches = torch.arange(grid * grid)
+        self.register_buffer("patch_xy", torch.stack([patches % grid, patches // grid], -1).float() * patch
+                             + (patch - 1) / 2, persistent=False)  # (G^2, 2) patch centres
+        cells = torch.arange(self.num_cells)
+        within = cells % (U * U)
+        corner = self.patch_xy[cells // (U * U)] - (patch - 1) / 2 - 0.5  # the patch's top-left pixel edge
+        self.register_buffer("cell_xy", corner + (torch.stack([within % U, within // U], -1) + 0.5) * (patch / U),
+                             persistent=False)  # (C, 2) cell centres
+        offsets = torch.tensor([(dx, dy) for dy in GLIMPSE for dx in GLIMPSE])
+        self.register_buffer("glimpse_offsets", offsets, persistent=False)  # (9, 2)
+
+    def _offset_features(self, offset: Tensor) -> Tensor:
+        """(..., 2) pixel offsets -> (..., 2 + 4F) the offsets in image units and their Fourier features."""
+        rel = offset / self.size
+        angles = rel[..., None] * (math.pi * 2.0 ** torch.arange(ROUTE_FREQS, device=rel.device))  # (..., 2, F)
+        return torch.cat([rel, angles.sin().flatten(-2), angles.cos().flatten(-2)], dim=-1)
+
+    def _step(self, patches: Tensor, fine: Tensor, point: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
+        """Step logits (M, C + 2) and pooled pair features (M, H) from waypoint ``point`` (M, 2) of images with
+        patch tokens (M, G^2, H) and fine maps (M, H, S/8, S/8); ``r`` (M,) long the step index."""
+        where = (point[:, None] + self.glimpse_offsets + 0.5) / self.size * 2.0 - 1.0  # (M, 9, 2) in [-1, 1]
+        look = F.grid_sample(fine, where[:, None].to(fine.dtype), align_corners=False)[:, :, 0]  # (M, H, 9)
+        query = self.step_query(r) + self.glimpse(look.transpose(1, 2).flatten(1))  # (M, H)
+        offsets = self._offset_features(self.patch_xy[None] - point[:, None]).to(patches.dtype)  # (M, G^2, 2+4F)
+        pairs = self.pair(self.token_in(patches) + self.offset_in(offsets) + query[:, None])  # (M, G^2, H)
+        pooled = pairs.amax(1)  # (M, H)
+        return torch.cat([self.cell_head(pairs).flatten(1), self.special_head(pooled)], dim=1), pooled + query
+
+    def _moves(self, logits: Tensor, point: Tensor, done: Tensor) -> Tensor:
+        """(M, 3) kind, dx, dy of the argmax moves from ``point``; ``done`` (M,) bool forces the end."""
+        best = logits.argmax(-1)
+        kind = torch.where(best < self.num_cells, MOVE_ARROW, torch.where(best == self.num_cells, MOVE_NEXT_FLOOR,
+                                                                          MOVE_END))
+        kind = torch.where(done, MOVE_END, kind)
+        delta = torch.where((kind == MOVE_ARROW)[:, None], self.cell_xy[best.clamp(max=self.num_cells - 1)] - point,
+                            0.0)
+        return torch.cat([kind[:, None].to(delta.dtype), delta], dim=1)
+
+    def _tokens(self, moves: Tensor, pooled: Tensor) -> Tensor:
+        """(M, H) move tokens from moves (M, 3) and the steps' pooled features (M, H)."""
+        kind, delta = moves[:, 0].long(), moves[:, 1:] / self.size
+        length = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
+        unit = delta / length.clamp(min=1e-6)
+        geometry = torch.cat([F.one_hot(kind, 3).to(delta.dtype), delta, unit, length], dim=-1)  # (M, 8)
+        return self.move_embed(geometry.to(pooled.dtype)) + pooled
+
+    def forward(self, patches: Tensor, fine: Tensor, queries: RouteQueries | None = None) -> RouteReading:
+        """patches (B, K, G^2, H) patch tokens, fine (B, K, H, S/8, S/8) stem maps -> RouteReading; with
+        ``queries`` the steps stand at the given waypoints (teacher forcing), else at the decoded ones."""
+        B, K = patches.shape[:2]
+        R = self.moves
+        rows = torch.arange(B, device=patches.device)
+        start_logits = self.start_head(patches).flatten(2)  # (B, K, C)
+        steps = torch.arange(R, device=patches.device)
+        if queries is not None:
+            image = queries.image.clamp(max=K - 1)
+            logits, pooled = self._step(patches[rows[:, None], image].flatten(0, 1),
+                                        fine[rows[:, None], image].flatten(0, 1), queries.xy.flatten(0, 1),
+                                        steps.repeat(B))  # (B*R, C + 2), (B*R, H)
+            moves = self._moves(logits, queries.xy.flatten(0, 1), ~queries.valid.flatten())
+            tokens = self._tokens(moves, pooled).view(B, R, -1)
+            return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), tokens)
+        starts = self.cell_xy[start_logits.argmax(-1)]  # (B, K, 2)
+        image = torch.zeros(B, dtype=torch.long, device=patches.device)
+        point, done = starts[:, 0], torch.zeros(B, dtype=torch.bool, device=patches.device)
+        all_logits, all_moves, all_tokens = [], [], []
+        for r in range(R):
+            logits, pooled = self._step(patches[rows, image], fine[rows, image], point, steps[r].expand(B))
+            move = self._moves(logits, point, done)
+            all_logits.append(logits)
+            all_moves.append(move)
+            all_tokens.append(self._tokens(move, pooled))
+            kind = move[:, 0].long()
+            done = done | (kind == MOVE_END) | ((kind == MOVE_NEXT_FLOOR) & (image == K - 1))
+            image = torch.where(kind == MOVE_NEXT_FLOOR, (image + 1).clamp(max=K - 1), image)
+            point = torch.where((kind == MOVE_NEXT_FLOOR)[:, None], starts[rows, image], point + move[:, 1:])
+        return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
+                            torch.stack(all_tokens, 1))
+
+    def cell_of(self, xy: Tensor) -> Tensor:
+        """(...) long cell index of pixel positions (..., 2), clamped to the image."""
+        U = round(math.sqrt(self.num_cells // self.patch_xy.shape[0]))
+        grid = round(math.sqrt(self.patch_xy.shape[0]))
+        cell = self.size / (grid * U)
+        col, row = ((xy + 0.5) / cell).floor().long().clamp(0, grid * U - 1).unbind(-1)
+        return ((row // U) * grid + col // U) * U * U + (row % U) * U + col % U
+
+
 class VPNet(nn.Module):
     """The VPNet policy network; see the module docstring for the data flow."""
 
@@ -375,11 +530,8 @@ class VPNet(nn.Module):
         # Visual prompt encoder (Eq. 1-2).
         self.vit = ViT(cfg.vit_config())
         self.floor_order = nn.Embedding(cfg.max_floor_positions, H)
-        # Route reader (beyond the paper, off in `paper`): R queries read the floor tokens (R, H) -> route tokens.
-        if cfg.route_tokens > 0:
-            self.route_queries = nn.Parameter(torch.zeros(cfg.route_tokens, H))
-            self.route_reader = CrossModalEncoder(H, cfg.route_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout)
-            self.route_head = nn.Linear(H, ROUTE_BINS + 1)
+        # Route reader (beyond the paper, off in `paper`): the drawn route as R move tokens.
+        self.route_reader = RouteReader(cfg) if cfg.route_tokens > 0 else None
         # Panoramic view encoder (Eq. 3-4).
         self.view_proj = nn.Linear(cfg.view_feature_dim, H) if cfg.view_feature_dim > 0 else None
         self.view_dir = nn.Linear(ANGLE_DIM, H)
@@ -430,11 +582,13 @@ class VPNet(nn.Module):
 
     # --- stage 1: prompts (once per episode) ---------------------------------------------------------------
 
-    def encode_prompts(self, images: Tensor, floor_mask: Tensor) -> PromptMemory:
+    def encode_prompts(self, images: Tensor, floor_mask: Tensor, route_queries: RouteQueries | None = None
+                       ) -> PromptMemory:
         """Encode each episode's floor images in traversal order.
 
         images: (B, K, 3, S, S) float in [0, 1] or uint8; floor_mask: (B, K) bool, True = a real image, real
         images first. With ``cfg.max_floors`` = k only the last k real images of each episode are kept.
+        ``route_queries`` teacher-force the route reader (training); without them it decodes the route.
         """
         if images.dim() != 5 or images.shape[:2] != floor_mask.shape:
             raise ValueError(f"images {tuple(images.shape)} and floor mask {tuple(floor_mask.shape)} do not match")
@@ -455,24 +609,24 @@ class VPNet(nn.Module):
         if images.dtype == torch.uint8:
             images = images.float() / 255.0
         flat_mask = floor_mask.reshape(-1)  # (B*K,)
-        real = self.vit(images.reshape(B * K, *images.shape[2:])[flat_mask])  # (M, T, H), only real images
-        T, H = real.shape[1:]
+        real, real_fine = self.vit.forward_with_fine(images.reshape(B * K, *images.shape[2:])[flat_mask])
+        T, H = real.shape[1:]  # real: (M, T, H), only the real images
         tokens = real.new_zeros(B * K, T, H)
         tokens[flat_mask] = real
         order = self.floor_order.weight[:K].to(real.dtype)  # (K, H): b_k
         tokens = tokens.view(B, K, T, H) + order[None, :, None, :] * floor_mask[:, :, None, None]  # Eq. 1
+        route = None
+        if self.route_reader is not None:
+            fine = real_fine.new_zeros(B * K, *real_fine.shape[1:])
+            fine[flat_mask] = real_fine
+            route = self.route_reader(tokens[:, :, 1:], fine.view(B, K, *fine.shape[1:]), route_queries)
         tokens = tokens.reshape(B, K * T, H)  # Eq. 2
         mask = floor_mask.repeat_interleave(T, dim=1)  # (B, K*T)
-        route_logits = None
-        if self.cfg.route_tokens > 0:
-            queries = self.route_queries.to(tokens.dtype).expand(B, -1, -1)  # (B, R, H)
-            route = self.route_reader(queries, self.route_reader.project_prompt(tokens), mask[:, None, None, :],
-                                      None)  # (B, R, H)
-            route_logits = self.route_head(route)  # (B, R, ROUTE_BINS + 1)
-            tokens = torch.cat([tokens, route], dim=1)  # (B, K*T + R, H)
+        if route is not None:
+            tokens = torch.cat([tokens, route.tokens.to(tokens.dtype)], dim=1)  # (B, K*T + R, H)
             mask = F.pad(mask, (0, self.cfg.route_tokens), value=True)
         return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens),
-                            self.local_encoder.project_prompt(tokens), route_logits)
+                            self.local_encoder.project_prompt(tokens), route)
 
     # --- stage 2: panoramas (once per visit) ------------------------------------------------------------------
 
@@ -503,6 +657,8 @@ class VPNet(nn.Module):
         steps = step.node_step_ids.clamp(max=self.cfg.max_steps - 1)
         x = torch.where(is_stop[None, :, None], self.stop_node.to(dtype), step.node_feats)  # (B, N, H)
         x = x + self.step_embed(steps) + self.node_pos(step.node_pos * self.pos_scale)
+        route_now = self._route_now(prompt, step)  # (B, 1, H) or 0
+        x = x + route_now
         dist = (step.pair_dist / self.cfg.distance_scale).unsqueeze(-1)  # (B, N, N, 1)
         graph_bias = self.graph_dist(dist).permute(0, 3, 1, 2)  # (B, h, N, N): E W_d
         graph_bias = graph_bias.masked_fill(~step.node_mask[:, None, None, :], -math.inf)
@@ -511,6 +667,7 @@ class VPNet(nn.Module):
 
         # Local branch: the current node's views (stop token first) against the prompt.
         views = torch.cat([self.stop_view.to(step.view_embeds.dtype).expand(B, 1, H), step.view_embeds], 1)
+        views = views + route_now
         view_valid = F.pad(step.view_mask, (1, 0), value=True)  # (B, 1 + V)
         views = self.local_encoder(views, prompt.local_kv, prompt_mask, view_valid[:, None, None, :])
         view_scores = self.local_head(views)  # (B, 1 + V)
@@ -530,6 +687,15 @@ class VPNet(nn.Module):
             view_logits=view_scores.masked_fill(~navigable, -math.inf),
             node_embeds=nodes,
         )
+
+    def _route_now(self, prompt: PromptMemory, step: StepInputs) -> Tensor | float:
+        """The route reader's token of the move due now, (B, 1, H), or 0 without a reader. Every action reaches a
+        node not visited before (visited nodes are masked), so the moves made so far are the visits minus one."""
+        if prompt.route is None:
+            return 0.0
+        made = (step.node_step_ids.max(1).values - 1).clamp(0, self.cfg.route_tokens - 1)  # (B,)
+        rows = torch.arange(made.shape[0], device=made.device)
+        return prompt.route.tokens[rows, made][:, None].to(step.node_feats.dtype)
 
     @staticmethod
     def _map_local_to_global(view_scores: Tensor, view_to_node: Tensor, visited_mask: Tensor, N: int) -> Tensor:

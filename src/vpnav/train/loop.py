@@ -14,10 +14,13 @@ local logits, DUET's ``loss_nav_3``, weighted by ``branch_loss_weight``); a roll
 steps (Eq. 9-10), averaged over episodes, and L = lambda L_BC + (1 - lambda) L_DAG. A label the model cannot
 choose (every seen node already visited, so the pseudo label is a visited one) is left out.
 
-Route pretraining (optional, ``route_pretrain_iters`` > 0, needs the route reader): the first iterations
-train only the prompt encoder and the route reader, on the prompts of ``route_pretrain_batch`` episodes each
-(no rollout): the cross-entropy of the route reader's guess of every move's direction. Reading the arrows is
-what a model trained from scratch learns slowest, and a prompt costs far less than a rollout.
+The route reader (optional, ``model.route_tokens`` > 0) is taught with the drawn waypoints of each prompt
+(``PromptImage.points``): its steps stand at the true waypoints (teacher forcing, in rollouts too) and its loss,
+weighted by ``route_loss_weight``, is the cross-entropy of the start cell of every floor image and of each move
+(the next waypoint's cell, next floor or end), with Gaussian soft labels over the cells (sigma = one cell).
+Route pretraining (``route_pretrain_iters`` > 0): the first iterations train only the prompt encoder and the
+route reader on the prompts of ``route_pretrain_batch`` episodes each (no rollout). Reading the arrows is what a
+model trained from scratch learns slowest, and a prompt costs far less than a rollout.
 
 Run folder RUN: config.json, log.csv, curves.png, last.pt (every ``ckpt_every`` iterations, for --resume),
 best.pt (best SPL on val_unseen, greedy decoding, every ``val_every`` iterations).
@@ -58,16 +61,15 @@ from vpnav.agents.vpnet_agent import Navigator, VPNetAgent, prompt_tensors
 from vpnav.data.episodes import Episode, load_episodes, validate_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
-from vpnav.data.prompts import ROTATIONS, DrawnPrompts
+from vpnav.data.prompts import ROTATIONS, DrawnPrompts, PromptImage
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
 from vpnav.fileio import atomic_path, write_json
-from vpnav.models.vpnet import ROUTE_BINS, ROUTE_END, VPNet, load_pretrained_vit
+from vpnav.models.vpnet import RouteQueries, RouteReader, RouteReading, VPNet, load_pretrained_vit
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences
-from vpnav.world.graph import NavGraph
 
 POOLS = ("train", "aug_in", "aug_out")
 RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads",
@@ -76,7 +78,6 @@ RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every
 LOG_COLUMNS = ("iteration", "loss", "loss_bc", "loss_dag", "loss_route", "train_sr", "lr", "val_sr", "val_spl",
                "val_ne", "elapsed_s")
 IGNORE = -100  # cross-entropy target of a step left out
-FLOOR_CHANGE_M = 1.0  # a move climbing more than this joins two floors (no arrow in the prompt)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -192,25 +193,73 @@ def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: 
     return Batch(episodes, [int(r) for r in rotations])
 
 
-def route_targets(graph: NavGraph, path: Sequence[str], rotation: int, count: int) -> Tensor:
-    """(count,) long labels of the route reader: the direction of move m of ``path`` as it appears in the prompt
-    image rotated counter-clockwise by ``rotation`` degrees (heading in 45-degree bins, 0 = up), ROUTE_END past the
-    last move, IGNORE for a move between floors (no arrow shows it)."""
-    xyz = graph.positions[[graph.idx(v) for v in path]]  # (n, 3)
-    delta = np.diff(xyz, axis=0)[:count]  # (moves, 3)
-    heading = np.arctan2(delta[:, 0], delta[:, 1]) - np.deg2rad(rotation)
-    bins = np.round(heading / (2 * np.pi / ROUTE_BINS)).astype(np.int64) % ROUTE_BINS
-    bins[np.abs(delta[:, 2]) > FLOOR_CHANGE_M] = IGNORE
-    labels = np.full(count, ROUTE_END, np.int64)
-    labels[:len(bins)] = bins
-    return torch.from_numpy(labels)
+@dataclass
+class RouteSupervision:
+    """Teacher forcing and targets of the route reader for a batch of episodes (see ``route_supervision``)."""
+
+    queries: RouteQueries
+    moves: Tensor  # (B, R) long: cell of waypoint r + 1, C = next floor image, C + 1 = end; IGNORE past the end
+    starts: Tensor  # (B, K) long: cell of the first waypoint of each floor image; IGNORE for padding images
 
 
-def route_loss(logits: Tensor, env: DiscreteEnv, batch: Batch) -> Tensor:
-    """Cross-entropy of route-reader logits (B, R, ROUTE_BINS + 1) against the batch's route_targets."""
-    targets = torch.stack([route_targets(env.graphs[e.scan], e.path, r, logits.shape[1])
-                           for e, r in zip(batch.episodes, batch.rotations, strict=True)]).to(logits.device)
-    return F.cross_entropy(logits.float().flatten(0, 1), targets.flatten(), ignore_index=IGNORE)
+def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader,
+                      device: torch.device | str = "cpu") -> RouteSupervision:
+    """The route reader's teacher forcing and targets from the waypoints drawn on each episode's prompt images
+    (their ``points``, rescaled to the model's image size)."""
+    R, size, C = reader.moves, reader.size, reader.num_cells
+    B, K = len(prompts), max(len(p) for p in prompts)
+    image, xy = np.zeros((B, R), np.int64), np.zeros((B, R, 2), np.float32)
+    valid = np.zeros((B, R), bool)
+    next_xy, kind = np.zeros((B, R, 2), np.float32), np.full((B, R), IGNORE, np.int64)
+    start_xy, has_start = np.zeros((B, K, 2), np.float32), np.zeros((B, K), bool)
+    for b, episode in enumerate(prompts):
+        waypoints: list[tuple[int, np.ndarray]] = []
+        for k, prompt in enumerate(episode):
+            if prompt.points is None:
+                raise VpnavError("the route reader learns from drawn prompts (they know their waypoints); prompts "
+                                 "read back from PNG files do not")
+            points = (np.asarray(prompt.points, np.float64) + 0.5) * (size / prompt.image.shape[1]) - 0.5
+            waypoints += [(k, point) for point in points]
+            start_xy[b, k], has_start[b, k] = points[0], True
+        for r in range(min(len(waypoints), R)):
+            (k, point), valid[b, r] = waypoints[r], True
+            image[b, r], xy[b, r] = k, point
+            if r + 1 == len(waypoints):
+                kind[b, r] = C + 1
+            elif waypoints[r + 1][0] != k:
+                kind[b, r] = C
+            else:
+                kind[b, r], next_xy[b, r] = 0, waypoints[r + 1][1]
+    cells = reader.cell_of(torch.from_numpy(next_xy).to(device))
+    kind_t = torch.from_numpy(kind).to(device)
+    moves = torch.where(kind_t == 0, cells, kind_t)
+    starts = torch.where(torch.from_numpy(has_start).to(device), reader.cell_of(torch.from_numpy(start_xy).to(device)),
+                         IGNORE)
+    queries = RouteQueries(torch.from_numpy(image).to(device), torch.from_numpy(xy).to(device),
+                           torch.from_numpy(valid).to(device))
+    return RouteSupervision(queries, moves, starts)
+
+
+def soft_cell_loss(logits: Tensor, targets: Tensor, cell_xy: Tensor, sigma: float) -> Tensor:
+    """Cross-entropy of logits (M, C + extra) against targets (M,): a cell target spreads over the cells as a
+    Gaussian of ``sigma`` px around its centre, an extra class (>= C) is one-hot; IGNORE targets are left out."""
+    keep = targets != IGNORE
+    logits, targets = logits[keep].float(), targets[keep]
+    C = cell_xy.shape[0]
+    is_cell = targets < C
+    d2 = (cell_xy[targets.clamp(max=C - 1)][:, None] - cell_xy[None]).square().sum(-1)  # (M, C)
+    spread = torch.exp(-d2 / (2.0 * sigma ** 2))
+    spread = F.pad(spread / spread.sum(-1, keepdim=True), (0, logits.shape[1] - C))
+    soft = torch.where(is_cell[:, None], spread, F.one_hot(targets, logits.shape[1]).float())
+    return -(soft * logits.log_softmax(-1)).sum(-1).mean()
+
+
+def route_loss(reading: RouteReading, supervision: RouteSupervision, reader: RouteReader) -> Tensor:
+    """The route reader's loss: soft-cell cross-entropy of every move and of every floor image's start."""
+    sigma = float(reader.cell_xy[1, 0] - reader.cell_xy[0, 0])  # one cell
+    moves = soft_cell_loss(reading.move_logits.flatten(0, 1), supervision.moves.flatten(), reader.cell_xy, sigma)
+    starts = soft_cell_loss(reading.start_logits.flatten(0, 1), supervision.starts.flatten(), reader.cell_xy, sigma)
+    return moves + starts
 
 
 def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch) -> dict[str, Tensor]:
@@ -218,7 +267,9 @@ def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch) -> dict[st
     device = model.stop_node.device
     prompts = [env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
     images, floor_mask = prompt_tensors(prompts, model.cfg.image_size, device)
-    loss = route_loss(model.encode_prompts(images, floor_mask).route_logits, env, batch)
+    supervision = route_supervision(prompts, model.route_reader, device)
+    reading = model.encode_prompts(images, floor_mask, supervision.queries).route
+    loss = route_loss(reading, supervision, model.route_reader)
     absent = loss.new_tensor(math.nan).detach()
     return {"loss": loss, "loss_bc": absent, "loss_dag": absent, "loss_route": loss.detach(), "train_sr": absent}
 
@@ -254,7 +305,10 @@ class RolloutLoss(nn.Module):
         observations = env.reset(batch.episodes * copies, prompt_rotations=batch.rotations * copies)
         device = self.vpnet.stop_node.device
         navigator = Navigator(self.vpnet, device)
-        navigator.start(observations, copies=copies)
+        supervision = None
+        if self.vpnet.route_reader is not None:  # teacher-forced at the drawn waypoints of the batch's prompts
+            supervision = route_supervision([obs.prompts for obs in observations[:B]], self.vpnet.route_reader, device)
+        navigator.start(observations, copies=copies, route_queries=supervision and supervision.queries)
         slot_loss = torch.zeros(B * copies, device=device)
         teacher = [k < B and modes[0] == "bc" for k in range(B * copies)]
         active = list(range(B * copies))
@@ -285,7 +339,8 @@ class RolloutLoss(nn.Module):
         absent = slot_loss.new_tensor(math.nan)  # a loss this iteration did not compute (logged as empty)
         reading = absent
         if self.route_loss_weight > 0:
-            reading = route_loss(navigator.prompt.route_logits[:B], env, batch)  # the BC copy's prompts
+            reading = route_loss(navigator.prompt.route.select(torch.arange(B, device=device)), supervision,
+                                 self.vpnet.route_reader)  # the first copy's prompts
             loss = loss + self.route_loss_weight * reading
         explored = [i for i in range(B * copies) if not teacher[i]]
         success = [env.distance_to_goal(i) < THRESHOLD for i in explored]
