@@ -241,6 +241,7 @@ def test_route_pretraining_trains_only_the_prompt_reader_first(world, tmp_path):
     result = train(cfg, world, tmp_path / "run", resume=True, progress=False)
     rows = {row["iteration"]: row for row in result.history}
     assert rows[2]["loss_bc"] is None and rows[2]["loss_route"] > 0 and rows[2]["val_sr"] is None
+    assert 0 <= rows[2]["val_route"] <= 100 and rows[4]["val_route"] is not None  # route reading, validated
     assert rows[4]["loss_bc"] > 0 and rows[4]["val_sr"] is not None
     with pytest.raises(VpnavError, match="route_pretrain_iters needs a route reader"):
         tiny_config("route_pretrain_iters=2").validate()

@@ -115,8 +115,8 @@ class VPNetConfig:
             raise VpnavError(f"prompt_stem must be one of {', '.join(STEMS)}, not {self.prompt_stem!r}")
         if self.route_tokens > 0 and (self.prompt_stem != "conv" or self.max_floors is not None
                                       or self.route_cells < 1):
-            raise VpnavError("the route reader (route_tokens > 0) needs prompt_stem=conv (it looks at the stem's fine "
-                             "map), max_floors=None (it reads every floor image) and route_cells >= 1")
+            raise VpnavError("the route reader (route_tokens > 0) needs prompt_stem=conv (it looks at the stem's "
+                             "stride-8 map), max_floors=None (it reads every floor image) and route_cells >= 1")
 
     def vit_config(self) -> ViTConfig:
         return ViTConfig(self.image_size, self.patch_size, self.hidden, self.prompt_layers, self.n_heads,
@@ -408,40 +408,49 @@ class ScoreHead(nn.Module):
 class RouteReader(nn.Module):
     """Reads the drawn route from the prompt as a chain of waypoints (beyond the paper; off in `paper`).
 
-    Positions are C = G^2 U^2 cells per image (G patches per side, U cells per patch side). A start head scores
-    the cells of every floor image for the first waypoint drawn on it. Step r stands at waypoint r (pixel p on
-    image k) and scores, for every patch token j of image k, MLP(W_t token_j + W_r fourier(c_j - p) + query_r)
-    -> its U^2 cells as waypoint r + 1, plus "next floor image" and "the route ends" from the max-pooled pair
-    features; query_r = step embedding + a linear look at the stem's stride-8 map on a 3 x 3 grid around p.
-    Training teacher-forces p with the drawn waypoints (RouteQueries); inference decodes greedily from the start
-    head's argmax. Each move becomes a token: MLP(kind, dx, dy, unit direction, length) + query_r + pooled pair.
+    Positions are a row-major grid of C cells per image, ``route_cells`` per patch side. A start head scores every
+    cell of every floor image for the first waypoint drawn on it (from the patch tokens). Step r stands at
+    waypoint r (pixel p on image k) and scores every patch j of image k with MLP(W_t token_j + W_o fourier(c_j -
+    p) + query_r) -> its cells as waypoint r + 1, plus "next floor image" and "the route ends" from the
+    max-pooled pair features; query_r = step embedding + a linear look at the convolutional stem's stride-8 map on
+    a 3 x 3 grid around p (the ViT's tokens are too coarse to tell where a 2 px stroke leaves p). Training
+    teacher-forces p with the drawn waypoints (RouteQueries); inference decodes greedily from the start head's
+    argmax. Each move becomes a token for the navigation encoders: MLP(kind, dx, dy, unit direction, length) +
+    the step's pooled features.
     """
 
     def __init__(self, cfg: VPNetConfig):
         super().__init__()
-        H, U = cfg.hidden, cfg.route_cells
+        H = cfg.hidden
         self.size, self.moves = cfg.image_size, cfg.route_tokens
-        grid, patch = cfg.image_size // cfg.patch_size, cfg.patch_size
-        self.num_cells = grid * grid * U * U
-        self.start_head = nn.Sequential(nn.LayerNorm(H, eps=LN_EPS), nn.Linear(H, H), nn.GELU(), nn.Linear(H, U * U))
+        self.grid, self.sub = cfg.image_size // cfg.patch_size, cfg.route_cells  # patches, cells per patch side
+        self.side = self.grid * self.sub  # cells per side
+        self.num_cells = self.side ** 2
         self.token_in = nn.Linear(H, H)
+        self.start_head = nn.Sequential(nn.LayerNorm(H, eps=LN_EPS), nn.Linear(H, H), nn.GELU(),
+                                        nn.Linear(H, self.sub ** 2))
         self.offset_in = nn.Linear(2 + 4 * ROUTE_FREQS, H)
         self.step_query = nn.Embedding(cfg.route_tokens, H)
         self.glimpse = nn.Linear(len(GLIMPSE) ** 2 * H, H)
         self.pair = nn.Sequential(nn.GELU(), nn.Linear(H, H), nn.GELU())
-        self.cell_head = nn.Linear(H, U * U)
+        self.cell_head = nn.Linear(H, self.sub ** 2)
         self.special_head = nn.Linear(H, 2)  # next floor, end
         self.move_embed = nn.Sequential(nn.Linear(8, H), nn.GELU(), nn.Linear(H, H))
-        patches = torch.arange(grid * grid)
-        self.register_buffer("patch_xy", torch.stack([patches % grid, patches // grid], -1).float() * patch
-                             + (patch - 1) / 2, persistent=False)  # (G^2, 2) patch centres
-        cells = torch.arange(self.num_cells)
-        within = cells % (U * U)
-        corner = self.patch_xy[cells // (U * U)] - (patch - 1) / 2 - 0.5  # the patch's top-left pixel edge
-        self.register_buffer("cell_xy", corner + (torch.stack([within % U, within // U], -1) + 0.5) * (patch / U),
-                             persistent=False)  # (C, 2) cell centres
+        patch = torch.arange(self.grid ** 2)
+        self.register_buffer("patch_xy", torch.stack([patch % self.grid, patch // self.grid], -1).float()
+                             * cfg.patch_size + (cfg.patch_size - 1) / 2, persistent=False)  # (G^2, 2) centres
+        cell = torch.arange(self.num_cells)
+        cell_size = cfg.image_size / self.side
+        self.register_buffer("cell_xy", (torch.stack([cell % self.side, cell // self.side], -1).float() + 0.5)
+                             * cell_size - 0.5, persistent=False)  # (C, 2) cell centres, pixel centres at integers
         offsets = torch.tensor([(dx, dy) for dy in GLIMPSE for dx in GLIMPSE])
         self.register_buffer("glimpse_offsets", offsets, persistent=False)  # (9, 2)
+
+    def _to_cells(self, per_patch: Tensor) -> Tensor:
+        """(..., G^2, U^2) scores per patch and cell within it -> (..., C) in the row-major cell grid."""
+        g, u = self.grid, self.sub
+        x = per_patch.reshape(*per_patch.shape[:-2], g, g, u, u)
+        return x.transpose(-3, -2).reshape(*per_patch.shape[:-2], self.num_cells)
 
     def _offset_features(self, offset: Tensor) -> Tensor:
         """(..., 2) pixel offsets -> (..., 2 + 4F) the offsets in image units and their Fourier features."""
@@ -458,7 +467,7 @@ class RouteReader(nn.Module):
         offsets = self._offset_features(self.patch_xy[None] - point[:, None]).to(patches.dtype)  # (M, G^2, 2+4F)
         pairs = self.pair(self.token_in(patches) + self.offset_in(offsets) + query[:, None])  # (M, G^2, H)
         pooled = pairs.amax(1)  # (M, H)
-        return torch.cat([self.cell_head(pairs).flatten(1), self.special_head(pooled)], dim=1), pooled + query
+        return torch.cat([self._to_cells(self.cell_head(pairs)), self.special_head(pooled)], dim=1), pooled + query
 
     def _moves(self, logits: Tensor, point: Tensor, done: Tensor) -> Tensor:
         """(M, 3) kind, dx, dy of the argmax moves from ``point``; ``done`` (M,) bool forces the end."""
@@ -484,7 +493,7 @@ class RouteReader(nn.Module):
         B, K = patches.shape[:2]
         R = self.moves
         rows = torch.arange(B, device=patches.device)
-        start_logits = self.start_head(patches).flatten(2)  # (B, K, C)
+        start_logits = self._to_cells(self.start_head(patches))  # (B, K, C)
         steps = torch.arange(R, device=patches.device)
         if queries is not None:
             image = queries.image.clamp(max=K - 1)
@@ -513,11 +522,8 @@ class RouteReader(nn.Module):
 
     def cell_of(self, xy: Tensor) -> Tensor:
         """(...) long cell index of pixel positions (..., 2), clamped to the image."""
-        U = round(math.sqrt(self.num_cells // self.patch_xy.shape[0]))
-        grid = round(math.sqrt(self.patch_xy.shape[0]))
-        cell = self.size / (grid * U)
-        col, row = ((xy + 0.5) / cell).floor().long().clamp(0, grid * U - 1).unbind(-1)
-        return ((row // U) * grid + col // U) * U * U + (row % U) * U + col % U
+        col, row = ((xy + 0.5) * (self.side / self.size)).floor().long().clamp(0, self.side - 1).unbind(-1)
+        return row * self.side + col
 
 
 class VPNet(nn.Module):

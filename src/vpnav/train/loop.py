@@ -67,7 +67,16 @@ from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
 from vpnav.fileio import atomic_path, write_json
-from vpnav.models.vpnet import RouteQueries, RouteReader, RouteReading, VPNet, load_pretrained_vit
+from vpnav.models.vpnet import (
+    MOVE_ARROW,
+    MOVE_END,
+    MOVE_NEXT_FLOOR,
+    RouteQueries,
+    RouteReader,
+    RouteReading,
+    VPNet,
+    load_pretrained_vit,
+)
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences
 
@@ -76,7 +85,7 @@ RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every
                   "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
 LOG_COLUMNS = ("iteration", "loss", "loss_bc", "loss_dag", "loss_route", "train_sr", "lr", "val_sr", "val_spl",
-               "val_ne", "elapsed_s")
+               "val_ne", "val_route", "elapsed_s")
 IGNORE = -100  # cross-entropy target of a step left out
 
 
@@ -385,6 +394,39 @@ def validate(model: VPNet, data: TrainData, episodes: list[Episode], cfg: TrainC
     return score(episodes, predictions, data.graphs).averages
 
 
+def route_reading_accuracy(model: VPNet, data: TrainData, episodes: list[Episode], cfg: TrainConfig,
+                           device: torch.device, batch: int = 64) -> float:
+    """Percent of the moves of ``episodes``' drawn routes (unrotated prompts) that the route reader decodes right:
+    the kind (arrow, next floor image, end) and, for an arrow, a direction within 22.5 degrees of the drawn one."""
+    reader = model.route_reader
+    source = DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size)
+    right = total = 0
+    was_training = model.training
+    model.eval()
+    try:
+        for first in range(0, len(episodes), batch):
+            prompts = [source.get(e) for e in episodes[first:first + batch]]
+            images, floor_mask = prompt_tensors(prompts, cfg.model.image_size, device)
+            with torch.no_grad(), autocast_for(device, cfg.amp):
+                read = model.encode_prompts(images, floor_mask).route.moves.float().cpu()  # (B, R, 3)
+            truth = route_supervision(prompts, reader)
+            C, R = reader.num_cells, reader.moves
+            for b, r in zip(*np.nonzero(truth.queries.valid.numpy()), strict=True):
+                target = int(truth.moves[b, r])
+                kind = MOVE_END if target == C + 1 else MOVE_NEXT_FLOOR if target == C else MOVE_ARROW
+                if kind == MOVE_ARROW and r + 1 >= R:
+                    continue  # the route goes on past the reader's last move: no drawn end point to compare
+                good = int(read[b, r, 0]) == kind
+                if good and kind == MOVE_ARROW:
+                    drawn = truth.queries.xy[b, r + 1] - truth.queries.xy[b, r]
+                    turn = torch.atan2(drawn[0] * read[b, r, 2] - drawn[1] * read[b, r, 1], drawn @ read[b, r, 1:])
+                    good = abs(float(turn)) < math.pi / 8
+                right, total = right + good, total + 1
+    finally:
+        model.train(was_training)
+    return 100.0 * right / max(total, 1)
+
+
 def write_log(path: Path, rows: list[dict[str, Any]]) -> None:
     """RUN/log.csv, rewritten atomically with every row so far."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
@@ -409,9 +451,11 @@ def write_curves(path: Path, rows: list[dict[str, Any]]) -> None:
             ax_loss.plot(it, values, label=label)
     ax_loss.set(xlabel="iteration", ylabel="loss (sum over steps)", title="training loss")
     ax_loss.legend()
-    val = [r for r in rows if r.get("val_sr") is not None]
-    for key, label in (("val_sr", "val_unseen SR"), ("val_spl", "val_unseen SPL")):
-        ax_val.plot([r["iteration"] for r in val], [r[key] for r in val], marker="o", label=label)
+    for key, label in (("val_sr", "val_unseen SR"), ("val_spl", "val_unseen SPL"),
+                       ("val_route", "val_unseen route moves read right")):
+        val = [r for r in rows if r.get(key) is not None]
+        if val:
+            ax_val.plot([r["iteration"] for r in val], [r[key] for r in val], marker="o", label=label)
     ax_val.plot(it, [math.nan if r["train_sr"] is None else r["train_sr"] for r in rows], alpha=0.5,
                 label="train SR (DAgger rollouts)")
     ax_val.set(xlabel="iteration", ylabel="%", ylim=(0, 100), title="success")
@@ -654,8 +698,11 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
                    "loss_dag": _rounded(mean[2], 5), "loss_route": _rounded(mean[3], 5),
                    "train_sr": _rounded(mean[4], 2),
                    "lr": scheduler.get_last_lr()[0], "val_sr": None, "val_spl": None, "val_ne": None,
-                   "elapsed_s": round(elapsed_before + time.perf_counter() - clock, 1)}
-            if (done % cfg.val_every == 0 and done > cfg.route_pretrain_iters) or done == cfg.iters:
+                   "val_route": None, "elapsed_s": round(elapsed_before + time.perf_counter() - clock, 1)}
+            validating = done % cfg.val_every == 0 or done == cfg.iters
+            if validating and ddp.main and model.route_reader is not None:
+                row["val_route"] = round(route_reading_accuracy(model, data, val_episodes, cfg, ddp.device), 2)
+            if (validating and done > cfg.route_pretrain_iters) or done == cfg.iters:
                 if ddp.main:
                     metrics = validate(model, data, val_episodes, cfg, ddp.device)
                     row.update(val_sr=round(metrics["SR"], 2), val_spl=round(metrics["SPL"], 2),
@@ -670,7 +717,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
             history.append(row)
             if ddp.main:
                 write_log(out / "log.csv", history)
-                if row["val_sr"] is not None:
+                if row["val_sr"] is not None or row["val_route"] is not None:
                     write_curves(out / "curves.png", history)
 
         if done % cfg.ckpt_every == 0 or done == end:
