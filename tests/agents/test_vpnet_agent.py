@@ -145,6 +145,18 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
     assert "needs a checkpoint" in capsys.readouterr().err
 
 
+
+def test_eval_defaults_to_the_compass_setting_the_checkpoint_trained_with(world, tmp_path, capsys):
+    ckpt = save_checkpoint(tmp_path / "best.pt", {"config": TrainConfig(model=TINY, compass=True).to_dict(),
+                                                  "model": VPNet(TINY).state_dict(), "iteration": 0})
+    for flags, expected in (([], "on"), (["--no-compass"], "off")):
+        out = tmp_path / f"eval_{expected}"
+        assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet", "--ckpt", str(ckpt),
+                     "--out", str(out), "--batch", "4", "--pictures", "0", *flags]) == 0
+        assert f"compass {expected}" in (out / "metrics.md").read_text()
+    capsys.readouterr()
+
+
 @pytest.mark.parametrize("compass", [True, False])
 def test_with_the_compass_the_inputs_are_allocentric(world, compass):
     """Turning the agent in place by whole view steps changes nothing the model sees when it has the compass

@@ -198,6 +198,9 @@ def test_route_supervision_reads_the_drawn_waypoints():
     next_cell = int(reader.cell_of(torch.tensor(to_model([100.5, 40.5]), dtype=torch.float32)))
     assert sup.moves.tolist() == [[next_cell, C, C + 1, IGNORE], [next_cell, C + 1, IGNORE, IGNORE]]
     assert sup.starts[1, 1] == IGNORE and sup.starts[0, 1] == reader.cell_of(torch.tensor(to_model([60.5, 60.5])))
+    shaken = route_supervision([[first, second], [first]], reader, jitter=3.0, rng=np.random.default_rng(1))
+    moved = (shaken.queries.xy - sup.queries.xy)[sup.queries.valid].norm(dim=-1)
+    assert 0 < moved.mean() < 10 and torch.equal(shaken.moves, sup.moves) and torch.equal(shaken.starts, sup.starts)
     with pytest.raises(VpnavError, match="drawn prompts"):
         route_supervision([[PromptImage(first.image, 0)]], reader)
     with pytest.raises(VpnavError, match="route_loss_weight"):

@@ -87,16 +87,19 @@ def run(args: argparse.Namespace) -> int:
             train += ["--iters", str(args.iters)]
         stages.run("train VPNet small", train, done=(run_dir / "best.pt").exists())
         agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
+    # Every agent gets what VPNet was trained with: the compass when its config has it.
+    compass = not args.no_vpnet and bool(read_json(run_dir / "config.json", "training config").get("compass"))
 
     results: dict[tuple[str, str], dict] = {}
     for name, extra in agents:
         for split in SPLITS:
             target = evals / f"{name}_{split}"
             stages.run(f"evaluate {name} on {split}", ["eval", "--data", str(world), "--split", split,
-                                                        "--agent", name, "--out", str(target), *extra])
+                                                        "--agent", name, "--out", str(target), *extra,
+                                                        "--compass" if compass else "--no-compass"])
             results[name, split] = _averages(target)
     report = write_report(out, stages, results, run_dir if not args.no_vpnet else None,
-                          time.perf_counter() - start)
+                          time.perf_counter() - start, compass)
     print(f"wrote {report}")
     print(json.dumps({f"{name}/{split}": {k: round(v[k], 2) for k in ("SR", "SPL")}
                       for (name, split), v in results.items()}))
@@ -110,7 +113,8 @@ def _averages(eval_dir: Path) -> dict:
     return average_metrics(rows)
 
 
-def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None, seconds: float) -> Path:
+def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None, seconds: float,
+                 compass: bool = False) -> Path:
     """DIR/report.md: the metrics table, pictures and the commands that made them."""
     lines = ["# vpnav demo report", "",
              f"Whole pipeline on VPN-Synth in {seconds / 60:.1f} minutes (stages skipped when already done).", "",
@@ -120,7 +124,9 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
     for (name, split), avg in results.items():
         cells = " | ".join(f"{avg[k]:.2f}" for k in METRIC_KEYS)
         lines.append(f"| {name} | {split} | {cells} | {int(avg['episodes'])} |")
-    lines += ["", "SR, OSR, SPL, nDTW, SDTW, CLS in percent; TL and NE in metres; success within 3 m.", ""]
+    lines += ["", "SR, OSR, SPL, nDTW, SDTW, CLS in percent; TL and NE in metres; success within 3 m. Every agent "
+              + ("had the compass (its absolute heading), as VPNet `small` trains with it." if compass
+                 else "ran without the compass (headings relative to its start)."), ""]
     lines += ["## What the agent sees", "", "A 36-view panorama (rows: +30, 0, -30 degrees elevation):", "",
               "![panorama](panorama.png)", "", "A visual prompt (the route drawn on the floor map):", "",
               "![prompt](prompt.png)", ""]

@@ -22,7 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--split", help="split name: episodes from DIR/R2R_{split}.json")
     parser.add_argument("--agent", required=True, help="agent name (random, oracle, follower, ...)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--compass", action="store_true", help="give the agent its absolute heading")
+    parser.add_argument("--compass", action=argparse.BooleanOptionalAction, default=None,
+                        help="give the agent its absolute heading (default: as a vpnet checkpoint was trained, "
+                             "else off)")
     parser.add_argument("--noise", help="prompt noise: salt-pepper:P, drop-first or jitter:SIGMA (comma-separated)")
     parser.add_argument("--form", choices=FORM_CHOICES, default="e", help="prompt form (default e: lines only)")
     parser.add_argument("--size", type=positive_int, help="prompt image side in pixels (default: the size a vpnet "
@@ -51,19 +53,22 @@ def command_line(args: argparse.Namespace) -> str:
     return shlex.join(words)
 
 
-def trained_prompt_size(ckpt: Path) -> int:
-    """The prompt image side a VPNet checkpoint was trained at: prompts drawn at that size match training."""
+def trained_defaults(ckpt: Path) -> tuple[int, bool]:
+    """The prompt image side and compass setting a VPNet checkpoint was trained with: evaluation matches them
+    unless told otherwise."""
     from vpnav.train.checkpoint import load_checkpoint
 
-    return load_checkpoint(ckpt)["config"].model.image_size
+    cfg = load_checkpoint(ckpt)["config"]
+    return cfg.model.image_size, cfg.compass
 
 
 def run(args: argparse.Namespace) -> int:
     from vpnav.data.prompts import DEFAULT_SIZE
     from vpnav.eval.runner import EvalConfig, evaluate
 
-    if args.size is None:
-        args.size = trained_prompt_size(args.ckpt) if args.agent == "vpnet" and args.ckpt else DEFAULT_SIZE
+    size, compass = trained_defaults(args.ckpt) if args.agent == "vpnet" and args.ckpt else (DEFAULT_SIZE, False)
+    args.size = size if args.size is None else args.size
+    args.compass = compass if args.compass is None else args.compass
     options = {"ckpt": args.ckpt} if args.ckpt else {}
     cfg = EvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
                      connectivity=args.connectivity, episodes=args.episodes, maps=args.maps, compass=args.compass,

@@ -40,6 +40,9 @@ class TrainConfig:
     route_loss_weight: float = 0.0  # auxiliary loss of the route reader (needs model.route_tokens > 0)
     route_pretrain_iters: int = 0  # first iterations: prompts only, the route reader's loss (part of iters)
     route_pretrain_batch: int = 64  # episodes' prompts per route-pretraining iteration
+    route_jitter: float = 3.0  # px (at the model's image size) the route reader's teacher-forced points move
+    route_pretrain_rotation: bool = True  # rotate route-pretraining prompts by 0/90/180/270 (even without
+    # prompt_rotation: the reader reads moves in the image's frame, so turned prompts are four times the data)
     max_steps: int = 15  # moves per episode before a forced stop
     compass: bool = False  # give the agent its absolute heading (episode frame aligned with the world, as maps)
     prompt_form: str = "e"  # prompt form a-e; prompts are drawn at the model's image size
@@ -81,7 +84,8 @@ class TrainConfig:
             (self.grad_clip >= 0, "grad_clip must be non-negative"),
             (0.0 <= self.bc_weight <= 1.0, "bc_weight must lie in [0, 1]"),
             (self.branch_loss_weight >= 0, "branch_loss_weight must be non-negative"),
-            (self.route_loss_weight >= 0, "route_loss_weight must be non-negative"),
+            (self.route_loss_weight >= 0 and self.route_jitter >= 0,
+             "route_loss_weight and route_jitter must be non-negative"),
             (self.route_loss_weight == 0 or self.model.route_tokens > 0,
              "route_loss_weight needs a route reader: set model.route_tokens above 0"),
             (self.route_pretrain_iters == 0 or self.model.route_tokens > 0,

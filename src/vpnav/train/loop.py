@@ -191,11 +191,14 @@ class Batch:
         return Batch(self.episodes[rank::world], self.rotations[rank::world])
 
 
-def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: int | None = None) -> Batch:
-    """The global batch of ``iteration`` (the same on every rank), of ``size`` episodes (default: batch_size)."""
+def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: int | None = None,
+               rotate: bool | None = None) -> Batch:
+    """The global batch of ``iteration`` (the same on every rank), of ``size`` episodes (default: batch_size),
+    with prompt rotations when ``rotate`` (default: cfg.prompt_rotation)."""
     rng = np.random.default_rng([cfg.seed, iteration])
     episodes = sampler.draw(cfg.batch_size if size is None else size, rng)
-    rotations = rng.choice(ROTATIONS, size=len(episodes)) if cfg.prompt_rotation else np.zeros(len(episodes), int)
+    rotate = cfg.prompt_rotation if rotate is None else rotate
+    rotations = rng.choice(ROTATIONS, size=len(episodes)) if rotate else np.zeros(len(episodes), int)
     if cfg.random_heading:
         headings = rng.uniform(0.0, 2.0 * np.pi, size=len(episodes))
         episodes = [replace(e, heading=float(h)) for e, h in zip(episodes, headings, strict=True)]
@@ -212,9 +215,12 @@ class RouteSupervision:
 
 
 def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader,
-                      device: torch.device | str = "cpu") -> RouteSupervision:
+                      device: torch.device | str = "cpu", jitter: float = 0.0,
+                      rng: np.random.Generator | None = None) -> RouteSupervision:
     """The route reader's teacher forcing and targets from the waypoints drawn on each episode's prompt images
-    (their ``points``, rescaled to the model's image size)."""
+    (their ``points``, rescaled to the model's image size). ``jitter`` > 0 moves every teacher-forced point by
+    N(0, jitter) px (drawn from ``rng``) while the targets stay the drawn waypoints: decoding stands at points
+    a few pixels off the drawing (its own earlier guesses), and a reader taught only at exact points drifts."""
     R, size, C = reader.moves, reader.size, reader.num_cells
     B, K = len(prompts), max(len(p) for p in prompts)
     image, xy = np.zeros((B, R), np.int64), np.zeros((B, R, 2), np.float32)
@@ -239,6 +245,9 @@ def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteRea
                 kind[b, r] = C
             else:
                 kind[b, r], next_xy[b, r] = 0, waypoints[r + 1][1]
+    if jitter > 0:
+        rng = rng if rng is not None else np.random.default_rng(0)
+        xy = np.clip(xy + rng.normal(0.0, jitter, xy.shape), 0, size - 1).astype(np.float32)
     cells = reader.cell_of(torch.from_numpy(next_xy).to(device))
     kind_t = torch.from_numpy(kind).to(device)
     moves = torch.where(kind_t == 0, cells, kind_t)
@@ -271,12 +280,13 @@ def route_loss(reading: RouteReading, supervision: RouteSupervision, reader: Rou
     return moves + starts
 
 
-def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch) -> dict[str, Tensor]:
+def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch, jitter: float = 0.0,
+                        rng: np.random.Generator | None = None) -> dict[str, Tensor]:
     """A route-pretraining iteration's loss (see the module docstring): prompts only, no rollout."""
     device = model.stop_node.device
     prompts = [env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
     images, floor_mask = prompt_tensors(prompts, model.cfg.image_size, device)
-    supervision = route_supervision(prompts, model.route_reader, device)
+    supervision = route_supervision(prompts, model.route_reader, device, jitter, rng)
     reading = model.encode_prompts(images, floor_mask, supervision.queries).route
     loss = route_loss(reading, supervision, model.route_reader)
     absent = loss.new_tensor(math.nan).detach()
@@ -296,17 +306,21 @@ class RolloutLoss(nn.Module):
     """
 
     def __init__(self, vpnet: VPNet, env: DiscreteEnv, branch_loss_weight: float = 0.0,
-                 route_loss_weight: float = 0.0):
+                 route_loss_weight: float = 0.0, route_jitter: float = 0.0):
         super().__init__()
         self.vpnet = vpnet
         self.env = env
         self.branch_loss_weight = branch_loss_weight
         self.route_loss_weight = route_loss_weight
+        self.route_jitter = route_jitter
 
     def forward(self, batch: Batch, bc_weight: float, generator: torch.Generator,
                 prompts_only: bool = False) -> dict[str, Tensor]:
+        # The route reader's jitter draws from the iteration's generator (only models with a reader draw).
+        jitter_rng = None if self.vpnet.route_reader is None else np.random.default_rng(
+            int(torch.randint(2 ** 62, (1,), generator=generator)))
         if prompts_only:
-            return route_pretrain_loss(self.vpnet, self.env, batch)
+            return route_pretrain_loss(self.vpnet, self.env, batch, self.route_jitter, jitter_rng)
         B = len(batch.episodes)
         modes = (["bc"] if bc_weight > 0 else []) + (["dag"] if bc_weight < 1 else [])
         copies = len(modes)
@@ -316,7 +330,8 @@ class RolloutLoss(nn.Module):
         navigator = Navigator(self.vpnet, device)
         supervision = None
         if self.vpnet.route_reader is not None:  # teacher-forced at the drawn waypoints of the batch's prompts
-            supervision = route_supervision([obs.prompts for obs in observations[:B]], self.vpnet.route_reader, device)
+            supervision = route_supervision([obs.prompts for obs in observations[:B]], self.vpnet.route_reader, device,
+                                            self.route_jitter, jitter_rng)
         navigator.start(observations, copies=copies, route_queries=supervision and supervision.queries)
         slot_loss = torch.zeros(B * copies, device=device)
         teacher = [k < B and modes[0] == "bc" for k in range(B * copies)]
@@ -652,7 +667,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
 
     env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size),
                       max_steps=cfg.max_steps, compass=cfg.compass, seed=cfg.seed)
-    rollout: nn.Module = RolloutLoss(model, env, cfg.branch_loss_weight, cfg.route_loss_weight)
+    rollout: nn.Module = RolloutLoss(model, env, cfg.branch_loss_weight, cfg.route_loss_weight, cfg.route_jitter)
     if ddp.world > 1:
         # Iterations that leave parameters without a gradient: route pretraining (no navigation layers), and
         # rollouts of a model whose route head has no loss.
@@ -671,7 +686,8 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
     bar = tqdm(total=cfg.iters, initial=start, desc="train", unit="it", disable=None if progress and ddp.main else True)
     for iteration in range(start, end):
         pretraining = iteration < cfg.route_pretrain_iters
-        batch = draw_batch(sampler, cfg, iteration, cfg.route_pretrain_batch if pretraining else None)
+        batch = (draw_batch(sampler, cfg, iteration, cfg.route_pretrain_batch, cfg.route_pretrain_rotation)
+                 if pretraining else draw_batch(sampler, cfg, iteration))
         batch = batch.shard(ddp.rank, ddp.world)
         generator = torch.Generator().manual_seed(_seed_of(cfg.seed, iteration, ddp.rank))
         bc_weight = 1.0 if iteration < cfg.bc_only_iters else cfg.bc_weight
