@@ -10,7 +10,7 @@ WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out
              episodes_per_scene={"train": 4, "val_seen": 0, "val_unseen": 3, "test": 0, "aug_in": 0, "aug_out": 0})
 TINY = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1", "model.pano_layers=1",
         "model.graph_layers=1", "model.local_layers=1", "batch_size=2", "val_every=2", "val_episodes=2",
-        "bc_only_iters=1", "warmup_iters=0"]
+        "bc_only_iters=1", "warmup_iters=0", "route_pretrain_iters=1", "aug_in_ratio=0"]
 
 
 def test_grid_rows_share_runs_and_cover_the_paper_groups():

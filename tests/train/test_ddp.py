@@ -23,8 +23,10 @@ WORLD = dict(seed=4, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out
 CONFIG = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1", "model.pano_layers=1",
           "model.graph_layers=1", "model.local_layers=1", "model.dropout=0", "bc_weight=1", "batch_size=4", "iters=3",
           "val_every=3", "val_episodes=2", "ckpt_every=3", "log_every=1", "lr=1e-3", "warmup_iters=0",
-          "model.route_tokens=2", "model.prompt_stem=conv", "route_pretrain_iters=1", "route_pretrain_batch=4"]
-# Iteration 1 is route pretraining (prompts only, through the same DDP module), 2 and 3 roll out.
+          "model.route_tokens=2", "model.prompt_stem=conv", "route_pretrain_iters=1", "route_pretrain_batch=4",
+          "route_jitter=0", "aug_in_ratio=0"]
+# Iteration 1 is route pretraining (prompts only, through the same DDP module), 2 and 3 roll out. No jitter of
+# the route reader's points: each rank would draw its own.
 
 
 def _free_port() -> int:

@@ -42,6 +42,7 @@ TINY_MODEL = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "mode
 
 def tiny_config(*overrides: str) -> TrainConfig:
     return apply_overrides(preset("small"), [*TINY_MODEL, "batch_size=4", "warmup_iters=2", "bc_only_iters=0",
+                                             "route_pretrain_iters=0", "aug_in_ratio=0",
                                              "val_episodes=4", "log_every=2", *overrides])
 
 
@@ -74,13 +75,14 @@ def greedy_sr(model: VPNet, data_dir, cfg: TrainConfig) -> float:
 
 
 def test_overfits_a_handful_of_episodes(four_episodes, tmp_path):
+    # The navigation network alone: a route reader cannot learn to read 32 px prompts from four episodes.
     cfg = tiny_config("model.dropout=0", "iters=60", "bc_only_iters=20", "lr=3e-3", "warmup_iters=0",
                       "schedule=constant", "prompt_rotation=false", "random_heading=false", "val_every=20",
-                      "ckpt_every=60")
+                      "ckpt_every=60", "model.route_tokens=0", "route_loss_weight=0")
     untrained = VPNet(replace(cfg.model, view_feature_dim=152), seed=cfg.seed)
     assert greedy_sr(untrained, four_episodes, cfg) < 100
     result = train(cfg, four_episodes, tmp_path / "run", progress=False)
-    assert result.losses[-1] < result.losses[0] / 3
+    assert result.history[-1]["loss_bc"] < result.history[0]["loss_bc"] / 3  # the navigation loss
     assert greedy_sr(result.model, four_episodes, cfg) == 100.0
     assert result.best["sr"] == 100.0
 
@@ -106,12 +108,14 @@ def test_resume_continues_exactly(world, tmp_path):
 
 
 def test_overrides_are_typed_and_checked():
-    cfg = apply_overrides(preset("small"), ["lr=3e-4", "batch_size=8", "prompt_rotation=off", "model.hidden=64",
+    cfg = apply_overrides(preset("small"), ["lr=3e-4", "batch_size=8", "prompt_rotation=on", "model.hidden=64",
                                             "model.max_floors=none", "prompt_form=d"])
-    assert (cfg.lr, cfg.batch_size, cfg.prompt_rotation, cfg.model.hidden, cfg.prompt_form) == (3e-4, 8, False, 64,
+    assert (cfg.lr, cfg.batch_size, cfg.prompt_rotation, cfg.model.hidden, cfg.prompt_form) == (3e-4, 8, True, 64,
                                                                                               "d")
     assert cfg.model.max_floors is None
-    assert apply_overrides(cfg, ["model.max_floors=2"]).model.max_floors == 2
+    assert apply_overrides(cfg, ["model.max_floors=2", "model.route_tokens=0"]).model.max_floors == 2
+    with pytest.raises(VpnavError, match="max_floors=None"):  # the route reader reads every floor image
+        apply_overrides(cfg, ["model.max_floors=2"])
     assert set(config_differences(preset("small"), cfg)) == {"lr", "batch_size", "prompt_rotation", "prompt_form",
                                                             "model.hidden"}
     with pytest.raises(VpnavError, match="unknown config key 'learning_rate'"):
@@ -134,7 +138,7 @@ def test_overrides_are_typed_and_checked():
 
 
 def test_batches_mix_pools_and_augment(world):
-    cfg = tiny_config("aug_in_ratio=0.3", "aug_out_ratio=0.2", "batch_size=40")
+    cfg = tiny_config("aug_in_ratio=0.3", "aug_out_ratio=0.2", "batch_size=40", "prompt_rotation=true")
     data = load_train_data(world, cfg)
     sampler = EpisodeSampler(data.pools, {"train": 0.5, "aug_in": 0.3, "aug_out": 0.2}, seed=0)
     batch = draw_batch(sampler, cfg, 0)
@@ -152,6 +156,7 @@ def test_batches_mix_pools_and_augment(world):
                                                                                  "random_heading=false",
                                                                                  "batch_size=12"), 0)
     assert sorted(e.path_id for e in plain.episodes) == sorted(in_pool["train"]) and set(plain.rotations) == {0}
+    assert len(set(draw_batch(sampler, replace(cfg, prompt_rotation=False), 1, rotate=True).rotations)) > 1
     halves = [batch.shard(r, 2) for r in range(2)]
     assert isinstance(halves[0], Batch) and len(halves[0].episodes) == 20
     assert not {id(e) for e in halves[0].episodes} & {id(e) for e in halves[1].episodes}
@@ -160,7 +165,8 @@ def test_batches_mix_pools_and_augment(world):
 def test_train_command_writes_the_run_folder(world, tmp_path, capsys):
     run = tmp_path / "run"
     args = ["train", "--data", str(world), "--out", str(run), "--iters", "2"]
-    for item in [*TINY_MODEL, "batch_size=2", "val_every=2", "val_episodes=2", "log_every=1"]:
+    for item in [*TINY_MODEL, "batch_size=2", "val_every=2", "val_episodes=2", "log_every=1", "route_pretrain_iters=1",
+                 "aug_in_ratio=0"]:
         args += ["--set", item]
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -204,7 +210,7 @@ def test_route_supervision_reads_the_drawn_waypoints():
     with pytest.raises(VpnavError, match="drawn prompts"):
         route_supervision([[PromptImage(first.image, 0)]], reader)
     with pytest.raises(VpnavError, match="route_loss_weight"):
-        apply_overrides(preset("small"), ["route_loss_weight=1"]).validate()
+        apply_overrides(preset("small"), ["model.route_tokens=0", "route_loss_weight=1"]).validate()
 
 
 def test_soft_cell_loss_spreads_cell_targets_and_ignores_padding():
@@ -225,7 +231,8 @@ def test_the_prompt_encoder_starts_from_local_vit_weights(world, tmp_path):
     torch.manual_seed(1)
     transformers.ViTModel(hf_cfg, add_pooling_layer=False).save_pretrained(tmp_path / "vit")
     hf_state = transformers.ViTModel.from_pretrained(str(tmp_path / "vit"), add_pooling_layer=False).state_dict()
-    cfg = tiny_config(f"prompt_weights={tmp_path / 'vit'}", "model.mlp_ratio=4")
+    cfg = tiny_config(f"prompt_weights={tmp_path / 'vit'}", "model.mlp_ratio=4", "model.prompt_stem=patch",
+                      "model.route_tokens=0", "route_loss_weight=0")
     model = train(cfg, world, tmp_path / "run", stop_after=0, progress=False).model
     assert torch.equal(model.vit.pos_embed.detach(), hf_state["embeddings.position_embeddings"])
     with pytest.raises(VpnavError, match="no ViT checkpoint"):
@@ -247,4 +254,4 @@ def test_route_pretraining_trains_only_the_prompt_reader_first(world, tmp_path):
     assert 0 <= rows[2]["val_route"] <= 100 and rows[4]["val_route"] is not None  # route reading, validated
     assert rows[4]["loss_bc"] > 0 and rows[4]["val_sr"] is not None
     with pytest.raises(VpnavError, match="route_pretrain_iters needs a route reader"):
-        tiny_config("route_pretrain_iters=2").validate()
+        tiny_config("model.route_tokens=0", "route_loss_weight=0", "route_pretrain_iters=2").validate()

@@ -105,7 +105,9 @@ class _RandomPrompts:
     rng: np.random.Generator
 
     def get(self, episode: Episode, rotation: int = 0) -> list[PromptImage]:
-        return [PromptImage(self.rng.integers(0, 256, (self.size, self.size, 3), dtype=np.uint8), 0)]
+        """Random pixels, and random waypoints for a route reader to be taught with (one per path viewpoint)."""
+        image = self.rng.integers(0, 256, (self.size, self.size, 3), dtype=np.uint8)
+        return [PromptImage(image, 0, self.rng.uniform(0, self.size - 1, (len(episode.path), 2)))]
 
 
 # --- measuring ----------------------------------------------------------------------------------------------

@@ -16,13 +16,17 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tqdm import tqdm
 
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path
+
+if TYPE_CHECKING:
+    from vpnav.train.config import TrainConfig
 
 TABLE_KEYS = ("SR", "SPL", "nDTW", "NE")
 
@@ -49,26 +53,35 @@ class Ablation:
         return self.run_name + (f"__{extra}" if extra else "")
 
 
-def paper_grid() -> list[Ablation]:
-    """The ablations of issue 5 / the paper's tables, relative to the base (both view augmentations, train
-    episodes only, prompt form e, all floors, clean prompts)."""
+def paper_grid(base: TrainConfig | None = None) -> list[Ablation]:
+    """The ablations of issue 5 / the paper's tables. Every row names the values of its group; an override the
+    base config (default: the `small` preset) already has is dropped, so rows that train the base share its run."""
+    from vpnav.train.config import apply_overrides, config_differences, preset
+
+    base = base or preset("small")
     rows = [
         Ablation("view augmentation", "none", ("prompt_rotation=false", "random_heading=false")),
-        Ablation("view augmentation", "agent heading", ("prompt_rotation=false",)),
-        Ablation("view augmentation", "prompt rotation", ("random_heading=false",)),
-        Ablation("view augmentation", "both"),
-        Ablation("trajectory augmentation", "train only"),
-        Ablation("trajectory augmentation", "+ aug_in", ("aug_in_ratio=0.5",)),
+        Ablation("view augmentation", "agent heading", ("prompt_rotation=false", "random_heading=true")),
+        Ablation("view augmentation", "prompt rotation", ("prompt_rotation=true", "random_heading=false")),
+        Ablation("view augmentation", "both", ("prompt_rotation=true", "random_heading=true")),
+        Ablation("trajectory augmentation", "train only", ("aug_in_ratio=0", "aug_out_ratio=0")),
+        Ablation("trajectory augmentation", "+ aug_in", ("aug_in_ratio=0.5", "aug_out_ratio=0")),
         Ablation("trajectory augmentation", "+ aug_in + aug_out", ("aug_in_ratio=0.4", "aug_out_ratio=0.2")),
     ]
-    rows += [Ablation("prompt form", form, (f"prompt_form={form}",), ("--form", form)) for form in "abcd"]
-    rows.append(Ablation("prompt form", "e"))
+    rows += [Ablation("prompt form", form, (f"prompt_form={form}",), ("--form", form) if form != "e" else ())
+             for form in "abcde"]
     rows += [Ablation("noise", "clean"),
              Ablation("noise", "salt-and-pepper 0.2", eval_options=("--noise", "salt-pepper:0.2")),
              Ablation("noise", "first step removed", eval_options=("--noise", "drop-first")),
-             Ablation("floor fusion", "all floors, ordered"),
-             Ablation("floor fusion", "last map only", ("model.max_floors=1",))]
-    return rows
+             Ablation("floor fusion", "all floors, ordered", ("model.max_floors=none",)),
+             # the route reader reads every floor image, so the last-map-only run goes without it
+             Ablation("floor fusion", "last map only", ("model.max_floors=1", "model.route_tokens=0"))]
+
+    def effective(row: Ablation) -> Ablation:
+        changed = set(config_differences(base, apply_overrides(base, list(row.overrides))))
+        return replace(row, overrides=tuple(o for o in row.overrides if o.partition("=")[0] in changed))
+
+    return [effective(row) for row in rows]
 
 
 def _vpnav(*words: str) -> list[str]:

@@ -124,9 +124,11 @@ class VPNetConfig:
 
 
 PRESETS: dict[str, VPNetConfig] = {
-    # Trains from scratch on a 2-core CPU: 112 px prompts in 7 x 7 patches (50 tokens per floor).
+    # Trains from scratch on a 2-core CPU: 112 px prompts in 7 x 7 patches (50 tokens per floor) behind a
+    # convolutional stem, and the route reader (up to 6 moves and the end, in 4 px cells).
     "small": VPNetConfig(hidden=128, n_heads=4, dropout=0.1, image_size=112, patch_size=16, prompt_layers=3,
-                         pano_layers=1, graph_layers=2, local_layers=1, view_feature_dim=256),
+                         pano_layers=1, graph_layers=2, local_layers=1, view_feature_dim=256, prompt_stem="conv",
+                         route_tokens=7),
     # The paper: ViT-B/16 at 224 px, layers 12 / 2 / 4 / 4, hidden 768, DUET's 768-D ViT view features. The
     # ViT's activations are recomputed in the backward pass: 0.35 GiB less at batch 10 on a CPU (5.17 against
     # 5.52 GiB), the time within run-to-run noise (docs/benchmarks.md).
@@ -148,13 +150,14 @@ class PromptMemory:
     mask: Tensor  # (B, L) bool, True = a real floor's token
     graph_kv: tuple[Tensor, ...]  # per graph-aware layer: (B, L, 2H) keys and values of the prompt tokens
     local_kv: tuple[Tensor, ...]  # per local layer: (B, L, 2H)
-    route: RouteReading | None = None  # what the route reader read (None without one)
+    route: RouteReading | None = None  # what the route reader read, decoding (None without a reader)
+    route_taught: RouteReading | None = None  # the reader teacher-forced at given waypoints (training), for its loss
 
     def select(self, index: Tensor) -> PromptMemory:
         """The episodes at ``index`` (a (B',) long tensor), e.g. those still running."""
-        route = None if self.route is None else self.route.select(index)
+        route, taught = (None if r is None else r.select(index) for r in (self.route, self.route_taught))
         return PromptMemory(self.tokens[index], self.mask[index], tuple(kv[index] for kv in self.graph_kv),
-                            tuple(kv[index] for kv in self.local_kv), route)
+                            tuple(kv[index] for kv in self.local_kv), route, taught)
 
 
 @dataclass
@@ -594,7 +597,8 @@ class VPNet(nn.Module):
 
         images: (B, K, 3, S, S) float in [0, 1] or uint8; floor_mask: (B, K) bool, True = a real image, real
         images first. With ``cfg.max_floors`` = k only the last k real images of each episode are kept.
-        ``route_queries`` teacher-force the route reader (training); without them it decodes the route.
+        The route tokens always come from decoding the route, as at inference; ``route_queries`` (training) add
+        the reader's teacher-forced reading for its loss (``route_taught``).
         """
         if images.dim() != 5 or images.shape[:2] != floor_mask.shape:
             raise ValueError(f"images {tuple(images.shape)} and floor mask {tuple(floor_mask.shape)} do not match")
@@ -621,18 +625,21 @@ class VPNet(nn.Module):
         tokens[flat_mask] = real
         order = self.floor_order.weight[:K].to(real.dtype)  # (K, H): b_k
         tokens = tokens.view(B, K, T, H) + order[None, :, None, :] * floor_mask[:, :, None, None]  # Eq. 1
-        route = None
+        route = taught = None
         if self.route_reader is not None:
             fine = real_fine.new_zeros(B * K, *real_fine.shape[1:])
             fine[flat_mask] = real_fine
-            route = self.route_reader(tokens[:, :, 1:], fine.view(B, K, *fine.shape[1:]), route_queries)
+            fine = fine.view(B, K, *fine.shape[1:])
+            route = self.route_reader(tokens[:, :, 1:], fine)
+            if route_queries is not None:
+                taught = self.route_reader(tokens[:, :, 1:], fine, route_queries)
         tokens = tokens.reshape(B, K * T, H)  # Eq. 2
         mask = floor_mask.repeat_interleave(T, dim=1)  # (B, K*T)
         if route is not None:
             tokens = torch.cat([tokens, route.tokens.to(tokens.dtype)], dim=1)  # (B, K*T + R, H)
             mask = F.pad(mask, (0, self.cfg.route_tokens), value=True)
         return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens),
-                            self.local_encoder.project_prompt(tokens), route)
+                            self.local_encoder.project_prompt(tokens), route, taught)
 
     # --- stage 2: panoramas (once per visit) ------------------------------------------------------------------
 

@@ -90,8 +90,10 @@ class TrainConfig:
              "route_loss_weight needs a route reader: set model.route_tokens above 0"),
             (self.route_pretrain_iters == 0 or self.model.route_tokens > 0,
              "route_pretrain_iters needs a route reader: set model.route_tokens above 0"),
-            (0 <= self.route_pretrain_iters < self.iters and self.route_pretrain_batch >= 1,
-             "route_pretrain_iters must lie in [0, iters) and route_pretrain_batch be at least 1"),
+            (0 <= self.route_pretrain_iters < self.iters,
+             f"route_pretrain_iters ({self.route_pretrain_iters}) must lie in [0, iters = {self.iters}): lower it "
+             f"with --set route_pretrain_iters=N"),
+            (self.route_pretrain_batch >= 1, "route_pretrain_batch must be at least 1"),
             (self.max_steps >= 1, "max_steps must be at least 1"),
             (self.prompt_form in FORMS, f"prompt_form must be one of {', '.join(FORMS)}"),
             (self.aug_in_ratio >= 0 and self.aug_out_ratio >= 0 and self.aug_in_ratio + self.aug_out_ratio < 1,
@@ -107,10 +109,13 @@ class TrainConfig:
 
 
 PRESETS: dict[str, TrainConfig] = {
-    # A 2-core CPU within the demo budget: about 0.55 s per BC-only iteration and 1.2 s with DAgger (one thread,
-    # batch 16), so about 9 minutes. No dropout: a few hundred updates underfit. Its matrices are too small to
-    # gain from bf16 on a CPU (1.35 s against 1.16 s per iteration with AMX).
-    "small": TrainConfig(amp=False),
+    # A 2-core CPU within the demo budget (docs/results.md): 500 route-pretraining iterations of 64 prompts
+    # (about 0.5 s each), then 300 of behaviour cloning and 100 of BC + DAgger (batch 16), two threads. With the
+    # compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
+    # augmentation (aug_in) adds prompts the route reader has not seen. No dropout: a few hundred updates
+    # underfit. Its matrices are too small to gain from bf16 on a CPU.
+    "small": TrainConfig(amp=False, iters=900, lr=3e-3, bc_only_iters=800, route_loss_weight=1.0,
+                         route_pretrain_iters=500, compass=True, prompt_rotation=False, aug_in_ratio=0.5, threads=2),
     # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768, DUET's
     # lambda = 0.5 from the start.
     "paper": TrainConfig(preset="paper", model=VPNetConfig.preset("paper"), iters=400_000, batch_size=10, lr=1.5e-5,

@@ -15,9 +15,10 @@ steps (Eq. 9-10), averaged over episodes, and L = lambda L_BC + (1 - lambda) L_D
 choose (every seen node already visited, so the pseudo label is a visited one) is left out.
 
 The route reader (optional, ``model.route_tokens`` > 0) is taught with the drawn waypoints of each prompt
-(``PromptImage.points``): its steps stand at the true waypoints (teacher forcing, in rollouts too) and its loss,
-weighted by ``route_loss_weight``, is the cross-entropy of the start cell of every floor image and of each move
-(the next waypoint's cell, next floor or end), with Gaussian soft labels over the cells (sigma = one cell).
+(``PromptImage.points``): its loss, weighted by ``route_loss_weight``, is the cross-entropy of the start cell of
+every floor image and of each move (the next waypoint's cell, next floor or end) with its steps standing at the
+drawn waypoints moved by N(0, ``route_jitter``) px (teacher forcing), with Gaussian soft labels over the cells
+(sigma = one cell). The rollouts navigate with the route as the reader decodes it, as at inference.
 Route pretraining (``route_pretrain_iters`` > 0): the first iterations train only the prompt encoder and the
 route reader on the prompts of ``route_pretrain_batch`` episodes each (no rollout). Reading the arrows is what a
 model trained from scratch learns slowest, and a prompt costs far less than a rollout.
@@ -287,7 +288,7 @@ def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch, jitter: fl
     prompts = [env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
     images, floor_mask = prompt_tensors(prompts, model.cfg.image_size, device)
     supervision = route_supervision(prompts, model.route_reader, device, jitter, rng)
-    reading = model.encode_prompts(images, floor_mask, supervision.queries).route
+    reading = model.encode_prompts(images, floor_mask, supervision.queries).route_taught
     loss = route_loss(reading, supervision, model.route_reader)
     absent = loss.new_tensor(math.nan).detach()
     return {"loss": loss, "loss_bc": absent, "loss_dag": absent, "loss_route": loss.detach(), "train_sr": absent}
@@ -329,7 +330,7 @@ class RolloutLoss(nn.Module):
         device = self.vpnet.stop_node.device
         navigator = Navigator(self.vpnet, device)
         supervision = None
-        if self.vpnet.route_reader is not None:  # teacher-forced at the drawn waypoints of the batch's prompts
+        if self.vpnet.route_reader is not None:  # its loss: teacher-forced at the drawn waypoints of the prompts
             supervision = route_supervision([obs.prompts for obs in observations[:B]], self.vpnet.route_reader, device,
                                             self.route_jitter, jitter_rng)
         navigator.start(observations, copies=copies, route_queries=supervision and supervision.queries)
@@ -363,7 +364,7 @@ class RolloutLoss(nn.Module):
         absent = slot_loss.new_tensor(math.nan)  # a loss this iteration did not compute (logged as empty)
         reading = absent
         if self.route_loss_weight > 0:
-            reading = route_loss(navigator.prompt.route.select(torch.arange(B, device=device)), supervision,
+            reading = route_loss(navigator.prompt.route_taught.select(torch.arange(B, device=device)), supervision,
                                  self.vpnet.route_reader)  # the first copy's prompts
             loss = loss + self.route_loss_weight * reading
         explored = [i for i in range(B * copies) if not teacher[i]]
