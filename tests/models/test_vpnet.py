@@ -24,7 +24,7 @@ from vpnav.models.vpnet import (
 )
 
 TINY = dict(hidden=32, n_heads=2, dropout=0.0, image_size=32, patch_size=16, prompt_layers=1, pano_layers=1,
-            graph_layers=1, local_layers=1, view_feature_dim=8)
+            graph_layers=1, local_layers=1, view_feature_dim=8, prompt_stem="patch", route_tokens=0)  # the paper's
 V = 6  # view tokens per panorama in the tiny tests
 
 
@@ -86,9 +86,9 @@ def test_small_preset_shapes():
     cfg = model.cfg
     images, floor_mask, *_ = batch(model, floors=(1, 2, 1))
     prompt = model.encode_prompts(images, floor_mask)
-    T = cfg.vit_config().n_tokens
-    assert prompt.tokens.shape == (3, 2 * T, cfg.hidden) and prompt.mask.shape == (3, 2 * T)
-    assert prompt.mask.sum(1).tolist() == [T, 2 * T, T]
+    T, R = cfg.vit_config().n_tokens, cfg.route_tokens  # floor tokens, then the route reader's move tokens
+    assert R == 7 and prompt.tokens.shape == (3, 2 * T + R, cfg.hidden) and prompt.mask.shape == (3, 2 * T + R)
+    assert prompt.mask.sum(1).tolist() == [T + R, 2 * T + R, T + R]
     views = model.encode_panorama(torch.randn(3, 36, cfg.view_feature_dim), torch.randn(3, 36, 4),
                                   torch.randint(0, 2, (3, 36)))
     assert views.shape == (3, 36, cfg.hidden)
@@ -357,7 +357,9 @@ def test_route_reader_teacher_forcing_stands_at_the_given_waypoints():
     xy = torch.tensor([[[3.0, 4.0], [20.0, 9.0]]]).expand(3, 2, 2)
     queries = RouteQueries(torch.zeros(3, 2, dtype=torch.long), xy, torch.tensor([[True, False]]).expand(3, 2))
     with torch.no_grad():
-        route = model.encode_prompts(images, floor_mask, queries).route
+        memory = model.encode_prompts(images, floor_mask, queries)
+    route = memory.route_taught
+    assert memory.route.moves.shape == route.moves.shape  # the decoded route (what navigation uses) as well
     assert (route.moves[:, 1, 0] == MOVE_END).all()  # past the route's last waypoint
     arrows = route.moves[:, 0, 0] == MOVE_ARROW
     landed = xy[:, 0][arrows] + route.moves[:, 0, 1:][arrows]

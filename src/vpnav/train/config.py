@@ -67,8 +67,15 @@ class TrainConfig:
         """The config saved by ``to_dict``; unknown or missing fields raise VpnavError."""
         try:
             values = dict(data)
-            model = VPNetConfig(**values.pop("model"))
-            return cls(model=model, **values)
+            model_values = dict(values.pop("model"))
+            # route_layers belonged to the learned-query route reader (replaced on 2026-12-16): configs without a
+            # reader still load; one with it cannot, its weights do not fit the waypoint reader.
+            if "route_layers" in model_values:
+                if model_values.get("route_tokens", 0) > 0:
+                    raise VpnavError("a checkpoint of the retired learned-query route reader (route_layers); "
+                                     "retrain it with this version")
+                del model_values["route_layers"]
+            return cls(model=VPNetConfig(**model_values), **values)
         except (TypeError, KeyError, AttributeError) as e:
             raise VpnavError(f"not a vpnav training config ({e})") from None
 
