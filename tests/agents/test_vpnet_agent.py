@@ -185,7 +185,7 @@ def test_an_agent_with_bf16_weights_runs_under_autocast_and_agrees_with_fp32(wor
         agent = VPNetAgent(weights)
         observations = env.reset(episodes[:4])
         agent.reset(observations)
-        with agent._inference_context():
+        with agent.inference_context():
             scores[name] = agent.navigator.step(observations, [0, 1, 2, 3]).fused_logits.float()
         assert agent.bf16 == (name == "bf16")
         assert all(action.is_stop or action.viewpoint for action in agent.act(observations))

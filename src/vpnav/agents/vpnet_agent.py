@@ -222,7 +222,9 @@ class VPNetAgent:
         self.navigator = Navigator(model, device)
         self.bf16 = model.stop_node.dtype == torch.bfloat16
 
-    def _inference_context(self) -> contextlib.AbstractContextManager:
+    def inference_context(self) -> contextlib.AbstractContextManager:
+        """What reset and act run under: no gradients, and bf16 autocast when the weights are bf16 (for callers
+        that drive the navigator directly)."""
         stack = contextlib.ExitStack()
         stack.enter_context(torch.no_grad())
         if self.bf16:
@@ -230,14 +232,14 @@ class VPNetAgent:
         return stack
 
     def reset(self, observations: list[Observation]) -> None:
-        with self._inference_context():
+        with self.inference_context():
             self.navigator.start(observations)
 
     def act(self, observations: list[Observation]) -> list[Action]:
         actions = [Action.stop()] * len(observations)
         active = [i for i, obs in enumerate(observations) if not obs.done]
         if active:
-            with self._inference_context():
+            with self.inference_context():
                 choices = self.navigator.step(observations, active).fused_logits.argmax(-1).tolist()
             for i, choice in zip(active, choices, strict=True):
                 actions[i] = self.navigator.action(i, choice)
