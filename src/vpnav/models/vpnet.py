@@ -600,6 +600,32 @@ class VPNet(nn.Module):
         The route tokens always come from decoding the route, as at inference; ``route_queries`` (training) add
         the reader's teacher-forced reading for its loss (``route_taught``).
         """
+        tokens, fine, floor_mask = self._floor_tokens(images, floor_mask)  # (B, K, T, H), ..., (B, K)
+        B, K, T, H = tokens.shape
+        route = taught = None
+        if self.route_reader is not None:
+            route = self.route_reader(tokens[:, :, 1:], fine)
+            if route_queries is not None:
+                taught = self.route_reader(tokens[:, :, 1:], fine, route_queries)
+        tokens = tokens.reshape(B, K * T, H)  # Eq. 2
+        mask = floor_mask.repeat_interleave(T, dim=1)  # (B, K*T)
+        if route is not None:
+            tokens = torch.cat([tokens, route.tokens.to(tokens.dtype)], dim=1)  # (B, K*T + R, H)
+            mask = F.pad(mask, (0, self.cfg.route_tokens), value=True)
+        return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens),
+                            self.local_encoder.project_prompt(tokens), route, taught)
+
+    def read_route(self, images: Tensor, floor_mask: Tensor, route_queries: RouteQueries) -> RouteReading:
+        """Only the route reader, teacher-forced at ``route_queries`` (route pretraining): no decoding, no
+        projections for the navigation encoders."""
+        if self.route_reader is None:
+            raise ValueError("this VPNet has no route reader (route_tokens = 0)")
+        tokens, fine, _ = self._floor_tokens(images, floor_mask)
+        return self.route_reader(tokens[:, :, 1:], fine, route_queries)
+
+    def _floor_tokens(self, images: Tensor, floor_mask: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
+        """The ViT tokens of every kept floor image with its order embedding (Eq. 1), (B, K, T, H); the stem's
+        stride-8 maps (B, K, H, S/8, S/8) when the route reader needs them, else None; the kept floor mask."""
         if images.dim() != 5 or images.shape[:2] != floor_mask.shape:
             raise ValueError(f"images {tuple(images.shape)} and floor mask {tuple(floor_mask.shape)} do not match")
         B, K = floor_mask.shape
@@ -625,21 +651,12 @@ class VPNet(nn.Module):
         tokens[flat_mask] = real
         order = self.floor_order.weight[:K].to(real.dtype)  # (K, H): b_k
         tokens = tokens.view(B, K, T, H) + order[None, :, None, :] * floor_mask[:, :, None, None]  # Eq. 1
-        route = taught = None
+        fine = None
         if self.route_reader is not None:
             fine = real_fine.new_zeros(B * K, *real_fine.shape[1:])
             fine[flat_mask] = real_fine
             fine = fine.view(B, K, *fine.shape[1:])
-            route = self.route_reader(tokens[:, :, 1:], fine)
-            if route_queries is not None:
-                taught = self.route_reader(tokens[:, :, 1:], fine, route_queries)
-        tokens = tokens.reshape(B, K * T, H)  # Eq. 2
-        mask = floor_mask.repeat_interleave(T, dim=1)  # (B, K*T)
-        if route is not None:
-            tokens = torch.cat([tokens, route.tokens.to(tokens.dtype)], dim=1)  # (B, K*T + R, H)
-            mask = F.pad(mask, (0, self.cfg.route_tokens), value=True)
-        return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens),
-                            self.local_encoder.project_prompt(tokens), route, taught)
+        return tokens, fine, floor_mask
 
     # --- stage 2: panoramas (once per visit) ------------------------------------------------------------------
 

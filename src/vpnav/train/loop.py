@@ -288,7 +288,7 @@ def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch, jitter: fl
     prompts = [env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
     images, floor_mask = prompt_tensors(prompts, model.cfg.image_size, device)
     supervision = route_supervision(prompts, model.route_reader, device, jitter, rng)
-    reading = model.encode_prompts(images, floor_mask, supervision.queries).route_taught
+    reading = model.read_route(images, floor_mask, supervision.queries)
     loss = route_loss(reading, supervision, model.route_reader)
     absent = loss.new_tensor(math.nan).detach()
     return {"loss": loss, "loss_bc": absent, "loss_dag": absent, "loss_route": loss.detach(), "train_sr": absent}
