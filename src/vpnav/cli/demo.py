@@ -83,8 +83,8 @@ def run(args: argparse.Namespace) -> int:
     run_dir = out / "vpnet"
     if not args.no_vpnet:
         train = ["train", "--data", str(world), "--config", "small", "--out", str(run_dir)]
-        if args.iters:  # the preset's share of route pretraining (500 of 900 iterations)
-            train += ["--iters", str(args.iters), "--set", f"route_pretrain_iters={args.iters * 5 // 9}"]
+        if args.iters:  # the preset's share of route pretraining (700 of 1,100 iterations)
+            train += ["--iters", str(args.iters), "--set", f"route_pretrain_iters={args.iters * 7 // 11}"]
         stages.run("train VPNet small", train, done=(run_dir / "best.pt").exists())
         agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
     # Every agent gets what VPNet was trained with: the compass when its config has it.
