@@ -83,8 +83,12 @@ def run(args: argparse.Namespace) -> int:
     run_dir = out / "vpnet"
     if not args.no_vpnet:
         train = ["train", "--data", str(world), "--config", "small", "--out", str(run_dir)]
-        if args.iters:  # the preset's share of route pretraining (700 of 1,100 iterations)
-            train += ["--iters", str(args.iters), "--set", f"route_pretrain_iters={args.iters * 7 // 11}"]
+        if args.iters:  # keep the preset's share of route pretraining
+            from vpnav.train.config import preset
+
+            small = preset("small")
+            share = args.iters * small.route_pretrain_iters // small.iters
+            train += ["--iters", str(args.iters), "--set", f"route_pretrain_iters={share}"]
         stages.run("train VPNet small", train, done=(run_dir / "best.pt").exists())
         agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
     # Every agent gets what VPNet was trained with: the compass when its config has it.
