@@ -368,6 +368,39 @@ def test_route_reader_teacher_forcing_stands_at_the_given_waypoints():
         tiny(route_tokens=2)
 
 
+def test_route_reader_refines_the_start_from_the_start_heads_guess():
+    model = tiny(route_tokens=2, prompt_stem="conv", route_refine_start=True)
+    reader = model.route_reader
+    images, floor_mask, _, _ = batch(model)
+    C = reader.num_cells
+    with torch.no_grad():
+        tokens, fine, _ = model._floor_tokens(images, floor_mask)
+        start_logits, refined, starts = reader.place_starts(tokens[:, :, 1:], fine)
+        memory = model.encode_prompts(images, floor_mask)
+    assert start_logits.shape == (3, 2, C) and refined.shape == (3, 2, C + 2)
+    assert torch.equal(starts, reader.cell_xy[refined[..., :C].argmax(-1)])
+    torch.testing.assert_close(memory.route.refined_start_logits, refined)
+    with torch.no_grad():  # the first move is read standing at the refined start
+        per_image = reader._per_image(tokens[:, :, 1:], fine)
+        step_0 = reader.step_query.weight[:1].expand(3, -1)
+        first, _ = reader._step(*per_image, torch.arange(3) * 2, starts[:, 0], step_0)  # image 0 of each episode
+    torch.testing.assert_close(memory.route.move_logits[:, 0], first)
+    plain = tiny(route_tokens=2, prompt_stem="conv")
+    assert plain.encode_prompts(images, floor_mask).route.refined_start_logits is None
+
+
+def test_route_reader_looks_at_the_fine_map_as_grid_sample_does():
+    reader = tiny(route_tokens=2, prompt_stem="conv").route_reader
+    gen = torch.Generator().manual_seed(0)
+    fine = torch.randn(3, 8, 4, 4, generator=gen)  # 3 images, 8 channels, a 4 x 4 map of a 32 px image
+    image = torch.tensor([2, 0, 2, 1])
+    points = torch.rand(4, 5, 2, generator=gen) * 44 - 6  # inside and up to 6 px outside the image
+    where = (points + 0.5) / reader.size * 2.0 - 1.0
+    expected = F.grid_sample(fine[image], where[:, None], align_corners=False)[:, :, 0].transpose(1, 2)
+    looked = reader._look(fine.permute(0, 2, 3, 1).contiguous(), image, points)
+    torch.testing.assert_close(looked, expected, rtol=1e-5, atol=1e-6)
+
+
 def test_explicit_attention_matches_fused_attention():
     gen = torch.Generator().manual_seed(0)
     q, k, v = (torch.randn(2, 3, n, 8, generator=gen) for n in (5, 7, 7))

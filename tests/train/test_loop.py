@@ -20,7 +20,7 @@ from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent, score
-from vpnav.models.vpnet import RouteReader, VPNet, VPNetConfig
+from vpnav.models.vpnet import RouteReader, RouteReading, VPNet, VPNetConfig
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
 from vpnav.train.loop import (
     IGNORE,
@@ -29,6 +29,7 @@ from vpnav.train.loop import (
     draw_batch,
     load_train_data,
     resume_config,
+    route_loss,
     route_supervision,
     soft_cell_loss,
     train,
@@ -222,6 +223,20 @@ def test_soft_cell_loss_spreads_cell_targets_and_ignores_padding():
     spread = torch.cat([spread / spread.sum(), torch.zeros(1)])
     expected = -(spread * logits[0].log_softmax(-1)).sum() - logits[1].log_softmax(-1)[3]
     torch.testing.assert_close(loss, expected / 2)
+
+
+def test_route_loss_adds_the_refined_start_when_the_reader_refines():
+    reader = RouteReader(VPNetConfig.preset("small", route_refine_start=True))
+    C, gen = reader.num_cells, torch.Generator().manual_seed(0)
+    first = PromptImage(np.zeros((112, 112, 3), np.uint8), 0, np.array([[10.0, 20.0], [60.0, 40.0]]))
+    sup = route_supervision([[first]], reader)
+    reading = RouteReading(torch.randn(1, 1, C, generator=gen), torch.randn(1, reader.moves, C + 2, generator=gen),
+                           torch.zeros(1, reader.moves, 3), torch.zeros(1, reader.moves, 8))
+    refined = torch.randn(1, 1, C + 2, generator=gen)
+    sigma = float(reader.cell_xy[1, 0] - reader.cell_xy[0, 0])
+    extra = soft_cell_loss(refined.flatten(0, 1), sup.starts.flatten(), reader.cell_xy, sigma)
+    torch.testing.assert_close(route_loss(replace(reading, refined_start_logits=refined), sup, reader),
+                               route_loss(reading, sup, reader) + extra)
 
 
 def test_the_prompt_encoder_starts_from_local_vit_weights(world, tmp_path):

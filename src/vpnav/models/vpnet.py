@@ -95,6 +95,7 @@ class VPNetConfig:
     prompt_stem: str = "patch"  # the ViT's patch embedding: "patch" (ViT-B/16's) or "conv" (vit.ConvStem)
     route_tokens: int = 0  # route reader (beyond the paper): moves read from the prompt, end included; 0 = off
     route_cells: int = 4  # route reader: position cells per patch side (16 px patches, 4 -> 4 px cells)
+    route_refine_start: bool = False  # route reader: one pointer step from the start head's guess places the start
     grad_checkpoint: str = "none"  # gradient checkpointing: "none", "prompt" (the ViT) or "all" (every encoder)
 
     @classmethod
@@ -177,9 +178,12 @@ class RouteReading:
     move_logits: Tensor  # (B, R, C + 2) move r: the cell of waypoint r + 1 on the same image, next floor, end
     moves: Tensor  # (B, R, 3) the moves read: kind (MOVE_*), then dx, dy in pixels (0 unless an arrow)
     tokens: Tensor  # (B, R, H) one token per move, for the navigation encoders
+    refined_start_logits: Tensor | None = None  # (B, K, C + 2) the start placed from the start head's guess
 
     def select(self, index: Tensor) -> RouteReading:
-        return RouteReading(self.start_logits[index], self.move_logits[index], self.moves[index], self.tokens[index])
+        refined = None if self.refined_start_logits is None else self.refined_start_logits[index]
+        return RouteReading(self.start_logits[index], self.move_logits[index], self.moves[index], self.tokens[index],
+                            refined)
 
 
 @dataclass
@@ -418,8 +422,11 @@ class RouteReader(nn.Module):
     max-pooled pair features; query_r = step embedding + a linear look at the convolutional stem's stride-8 map on
     a 3 x 3 grid around p (the ViT's tokens are too coarse to tell where a 2 px stroke leaves p). Training
     teacher-forces p with the drawn waypoints (RouteQueries); inference decodes greedily from the start head's
-    argmax. Each move becomes a token for the navigation encoders: MLP(kind, dx, dy, unit direction, length) +
-    the step's pooled features.
+    argmax. With ``route_refine_start`` one more pointer step (its own query) stands at the start head's argmax
+    and points at the start cell: a patch token places a stroke's end only roughly, the pointer with its glimpse
+    of the fine map places it to the cell (its input is the argmax in training too, so it learns the start
+    head's real errors). Each move becomes a token for the navigation encoders: MLP(kind, dx, dy, unit direction,
+    length) + the step's pooled features.
     """
 
     def __init__(self, cfg: VPNetConfig):
@@ -434,6 +441,7 @@ class RouteReader(nn.Module):
                                         nn.Linear(H, self.sub ** 2))
         self.offset_in = nn.Linear(2 + 4 * ROUTE_FREQS, H)
         self.step_query = nn.Embedding(cfg.route_tokens, H)
+        self.refine_query = nn.Parameter(torch.zeros(H)) if cfg.route_refine_start else None
         self.glimpse = nn.Linear(len(GLIMPSE) ** 2 * H, H)
         self.pair = nn.Sequential(nn.GELU(), nn.Linear(H, H), nn.GELU())
         self.cell_head = nn.Linear(H, self.sub ** 2)
@@ -461,14 +469,35 @@ class RouteReader(nn.Module):
         angles = rel[..., None] * (math.pi * 2.0 ** torch.arange(ROUTE_FREQS, device=rel.device))  # (..., 2, F)
         return torch.cat([rel, angles.sin().flatten(-2), angles.cos().flatten(-2)], dim=-1)
 
-    def _step(self, patches: Tensor, fine: Tensor, point: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
-        """Step logits (M, C + 2) and pooled pair features (M, H) from waypoint ``point`` (M, 2) of images with
-        patch tokens (M, G^2, H) and fine maps (M, H, S/8, S/8); ``r`` (M,) long the step index."""
-        where = (point[:, None] + self.glimpse_offsets + 0.5) / self.size * 2.0 - 1.0  # (M, 9, 2) in [-1, 1]
-        look = F.grid_sample(fine, where[:, None].to(fine.dtype), align_corners=False)[:, :, 0]  # (M, H, 9)
-        query = self.step_query(r) + self.glimpse(look.transpose(1, 2).flatten(1))  # (M, H)
-        offsets = self._offset_features(self.patch_xy[None] - point[:, None]).to(patches.dtype)  # (M, G^2, 2+4F)
-        pairs = self.pair(self.token_in(patches) + self.offset_in(offsets) + query[:, None])  # (M, G^2, H)
+    def _look(self, fine: Tensor, image: Tensor, points: Tensor) -> Tensor:
+        """Bilinear samples (M, P, H) of the channels-last fine maps (N, s, s, H) of N images at pixel positions
+        ``points`` (M, P, 2) of images ``image`` (M,) long; zero outside the map (F.grid_sample's zero padding,
+        align_corners=False). Gathering only the samples, not a whole map per step, keeps the backward pass
+        cheap."""
+        N, s, _, H = fine.shape
+        grid = (points + 0.5) * (s / self.size) - 0.5  # (M, P, 2) in map cells, cell centres at integers
+        low = grid.floor()
+        frac = grid - low
+        low = low.long()
+        flat = fine.reshape(N * s * s, H)
+        out = fine.new_zeros(*points.shape[:2], H)
+        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            x, y = low[..., 0] + dx, low[..., 1] + dy
+            weight = (frac[..., 0] if dx else 1 - frac[..., 0]) * (frac[..., 1] if dy else 1 - frac[..., 1])
+            weight = weight * ((x >= 0) & (x < s) & (y >= 0) & (y < s))
+            index = image[:, None] * (s * s) + y.clamp(0, s - 1) * s + x.clamp(0, s - 1)  # (M, P)
+            out = out + flat.index_select(0, index.flatten()).view_as(out) * weight[..., None].to(fine.dtype)
+        return out
+
+    def _step(self, tokens: Tensor, fine: Tensor, image: Tensor, point: Tensor, step_query: Tensor
+              ) -> tuple[Tensor, Tensor]:
+        """Step logits (M, C + 2) and pooled pair features (M, H) of M steps, step m standing at pixel
+        ``point[m]`` of image ``image[m]``; ``tokens`` (N, G^2, H) the images' projected patch tokens, ``fine``
+        (N, s, s, H) their channels-last stride-8 maps, ``step_query`` (M, H) which step it is."""
+        look = self._look(fine, image, point[:, None] + self.glimpse_offsets)  # (M, 9, H)
+        query = step_query.to(look.dtype) + self.glimpse(look.flatten(1))  # (M, H)
+        offsets = self._offset_features(self.patch_xy[None] - point[:, None]).to(tokens.dtype)  # (M, G^2, 2+4F)
+        pairs = self.pair(tokens.index_select(0, image) + self.offset_in(offsets) + query[:, None])  # (M, G^2, H)
         pooled = pairs.amax(1)  # (M, H)
         return torch.cat([self._to_cells(self.cell_head(pairs)), self.special_head(pooled)], dim=1), pooled + query
 
@@ -490,28 +519,50 @@ class RouteReader(nn.Module):
         geometry = torch.cat([F.one_hot(kind, 3).to(delta.dtype), delta, unit, length], dim=-1)  # (M, 8)
         return self.move_embed(geometry.to(pooled.dtype)) + pooled
 
+    def place_starts(self, patches: Tensor, fine: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
+        """Where each floor image's run of waypoints starts, from patch tokens (B, K, G^2, H) and fine maps
+        (B, K, H, S/8, S/8): the start head's logits (B, K, C), the refined logits (B, K, C + 2) or None without
+        ``route_refine_start``, and the start pixels read (B, K, 2)."""
+        return self._starts(patches, *self._per_image(patches, fine))
+
+    def _per_image(self, patches: Tensor, fine: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, K, G^2, H), (B, K, H, s, s) -> the steps' inputs: projected tokens (B*K, G^2, H), channels-last
+        fine maps (B*K, s, s, H)."""
+        return self.token_in(patches).flatten(0, 1), fine.flatten(0, 1).permute(0, 2, 3, 1).contiguous()
+
+    def _starts(self, patches: Tensor, tokens: Tensor, fine: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
+        """``place_starts`` with the steps' inputs of ``_per_image`` already made."""
+        B, K = patches.shape[:2]
+        start_logits = self._to_cells(self.start_head(patches))  # (B, K, C)
+        starts = self.cell_xy[start_logits.argmax(-1)]  # (B, K, 2)
+        if self.refine_query is None:
+            return start_logits, None, starts
+        every = torch.arange(B * K, device=patches.device)
+        refined, _ = self._step(tokens, fine, every, starts.flatten(0, 1), self.refine_query.expand(B * K, -1))
+        refined = refined.view(B, K, -1)  # (B, K, C + 2)
+        return start_logits, refined, self.cell_xy[refined[..., :self.num_cells].argmax(-1)]
+
     def forward(self, patches: Tensor, fine: Tensor, queries: RouteQueries | None = None) -> RouteReading:
         """patches (B, K, G^2, H) patch tokens, fine (B, K, H, S/8, S/8) stem maps -> RouteReading; with
         ``queries`` the steps stand at the given waypoints (teacher forcing), else at the decoded ones."""
         B, K = patches.shape[:2]
         R = self.moves
         rows = torch.arange(B, device=patches.device)
-        start_logits = self._to_cells(self.start_head(patches))  # (B, K, C)
-        steps = torch.arange(R, device=patches.device)
+        tokens, fine = self._per_image(patches, fine)  # (B*K, G^2, H), (B*K, s, s, H)
+        start_logits, refined, starts = self._starts(patches, tokens, fine)  # (B, K, C), ..., (B, K, 2)
+        steps = self.step_query(torch.arange(R, device=patches.device))  # (R, H)
         if queries is not None:
-            image = queries.image.clamp(max=K - 1)
-            logits, pooled = self._step(patches[rows[:, None], image].flatten(0, 1),
-                                        fine[rows[:, None], image].flatten(0, 1), queries.xy.flatten(0, 1),
-                                        steps.repeat(B))  # (B*R, C + 2), (B*R, H)
+            image = (rows[:, None] * K + queries.image.clamp(max=K - 1)).flatten()  # (B*R,)
+            logits, pooled = self._step(tokens, fine, image, queries.xy.flatten(0, 1),
+                                        steps.repeat(B, 1))  # (B*R, C + 2), (B*R, H)
             moves = self._moves(logits, queries.xy.flatten(0, 1), ~queries.valid.flatten())
-            tokens = self._tokens(moves, pooled).view(B, R, -1)
-            return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), tokens)
-        starts = self.cell_xy[start_logits.argmax(-1)]  # (B, K, 2)
+            move_tokens = self._tokens(moves, pooled).view(B, R, -1)
+            return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), move_tokens, refined)
         image = torch.zeros(B, dtype=torch.long, device=patches.device)
         point, done = starts[:, 0], torch.zeros(B, dtype=torch.bool, device=patches.device)
         all_logits, all_moves, all_tokens = [], [], []
         for r in range(R):
-            logits, pooled = self._step(patches[rows, image], fine[rows, image], point, steps[r].expand(B))
+            logits, pooled = self._step(tokens, fine, rows * K + image, point, steps[r].expand(B, -1))
             move = self._moves(logits, point, done)
             all_logits.append(logits)
             all_moves.append(move)
@@ -521,7 +572,7 @@ class RouteReader(nn.Module):
             image = torch.where(kind == MOVE_NEXT_FLOOR, (image + 1).clamp(max=K - 1), image)
             point = torch.where((kind == MOVE_NEXT_FLOOR)[:, None], starts[rows, image], point + move[:, 1:])
         return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
-                            torch.stack(all_tokens, 1))
+                            torch.stack(all_tokens, 1), refined)
 
     def cell_of(self, xy: Tensor) -> Tensor:
         """(...) long cell index of pixel positions (..., 2), clamped to the image."""

@@ -274,11 +274,15 @@ def soft_cell_loss(logits: Tensor, targets: Tensor, cell_xy: Tensor, sigma: floa
 
 
 def route_loss(reading: RouteReading, supervision: RouteSupervision, reader: RouteReader) -> Tensor:
-    """The route reader's loss: soft-cell cross-entropy of every move and of every floor image's start."""
+    """The route reader's loss: soft-cell cross-entropy of every move and of every floor image's start (the
+    start head's and, with ``route_refine_start``, the refined one)."""
     sigma = float(reader.cell_xy[1, 0] - reader.cell_xy[0, 0])  # one cell
-    moves = soft_cell_loss(reading.move_logits.flatten(0, 1), supervision.moves.flatten(), reader.cell_xy, sigma)
-    starts = soft_cell_loss(reading.start_logits.flatten(0, 1), supervision.starts.flatten(), reader.cell_xy, sigma)
-    return moves + starts
+    starts = supervision.starts.flatten()
+    loss = soft_cell_loss(reading.move_logits.flatten(0, 1), supervision.moves.flatten(), reader.cell_xy, sigma)
+    loss = loss + soft_cell_loss(reading.start_logits.flatten(0, 1), starts, reader.cell_xy, sigma)
+    if reading.refined_start_logits is not None:
+        loss = loss + soft_cell_loss(reading.refined_start_logits.flatten(0, 1), starts, reader.cell_xy, sigma)
+    return loss
 
 
 def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch, jitter: float = 0.0,
