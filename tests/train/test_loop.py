@@ -28,6 +28,7 @@ from vpnav.train.loop import (
     EpisodeSampler,
     draw_batch,
     load_train_data,
+    make_optimizer,
     resume_config,
     route_loss,
     route_supervision,
@@ -161,6 +162,40 @@ def test_batches_mix_pools_and_augment(world):
     halves = [batch.shard(r, 2) for r in range(2)]
     assert isinstance(halves[0], Batch) and len(halves[0].episodes) == 20
     assert not {id(e) for e in halves[0].episodes} & {id(e) for e in halves[1].episodes}
+
+
+def test_scaled_configs_keep_the_recipe():
+    small = preset("small")
+    half = small.scaled_to(small.iters // 2)
+    assert half.iters == small.iters // 2
+    assert half.route_pretrain_iters == round(small.route_pretrain_iters / 2)
+    assert half.bc_only_iters == round(small.bc_only_iters / 2)
+    assert small.scaled_to(small.iters) == small
+    tiny = small.scaled_to(2)
+    assert tiny.route_pretrain_iters == 1 and tiny.validate()  # pretraining stays shorter than the run
+    assert replace(small, route_pretrain_iters=0).scaled_to(9).route_pretrain_iters == 0
+
+
+def test_learning_rate_schedules():
+    model = VPNet(apply_overrides(preset("small"), TINY_MODEL).model)
+
+    def rates(**values) -> list[list[float]]:
+        """Per parameter group, the factor of every iteration."""
+        cfg = replace(preset("small"), iters=20, warmup_iters=2, lr=1.0, route_pretrain_iters=10, **values)
+        optimizer, scheduler = make_optimizer(model, cfg)
+        assert sum(len(g["params"]) for g in optimizer.param_groups) == len(list(model.parameters()))
+        return [[f(step) for step in range(cfg.iters)] for f in scheduler.lr_lambdas]
+
+    (cosine, cosine_no_decay) = rates(schedule="cosine")
+    assert cosine == cosine_no_decay and cosine[:3] == [0.5, 1.0, 1.0] and cosine[-1] < 0.01
+    assert all(a >= b for a, b in zip(cosine[2:-1], cosine[3:], strict=True))  # one decay over the whole run
+    prompt, _, navigation, _ = rates(schedule="phases")
+    groups = make_optimizer(model, replace(preset("small"), schedule="phases"))[0].param_groups
+    reader = {id(p) for p in [*model.vit.parameters(), *model.route_reader.parameters()]}
+    assert {id(p) for g in groups[:2] for p in g["params"]} == reader | {id(model.floor_order.weight)}
+    assert prompt == cosine  # the prompt encoder and route reader: as cosine
+    assert navigation[:10] == [0.0] * 10 and navigation[10:13] == [0.5, 1.0, 1.0] and navigation[-1] < 0.05
+    assert rates(schedule="constant")[0][5:] == [1.0] * 15
 
 
 def test_train_command_writes_the_run_folder(world, tmp_path, capsys):

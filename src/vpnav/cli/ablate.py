@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         raise VpnavError(f"unknown group(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(GROUPS)}")
     if not (args.data / f"R2R_{args.split}.json").is_file():
         raise VpnavError(f"unknown split {args.split!r}: no {args.data / f'R2R_{args.split}.json'}")
-    base = apply_overrides(preset("small"), [*args.overrides, f"iters={args.iters}"])
+    base = apply_overrides(preset("small").scaled_to(args.iters), args.overrides)  # as `vpnav train --iters`
     rows = [row for row in paper_grid(base) if row.group in {GROUPS[g] for g in chosen}]
     for row in rows:  # every run's config must be valid before hours of training start
         apply_overrides(base, list(row.overrides)).validate()

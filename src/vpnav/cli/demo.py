@@ -83,12 +83,8 @@ def run(args: argparse.Namespace) -> int:
     run_dir = out / "vpnet"
     if not args.no_vpnet:
         train = ["train", "--data", str(world), "--config", "small", "--out", str(run_dir)]
-        if args.iters:  # keep the preset's share of route pretraining
-            from vpnav.train.config import preset
-
-            small = preset("small")
-            share = args.iters * small.route_pretrain_iters // small.iters
-            train += ["--iters", str(args.iters), "--set", f"route_pretrain_iters={share}"]
+        if args.iters:  # the preset's phases scale with it
+            train += ["--iters", str(args.iters)]
         stages.run("train VPNet small", train, done=(run_dir / "best.pt").exists())
         agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
     # Every agent gets what VPNet was trained with: the compass when its config has it.

@@ -19,7 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--data", type=existing_dir, required=True, help="dataset folder")
     parser.add_argument("--config", default=None, help="preset: small (default; a 2-core CPU) or paper")
     parser.add_argument("--out", type=Path, required=True, help="run folder")
-    parser.add_argument("--iters", type=positive_int, help="total iterations (default: the preset's)")
+    parser.add_argument("--iters", type=positive_int,
+                        help="total iterations (default: the preset's); the route-pretraining and behaviour-cloning "
+                             "phases scale with it unless set with --set")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. --set lr=3e-4 --set model.hidden=192 (repeatable)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
@@ -28,8 +30,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
     from vpnav.errors import VpnavError
     from vpnav.train.config import apply_overrides, preset
     from vpnav.train.loop import resume_config, train
@@ -39,9 +39,8 @@ def run(args: argparse.Namespace) -> int:
         if args.config is not None and args.config != cfg.preset:
             raise VpnavError(f"--resume: the run in {args.out} uses config {cfg.preset}, not {args.config}")
     else:
-        cfg = apply_overrides(preset(args.config or "small"), args.overrides)
-        if args.iters is not None:
-            cfg = replace(cfg, iters=args.iters)
+        cfg = preset(args.config or "small")
+        cfg = apply_overrides(cfg if args.iters is None else cfg.scaled_to(args.iters), args.overrides)
     result = train(cfg, args.data, args.out, resume=args.resume, device=args.device)
     if result.rank != 0:
         return 0

@@ -18,7 +18,7 @@ from vpnav.data.prompts import FORMS
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNetConfig
 
-SCHEDULES = ("constant", "cosine")
+SCHEDULES = ("constant", "cosine", "phases")
 
 
 @dataclass
@@ -31,7 +31,8 @@ class TrainConfig:
     batch_size: int = 16  # episodes per update (split across DDP ranks)
     lr: float = 1e-3
     weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, embeddings of size 1)
-    schedule: str = "cosine"  # learning rate after warm-up: constant or cosine decay to 0
+    schedule: str = "cosine"  # learning rate after warm-up: constant, cosine decay to 0, or phases (as cosine, but
+    # the navigation layers warm up and decay again from the end of route pretraining: they start learning then)
     warmup_iters: int = 50  # linear learning-rate warm-up
     grad_clip: float = 5.0  # max gradient norm, 0 = off
     bc_weight: float = 0.5  # lambda of L = lambda L_BC + (1 - lambda) L_DAG
@@ -78,6 +79,15 @@ class TrainConfig:
             return cls(model=VPNetConfig(**model_values), **values)
         except (TypeError, KeyError, AttributeError) as e:
             raise VpnavError(f"not a vpnav training config ({e})") from None
+
+    def scaled_to(self, iters: int) -> TrainConfig:
+        """This config with ``iters`` iterations and its phases (route pretraining, behaviour cloning only)
+        scaled by the same factor, so a shorter or longer run keeps the recipe (``vpnav train --iters``)."""
+        def scale(n: int) -> int:
+            return round(n * iters / self.iters)
+
+        return replace(self, iters=iters, route_pretrain_iters=min(iters - 1, scale(self.route_pretrain_iters)),
+                       bc_only_iters=scale(self.bc_only_iters))
 
     def validate(self) -> TrainConfig:
         """Raise VpnavError on values no run can use; returns self."""

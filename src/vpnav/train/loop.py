@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import math
 import os
 import random
@@ -572,23 +573,39 @@ def _mean_across_ranks(values: Tensor, world: int) -> Tensor:
     return values
 
 
+PROMPT_SIDE = ("vit.", "floor_order.", "route_reader.")  # parameter names of the prompt encoder and route reader
+
+
 def make_optimizer(model: VPNet, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
     """AdamW with weight decay on matrices only (the fused kernel: 15 % faster than the default for `paper` on a
-    CPU), and the warm-up + constant / cosine schedule."""
-    decay = [p for p in model.parameters() if p.dim() >= 2]
-    no_decay = [p for p in model.parameters() if p.dim() < 2]
-    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                                   {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, fused=True)
+    CPU), and the learning-rate schedule: warm-up, then constant or cosine decay to 0 over the run. With
+    ``phases`` the prompt encoder and route reader decay over the whole run, while the navigation layers, which
+    route pretraining leaves untouched, get their own warm-up and cosine from the end of route pretraining."""
+    named = list(model.named_parameters())
+    groups: list[dict[str, Any]] = []
+    schedules = []
+    for side in ("prompt", "navigation") if cfg.schedule == "phases" else ("all",):
+        mine = [p for n, p in named if side == "all" or (side == "prompt") == n.startswith(PROMPT_SIDE)]
+        begin = cfg.route_pretrain_iters if side == "navigation" else 0
+        for decayed in (True, False):
+            params = [p for p in mine if (p.dim() >= 2) == decayed]
+            groups.append({"params": params, "weight_decay": cfg.weight_decay if decayed else 0.0})
+            schedules.append(functools.partial(_lr_factor, cfg, begin))
+    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, fused=True)
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedules)
 
-    def factor(step: int) -> float:
-        if step < cfg.warmup_iters:
-            return (step + 1) / cfg.warmup_iters
-        if cfg.schedule == "cosine":
-            progress = min(1.0, (step - cfg.warmup_iters) / max(1, cfg.iters - cfg.warmup_iters))
-            return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+def _lr_factor(cfg: TrainConfig, begin: int, step: int) -> float:
+    """The learning-rate factor at ``step`` of parameters that start learning at iteration ``begin``."""
+    step -= begin
+    if step < 0:
+        return 0.0
+    if step < cfg.warmup_iters:
+        return (step + 1) / cfg.warmup_iters
+    if cfg.schedule == "constant":
         return 1.0
-
-    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    progress = min(1.0, (step - cfg.warmup_iters) / max(1, cfg.iters - begin - cfg.warmup_iters))
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 # --------------------------------------------------------------------------------------------------------------
