@@ -126,13 +126,15 @@ class TrainConfig:
 
 
 PRESETS: dict[str, TrainConfig] = {
-    # A 2-core CPU within the demo budget (docs/results.md): 700 route-pretraining iterations of 64 prompts
-    # (about 0.5 s each), then 300 of behaviour cloning and 100 of BC + DAgger (batch 16), two threads. With the
+    # A 2-core CPU within the demo budget (docs/results.md): 900 route-pretraining iterations of 64 prompts
+    # (about 0.45 s each), then 300 of behaviour cloning and 100 of BC + DAgger (batch 16), two threads; the
+    # navigation layers get their own warm-up and cosine from iteration 900 (schedule "phases"). With the
     # compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
     # augmentation (aug_in) adds prompts the route reader has not seen. No dropout: a few hundred updates
     # underfit. Its matrices are too small to gain from bf16 on a CPU.
-    "small": TrainConfig(amp=False, iters=1100, lr=3e-3, bc_only_iters=1000, route_loss_weight=1.0,
-                         route_pretrain_iters=700, compass=True, prompt_rotation=False, aug_in_ratio=0.5, threads=2),
+    "small": TrainConfig(amp=False, iters=1300, lr=3e-3, schedule="phases", bc_only_iters=1200,
+                         route_loss_weight=1.0, route_pretrain_iters=900, compass=True, prompt_rotation=False,
+                         aug_in_ratio=0.5, threads=2),
     # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768, DUET's
     # lambda = 0.5 from the start.
     "paper": TrainConfig(preset="paper", model=VPNetConfig.preset("paper"), iters=400_000, batch_size=10, lr=1.5e-5,
