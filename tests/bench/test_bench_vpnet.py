@@ -37,3 +37,5 @@ def test_bench_commands_print_their_tables(capsys):
         torch.set_num_threads(threads)
     assert "inference episodes/s" in infer and " | fp32 | 2 | 3 | " in infer.splitlines()[-1]
     assert "fraction of that" in train and "| small | one behaviour-cloning iteration (s) |" in train
+    small_row = next(line for line in train.splitlines() if line.startswith("| small | "))
+    assert float(small_row.rstrip(" |").rsplit("|", 1)[1]) > 0  # the route-pretraining iteration was timed

@@ -5,6 +5,7 @@ import json
 from vpnav.cli import main
 from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.eval.ablations import Ablation, paper_grid
+from vpnav.train.config import apply_overrides, preset
 
 WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
              episodes_per_scene={"train": 4, "val_seen": 0, "val_unseen": 3, "test": 0, "aug_in": 0, "aug_out": 0})
@@ -18,6 +19,9 @@ def test_grid_rows_share_runs_and_cover_the_paper_groups():
     assert {r.group for r in rows} == {"view augmentation", "trajectory augmentation", "prompt form", "noise",
                                        "floor fusion"}
     assert len({r.run_name for r in rows}) == 11  # the base run serves five rows
+    base = preset("small")
+    for row in rows:  # every run is a valid config of the preset, the one without the route reader included
+        apply_overrides(base, list(row.overrides)).validate()
     assert len({r.eval_name for r in rows}) == 13  # plus the two noisy evaluations of the base run
     assert Ablation("g", "s", ("b=1", "a=2")).run_name == Ablation("g", "t", ("a=2", "b=1")).run_name
 

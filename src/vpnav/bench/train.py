@@ -3,7 +3,8 @@
 The synthetic world of `vpnav bench infer` (a 6 x 7 viewpoint grid, random features and prompts, episodes of
 ``--steps`` viewpoints) feeds the real training iteration of ``vpnav.train.loop``: a BC rollout and a DAgger
 rollout of every episode (lambda 0.5, at most ``--steps`` steps each), the backward pass and an AdamW step.
-Training episodes per second = batch / iteration time.
+Training episodes per second = batch / iteration time. A preset with a route reader also times one
+route-pretraining iteration (``route_pretrain_batch`` prompts, the reader's loss only, backward and AdamW step).
 
 The fraction of the machine is the iteration's floating-point rate against a large matmul measured in the same
 run (same threads, same device) in the precision the preset trains in: fp32, or bf16 where the preset enables
@@ -19,6 +20,7 @@ and 7.5 GiB for one behaviour-cloning iteration; the targets are half of each ti
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from collections.abc import Sequence
 
@@ -40,7 +42,7 @@ from vpnav.bench.infer import (
     uses_bf16,
 )
 from vpnav.bench.infer import add_arguments as add_inference_arguments
-from vpnav.train.loop import Batch, RolloutLoss, make_optimizer
+from vpnav.train.loop import Batch, RolloutLoss, make_optimizer, route_pretrain_loss
 
 REFERENCE = {"encode_s": 1.38, "step_s": 0.37, "episode_s": 3.86, "bc_iteration_s": 13.7, "bc_peak_gib": 7.5}
 TARGET_TIME, TARGET_MEMORY = 0.5, 0.7
@@ -87,6 +89,19 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     with counter:
         iteration(cfg.bc_weight)
     flops = float(counter.get_total_flops())
+    pretrain_s = math.nan
+    if model.route_reader is not None:
+        prompts = Batch(world.episodes(cfg.route_pretrain_batch, steps), [0] * cfg.route_pretrain_batch)
+        rng = np.random.default_rng(seed)
+
+        def pretrain_iteration() -> None:
+            optimizer.zero_grad(set_to_none=True)
+            with autocast(cfg, device):
+                loss = route_pretrain_loss(model, loss_module.env, prompts, cfg.route_jitter, rng)["loss"]
+            loss.backward()
+            optimizer.step()
+
+        pretrain_s = best_time(pretrain_iteration, repeats, device)
     bf16 = uses_bf16(cfg, device)
     fp32_rate = matmul_flops_per_s(device, matmul_side)
     peak_rate = matmul_flops_per_s(device, matmul_side, dtype=torch.bfloat16) if bf16 else fp32_rate
@@ -95,7 +110,11 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
             "peak_gib": memory.peak_bytes / GIB, "gflop": flops / 1e9, "gflops_per_s": flops / iteration_s / 1e9,
             "fp32_matmul_gflops_per_s": fp32_rate / 1e9, "matmul_gflops_per_s": peak_rate / 1e9,
             "fraction": flops / iteration_s / peak_rate, "bc_iteration_s": bc_s,
-            "bc_peak_gib": bc_memory.peak_bytes / GIB}
+            "bc_peak_gib": bc_memory.peak_bytes / GIB, "route_pretrain_iteration_s": pretrain_s}
+
+
+def _seconds(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.3f}"
 
 
 def _verdict(value: float, reference: float, share: float) -> str:
@@ -108,8 +127,8 @@ def run(args: argparse.Namespace) -> int:
     results = []
     print("| config | parameters | precision | batch | steps | training episodes/s | iteration (s) "
           "| peak memory (GiB) | GFLOP / iteration | GFLOP/s | fp32 matmul GFLOP/s | matmul GFLOP/s in its precision "
-          "| fraction of that |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| fraction of that | route-pretraining iteration (s) |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for config in configs_of(args.config):
         t = measure_training(config, args.batch, args.steps, args.repeats, device, args.seed, args.matmul,
                              args.overrides)
@@ -118,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"| {config} | {t['parameters'] / 1e6:.1f} M | {t['precision']} | {t['batch']} | {t['steps']} "
               f"| {t['episodes_per_s']:.2f} | {t['iteration_s']:.3f} | {t['peak_gib']:.2f} | {t['gflop']:.1f} "
               f"| {t['gflops_per_s']:.1f} | {t['fp32_matmul_gflops_per_s']:.1f} | {t['matmul_gflops_per_s']:.1f} "
-              f"| {100 * t['fraction']:.1f} % |", flush=True)
+              f"| {100 * t['fraction']:.1f} % | {_seconds(t['route_pretrain_iteration_s'])} |", flush=True)
     print()
     print(f"Reference comparison (issue 5; reference: `paper`, batch 10, 2-core CPU; batch here {args.batch}, "
           f"steps {args.steps}):")

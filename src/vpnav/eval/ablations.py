@@ -75,7 +75,8 @@ def paper_grid(base: TrainConfig | None = None) -> list[Ablation]:
              Ablation("noise", "first step removed", eval_options=("--noise", "drop-first")),
              Ablation("floor fusion", "all floors, ordered", ("model.max_floors=none",)),
              # the route reader reads every floor image, so the last-map-only run goes without it
-             Ablation("floor fusion", "last map only", ("model.max_floors=1", "model.route_tokens=0"))]
+             Ablation("floor fusion", "last map only", ("model.max_floors=1", "model.route_tokens=0",
+                                                        "route_loss_weight=0", "route_pretrain_iters=0"))]
 
     def effective(row: Ablation) -> Ablation:
         changed = set(config_differences(base, apply_overrides(base, list(row.overrides))))
