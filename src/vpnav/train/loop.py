@@ -21,7 +21,10 @@ drawn waypoints moved by N(0, ``route_jitter``) px (teacher forcing), with Gauss
 (sigma = one cell). The rollouts navigate with the route as the reader decodes it, as at inference.
 Route pretraining (``route_pretrain_iters`` > 0): the first iterations train only the prompt encoder and the
 route reader on the prompts of ``route_pretrain_batch`` episodes each (no rollout). Reading the arrows is what a
-model trained from scratch learns slowest, and a prompt costs far less than a rollout.
+model trained from scratch learns slowest, and a prompt costs far less than a rollout. With ``schedule=phases``
+the navigation layers, which route pretraining leaves untouched, warm up and decay on their own from the end of
+route pretraining while the prompt encoder and reader keep one decay over the run (log.csv's ``lr`` is the
+prompt encoder's).
 
 Run folder RUN: config.json, log.csv, curves.png, last.pt (every ``ckpt_every`` iterations, for --resume),
 best.pt (best SPL on val_unseen, greedy decoding, every ``val_every`` iterations).
