@@ -244,8 +244,15 @@ def test_gradient_reaches_every_parameter_through_the_whole_pipeline():
     out = model(prompt, collate_steps(graphs))
     loss = F.cross_entropy(out.fused_logits, torch.tensor([3, 0]))
     loss.backward()
-    silent = [name for name, p in model.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
-    assert silent == []
+    assert [name for name, p in model.named_parameters() if p.grad is None] == []
+    # A bias that adds the same amount to every logit of a softmax (the score heads' LayerNorm and output biases,
+    # the per-head offset of the graph-distance bias) has a gradient of exactly zero in exact arithmetic; in
+    # floats it is rounding noise, zero or not depending on the CPU's kernels. Every other parameter learns.
+    invariant = {f"{head}.net.{i}.bias" for head in ("global_head", "local_head") for i in (2, 3)} | {
+        "graph_dist.bias"}
+    grads = {name: float(p.grad.abs().max()) for name, p in model.named_parameters()}
+    assert [name for name, g in grads.items() if name not in invariant and not g > 1e-7] == []
+    assert all(grads[name] < 1e-6 for name in invariant)
 
 
 def test_bf16_autocast_forward():
