@@ -1,4 +1,6 @@
-"""VPN-Synth episode sampling, splits and validation on small grid graphs."""
+"""VPN-Synth episode sampling, splits and validation on small grid graphs; ids and duplicates refused at load."""
+
+import json
 
 import numpy as np
 import pytest
@@ -9,6 +11,8 @@ from vpnav.data.episodes import (
     SPLITS,
     Episode,
     hop_counts,
+    load_continuous_episodes,
+    load_episodes,
     make_splits,
     sample_episodes,
     validate_episodes,
@@ -135,3 +139,64 @@ def test_validate_episodes_lists_every_problem():
                         "episode 3 (scan g): viewpoint(s) not in the scan: g_9",
                         "episode 4 (scan g): consecutive viewpoints not connected: g_0 -> g_4",
                         "episode 5 (scan g): empty path"]
+
+
+def r2r_record(path_id: object = 1, scan: str = "g") -> dict:
+    return {"path_id": path_id, "scan": scan, "path": ["g_0", "g_1"], "heading": 0.0, "instructions": ["go"]}
+
+
+def ce_record(episode_id: object = 1, scene: str = "mp3d/g/g.glb") -> dict:
+    return {"episode_id": episode_id, "scene_id": scene, "reference_path": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+            "goals": [{"position": [1.0, 0.0, 0.0], "radius": 3.0}], "instruction": {"instruction_text": "go"}}
+
+
+@pytest.mark.parametrize(("record", "message"), [
+    (r2r_record("../../escaped"), r"record 1: path_id '../../escaped' would leave its folder"),
+    (r2r_record("/abs/escaped"), r"record 1: path_id '/abs/escaped' would leave its folder"),
+    (r2r_record(2, "../../outside"), r"record 1 \(episode 2\): scan '../../outside' would leave its folder"),
+    (r2r_record(".."), r"record 1: path_id '..' cannot name a file"),
+    (r2r_record("x" * 300), r"record 1: path_id 'x{60}\.\.\.' is 300 bytes long; an id has at most 200"),
+    (r2r_record(2, "s" * 300), r"record 1 \(episode 2\): scan 's{60}\.\.\.' is 300 bytes long"),
+])
+def test_ids_that_would_leave_their_folder_are_refused_at_load(tmp_path, record, message):
+    path = tmp_path / "episodes.json"
+    path.write_text(json.dumps([r2r_record(0), record]))
+    with pytest.raises(VpnavError, match=message):
+        load_episodes(path)
+
+
+def test_a_huge_id_gives_a_short_error(tmp_path):
+    path = tmp_path / "episodes.json"
+    path.write_text(json.dumps([r2r_record("y" * 100_000)]))
+    with pytest.raises(VpnavError) as caught:
+        load_episodes(path)
+    assert len(str(caught.value)) < 200 + len(str(path))
+    path.write_text(json.dumps([{**r2r_record(), "heading": "z" * 100_000}]))
+    with pytest.raises(VpnavError, match="malformed episode record") as caught:
+        load_episodes(path)
+    assert len(str(caught.value)) < 400 + len(str(path))
+
+
+def test_a_path_id_used_twice_is_refused(tmp_path):
+    path = tmp_path / "episodes.json"
+    path.write_text(json.dumps([r2r_record(5), r2r_record(6), r2r_record("5")]))
+    with pytest.raises(VpnavError, match=r"episodes.json: path_id 5 is in records 0 and 2; every episode needs its "
+                                         "own id"):
+        load_episodes(path)
+    path.write_text(json.dumps([r2r_record(5), r2r_record(6), r2r_record(5), r2r_record(6)]))
+    with pytest.raises(VpnavError, match=r"records 0 and 2 \(1 more repeated\)"):
+        load_episodes(path)
+    path.write_text(json.dumps([r2r_record(5), r2r_record(6)]))
+    assert [e.path_id for e in load_episodes(path)] == [5, 6]
+
+
+def test_continuous_episode_ids_are_checked_as_r2r_ones(tmp_path):
+    path = tmp_path / "ce.json"
+    for episodes, message in (([ce_record(1), ce_record("../x")], r"episode 1: episode_id '../x' would leave"),
+                              ([ce_record(1, "mp3d/../../..")], r"scan '\.\.' cannot name a file"),
+                              ([ce_record(1), ce_record(1)], "episode_id 1 is in records 0 and 1")):
+        path.write_text(json.dumps({"episodes": episodes}))
+        with pytest.raises(VpnavError, match=message):
+            load_continuous_episodes(path)
+    path.write_text(json.dumps({"episodes": [ce_record(1), ce_record(2)]}))
+    assert [e.scan for e in load_continuous_episodes(path)] == ["g", "g"]

@@ -385,3 +385,84 @@ def test_show_writes_a_side_by_side_picture(dataset, tmp_path):
     assert picture.shape[1] == 2 * (128 + 8) + 8
     assert main(["prompts", "show", "--data", str(root), "--split", "val", "--episode", "99",
                  "--out", str(out)]) == 2
+
+
+def tree(root) -> set[str]:
+    """Every file and folder under `root`, as paths relative to it."""
+    return {p.relative_to(root).as_posix() for p in root.rglob("*")}
+
+
+def test_build_refuses_to_replace_a_folder_or_file_it_did_not_write(dataset, capsys):
+    root, _ = dataset
+    mine = root / "mine"
+    mine.mkdir()
+    (mine / "precious.txt").write_text("keep")
+    before = tree(root)
+    assert main(["prompts", "build", "--data", str(root), "--split", "val", "--out", str(mine)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds 'precious.txt'" in err and "new or empty folder" in err
+    (mine / "index.json").write_text(json.dumps({"form": "e", "size": 224, "episodes": {}}))  # looks built, is not
+    assert main(["prompts", "build", "--data", str(root), "--split", "val", "--out", str(mine)]) == 2
+    assert "holds 'precious.txt'" in capsys.readouterr().err
+    afile = root / "afile"
+    afile.write_text("keep")
+    assert main(["prompts", "build", "--data", str(root), "--split", "val", "--out", str(afile)]) == 2
+    assert "output folder" in capsys.readouterr().err and afile.read_text() == "keep"
+    assert tree(root) == before | {"afile", "mine/index.json"}
+    assert (mine / "precious.txt").read_text() == "keep"
+
+
+def test_build_replaces_an_earlier_build_or_an_empty_folder(dataset, capsys):
+    root, _ = dataset
+    out = root / "out"
+    out.mkdir()
+    assert main(["prompts", "build", "--data", str(root), "--split", "val", "--out", str(out)]) == 0
+    assert main(["prompts", "build", "--data", str(root), "--split", "val", "--out", str(out), "--form", "d"]) == 0
+    assert json.loads((out / "index.json").read_text())["form"] == "d"
+    assert sorted(p.name for p in root.iterdir() if p.name.startswith(".")) == []  # no staging or old copy left
+
+
+def test_build_refuses_episode_ids_that_would_leave_the_folder(dataset, capsys):
+    root, episodes = dataset
+    deep = root / "a" / "b"
+    deep.mkdir(parents=True)
+    records = [e.to_r2r() for e in episodes]
+    records[0]["path_id"] = "../../escaped"
+    (root / "R2R_val.json").write_text(json.dumps(records))
+    before = tree(root)
+    assert main(["prompts", "build", "--data", str(root), "--split", "val", "--out", str(deep / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "record 0: path_id '../../escaped' would leave its folder" in err
+    assert tree(root) == before
+
+
+def test_build_refuses_a_duplicate_episode_id_even_with_skip_bad(dataset, capsys):
+    root, episodes = dataset
+    save_episodes(root / "R2R_val.json", [*episodes, Episode(2, "scan", ["a", "b"], 0.0)])
+    assert main(["prompts", "build", "--data", str(root), "--split", "val", "--skip-bad"]) == 2
+    assert "path_id 2 is in records 1 and 3" in capsys.readouterr().err
+    assert not prompt_dir(root, "val").exists()
+
+
+def test_show_checks_its_output_file_first(dataset, tmp_path, capsys):
+    root, _ = dataset
+    assert main(["prompts", "show", "--data", str(root), "--split", "val", "--episode", "2", "--out",
+                 str(tmp_path)]) == 2
+    assert "is a folder, not a file" in capsys.readouterr().err
+    assert main(["prompts", "show", "--data", str(root), "--split", "val", "--episode", "e" * 5000, "--out",
+                 str(tmp_path / "show.png")]) == 2
+    assert len(capsys.readouterr().err) < 200
+
+
+def test_map_and_prompt_files_never_come_from_outside_their_folder(tmp_path):
+    with pytest.raises(VpnavError, match="scan '../scan' would leave its folder"):
+        floor_image_path(tmp_path, "../scan", 0)
+    with pytest.raises(VpnavError, match="would leave its folder"):
+        write_floor_image(tmp_path / "maps", "../outside", 0, grey_map())
+    assert tree(tmp_path) == set()
+    cv2.imwrite(str(tmp_path / "secret.png"), grey_map(8, 8))
+    (tmp_path / "prompts").mkdir()
+    (tmp_path / "prompts" / "index.json").write_text(json.dumps(
+        {"form": "e", "size": 8, "episodes": {"1": [{"file": "../secret.png", "floor": 0}]}}))
+    with pytest.raises(VpnavError, match="prompt image file '../secret.png' would leave its folder"):
+        PrecomputedPrompts(tmp_path / "prompts").get(Episode(1, "scan", ["a", "b"], 0.0))

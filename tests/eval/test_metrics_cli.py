@@ -135,3 +135,43 @@ def test_unknown_scan_in_the_episodes_fails(line_world, capsys):
     code, _, err = run_metrics(capsys, *world_args(line_world, [{"instr_id": "5_0", "trajectory": ["v0"]}]))
     assert code == 2
     assert "elsewhere" in err
+
+
+def test_a_scan_id_leaving_the_connectivity_folder_is_refused(line_world, capsys):
+    # A graph that the scan id "../../outside" would reach from connectivity/x/y.
+    (line_world / "outside_connectivity.json").write_text((line_world / "connectivity" / "line_connectivity.json")
+                                                          .read_text())
+    (line_world / "connectivity" / "x" / "y").mkdir(parents=True)
+    save_episodes(line_world / "episodes.json", [Episode(10, "../../outside", ["v0", "v1"], 0.0)])
+    args = world_args(line_world, [{"instr_id": "10_0", "trajectory": ["v0", "v1"]}])
+    args[1] = str(line_world / "connectivity" / "x" / "y")
+    code, out, err = run_metrics(capsys, *args)
+    assert code == 2 and out == ""
+    assert err.strip().endswith("record 0 (episode 10): scan '../../outside' would leave its folder: an id may not "
+                                "hold '/' or '\\'")
+
+
+def test_a_path_id_used_twice_is_refused_not_scored_once(line_world, capsys):
+    save_episodes(line_world / "episodes.json", [Episode(10, "line", ["v0", "v1", "v2", "v3"], 0.0),
+                                                 Episode(10, "line", ["v5", "v4"], 0.0)])
+    code, out, err = run_metrics(capsys, *world_args(line_world, [{"instr_id": "10_0",
+                                                                   "trajectory": ["v0", "v1", "v2", "v3"]}]))
+    assert code == 2 and out == ""
+    assert "path_id 10 is in records 0 and 1; every episode needs its own id" in err
+
+
+@pytest.mark.parametrize("length", [300, 100_000])
+def test_long_ids_give_one_short_line(line_world, capsys, length):
+    save_episodes(line_world / "episodes.json", [Episode(10, "s" * length, ["v0", "v1"], 0.0)])
+    args = world_args(line_world, [{"instr_id": "10_0", "trajectory": ["v0", "v1"]}])
+    code, _, err = run_metrics(capsys, *args, "--per-episode", str(line_world / "per.json"))
+    assert code == 2 and len(err.strip().splitlines()) == 1 and len(err) < 300
+    assert f"scan '{'s' * 60}...' is {length} bytes long; an id has at most 200" in err
+    assert not (line_world / "per.json").exists()
+
+
+def test_a_huge_prediction_id_is_quoted_short(line_world, capsys):
+    preds = [{"instr_id": "10_0", "trajectory": ["v0", "v1", "v2", "v3"]}, {"path_id": 11, "trajectory": ["v5", "v4"]},
+             {"instr_id": "9" * 100_000, "trajectory": ["v0"]}]
+    code, _, err = run_metrics(capsys, *world_args(line_world, preds))
+    assert code == 2 and len(err) < 300 and f"unknown episode (1): {'9' * 60}..." in err

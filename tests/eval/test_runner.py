@@ -162,3 +162,43 @@ def test_agents_get_the_maps_scale_and_the_prompt_form(dataset):
     follower = make_agent("follower", env, seed=0, mpp=0.1, form="e")
     assert follower.mpp == 0.1
     make_agent("random", env, seed=0, mpp=0.1, form="e")  # offered options an agent does not take are dropped
+
+
+def tree(root: Path) -> set[str]:
+    return {p.relative_to(root).as_posix() for p in root.rglob("*")}
+
+
+def test_an_earlier_evaluation_in_the_folder_is_replaced_without_stale_pictures(dataset, tmp_path, capsys):
+    out = tmp_path / "again"
+    base = ["eval", "--data", str(dataset), "--split", "val_unseen", "--agent", "oracle", "--out", str(out)]
+    assert run_cli(capsys, *base, "--pictures", "4")[0] == 0
+    (out / "notes.txt").write_text("mine")
+    assert len(list((out / "trajectories").glob("*.png"))) == 4
+    assert run_cli(capsys, *base, "--pictures", "1", "--seed", "5")[0] == 0
+    assert len(list((out / "trajectories").glob("*.png"))) == 1
+    assert run_cli(capsys, *base, "--pictures", "0")[0] == 0
+    assert tree(out) == {"preds.json", "metrics_per_episode.json", "metrics.md", "notes.txt"}
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def write_episodes(dataset: Path, path: Path, change: dict) -> list[str]:
+    """The val_unseen episodes with `change` applied to the first; the options to evaluate them."""
+    records = json.loads((dataset / "R2R_val_unseen.json").read_text())
+    records[0].update(change)
+    path.write_text(json.dumps(records))
+    return ["eval", "--connectivity", str(dataset / "connectivity"), "--maps", str(dataset / "maps"),
+            "--episodes", str(path), "--agent", "oracle", "--pictures", "13"]
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"path_id": "../../escaped"}, "record 0: path_id '../../escaped' would leave its folder"),
+    ({"path_id": "/tmp/escaped"}, "record 0: path_id '/tmp/escaped' would leave its folder"),
+    ({"path_id": "x" * 300}, "is 300 bytes long; an id has at most 200"),
+    ({"path_id": 101}, "path_id 101 is in records 0 and 1"),
+])
+def test_bad_episode_ids_are_refused_before_anything_is_written(dataset, tmp_path, capsys, change, message):
+    out = tmp_path / "a" / "b" / "out"
+    argv = write_episodes(dataset, tmp_path / "episodes.json", change)
+    code, _, err = run_cli(capsys, *argv, "--out", str(out))
+    assert code == 2 and message in err and len(err.splitlines()) == 1 and len(err) < 300
+    assert tree(tmp_path) == {"episodes.json"}

@@ -73,3 +73,19 @@ def test_bad_input_names_the_problem(tmp_path):
     (tmp_path / "junk_connectivity.json").write_text("{not json")
     with pytest.raises(VpnavError, match="not valid JSON"):
         load_graph(tmp_path, "junk")
+
+
+def test_scan_ids_never_reach_outside_the_connectivity_folder(tmp_path):
+    graph = NavGraph("line", ["a", "b"], [[0.0, 0.0, 1.5], [2.0, 0.0, 1.5]], [1.5, 1.5], [[0, 1], [1, 0]])
+    save_graph(graph, tmp_path)
+    (tmp_path / "graphs" / "x").mkdir(parents=True)
+    store = GraphStore(tmp_path / "graphs" / "x")
+    (tmp_path / "outside_connectivity.json").write_text((tmp_path / "line_connectivity.json").read_text())
+    with pytest.raises(VpnavError, match="scan '../../outside' would leave its folder"):
+        store["../../outside"]
+    with pytest.raises(VpnavError, match="scan 'sss.*' is 300 bytes long"):
+        load_graph(tmp_path, "s" * 300)
+    with pytest.raises(VpnavError, match="would leave its folder"):
+        save_graph(NavGraph("../escaped", graph.ids, graph.positions, graph.heights, graph.adjacency),
+                   tmp_path / "graphs")
+    assert not (tmp_path / "escaped_connectivity.json").exists()

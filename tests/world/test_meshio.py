@@ -129,3 +129,12 @@ def test_labels_survive_for_every_category(scene, tmp_path):
     back = load_scene(tmp_path, scene.scan)
     for name in ("floor", "wall", "ceiling", "stairs", "railing", "bed"):
         assert np.array_equal(back.face_category == LABEL_ID[name], scene.face_category == LABEL_ID[name])
+
+
+def test_scan_ids_never_reach_outside_the_scene_folder(scene, tmp_path):
+    save_scene(scene, tmp_path)
+    (tmp_path / "scenes").mkdir()
+    with pytest.raises(VpnavError, match="would leave its folder"):
+        load_scene(tmp_path / "scenes", f"../{scene.scan}")
+    with pytest.raises(VpnavError, match="is 300 bytes long"):
+        load_scene(tmp_path / "scenes", "s" * 300)

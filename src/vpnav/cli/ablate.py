@@ -33,8 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from vpnav.errors import VpnavError
     from vpnav.eval.ablations import paper_grid, run_grid
+    from vpnav.fileio import check_output_path
     from vpnav.train.config import apply_overrides, preset
 
+    check_output_path(args.out, folder=True, what="output folder")
     chosen = [g.strip() for g in args.groups.split(",") if g.strip()]
     unknown = sorted(set(chosen) - set(GROUPS))
     if unknown or not chosen:

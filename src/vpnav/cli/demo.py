@@ -17,7 +17,7 @@ from pathlib import Path
 
 from vpnav.cli.args import positive_int
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path, read_json
+from vpnav.fileio import atomic_path, check_output_path, read_json
 
 SPLITS = ("val_seen", "val_unseen")
 BASELINES = ("random", "follower", "oracle")
@@ -57,7 +57,9 @@ class Stages:
 
 
 def run(args: argparse.Namespace) -> int:
-    out: Path = args.out
+    from vpnav.world.graph import connectivity_path
+
+    out = check_output_path(args.out, folder=True, what="output folder")
     world, evals = out / "world", out / "eval"
     stages = Stages()
     start = time.perf_counter()
@@ -69,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
                                    "--val-unseen-scenes", str(args.val_unseen_scenes)], done=built)
     scans = read_json(manifest, "manifest")["scenes"]
     scan = scans["val_unseen"][0]
-    viewpoint = read_json(world / "connectivity" / f"{scan}_connectivity.json", "graph")[0]["image_id"]
+    viewpoint = read_json(connectivity_path(world / "connectivity", scan), "graph")[0]["image_id"]
     stages.run("render a panorama", ["render", "--data", str(world), "--scan", scan, "--viewpoint", viewpoint,
                                      "--out", str(out / "panorama.png")])
     for split in SPLITS:

@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "eval", help="run an agent (random, oracle, follower, ...) over a split and score it",
         description="Run an agent over the episodes of a split in the discrete environment. Writes OUT/preds.json "
                     "(R2R submission format), OUT/metrics_per_episode.json, OUT/metrics.md and "
-                    "OUT/trajectories/{path_id}.png; the last line of output is one JSON object of the averages.")
+                    "OUT/trajectories/{path_id}.png, replacing an earlier evaluation's (other files in OUT stay); "
+                    "the last line of output is one JSON object of the averages.")
     parser.add_argument("--data", type=existing_dir, help="a dataset folder (VPN-Synth layout)")
     parser.add_argument("--split", help="split name: episodes from DIR/R2R_{split}.json")
     parser.add_argument("--agent", required=True, help="agent name (random, oracle, follower, ...)")

@@ -8,7 +8,7 @@ import json
 from vpnav.cli.args import existing_dir, existing_file, positive_float
 from vpnav.data.episodes import load_episodes
 from vpnav.eval.metrics import METRICS, THRESHOLD, parse_predictions, score_predictions
-from vpnav.fileio import read_json, write_json
+from vpnav.fileio import check_output_path, read_json, write_json
 from vpnav.world.graph import GraphStore
 
 
@@ -31,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.per_episode:
+        check_output_path(args.per_episode, folder=False, what="--per-episode file")
     episodes = load_episodes(args.episodes)
     predictions, malformed = parse_predictions(read_json(args.preds, "prediction file"), f"predictions {args.preds}")
     scores = score_predictions(episodes, predictions, GraphStore(args.connectivity), args.threshold,

@@ -8,14 +8,13 @@ not exist but the graphs do, schematic maps of the graphs are built there first.
 `prompts build` draws every episode in memory and writes the images of those that succeed into a temporary
 folder, renamed onto DIR/prompts/[ce_]{form}_{size}/{split} at the end. Every failing episode is reported, one
 line each; then nothing is written and the exit status is 1, unless --skip-bad writes the others (the failures
-are listed under "skipped" in index.json) and exits 0.
+are listed under "skipped" in index.json) and exits 0. The output folder may be new, empty or an earlier build
+(its index.json and the images it lists, nothing else); any other folder or a file is refused.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
 from pathlib import Path
 
@@ -33,14 +32,15 @@ from vpnav.data.prompts import (
     INDEX_FILE,
     ROTATIONS,
     DrawnPrompts,
+    PrecomputedPrompts,
     PromptImage,
     episode_key,
     parse_noise,
     prompt_dir,
 )
 from vpnav.data.schematic import DEFAULT_MPP, build_schematic_maps
-from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path, write_json
+from vpnav.errors import VpnavError, shorten
+from vpnav.fileio import atomic_path, check_output_path, replace_dir, safe_name, staging_dir, write_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -102,27 +102,21 @@ def _open(args: argparse.Namespace) -> tuple[list[Episode | ContinuousEpisode], 
 
 
 def run_build(args: argparse.Namespace) -> int:
-    episodes, source = _open(args)
     out = args.out or prompt_dir(args.data, args.split, args.form, args.size, args.continuous)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = out.parent / f".{out.name}.building-{os.getpid()}"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir()
+    check_replaceable(out)
+    episodes, source = _open(args)
     index: dict[str, list[dict]] = {}
     failures: dict[str, str] = {}
-    try:
+    with staging_dir(out) as staging:
         for episode in tqdm(episodes, desc=f"prompts {args.split}", unit="episode", disable=None):
             key = episode_key(episode)
-            if key in index or key in failures:
-                failures[key] = f"episode {key}: duplicate episode id in {args.split}"
-                index.pop(key, None)
-                continue
             try:
                 prompts = source.get(episode)
             except VpnavError as e:
                 failures[key] = str(e)
                 continue
-            index[key] = [_write_png(staging / f"{key}_{i}.png", p) for i, p in enumerate(prompts)]
+            name = safe_name(key, "episode id")
+            index[key] = [_write_png(staging / f"{name}_{i}.png", p) for i, p in enumerate(prompts)]
         for message in failures.values():
             print(message, file=sys.stderr)
         if failures and not args.skip_bad:
@@ -131,13 +125,32 @@ def run_build(args: argparse.Namespace) -> int:
             return 1
         write_json(staging / INDEX_FILE, {"form": args.form, "size": args.size, "split": args.split,
                                           "continuous": args.continuous, "episodes": index, "skipped": failures})
-        _replace_dir(staging, out)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        replace_dir(staging, out)
     images = sum(len(v) for v in index.values())
     skipped = f", skipped {len(failures)}" if failures else ""
     print(f"wrote {len(index)} episodes ({images} images) to {out}{skipped}")
     return 0
+
+
+def check_replaceable(out: Path) -> None:
+    """Refuse an output folder `prompts build` may not replace: a file, or a folder holding anything besides an
+    earlier build (its index.json and the images that index lists)."""
+    check_output_path(out, folder=True, what="output folder")
+    if not out.is_dir():
+        return
+    present = {p.name for p in out.iterdir()}
+    if not present:
+        return
+    try:
+        built = PrecomputedPrompts(out)
+        owned = {INDEX_FILE} | {item["file"] for items in built.episodes.values() for item in items}
+    except (VpnavError, KeyError, TypeError, AttributeError):
+        owned = set()
+    others = sorted(present - owned)
+    if others:
+        more = f" and {len(others) - 1} more" if len(others) > 1 else ""
+        raise VpnavError(f"output folder {out} holds {shorten(others[0])!r}{more}, not written by `vpnav prompts "
+                         "build`: choose a new or empty folder")
 
 
 def _write_png(path: Path, prompt: PromptImage) -> dict:
@@ -146,20 +159,12 @@ def _write_png(path: Path, prompt: PromptImage) -> dict:
     return {"file": path.name, "floor": prompt.floor}
 
 
-def _replace_dir(new: Path, target: Path) -> None:
-    """Put the folder `new` at `target`, replacing what was there by two renames."""
-    old = target.parent / f".{target.name}.old-{os.getpid()}"
-    if target.exists():
-        target.rename(old)
-    new.rename(target)
-    shutil.rmtree(old, ignore_errors=True)
-
-
 def run_show(args: argparse.Namespace) -> int:
+    check_output_path(args.out, folder=False, what="output file")
     episodes, source = _open(args)
     matches = [e for e in episodes if episode_key(e) == args.episode]
     if not matches:
-        raise VpnavError(f"episode {args.episode} is not in split {args.split}")
+        raise VpnavError(f"episode {shorten(args.episode)} is not in split {args.split}")
     prompts = source.get(matches[0], args.rotation, parse_noise(args.noise), np.random.default_rng(args.seed))
     sheet = contact_sheet(prompts)
     with atomic_path(args.out) as tmp:
@@ -182,6 +187,7 @@ def contact_sheet(prompts: list[PromptImage], header: int = 26, gap: int = 8) ->
 
 
 def run_schematic(args: argparse.Namespace) -> int:
+    check_output_path(args.out, folder=True, what="map folder")
     scans = [s for s in args.scans.split(",") if s] if args.scans else None
     done = build_schematic_maps(args.connectivity, args.out, args.mpp, scans)
     print(f"wrote schematic maps of {len(done)} scans to {args.out}")

@@ -16,7 +16,7 @@ from PIL import Image
 
 from vpnav.cli.args import existing_dir, positive_int
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path
+from vpnav.fileio import atomic_path, check_output_path
 from vpnav.world.geometry import NUM_HEADINGS, NUM_VIEWS
 
 GAP = 2
@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from vpnav.world.graph import load_graph
     from vpnav.world.meshio import load_scene
 
+    check_output_path(args.out, folder=False, what="output file")
     scene = load_scene(args.data / "scenes", args.scan)
     graph = load_graph(args.data / "connectivity", args.scan)
     position = graph.positions[graph.idx(args.viewpoint)]

@@ -32,6 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_build(args: argparse.Namespace) -> int:
     from vpnav.data.synth import SynthConfig, build_synth
+    from vpnav.fileio import check_output_path
+
+    check_output_path(args.out, folder=True, what="output folder")
 
     cfg = SynthConfig(seed=args.seed, train_scenes=args.train_scenes, val_unseen_scenes=args.val_unseen_scenes,
                       test_scenes=args.test_scenes, aug_out_scenes=args.aug_out_scenes, style=args.style,

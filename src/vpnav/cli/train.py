@@ -31,9 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vpnav.errors import VpnavError
+    from vpnav.fileio import check_output_path
     from vpnav.train.config import apply_overrides, preset
     from vpnav.train.loop import resume_config, train
 
+    check_output_path(args.out, folder=True, what="run folder")
     if args.resume:
         cfg = resume_config(args.out, args.overrides, args.iters)
         if args.config is not None and args.config != cfg.preset:

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vpnav.errors import VpnavError
+from vpnav.errors import LONG_VALUE, VpnavError, shorten
+from vpnav.fileio import safe_name
 from vpnav.world.graph import NavGraph
 
 
@@ -71,20 +72,51 @@ def _parse_r2r_record(record: dict, where: str) -> Episode:
         instr = record.get("instructions", [])
         if isinstance(instr, str):
             instr = [instr]
-        return Episode(pid, str(record["scan"]), path, float(record.get("heading", 0.0)),
-                       None if record.get("distance") is None else float(record["distance"]), list(instr))
+        episode = Episode(pid, str(record["scan"]), path, float(record.get("heading", 0.0)),
+                          None if record.get("distance") is None else float(record["distance"]), list(instr))
     except (KeyError, TypeError, ValueError) as e:
-        raise VpnavError(f"{where}: malformed episode record ({e})") from None
+        raise VpnavError(f"{where}: malformed episode record ({shorten(e, LONG_VALUE)})") from None
+    _check_ids(where, episode.path_id, "path_id", episode.scan)
+    return episode
+
+
+def _check_ids(where: str, episode_id: int | str, id_name: str, scan: str) -> None:
+    """An episode's id and scan become file names (prompts, pictures, graphs, maps): refuse ones that cannot."""
+    try:
+        safe_name(episode_id, id_name)
+    except VpnavError as e:
+        raise VpnavError(f"{where}: {e}") from None
+    try:
+        safe_name(scan, "scan")
+    except VpnavError as e:
+        raise VpnavError(f"{where} (episode {episode_id}): {e}") from None
+
+
+def _check_unique(ids: list[str], where: str, id_name: str) -> None:
+    """Refuse a file where two episodes share an id: predictions, prompts and pictures are keyed by it."""
+    first: dict[str, int] = {}
+    for i, key in enumerate(ids):
+        if key in first:
+            repeats = len(ids) - len(set(ids))
+            more = f" ({repeats - 1} more repeated)" if repeats > 1 else ""
+            raise VpnavError(f"{where}: {id_name} {shorten(key)} is in records {first[key]} and {i}{more}; "
+                             "every episode needs its own id")
+        first[key] = i
 
 
 def load_episodes(path: str | os.PathLike) -> list[Episode]:
-    """Read an R2R-schema episode file (.json or .json.gz): R2R, PREVALENT, ScaleVLN or VPN-Synth."""
+    """Read an R2R-schema episode file (.json or .json.gz): R2R, PREVALENT, ScaleVLN or VPN-Synth.
+
+    A malformed record, an id or scan that cannot name a file (see vpnav.fileio.safe_name) and a path_id used
+    twice are one-line VpnavErrors naming the record."""
     records = _read_json_any(path, "episode file")
     if isinstance(records, dict) and "episodes" in records:
         records = records["episodes"]
     if not isinstance(records, list):
         raise VpnavError(f"episode file {path}: expected a JSON list of R2R episodes")
-    return [_parse_r2r_record(r, f"episode file {path}, record {i}") for i, r in enumerate(records)]
+    episodes = [_parse_r2r_record(r, f"episode file {path}, record {i}") for i, r in enumerate(records)]
+    _check_unique([str(e.path_id) for e in episodes], f"episode file {path}", "path_id")
+    return episodes
 
 
 def save_episodes(path: str | os.PathLike, episodes: list[Episode]) -> None:
@@ -95,7 +127,8 @@ def save_episodes(path: str | os.PathLike, episodes: list[Episode]) -> None:
 
 
 def load_continuous_episodes(path: str | os.PathLike) -> list[ContinuousEpisode]:
-    """Read an R2R-CE (VLN-CE) episode file, converting positions to the MP3D z-up frame."""
+    """Read an R2R-CE (VLN-CE) episode file, converting positions to the MP3D z-up frame; ids are checked as
+    load_episodes checks them."""
     data = _read_json_any(path, "R2R-CE episode file")
     if not isinstance(data, dict) or "episodes" not in data:
         raise VpnavError(f"R2R-CE episode file {path}: expected an object with an 'episodes' list")
@@ -111,7 +144,10 @@ def load_continuous_episodes(path: str | os.PathLike) -> list[ContinuousEpisode]
                                          habitat_to_mp3d(np.asarray(goal["position"])),
                                          float(goal.get("radius", 3.0)), text))
         except (KeyError, TypeError, ValueError, IndexError) as err:
-            raise VpnavError(f"R2R-CE episode file {path}, episode {i}: malformed ({err})") from None
+            raise VpnavError(f"R2R-CE episode file {path}, episode {i}: malformed ({shorten(err, LONG_VALUE)})"
+                             ) from None
+        _check_ids(f"R2R-CE episode file {path}, episode {i}", out[-1].episode_id, "episode_id", scan)
+    _check_unique([str(e.episode_id) for e in out], f"R2R-CE episode file {path}", "episode_id")
     return out
 
 
@@ -259,7 +295,7 @@ def validate_episodes(episodes: Iterable[Episode], graphs: Mapping[str, NavGraph
     the scan, consecutive viewpoints that are not connected. `graphs` may be a GraphStore. Empty when valid."""
     problems = []
     for episode in episodes:
-        where = f"episode {episode.path_id} (scan {episode.scan})"
+        where = f"episode {shorten(episode.path_id)} (scan {shorten(episode.scan)})"
         try:
             graph = graphs[episode.scan]
         except KeyError:
@@ -273,12 +309,13 @@ def validate_episodes(episodes: Iterable[Episode], graphs: Mapping[str, NavGraph
             continue
         unknown = [v for v in episode.path if v not in graph.index]
         if unknown:
-            problems.append(f"{where}: viewpoint(s) not in the scan: {', '.join(dict.fromkeys(unknown))}")
+            listed = shorten(", ".join(dict.fromkeys(unknown)), LONG_VALUE)
+            problems.append(f"{where}: viewpoint(s) not in the scan: {listed}")
             continue
         idx = np.array([graph.index[v] for v in episode.path])
         a, b = idx[:-1], idx[1:]
         broken = np.flatnonzero((a != b) & ~graph.edge_mask[a, b])
         if len(broken):
             jumps = ", ".join(f"{graph.ids[a[k]]} -> {graph.ids[b[k]]}" for k in broken)
-            problems.append(f"{where}: consecutive viewpoints not connected: {jumps}")
+            problems.append(f"{where}: consecutive viewpoints not connected: {shorten(jumps, LONG_VALUE)}")
     return problems

@@ -15,7 +15,7 @@ import numpy as np
 from PIL import Image
 
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path, read_json, write_json
+from vpnav.fileio import atomic_path, read_json, safe_name, write_json
 
 NODE2PIX_FILE = "allScans_Node2pix.json"
 META_FILE = "meta.json"
@@ -75,7 +75,8 @@ class ScanMaps:
 
 
 def floor_image_path(root: str | os.PathLike, scan: str, floor: int) -> Path:
-    return Path(root) / f"floor_{floor}" / f"{scan}_{floor}.png"
+    """`{root}/floor_{floor}/{scan}_{floor}.png`; a VpnavError for a scan id that cannot name a file there."""
+    return Path(root) / f"floor_{floor}" / f"{safe_name(scan, 'scan')}_{floor}.png"
 
 
 def write_floor_image(root: str | os.PathLike, scan: str, floor: int, image: np.ndarray) -> Path:

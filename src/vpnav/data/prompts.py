@@ -42,6 +42,7 @@ import numpy as np
 from vpnav.data.episodes import ContinuousEpisode, Episode
 from vpnav.data.maps import MapFrame, MapStore, ScanMaps
 from vpnav.errors import VpnavError
+from vpnav.fileio import safe_name
 
 FORMS = ("a", "b", "c", "d", "e")
 DEFAULT_FORM = "e"
@@ -491,7 +492,7 @@ class PrecomputedPrompts:
         rng = rng if rng is not None else np.random.default_rng(0)
         prompts = []
         for item in self.episodes[key]:
-            path = self.directory / item["file"]
+            path = self.directory / safe_name(item["file"], "prompt image file")
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise VpnavError(f"episode {key}: prompt image {path} cannot be read")

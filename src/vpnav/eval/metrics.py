@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vpnav.data.episodes import Episode, validate_episodes
-from vpnav.errors import VpnavError
+from vpnav.errors import VpnavError, shorten
 from vpnav.world.graph import NavGraph
 
 THRESHOLD = 3.0
@@ -132,7 +132,7 @@ def parse_predictions(records: object, where: str = "predictions") -> tuple[list
         prediction = _parse_prediction(record)
         if prediction is None:
             label = record.get("instr_id", record.get("path_id")) if isinstance(record, dict) else None
-            malformed.append(f"record {i}" if label is None else f"record {i} ({label})")
+            malformed.append(f"record {i}" if label is None else f"record {i} ({shorten(label)})")
         else:
             predictions.append(prediction)
     return predictions, malformed
@@ -243,6 +243,7 @@ def format_problems(problems: Mapping[str, Sequence[str]], limit: int = 10) -> s
     """One line: each problem kind with its count and up to `limit` ids ("and N more" for the rest)."""
     parts = []
     for kind, ids in problems.items():
-        shown = ", ".join(ids[:limit]) + (f" and {len(ids) - limit} more" if len(ids) > limit else "")
+        more = f" and {len(ids) - limit} more" if len(ids) > limit else ""
+        shown = ", ".join(shorten(i) for i in ids[:limit]) + more
         parts.append(f"{kind} ({len(ids)}): {shown}")
     return "; ".join(parts)

@@ -11,7 +11,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from vpnav.data.maps import ScanMaps
-from vpnav.errors import VpnavError
+from vpnav.errors import VpnavError, shorten
 from vpnav.eval.metrics import METRICS
 from vpnav.fileio import atomic_path
 
@@ -47,7 +47,7 @@ def _pixels(scan_maps: ScanMaps, path: Sequence[str]) -> tuple[np.ndarray, np.nd
     for i, vp in enumerate(path):
         entry = scan_maps.node2pix.get(vp)
         if entry is None:
-            raise VpnavError(f"viewpoint {vp} of scan {scan_maps.scan} is missing from node2pix")
+            raise VpnavError(f"viewpoint {shorten(vp)} of scan {scan_maps.scan} is missing from node2pix")
         uv[i], floors[i] = entry[0], int(entry[2])
     return uv, floors
 

@@ -5,7 +5,9 @@ optionally prompts/{form}_{size}/{split} built by `vpnav prompts build`), each o
 real-data benchmark uses the MP3D graphs, the R2R episodes and schematic maps, with no view features.
 
 Outputs in OUT: preds.json (R2R submission format), metrics_per_episode.json, metrics.md (averages and the
-command line) and trajectories/{path_id}.png for a sample of episodes.
+command line) and trajectories/{path_id}.png for a sample of episodes. An earlier evaluation's outputs in OUT
+are replaced, its trajectories/ folder as a whole (no stale pictures stay); other files in OUT are left alone.
+The pictures are drawn first, so a failure leaves OUT as it was.
 """
 
 from __future__ import annotations
@@ -35,10 +37,11 @@ from vpnav.env.discrete import DiscreteEnv, FeatureProvider, PromptProvider
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import Prediction, Scores, score_predictions
 from vpnav.eval.report import write_metrics_markdown, write_trajectory_picture
-from vpnav.fileio import write_json
+from vpnav.fileio import check_output_path, remove_path, replace_dir, safe_name, staging_dir, write_json
 from vpnav.world.graph import GraphStore
 
 FEATURES_FILE = "features.h5"
+PICTURES_DIR = "trajectories"
 
 
 @dataclass
@@ -153,6 +156,7 @@ def score(episodes: Sequence[Episode], predictions: Sequence[dict], graphs: Grap
 
 def evaluate(cfg: EvalConfig) -> dict[str, float]:
     """Run, score and write everything of one evaluation to cfg.out; returns the averaged metrics."""
+    out = check_output_path(cfg.out, folder=True, what="output folder")
     agent_factory(cfg.agent)  # an unknown agent fails before any data is read
     data = load_eval_data(cfg)
     env = DiscreteEnv(data.graphs, data.features, data.prompts, max_steps=cfg.max_steps, compass=cfg.compass,
@@ -160,12 +164,16 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
     agent = make_agent(cfg.agent, env, seed=cfg.seed, form=cfg.form, **prompt_scale(data), **cfg.agent_options)
     predictions = run_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}")
     scores = score(data.episodes, predictions, data.graphs)
-    out = Path(cfg.out)
-    write_json(out / "preds.json", predictions)
-    write_json(out / "metrics_per_episode.json", scores.per_episode, indent=1)
-    write_metrics_markdown(out / "metrics.md", scores.averages, title=_title(cfg), command=cfg.command,
-                           options=_options(cfg))
-    write_pictures(out / "trajectories", data, predictions, cfg.pictures, cfg.seed)
+    with staging_dir(out / PICTURES_DIR) as pictures:
+        drawn = write_pictures(pictures, data, predictions, cfg.pictures, cfg.seed)
+        write_json(out / "preds.json", predictions)
+        write_json(out / "metrics_per_episode.json", scores.per_episode, indent=1)
+        write_metrics_markdown(out / "metrics.md", scores.averages, title=_title(cfg), command=cfg.command,
+                               options=_options(cfg))
+        if drawn:
+            replace_dir(pictures, out / PICTURES_DIR)
+        else:
+            remove_path(out / PICTURES_DIR)
     return scores.averages
 
 
@@ -188,7 +196,7 @@ def write_pictures(directory: Path, data: EvalData, predictions: Sequence[dict],
     for k in tqdm(chosen, desc="pictures", unit="pic", disable=None):
         episode, prediction = data.episodes[k], predictions[k]
         predicted = [step[0] for step in prediction["trajectory"]]
-        path = directory / f"{episode.path_id}.png"
+        path = directory / f"{safe_name(episode.path_id, 'path_id')}.png"
         write_trajectory_picture(path, data.maps[episode.scan], episode.path, predicted,
                                  title=f"episode {episode.path_id} (scan {episode.scan})")
         paths.append(path)

@@ -11,8 +11,8 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, shortest_path
 
-from vpnav.errors import VpnavError
-from vpnav.fileio import read_json, write_json
+from vpnav.errors import LONG_VALUE, VpnavError, shorten
+from vpnav.fileio import read_json, safe_name, write_json
 
 
 @dataclass
@@ -49,7 +49,7 @@ class NavGraph:
         try:
             return self.index[viewpoint]
         except KeyError:
-            raise VpnavError(f"viewpoint {viewpoint} is not in scan {self.scan}") from None
+            raise VpnavError(f"viewpoint {shorten(viewpoint)} is not in scan {self.scan}") from None
 
     def neighbors(self, i: int) -> np.ndarray:
         """Indices of the viewpoints reachable in one move from viewpoint index i."""
@@ -154,12 +154,14 @@ class NavGraph:
                 adjacency[i] = np.asarray(r["unobstructed"], bool)
                 visible[i] = np.asarray(r.get("visible", r["unobstructed"]), bool)
             except (KeyError, TypeError, ValueError) as e:
-                raise VpnavError(f"connectivity of scan {scan}: viewpoint record {i} is malformed ({e})") from None
+                raise VpnavError(f"connectivity of scan {scan}: viewpoint record {i} is malformed "
+                                 f"({shorten(e, LONG_VALUE)})") from None
         return cls(scan, ids, positions, heights, adjacency, included, visible)
 
 
 def connectivity_path(directory: str | os.PathLike, scan: str) -> Path:
-    return Path(directory) / f"{scan}_connectivity.json"
+    """`{directory}/{scan}_connectivity.json`; a VpnavError for a scan id that cannot name a file there."""
+    return Path(directory) / f"{safe_name(scan, 'scan')}_connectivity.json"
 
 
 def load_graph(directory: str | os.PathLike, scan: str) -> NavGraph:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path, read_json, write_json
+from vpnav.fileio import atomic_path, read_json, safe_name, write_json
 from vpnav.world.scene import LABELS, Floor, Scene
 
 _VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
@@ -28,8 +28,8 @@ DEFAULT_GREY = (128, 128, 128)
 
 
 def _paths(directory: str | os.PathLike, scan: str) -> tuple[Path, Path]:
-    directory = Path(directory)
-    return directory / f"{scan}.ply", directory / f"{scan}.json"
+    directory, name = Path(directory), safe_name(scan, "scan")
+    return directory / f"{name}.ply", directory / f"{name}.json"
 
 
 def save_scene(scene: Scene, directory: str | os.PathLike) -> Path:
