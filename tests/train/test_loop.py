@@ -71,7 +71,8 @@ def four_episodes(world, tmp_path_factory):
 
 def greedy_sr(model: VPNet, data_dir, cfg: TrainConfig) -> float:
     data = load_train_data(data_dir, cfg)
-    env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, "e", cfg.model.image_size), max_steps=15)
+    env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, "e", cfg.model.image_size),
+                      max_steps=cfg.max_steps, compass=cfg.compass)  # as the model trained
     predictions = run_agent(env, VPNetAgent(model), data.val)
     return score(data.val, predictions, data.graphs).averages["SR"]
 
