@@ -114,7 +114,7 @@ def test_agent_refuses_other_feature_dimensions(world):
 
 
 def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
-    cfg = TrainConfig(model=TINY)
+    cfg = TrainConfig(model=TINY, compass=False)  # trained without the compass, as make_env's environment runs
     ckpt = save_checkpoint(tmp_path / "best.pt", {"config": cfg.to_dict(), "model": VPNet(TINY).state_dict(),
                                                   "iteration": 0})
     out = tmp_path / "eval"
@@ -139,7 +139,7 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
     bad.write_bytes(b"\x00" * 64)
     assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet", "--ckpt", str(bad),
                  "--out", str(tmp_path / "e2")]) == 2
-    assert "cannot be read" in capsys.readouterr().err
+    assert "is not a vpnav VPNet checkpoint" in capsys.readouterr().err
     assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet",
                  "--out", str(tmp_path / "e3")]) == 2
     assert "needs a checkpoint" in capsys.readouterr().err

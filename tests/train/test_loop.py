@@ -305,12 +305,3 @@ def test_route_pretraining_trains_only_the_prompt_reader_first(world, tmp_path):
     assert rows[4]["loss_bc"] > 0 and rows[4]["val_sr"] is not None
     with pytest.raises(VpnavError, match="route_pretrain_iters needs a route reader"):
         tiny_config("model.route_tokens=0", "route_loss_weight=0", "route_pretrain_iters=2").validate()
-
-
-def test_configs_of_the_retired_learned_query_reader():
-    saved = preset("small").to_dict()
-    saved["model"].update(route_layers=1, route_tokens=0, prompt_stem="patch")
-    assert TrainConfig.from_dict(saved).model.route_tokens == 0  # without a reader: loads as it was
-    saved["model"]["route_tokens"] = 3
-    with pytest.raises(VpnavError, match="retired learned-query route reader"):
-        TrainConfig.from_dict(saved)

@@ -32,9 +32,11 @@ from __future__ import annotations
 import collections
 import json
 import os
+import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -43,7 +45,8 @@ from vpnav.data.episodes import ContinuousEpisode, Episode
 from vpnav.data.maps import MapFrame, MapStore, ScanMaps
 from vpnav.errors import VpnavError
 
-FORMS = ("a", "b", "c", "d", "e")
+PromptForm = Literal["a", "b", "c", "d", "e"]
+FORMS: tuple[str, ...] = typing.get_args(PromptForm)
 DEFAULT_FORM = "e"
 DEFAULT_SIZE = 224
 ROTATIONS = (0, 90, 180, 270)

@@ -11,7 +11,9 @@ The ViT keeps the parameter layout of ``transformers.ViTModel`` closely enough t
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
@@ -124,7 +126,8 @@ class TransformerEncoder(nn.Module):
         return self.ln_out(x)
 
 
-STEMS = ("patch", "conv")  # ViTConfig.stem
+Stem = Literal["patch", "conv"]  # ViTConfig.stem
+STEMS: tuple[str, ...] = typing.get_args(Stem)
 
 
 class ConvStem(nn.Module):
@@ -161,7 +164,7 @@ class ViTConfig:
     mlp_ratio: float = 4.0
     dropout: float = 0.0
     grad_checkpoint: bool = False  # gradient checkpointing of every block (memory for compute)
-    stem: str = "patch"  # patch embedding: "patch" (one p x p convolution, as ViT-B/16) or "conv" (ConvStem)
+    stem: Stem = "patch"  # patch embedding: "patch" (one p x p convolution, as ViT-B/16) or "conv" (ConvStem)
 
     @property
     def n_tokens(self) -> int:

@@ -38,6 +38,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -45,12 +46,13 @@ import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
+from vpnav.checks import check_field_kinds, first_failure
 from vpnav.errors import VpnavError
 from vpnav.models.vit import (
     LN_EPS,
     MLP,
-    STEMS,
     Attention,
+    Stem,
     TransformerEncoder,
     ViT,
     ViTConfig,
@@ -58,7 +60,6 @@ from vpnav.models.vit import (
     run_layer,
 )
 
-CHECKPOINTING = ("none", "prompt", "all")  # VPNetConfig.grad_checkpoint: which encoders recompute in backward
 POS_DIM = 6  # node position features: sin/cos heading, sin/cos elevation, straight-line and path distance
 ANGLE_DIM = 4  # view direction features: sin/cos heading, sin/cos elevation
 NUM_NAV_TYPES = 2  # 0 = the view leads nowhere, 1 = the view sees a navigable neighbour
@@ -92,11 +93,12 @@ class VPNetConfig:
     max_floor_positions: int = 8  # size of the order embedding table b_k
     max_steps: int = 100  # size of the step embedding table; later steps share the last entry
     distance_scale: float = 30.0  # metres per unit in distance features (DUET divides by 30 m)
-    prompt_stem: str = "patch"  # the ViT's patch embedding: "patch" (ViT-B/16's) or "conv" (vit.ConvStem)
+    prompt_stem: Stem = "patch"  # the ViT's patch embedding: "patch" (ViT-B/16's) or "conv" (vit.ConvStem)
     route_tokens: int = 0  # route reader (beyond the paper): moves read from the prompt, end included; 0 = off
     route_cells: int = 4  # route reader: position cells per patch side (16 px patches, 4 -> 4 px cells)
     route_refine_start: bool = False  # route reader: one pointer step from the start head's guess places the start
-    grad_checkpoint: str = "none"  # gradient checkpointing: "none", "prompt" (the ViT) or "all" (every encoder)
+    grad_checkpoint: Literal["none", "prompt", "all"] = "none"  # gradient checkpointing: "none", "prompt" (the
+    # ViT) or "all" (every encoder)
 
     @classmethod
     def preset(cls, name: str, **overrides: object) -> VPNetConfig:
@@ -110,14 +112,27 @@ class VPNetConfig:
         return replace(PRESETS[name], **overrides)
 
     def __post_init__(self) -> None:
-        if self.grad_checkpoint not in CHECKPOINTING:
-            raise VpnavError(f"grad_checkpoint must be one of {', '.join(CHECKPOINTING)}, not {self.grad_checkpoint!r}")
-        if self.prompt_stem not in STEMS:
-            raise VpnavError(f"prompt_stem must be one of {', '.join(STEMS)}, not {self.prompt_stem!r}")
-        if self.route_tokens > 0 and (self.prompt_stem != "conv" or self.max_floors is not None
-                                      or self.route_cells < 1):
+        check_field_kinds(self, "VPNet config")
+        first_failure("VPNet config", [
+            (self.hidden >= 1 and self.n_heads >= 1 and self.hidden % self.n_heads == 0,
+             f"hidden ({self.hidden}) must be a positive multiple of n_heads ({self.n_heads})"),
+            (self.mlp_ratio > 0, "mlp_ratio must be positive"),
+            (0 <= self.dropout <= 1 and 0 <= self.prompt_dropout <= 1, "dropout and prompt_dropout must lie in [0, 1]"),
+            (self.image_size >= 1 and self.patch_size >= 1 and self.image_size % self.patch_size == 0,
+             f"image_size ({self.image_size}) must be a positive multiple of patch_size ({self.patch_size})"),
+            (self.prompt_stem != "conv" or (self.patch_size % 8 == 0 and self.hidden % 4 == 0),
+             "prompt_stem=conv needs a patch_size divisible by 8 and a hidden width divisible by 4"),
+            (min(self.prompt_layers, self.pano_layers, self.graph_layers, self.local_layers) >= 0,
+             "prompt_layers, pano_layers, graph_layers and local_layers must be >= 0"),
+            (self.view_feature_dim >= 0 and self.route_tokens >= 0, "view_feature_dim and route_tokens must be >= 0"),
+            (self.max_floors is None or self.max_floors >= 1, "max_floors must be None (all) or at least 1"),
+            (min(self.max_floor_positions, self.max_steps, self.route_cells) >= 1,
+             "max_floor_positions, max_steps and route_cells must be at least 1"),
+            (self.distance_scale > 0, "distance_scale must be positive"),
+        ])
+        if self.route_tokens > 0 and (self.prompt_stem != "conv" or self.max_floors is not None):
             raise VpnavError("the route reader (route_tokens > 0) needs prompt_stem=conv (it looks at the stem's "
-                             "stride-8 map), max_floors=None (it reads every floor image) and route_cells >= 1")
+                             "stride-8 map) and max_floors=None (it reads every floor image)")
 
     def vit_config(self) -> ViTConfig:
         return ViTConfig(self.image_size, self.patch_size, self.hidden, self.prompt_layers, self.n_heads,

@@ -2,15 +2,21 @@
 
 A checkpoint is a ``torch.save`` dict with a format tag and version, the training config (``TrainConfig``,
 the model's sizes included), the model's weights and, for resuming, the optimiser, the learning-rate schedule,
-the iteration, the random states, the data position and the log history. It is read with
-``weights_only=True``: only tensors and plain Python values, nothing that executes code.
+the iteration, the random states, the data position and the log history. ``load_checkpoint`` is the one reader
+of every command (train --resume, eval, the VPNet agent): it reads with ``weights_only=True`` (only tensors and
+plain Python values, nothing that executes code) and turns the config of an older format version into one of
+this version through ``CONFIG_MIGRATIONS``.
+
+Format versions: 2 stores every field of the config. 1 could leave fields out, which then took the defaults
+of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset then), and may hold
+``model.route_layers`` of the retired learned-query route reader.
 """
 
 from __future__ import annotations
 
 import os
-import pickle
 import zipfile
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -23,7 +29,48 @@ from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.train.config import TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 1
+VERSION = 2
+
+V1_DEFAULTS: dict[str, Any] = {
+    "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
+    "warmup_iters": 50, "grad_clip": 5.0, "bc_weight": 0.5, "bc_only_iters": 500, "branch_loss_weight": 0.0,
+    "route_loss_weight": 0.0, "route_pretrain_iters": 0, "route_pretrain_batch": 64, "route_jitter": 3.0,
+    "route_pretrain_rotation": True, "max_steps": 15, "compass": False, "prompt_form": "e", "prompt_rotation": True,
+    "random_heading": True, "aug_in_ratio": 0.0, "aug_out_ratio": 0.0, "val_every": 250, "val_episodes": 200,
+    "ckpt_every": 100, "log_every": 10, "seed": 0, "threads": 1, "amp": True, "prompt_weights": None,
+    "model": {"hidden": 768, "n_heads": 12, "mlp_ratio": 4.0, "dropout": 0.1, "prompt_dropout": 0.0,
+              "image_size": 224, "patch_size": 16, "prompt_layers": 12, "pano_layers": 2, "graph_layers": 4,
+              "local_layers": 4, "view_feature_dim": 768, "max_floors": None, "max_floor_positions": 8,
+              "max_steps": 100, "distance_scale": 30.0, "prompt_stem": "patch", "route_tokens": 0, "route_cells": 4,
+              "route_refine_start": False, "grad_checkpoint": "none"},
+}
+"""The value of every field a version-1 config left out (a missing model field took VPNetConfig's default)."""
+
+
+def _config_from_version_1(config: dict[str, Any]) -> dict[str, Any]:
+    """A version-1 config as version 2: the fields it left out at their version-1 defaults, and without
+    model.route_layers. That field belonged to the learned-query route reader (replaced on 2026-12-16): a config
+    without a reader loads as it was; one with it cannot, its weights do not fit the waypoint reader."""
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+        return config  # TrainConfig.from_dict names what is wrong
+    model = {**V1_DEFAULTS["model"], **config["model"]}
+    if "route_layers" in model:
+        if model["route_tokens"] > 0:
+            raise VpnavError("a checkpoint of the retired learned-query route reader (route_layers); "
+                             "retrain it with this version")
+        del model["route_layers"]
+    return {**V1_DEFAULTS, **config, "model": model}
+
+
+CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1}
+"""Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
+
+
+def migrate_config(config: dict[str, Any], version: int) -> dict[str, Any]:
+    """The saved config of a checkpoint of format ``version`` as this version saves it."""
+    for old in range(version, VERSION):
+        config = CONFIG_MIGRATIONS[old](config)
+    return config
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
@@ -35,25 +82,29 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
 
 
 def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by ``save_checkpoint``; a missing, truncated, foreign or incomplete file raises
-    VpnavError naming it. The result's "config" is a TrainConfig."""
+    """Read a checkpoint written by ``save_checkpoint`` (of this or an older format version); a missing,
+    truncated, foreign or incomplete file raises VpnavError naming it. The result's "config" is a TrainConfig."""
     path = Path(path)
     if not path.is_file():
         raise VpnavError(f"checkpoint not found: {path}")
+    not_ours = f"{path} is not a vpnav VPNet checkpoint"
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; a truncated one has lost its directory
+        raise VpnavError(f"{not_ours} (not a torch file, or a truncated one)")
     try:
         state = torch.load(path, map_location=device, weights_only=True)
-    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as e:
-        first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise VpnavError(f"checkpoint {path} cannot be read (truncated or not a torch file): {first_line}") from None
+    except Exception:  # torch.load of a damaged or foreign file raises errors of many kinds
+        raise VpnavError(f"{not_ours} (a damaged torch file, or one holding more than tensors and plain "
+                         f"values)") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise VpnavError(f"{path} is not a vpnav VPNet checkpoint")
-    if state.get("version") != VERSION:
-        raise VpnavError(f"checkpoint {path} has version {state.get('version')}; this vpnav reads version {VERSION}")
+        raise VpnavError(f"{not_ours} (a torch file without vpnav's format tag)")
+    version = state.get("version")
+    if not (isinstance(version, int) and 1 <= version <= VERSION):
+        raise VpnavError(f"checkpoint {path} has format version {version}; this vpnav reads versions 1 to {VERSION}")
     missing = [key for key in ("config", "model", "iteration") if key not in state]
     if missing:
         raise VpnavError(f"checkpoint {path} lacks {', '.join(missing)}")
     try:
-        state["config"] = TrainConfig.from_dict(state["config"])
+        state["config"] = TrainConfig.from_dict(migrate_config(state["config"], version))
     except VpnavError as e:
         raise VpnavError(f"checkpoint {path}: {e}") from None
     return state

@@ -3,7 +3,8 @@
 A config holds everything that decides a training run (the model's sizes included, as ``model``), so a
 checkpoint that stores it can be resumed or evaluated without any other input. Overrides are typed by the
 dataclass fields: ``--set lr=3e-4 --set prompt_rotation=false --set model.hidden=192 --set
-model.max_floors=none``.
+model.max_floors=none``. Fields annotated with a ``Literal`` hold one of its values and float fields finite
+numbers (checked on construction, ``vpnav.checks``); ``validate`` checks the ranges before a run.
 """
 
 from __future__ import annotations
@@ -11,74 +12,81 @@ from __future__ import annotations
 import dataclasses
 import typing
 from dataclasses import dataclass, field, fields, replace
-from types import NoneType, UnionType
-from typing import Any
+from types import NoneType
+from typing import Any, Literal
 
-from vpnav.data.prompts import FORMS
+from vpnav.checks import check_field_kinds, first_failure, type_options
+from vpnav.data.prompts import PromptForm
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNetConfig
 
-SCHEDULES = ("constant", "cosine", "phases")
+Schedule = Literal["constant", "cosine", "phases"]
 
 
 @dataclass
 class TrainConfig:
-    """One training run of VPNet (BC + DAgger, paper Eq. 9-10); see the presets for the standard values."""
+    """One training run of VPNet (BC + DAgger, paper Eq. 9-10). The defaults are the ``small`` preset.
+
+    ``small`` fits a 2-core CPU within the demo budget (docs/results.md): 900 route-pretraining iterations of 64
+    prompts (about 0.45 s each), then 300 of behaviour cloning and 100 of BC + DAgger (batch 16), two threads;
+    the navigation layers get their own warm-up and cosine from iteration 900 (schedule "phases"). With the
+    compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
+    augmentation (aug_in) adds prompts the route reader has not seen. No dropout: a few hundred updates
+    underfit. Its matrices are too small to gain from bf16 on a CPU.
+    """
 
     preset: str = "small"  # the preset this config started from (informative)
     model: VPNetConfig = field(default_factory=lambda: VPNetConfig.preset("small", dropout=0.0))
-    iters: int = 700  # optimiser updates
+    iters: int = 1300  # optimiser updates
     batch_size: int = 16  # episodes per update (split across DDP ranks)
-    lr: float = 1e-3
+    lr: float = 3e-3
     weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, embeddings of size 1)
-    schedule: str = "cosine"  # learning rate after warm-up: constant, cosine decay to 0, or phases (as cosine, but
-    # the navigation layers warm up and decay again from the end of route pretraining: they start learning then)
+    schedule: Schedule = "phases"  # learning rate after warm-up: constant, cosine decay to 0, or phases (as
+    # cosine, but the navigation layers warm up and decay again from the end of route pretraining: they start
+    # learning then)
     warmup_iters: int = 50  # linear learning-rate warm-up
     grad_clip: float = 5.0  # max gradient norm, 0 = off
     bc_weight: float = 0.5  # lambda of L = lambda L_BC + (1 - lambda) L_DAG
-    bc_only_iters: int = 500  # behaviour-cloning warm-up: lambda = 1 for the first iterations
+    bc_only_iters: int = 1200  # behaviour-cloning warm-up: lambda = 1 for the first iterations
     branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
-    route_loss_weight: float = 0.0  # auxiliary loss of the route reader (needs model.route_tokens > 0)
-    route_pretrain_iters: int = 0  # first iterations: prompts only, the route reader's loss (part of iters)
+    route_loss_weight: float = 1.0  # auxiliary loss of the route reader (needs model.route_tokens > 0)
+    route_pretrain_iters: int = 900  # first iterations: prompts only, the route reader's loss (part of iters)
     route_pretrain_batch: int = 64  # episodes' prompts per route-pretraining iteration
     route_jitter: float = 3.0  # px (at the model's image size) the route reader's teacher-forced points move
     route_pretrain_rotation: bool = True  # rotate route-pretraining prompts by 0/90/180/270 (even without
     # prompt_rotation: the reader reads moves in the image's frame, so turned prompts are four times the data)
     max_steps: int = 15  # moves per episode before a forced stop
-    compass: bool = False  # give the agent its absolute heading (episode frame aligned with the world, as maps)
-    prompt_form: str = "e"  # prompt form a-e; prompts are drawn at the model's image size
-    prompt_rotation: bool = True  # view-level augmentation: rotate an episode's prompts by 0/90/180/270
+    compass: bool = True  # give the agent its absolute heading (episode frame aligned with the world, as maps)
+    prompt_form: PromptForm = "e"  # prompt form a-e; prompts are drawn at the model's image size
+    prompt_rotation: bool = False  # view-level augmentation: rotate an episode's prompts by 0/90/180/270
     random_heading: bool = True  # view-level augmentation: initial agent heading uniform in [0, 2 pi)
-    aug_in_ratio: float = 0.0  # trajectory-level augmentation: fraction of a batch from R2R_aug_in.json
+    aug_in_ratio: float = 0.5  # trajectory-level augmentation: fraction of a batch from R2R_aug_in.json
     aug_out_ratio: float = 0.0  # ... and from R2R_aug_out.json
     val_every: int = 250  # validation on val_unseen every N iterations (and at the end)
     val_episodes: int = 200  # val_unseen episodes scored (a fixed seeded subset), 0 = all
     ckpt_every: int = 100  # RUN/last.pt every N iterations (and at the end)
     log_every: int = 10  # RUN/log.csv row every N iterations
     seed: int = 0
-    threads: int = 1  # torch CPU threads per process (0 = torch default); 1 is fastest for small models
-    amp: bool = True  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.train.loop.bf16_is_fast)
+    threads: int = 2  # torch CPU threads per process (0 = torch default)
+    amp: bool = False  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.train.loop.bf16_is_fast)
     prompt_weights: str | None = None  # local Hugging Face ViT folder the prompt encoder starts from (paper: ViT-B/16)
+
+    def __post_init__(self) -> None:
+        check_field_kinds(self, "training config")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """The config saved by ``to_dict``; unknown or missing fields raise VpnavError."""
-        try:
-            values = dict(data)
-            model_values = dict(values.pop("model"))
-            # route_layers belonged to the learned-query route reader (replaced on 2026-12-16): configs without a
-            # reader still load; one with it cannot, its weights do not fit the waypoint reader.
-            if "route_layers" in model_values:
-                if model_values.get("route_tokens", 0) > 0:
-                    raise VpnavError("a checkpoint of the retired learned-query route reader (route_layers); "
-                                     "retrain it with this version")
-                del model_values["route_layers"]
-            return cls(model=VPNetConfig(**model_values), **values)
-        except (TypeError, KeyError, AttributeError) as e:
-            raise VpnavError(f"not a vpnav training config ({e})") from None
+        """The config saved by ``to_dict`` of this version (a checkpoint's older configs are migrated first,
+        see vpnav.train.checkpoint); unknown or missing fields raise VpnavError."""
+        if not isinstance(data, dict) or not isinstance(data.get("model"), dict):
+            raise VpnavError("not a vpnav training config (no model)")
+        values, model_values = {k: v for k, v in data.items() if k != "model"}, data["model"]
+        _check_field_names(cls, values, "", skip="model")
+        _check_field_names(VPNetConfig, model_values, "model.")
+        return cls(model=VPNetConfig(**model_values), **values)
 
     def scaled_to(self, iters: int) -> TrainConfig:
         """This config with ``iters`` iterations and its phases (route pretraining, behaviour cloning only)
@@ -91,12 +99,11 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         """Raise VpnavError on values no run can use; returns self."""
-        checks = [
+        first_failure("training config", [
             (self.iters >= 1, "iters must be at least 1"),
             (self.batch_size >= 1, "batch_size must be at least 1"),
             (self.lr > 0, "lr must be positive"),
             (self.weight_decay >= 0, "weight_decay must be non-negative"),
-            (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
             (self.warmup_iters >= 0 and self.bc_only_iters >= 0, "warmup_iters and bc_only_iters must be >= 0"),
             (self.grad_clip >= 0, "grad_clip must be non-negative"),
             (0.0 <= self.bc_weight <= 1.0, "bc_weight must lie in [0, 1]"),
@@ -112,35 +119,34 @@ class TrainConfig:
              f"with --set route_pretrain_iters=N"),
             (self.route_pretrain_batch >= 1, "route_pretrain_batch must be at least 1"),
             (self.max_steps >= 1, "max_steps must be at least 1"),
-            (self.prompt_form in FORMS, f"prompt_form must be one of {', '.join(FORMS)}"),
             (self.aug_in_ratio >= 0 and self.aug_out_ratio >= 0 and self.aug_in_ratio + self.aug_out_ratio < 1,
              "aug_in_ratio and aug_out_ratio must be >= 0 and sum to less than 1"),
             (min(self.val_every, self.ckpt_every, self.log_every) >= 1,
              "val_every, ckpt_every and log_every must be at least 1"),
-            (self.val_episodes >= 0 and self.threads >= 0, "val_episodes and threads must be >= 0"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise VpnavError(f"bad training config: {message}")
+            (min(self.val_episodes, self.threads, self.seed) >= 0, "val_episodes, threads and seed must be >= 0"),
+        ])
         return self
 
 
+def _check_field_names(cls: type, values: dict[str, Any], prefix: str, skip: str = "") -> None:
+    """Raise VpnavError when ``values`` (a saved config) lacks a field of the dataclass ``cls`` or has others."""
+    names = {f.name for f in fields(cls)} - {skip}
+    missing, unknown = sorted(names - set(values)), sorted(set(values) - names)
+    if missing or unknown:
+        problems = ([f"missing {', '.join(prefix + k for k in missing)}"] if missing else []) + (
+            [f"unknown {', '.join(prefix + k for k in unknown)}"] if unknown else [])
+        raise VpnavError(f"not a vpnav training config ({'; '.join(problems)})")
+
+
 PRESETS: dict[str, TrainConfig] = {
-    # A 2-core CPU within the demo budget (docs/results.md): 900 route-pretraining iterations of 64 prompts
-    # (about 0.45 s each), then 300 of behaviour cloning and 100 of BC + DAgger (batch 16), two threads; the
-    # navigation layers get their own warm-up and cosine from iteration 900 (schedule "phases"). With the
-    # compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
-    # augmentation (aug_in) adds prompts the route reader has not seen. No dropout: a few hundred updates
-    # underfit. Its matrices are too small to gain from bf16 on a CPU.
-    "small": TrainConfig(amp=False, iters=1300, lr=3e-3, schedule="phases", bc_only_iters=1200,
-                         route_loss_weight=1.0, route_pretrain_iters=900, compass=True, prompt_rotation=False,
-                         aug_in_ratio=0.5, threads=2),
+    "small": TrainConfig(),  # see TrainConfig's docstring
     # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768, DUET's
-    # lambda = 0.5 from the start.
+    # lambda = 0.5 from the start; no route reader, rotated prompts, no compass, no trajectory augmentation,
+    # bf16 where it is fast.
     "paper": TrainConfig(preset="paper", model=VPNetConfig.preset("paper"), iters=400_000, batch_size=10, lr=1.5e-5,
-                         schedule="constant", warmup_iters=0, grad_clip=40.0, bc_only_iters=0, val_every=2000,
-                         val_episodes=0,
-                         ckpt_every=2000, log_every=100, threads=0),
+                         schedule="constant", warmup_iters=0, grad_clip=40.0, bc_only_iters=0, route_loss_weight=0.0,
+                         route_pretrain_iters=0, compass=False, prompt_rotation=True, aug_in_ratio=0.0,
+                         val_every=2000, val_episodes=0, ckpt_every=2000, log_every=100, threads=0, amp=True),
 }
 
 
@@ -153,12 +159,17 @@ def preset(name: str) -> TrainConfig:
 
 
 def _parse_value(text: str, kind: Any, key: str) -> Any:
-    """``text`` as a value of the annotated type ``kind`` (int, float, bool, str, or an Optional of one)."""
-    options = typing.get_args(kind) if typing.get_origin(kind) in (typing.Union, UnionType) else (kind,)
+    """``text`` as a value of the annotated type ``kind`` (int, float, bool, str, a Literal of strings, or an
+    Optional of one)."""
+    options = type_options(kind)
     if NoneType in options and text.strip().lower() in ("none", "null"):
         return None
     for option in (o for o in options if o is not NoneType):
         try:
+            if typing.get_origin(option) is Literal:
+                if text in typing.get_args(option):
+                    return text
+                raise ValueError(text)
             if option is bool:
                 lowered = text.strip().lower()
                 if lowered in ("1", "true", "yes", "on"):
@@ -174,8 +185,15 @@ def _parse_value(text: str, kind: Any, key: str) -> Any:
                 return text
         except ValueError:
             continue
-    names = " or ".join("None" if o is NoneType else getattr(o, "__name__", str(o)) for o in options)
-    raise VpnavError(f"--set {key}={text}: expected {names}")
+    raise VpnavError(f"--set {key}={text}: expected {' or '.join(_type_name(o) for o in options)}")
+
+
+def _type_name(option: Any) -> str:
+    if option is NoneType:
+        return "None"
+    if typing.get_origin(option) is Literal:
+        return f"one of {', '.join(map(str, typing.get_args(option)))}"
+    return getattr(option, "__name__", str(option))
 
 
 def _field_types(cls: type) -> dict[str, Any]:

@@ -1,0 +1,169 @@
+"""Training configs: the presets as they were, the bare config is `small`, Literal choices, finite numbers and
+ranges checked before any work, and the configs of older checkpoint format versions."""
+
+from __future__ import annotations
+
+import math
+import typing
+from dataclasses import dataclass
+from typing import Literal
+
+import pytest
+import torch
+
+from vpnav.checks import check_field_kinds, literal_values
+from vpnav.cli import main
+from vpnav.errors import VpnavError
+from vpnav.models.vpnet import VPNet, VPNetConfig
+from vpnav.train.checkpoint import FORMAT, VERSION, load_checkpoint, load_model, migrate_config, save_checkpoint
+from vpnav.train.config import PRESETS, TrainConfig, apply_overrides, preset
+
+# The presets' every value on main before the bare config became `small` (commit b34a1da): nothing may drift.
+SMALL_ON_MAIN = {
+    "preset": "small",
+    "model": {"hidden": 128, "n_heads": 4, "mlp_ratio": 4.0, "dropout": 0.0, "prompt_dropout": 0.0, "image_size": 112,
+              "patch_size": 16, "prompt_layers": 3, "pano_layers": 1, "graph_layers": 2, "local_layers": 1,
+              "view_feature_dim": 256, "max_floors": None, "max_floor_positions": 8, "max_steps": 100,
+              "distance_scale": 30.0, "prompt_stem": "conv", "route_tokens": 7, "route_cells": 4,
+              "route_refine_start": False, "grad_checkpoint": "none"},
+    "iters": 1300, "batch_size": 16, "lr": 0.003, "weight_decay": 0.01, "schedule": "phases", "warmup_iters": 50,
+    "grad_clip": 5.0, "bc_weight": 0.5, "bc_only_iters": 1200, "branch_loss_weight": 0.0, "route_loss_weight": 1.0,
+    "route_pretrain_iters": 900, "route_pretrain_batch": 64, "route_jitter": 3.0, "route_pretrain_rotation": True,
+    "max_steps": 15, "compass": True, "prompt_form": "e", "prompt_rotation": False, "random_heading": True,
+    "aug_in_ratio": 0.5, "aug_out_ratio": 0.0, "val_every": 250, "val_episodes": 200, "ckpt_every": 100,
+    "log_every": 10, "seed": 0, "threads": 2, "amp": False, "prompt_weights": None,
+}
+PAPER_ON_MAIN = {
+    "preset": "paper",
+    "model": {"hidden": 768, "n_heads": 12, "mlp_ratio": 4.0, "dropout": 0.1, "prompt_dropout": 0.0, "image_size": 224,
+              "patch_size": 16, "prompt_layers": 12, "pano_layers": 2, "graph_layers": 4, "local_layers": 4,
+              "view_feature_dim": 768, "max_floors": None, "max_floor_positions": 8, "max_steps": 100,
+              "distance_scale": 30.0, "prompt_stem": "patch", "route_tokens": 0, "route_cells": 4,
+              "route_refine_start": False, "grad_checkpoint": "prompt"},
+    "iters": 400000, "batch_size": 10, "lr": 1.5e-05, "weight_decay": 0.01, "schedule": "constant", "warmup_iters": 0,
+    "grad_clip": 40.0, "bc_weight": 0.5, "bc_only_iters": 0, "branch_loss_weight": 0.0, "route_loss_weight": 0.0,
+    "route_pretrain_iters": 0, "route_pretrain_batch": 64, "route_jitter": 3.0, "route_pretrain_rotation": True,
+    "max_steps": 15, "compass": False, "prompt_form": "e", "prompt_rotation": True, "random_heading": True,
+    "aug_in_ratio": 0.0, "aug_out_ratio": 0.0, "val_every": 2000, "val_episodes": 0, "ckpt_every": 2000,
+    "log_every": 100, "seed": 0, "threads": 0, "amp": True, "prompt_weights": None,
+}
+# main's bare TrainConfig(): what a field left out of a version-1 checkpoint's config stood for.
+BARE_ON_MAIN = {**SMALL_ON_MAIN, "iters": 700, "lr": 1e-3, "schedule": "cosine", "bc_only_iters": 500,
+                "route_loss_weight": 0.0, "route_pretrain_iters": 0, "compass": False, "prompt_rotation": True,
+                "aug_in_ratio": 0.0, "threads": 1, "amp": True}
+TINY_MODEL = {"hidden": 32, "n_heads": 2, "image_size": 32, "prompt_layers": 1, "pano_layers": 1, "graph_layers": 1,
+              "local_layers": 1, "view_feature_dim": 8}
+
+
+def test_the_presets_keep_their_values_and_the_bare_config_is_small():
+    assert preset("small").to_dict() == SMALL_ON_MAIN
+    assert preset("paper").to_dict() == PAPER_ON_MAIN
+    assert TrainConfig() == PRESETS["small"] == preset("small")
+    assert preset("small") is not PRESETS["small"] and preset("small").model is not PRESETS["small"].model
+
+
+def test_choices_are_the_literal_annotations():
+    choices = {(cls.__name__, name): literal_values(kind) for cls in (TrainConfig, VPNetConfig)
+               for name, kind in typing.get_type_hints(cls).items() if literal_values(kind)}
+    assert choices == {("TrainConfig", "schedule"): ("constant", "cosine", "phases"),
+                       ("TrainConfig", "prompt_form"): ("a", "b", "c", "d", "e"),
+                       ("VPNetConfig", "prompt_stem"): ("patch", "conv"),
+                       ("VPNetConfig", "grad_checkpoint"): ("none", "prompt", "all")}
+    with pytest.raises(VpnavError, match=r"bad training config: schedule must be one of constant, cosine, phases, "
+                                         r"not 'linear'"):
+        TrainConfig(schedule="linear")
+    with pytest.raises(VpnavError, match="prompt_form must be one of a, b, c, d, e, not 'f'"):
+        TrainConfig(prompt_form="f")
+    with pytest.raises(VpnavError, match="bad VPNet config: prompt_stem must be one of patch, conv"):
+        VPNetConfig(prompt_stem="resnet")
+    with pytest.raises(VpnavError, match=r"--set schedule=linear: expected one of constant, cosine, phases$"):
+        apply_overrides(preset("small"), ["schedule=linear"])
+    assert apply_overrides(preset("small"), ["model.grad_checkpoint=all"]).model.grad_checkpoint == "all"
+
+
+def test_the_field_check_reads_optional_literals_and_floats():
+    @dataclass
+    class Example:
+        mode: Literal["x", "y"] | None = None
+        ratio: float | None = 0.5
+
+    check_field_kinds(Example(), "example")
+    check_field_kinds(Example("y", None), "example")
+    with pytest.raises(VpnavError, match="bad example: mode must be one of x, y, not 'z'"):
+        check_field_kinds(Example("z"), "example")
+    for value in (math.inf, -math.inf, math.nan, "0.5", True):
+        with pytest.raises(VpnavError, match="bad example: ratio must be a finite number"):
+            check_field_kinds(Example(ratio=value), "example")
+
+
+BAD_VALUES = ["lr=inf", "lr=nan", "lr=-inf", "weight_decay=inf", "grad_clip=inf", "route_jitter=inf", "bc_weight=nan",
+              "aug_in_ratio=nan", "route_loss_weight=inf", "branch_loss_weight=-1", "seed=-1", "model.dropout=2",
+              "model.prompt_dropout=-0.1", "model.mlp_ratio=inf", "model.mlp_ratio=0", "model.distance_scale=0",
+              "model.distance_scale=nan", "model.hidden=0", "model.n_heads=3", "model.patch_size=0",
+              "model.image_size=30", "model.max_floor_positions=0", "model.max_steps=0", "model.route_cells=0",
+              "model.view_feature_dim=-1", "model.pano_layers=-1", "model.patch_size=12"]
+
+
+@pytest.mark.parametrize("override", BAD_VALUES)
+def test_train_refuses_unusable_numbers_before_any_work(tmp_path, capsys, override):
+    """Each of these passed validation or failed only inside the run, with a traceback and a half-written run
+    folder; now one line naming the field, before the data is read and before anything is written."""
+    data, run = tmp_path / "data", tmp_path / "run"
+    data.mkdir()
+    assert main(["train", "--data", str(data), "--out", str(run), "--set", override]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    name = override.partition("=")[0].removeprefix("model.")
+    assert len(err) == 1 and err[0].startswith("vpnav train: error: bad ") and name in err[0], err
+    assert not run.exists()
+
+
+def test_in_range_edge_values_still_validate():
+    cfg = apply_overrides(preset("small"), ["bc_weight=1", "grad_clip=0", "model.dropout=1", "model.pano_layers=0",
+                                            "model.view_feature_dim=0", "seed=0", "aug_in_ratio=0"])
+    assert cfg.validate() is cfg
+
+
+def _version_1_checkpoint(path, config: dict, model: VPNet | None = None) -> None:
+    """A checkpoint as format version 1 wrote it (main until the bare config became `small`)."""
+    state = {"format": FORMAT, "version": 1, "config": config, "iteration": 3}
+    state["model"] = model.state_dict() if model is not None else {}
+    torch.save(state, path)
+
+
+def test_checkpoints_of_format_version_1_load(tmp_path):
+    assert VERSION == 2
+    written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
+    model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
+    _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
+    assert load_checkpoint(tmp_path / "main.pt")["config"].to_dict() == written_by_main
+    loaded = load_model(tmp_path / "main.pt")
+    for a, b in zip(model.state_dict().values(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    # Version 1 let fields out; they stood for the bare config of then, not for today's defaults.
+    _version_1_checkpoint(tmp_path / "sparse.pt", {"model": dict(SMALL_ON_MAIN["model"])})
+    assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == BARE_ON_MAIN
+    assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**PAPER_ON_MAIN["model"], "grad_checkpoint": "none"}
+    # This version writes version 2, whose configs are complete.
+    save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
+    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 2
+    incomplete = {k: v for k, v in TrainConfig().to_dict().items() if k != "lr"}
+    save_checkpoint(tmp_path / "incomplete.pt", {"config": incomplete, "model": {}, "iteration": 0})
+    with pytest.raises(VpnavError, match=r"incomplete.pt: not a vpnav training config \(missing lr\)"):
+        load_checkpoint(tmp_path / "incomplete.pt")
+    extra = TrainConfig().to_dict()
+    extra["model"]["width"] = 3
+    save_checkpoint(tmp_path / "extra.pt", {"config": extra, "model": {}, "iteration": 0})
+    with pytest.raises(VpnavError, match=r"not a vpnav training config \(unknown model.width\)"):
+        load_checkpoint(tmp_path / "extra.pt")
+
+
+def test_configs_of_the_retired_learned_query_reader(tmp_path):
+    saved = preset("small").to_dict()
+    saved["model"].update(route_layers=1, route_tokens=0, prompt_stem="patch")
+    assert TrainConfig.from_dict(migrate_config(saved, 1)).model.route_tokens == 0  # without a reader: as it was
+    with pytest.raises(VpnavError, match="unknown model.route_layers"):  # version 2 has no such field
+        TrainConfig.from_dict(migrate_config(saved, 2))
+    saved["model"]["route_tokens"] = 3
+    _version_1_checkpoint(tmp_path / "reader.pt", saved)
+    with pytest.raises(VpnavError, match="reader.pt: a checkpoint of the retired learned-query route reader"):
+        load_checkpoint(tmp_path / "reader.pt")
