@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,6 +38,26 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+# atomic_path's temporary beside NAME: "." NAME "." 8 characters of mkstemp ".tmp" NAME's suffix.
+_TEMPORARY = re.compile(r"\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp(?P<suffix>(\.[^.]*)?)")
+
+
+def is_temporary(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is named as atomic_path names its temporaries."""
+    match = _TEMPORARY.fullmatch(Path(path).name)
+    return match is not None and match["suffix"] == Path(match["name"]).suffix
+
+
+def remove_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporaries of atomic_path in ``folder`` (not below it), which a killed writer leaves behind;
+    returns them. Call it on a folder the caller alone writes, before it writes there."""
+    folder = Path(folder)
+    stale = sorted(p for p in folder.glob(".*") if p.is_file() and is_temporary(p)) if folder.is_dir() else []
+    for path in stale:
+        path.unlink()
+    return stale
 
 
 def write_json(path: str | os.PathLike, obj: Any, indent: int | None = None) -> None:

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 
+import h5py
+import numpy as np
 import pytest
 
 from vpnav.cli import main
@@ -13,6 +16,7 @@ from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
 from vpnav.data.synth import SPLIT_FILES, SynthConfig, build_synth
 from vpnav.errors import VpnavError
+from vpnav.fileio import atomic_path, is_temporary, remove_temporaries
 from vpnav.world.graph import GraphStore
 
 TINY = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=1, aug_out_scenes=1, view_size=16,
@@ -88,6 +92,45 @@ def test_same_seed_same_world_and_resume_redoes_only_what_is_missing(tiny_world,
     build_synth(again, SynthConfig(**TINY), workers=1)
     assert graph_file.read_bytes() == (out / "connectivity" / graph_file.name).read_bytes()
     assert kept.stat().st_mtime_ns == kept_mtime
+
+
+def test_atomic_paths_temporaries_are_recognised(tmp_path):
+    for name in ("features.h5", "manifest.json", "README"):
+        with atomic_path(tmp_path / name) as tmp:
+            tmp.write_text("x")
+            assert is_temporary(tmp) and remove_temporaries(tmp_path) == [tmp] and not tmp.exists()
+            tmp.write_text("x")  # atomic_path still renames it
+    others = [".features.h5.k3j4h5g6.tmp.json", ".features.h5.k3j4.tmp.h5", "features.h5.k3j4h5g6.tmp.h5",
+              ".features.h5.k3j4h5g6.tmp.h5.bak", ".keep", "notes.tmp.h5"]
+    for name in others:
+        (tmp_path / name).write_text("theirs")
+    assert remove_temporaries(tmp_path) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*others, "features.h5", "manifest.json", "README"])
+
+
+def test_resume_removes_the_temporaries_of_an_interrupted_build(tiny_world, tmp_path):
+    out, manifest = tiny_world
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    scan = manifest["scenes"]["train"][0]
+    os.remove(again / "parts" / f"{scan}.json")  # killed (kill -9) while this scan's features were written:
+    planted = [again / "parts" / f".{scan}.h5.k3j4h5g6.tmp.h5", again / ".features.h5.a1b2c3d4.tmp.h5",
+               again / "maps" / "floor_0" / f".{scan}_0.png.zz_9y8x7.tmp.png",
+               again / ".manifest.json.q1w2e3r4.tmp.json"]
+    for path in planted:
+        path.write_bytes(b"half a file")
+    kept = [again / "parts" / "notes.tmp.h5", again / "parts" / ".keep"]  # not named as vpnav's temporaries
+    for path in kept:
+        path.write_text("someone else's")
+    rebuilt = build_synth(again, SynthConfig(**TINY), workers=1)
+    assert not any(path.exists() for path in planted) and all(path.exists() for path in kept)
+    assert {k: v for k, v in rebuilt.items() if k != "build_seconds_this_run"} == {
+        k: v for k, v in manifest.items() if k != "build_seconds_this_run"}
+    for name in [*(f"R2R_{split}.json" for split in SPLIT_FILES), "maps/allScans_Node2pix.json", "maps/meta.json",
+                 f"connectivity/{scan}_connectivity.json", f"parts/{scan}.json"]:
+        assert (again / name).read_bytes() == (out / name).read_bytes(), name
+    with h5py.File(out / "features.h5", "r") as a, h5py.File(again / "features.h5", "r") as b:
+        assert sorted(a) == sorted(b) and all(np.array_equal(a[key][()], b[key][()]) for key in a)
 
 
 def test_a_folder_with_other_parameters_is_refused(tiny_world):

@@ -40,6 +40,10 @@ def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys):
     assert all(0 <= r["SR"] <= 100 for r in rows) and "--iters 2" in rows[0]["train_command"]
     table = (out / "ablations.md").read_text()
     assert "| noise | first step removed |" in table and "--noise drop-first" in table
+    stale = [out / ".ablations.md.k3j4h5g6.tmp.md", out / "eval" / "base" / ".preds.json.a1b2c3d4.tmp.json"]
+    for path in stale:  # as an interrupted grid leaves them
+        path.write_text("half a file")
     assert main(args) == 0  # everything exists: nothing runs again
+    assert not any(path.exists() for path in stale)
     assert main(["ablate", "--data", str(world), "--out", str(out), "--groups", "colour"]) == 2
     assert "unknown group(s) colour" in capsys.readouterr().err

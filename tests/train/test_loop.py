@@ -217,7 +217,11 @@ def test_train_command_writes_the_run_folder(world, tmp_path, capsys):
     assert np.isfinite(float(rows[1]["loss"]))
     assert main(args) == 2
     assert "already holds a run" in capsys.readouterr().err
+    stale = [run / ".last.pt.k3j4h5g6.tmp.pt", run / ".log.csv.a1b2c3d4.tmp.csv"]  # of a killed session
+    for path in stale:
+        path.write_bytes(b"half a file")
     assert main(["train", "--data", str(world), "--out", str(run), "--resume", "--iters", "3"]) == 0
+    assert not any(path.exists() for path in stale)
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["iterations"] == 3
     assert main(["train", "--data", str(world), "--out", str(run), "--resume", "--set", "lr=1"]) == 2
     assert "cannot change lr" in capsys.readouterr().err

@@ -8,7 +8,8 @@ Layout of the output folder DIR:
     R2R_{train,val_seen,val_unseen,test,aug_in,aug_out}.json   R2R schema
     manifest.json                        version, seed, parameters, scenes per split, counts
 A scan is finished when its part file parts/{scan}.json exists (written last, atomically), so an
-interrupted build resumes with the scans still missing; the merged files are rewritten at the end.
+interrupted build resumes with the scans still missing (removing the temporary files it was writing); the
+merged files are rewritten at the end.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from vpnav.data.episodes import make_splits, save_episodes
 from vpnav.data.features import FeatureStore, encode_scene_panoramas, get_encoder, merge_feature_parts
 from vpnav.data.maps import MapFrame, write_all_entries
 from vpnav.errors import VpnavError
-from vpnav.fileio import read_json, write_json
+from vpnav.fileio import read_json, remove_temporaries, write_json
 from vpnav.render.topview import write_scene_maps
 from vpnav.world.graph import load_graph, save_graph
 from vpnav.world.house import STYLES, generate_house
@@ -36,6 +37,7 @@ from vpnav.world.meshio import save_scene
 from vpnav.world.navgraph import build_navgraph
 
 SPLIT_FILES = ("train", "val_seen", "val_unseen", "test", "aug_in", "aug_out")
+BUILD_FOLDERS = ("parts", "scenes", "connectivity", "maps")  # and maps/floor_{k}
 MAX_HOUSE_TRIES = 8
 
 
@@ -128,6 +130,8 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
         old = read_json(manifest_path, "manifest")
         if old.get("config") != cfg_dict:
             raise VpnavError(f"{out} holds a build with other parameters (see {manifest_path}); use a new folder")
+        for folder in (out, *(out / name for name in BUILD_FOLDERS), *(out / "maps").glob("floor_*")):
+            remove_temporaries(folder)  # what an interrupted build was writing
     else:
         write_json(manifest_path, {"version": vpnav.__version__, "config": cfg_dict, "complete": False}, indent=1)
     plan = cfg.scene_plan()

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 from tqdm import tqdm
 
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path
+from vpnav.fileio import atomic_path, remove_temporaries
 
 if TYPE_CHECKING:
     from vpnav.train.config import TrainConfig
@@ -117,6 +117,9 @@ def _run(words: list[str], log: Path) -> None:
 def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str] = (),
              split: str = "val_unseen", jobs: int = 1) -> Path:
     """Train every distinct run, evaluate every row, write OUT/ablations.md and OUT/ablations.json."""
+    # What an interrupted grid was writing; `vpnav train` clears its run folders itself.
+    for folder in (out, *(out / "eval").glob("*")):
+        remove_temporaries(folder)
     runs = {row.run_name: row for row in rows}
     todo = [r for r in runs.values() if not (out / "runs" / r.run_name / "best.pt").exists()]
     with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(todo), desc="train", unit="run") as bar:

@@ -71,7 +71,7 @@ from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
-from vpnav.fileio import atomic_path, write_json
+from vpnav.fileio import atomic_path, remove_temporaries, write_json
 from vpnav.models.vpnet import (
     MOVE_ARROW,
     MOVE_END,
@@ -663,6 +663,8 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
         check_config(state, cfg, last_path, may_differ=RESUMABLE_KEYS)
     elif last_path.exists():
         raise VpnavError(f"{out} already holds a run (last.pt): pass --resume to continue it or choose a new --out")
+    if ddp.main:
+        remove_temporaries(out)  # what an interrupted session was writing
 
     model = VPNet(cfg.model, seed=cfg.seed)
     if cfg.prompt_weights and state is None:
