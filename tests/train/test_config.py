@@ -81,19 +81,35 @@ def test_choices_are_the_literal_annotations():
     assert apply_overrides(preset("small"), ["model.grad_checkpoint=all"]).model.grad_checkpoint == "all"
 
 
-def test_the_field_check_reads_optional_literals_and_floats():
+def test_the_field_check_reads_every_annotated_kind():
     @dataclass
     class Example:
         mode: Literal["x", "y"] | None = None
         ratio: float | None = 0.5
+        count: int = 1
+        flag: bool = False
 
     check_field_kinds(Example(), "example")
-    check_field_kinds(Example("y", None), "example")
-    with pytest.raises(VpnavError, match="bad example: mode must be one of x, y, not 'z'"):
+    check_field_kinds(Example("y", None, 2, True), "example")
+    check_field_kinds(Example(ratio=1), "example")  # an integer is a number
+    with pytest.raises(VpnavError, match="bad example: mode must be one of x, y or None, not 'z'"):
         check_field_kinds(Example("z"), "example")
     for value in (math.inf, -math.inf, math.nan, "0.5", True):
-        with pytest.raises(VpnavError, match="bad example: ratio must be a finite number"):
+        with pytest.raises(VpnavError, match="bad example: ratio must be a finite number or None, not"):
             check_field_kinds(Example(ratio=value), "example")
+    for value in (1.0, True, "1"):
+        with pytest.raises(VpnavError, match="bad example: count must be an integer, not"):
+            check_field_kinds(Example(count=value), "example")
+    with pytest.raises(VpnavError, match="bad example: flag must be true or false, not 1"):
+        check_field_kinds(Example(flag=1), "example")
+
+
+def test_a_checkpoint_config_of_wrong_kinds_is_one_line(tmp_path):
+    config = TrainConfig().to_dict()
+    config["model"]["hidden"] = "wide"
+    save_checkpoint(tmp_path / "odd.pt", {"config": config, "model": {}, "iteration": 0})
+    with pytest.raises(VpnavError, match="odd.pt: bad VPNet config: hidden must be an integer, not 'wide'"):
+        load_checkpoint(tmp_path / "odd.pt")
 
 
 BAD_VALUES = ["lr=inf", "lr=nan", "lr=-inf", "weight_decay=inf", "grad_clip=inf", "route_jitter=inf", "bc_weight=nan",

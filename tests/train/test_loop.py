@@ -124,9 +124,9 @@ def test_overrides_are_typed_and_checked():
         apply_overrides(cfg, ["learning_rate=1"])
     with pytest.raises(VpnavError, match="unknown config key 'model.width'"):
         apply_overrides(cfg, ["model.width=1"])
-    with pytest.raises(VpnavError, match="batch_size=eight: expected int"):
+    with pytest.raises(VpnavError, match="batch_size=eight: expected an integer"):
         apply_overrides(cfg, ["batch_size=eight"])
-    with pytest.raises(VpnavError, match="expected bool"):
+    with pytest.raises(VpnavError, match="amp=maybe: expected true or false"):
         apply_overrides(cfg, ["amp=maybe"])
     with pytest.raises(VpnavError, match="key=value"):
         apply_overrides(cfg, ["lr"])

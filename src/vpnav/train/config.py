@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, fields, replace
 from types import NoneType
 from typing import Any, Literal
 
-from vpnav.checks import check_field_kinds, first_failure, type_options
+from vpnav.checks import check_field_kinds, first_failure, kind_name, type_options
 from vpnav.data.prompts import PromptForm
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNetConfig
@@ -131,10 +131,9 @@ class TrainConfig:
 def _check_field_names(cls: type, values: dict[str, Any], prefix: str, skip: str = "") -> None:
     """Raise VpnavError when ``values`` (a saved config) lacks a field of the dataclass ``cls`` or has others."""
     names = {f.name for f in fields(cls)} - {skip}
-    missing, unknown = sorted(names - set(values)), sorted(set(values) - names)
-    if missing or unknown:
-        problems = ([f"missing {', '.join(prefix + k for k in missing)}"] if missing else []) + (
-            [f"unknown {', '.join(prefix + k for k in unknown)}"] if unknown else [])
+    problems = [f"{label} {', '.join(prefix + k for k in sorted(keys))}"
+                for label, keys in (("missing", names - set(values)), ("unknown", set(values) - names)) if keys]
+    if problems:
         raise VpnavError(f"not a vpnav training config ({'; '.join(problems)})")
 
 
@@ -185,15 +184,7 @@ def _parse_value(text: str, kind: Any, key: str) -> Any:
                 return text
         except ValueError:
             continue
-    raise VpnavError(f"--set {key}={text}: expected {' or '.join(_type_name(o) for o in options)}")
-
-
-def _type_name(option: Any) -> str:
-    if option is NoneType:
-        return "None"
-    if typing.get_origin(option) is Literal:
-        return f"one of {', '.join(map(str, typing.get_args(option)))}"
-    return getattr(option, "__name__", str(option))
+    raise VpnavError(f"--set {key}={text}: expected {' or '.join(map(kind_name, options))}")
 
 
 def _field_types(cls: type) -> dict[str, Any]:
