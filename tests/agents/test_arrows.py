@@ -54,7 +54,7 @@ def test_clean_prompts_within_two_pixels(form):
     for _ in range(12):
         points = random_path(rng, int(rng.integers(2, 8)))
         prompt = draw_prompt({0: floor_image}, [(0, tuple(p)) for p in points], form=form)[0]
-        parsed = parse_prompt(prompt.image, prompt.floor)
+        parsed = parse_prompt(prompt.image)
         assert parsed.waypoints.shape == points.shape
         assert np.abs(parsed.waypoints - expected_pixels(floor_image, points)).max() <= 2.0
 
@@ -114,8 +114,8 @@ def test_multi_floor_images_in_order():
     waypoints = [(0, (100.0, 100.0)), (0, (200.0, 120.0)), (0, (260.0, 200.0)), (1, (270.0, 220.0)),
                  (1, (380.0, 230.0)), (1, (400.0, 330.0)), (0, (420.0, 340.0)), (0, (480.0, 420.0))]
     prompts = draw_prompt(maps, waypoints)
-    parsed = parse_prompts(prompts)
-    assert [p.floor for p in parsed] == [0, 1, 0]
+    parsed = parse_prompts([p.image for p in prompts])
+    assert len(parsed) == 3
     for p, (floor, points, _) in zip(parsed, floor_runs(waypoints), strict=True):
         assert np.abs(p.waypoints - expected_pixels(maps[floor], points)).max() <= 2.0
 
@@ -124,7 +124,7 @@ def test_single_waypoint_floor_is_its_ring():
     maps = {0: grey_map(seed=1), 1: grey_map(seed=2)}
     waypoints = [(0, (100.0, 100.0)), (0, (200.0, 120.0)), (1, (210.0, 130.0)), (0, (220.0, 140.0)),
                  (0, (300.0, 200.0))]
-    parsed = parse_prompts(draw_prompt(maps, waypoints))
+    parsed = parse_prompts([p.image for p in draw_prompt(maps, waypoints)])
     assert [len(p.waypoints) for p in parsed] == [2, 1, 2]
     ring = parsed[1].waypoints[0]
     assert np.abs(ring - expected_pixels(maps[1], np.array([[210.0, 130.0]]))[0]).max() <= 2.0
@@ -165,7 +165,7 @@ def test_schematic_prompts_of_real_r2r_paths():
     for episode in episodes:
         waypoints = discrete_waypoints(episode.path, node2pix)
         for prompt, (floor, points, _) in zip(draw_prompt(images, waypoints), floor_runs(waypoints), strict=True):
-            parsed = parse_prompt(prompt.image, prompt.floor)
+            parsed = parse_prompt(prompt.image)
             counted.append(len(parsed.waypoints) == len(points))
             if counted[-1]:
                 close.append(np.abs(parsed.waypoints - expected_pixels(images[floor], points)).max() <= 2.0)

@@ -47,7 +47,7 @@ def test_oracle_reaches_every_goal_on_the_shortest_path():
     graph = grid_graph()
     env = DiscreteEnv({"grid": graph})
     episodes = grid_episodes(graph, 24)
-    predictions = run_agent(env, OracleAgent(env), episodes, batch=10)
+    predictions = run_agent(env, OracleAgent(env.teacher_next), episodes, batch=10)
     averages = scored({"grid": graph}, episodes, predictions)
     assert averages["SR"] == 100.0 and averages["SPL"] == pytest.approx(100.0)
     assert averages["NE"] == 0.0 and averages["episodes"] == 24
@@ -80,13 +80,24 @@ def test_random_agent_scores_well_below_the_oracle():
 def test_registry_builds_baselines_and_rejects_unknown_names():
     env = DiscreteEnv({"grid": grid_graph()})
     assert {"random", "oracle"} <= set(agent_names())
-    assert isinstance(make_agent("random", env, seed=3), RandomAgent)
-    oracle = make_agent("oracle", env)
-    assert isinstance(oracle, OracleAgent) and isinstance(oracle, Agent)
+    assert isinstance(make_agent("random", seed=3, teacher=env.teacher_next), RandomAgent)
+    oracle = make_agent("oracle", seed=3, max_steps=15, teacher=env.teacher_next)
+    assert isinstance(oracle, OracleAgent) and isinstance(oracle, Agent) and oracle.teacher == env.teacher_next
     with pytest.raises(VpnavError, match="unknown agent 'walker'"):
-        make_agent("walker", env)
+        make_agent("walker")
     with pytest.raises(VpnavError, match="agent random:.*ckpt"):
-        make_agent("random", env, ckpt="x.pt")
+        make_agent("random", ckpt="x.pt")
+
+
+def test_only_the_oracle_is_handed_the_truth():
+    """No factory takes the environment; of the registered agents only the oracle's names the teacher."""
+    import inspect
+
+    from vpnav.agents.base import agent_factory
+
+    takes = {name: set(inspect.signature(agent_factory(name)).parameters) for name in agent_names()}
+    assert {name for name, parameters in takes.items() if "teacher" in parameters} == {"oracle"}
+    assert not any("env" in parameters for parameters in takes.values()), takes
 
 
 @pytest.mark.realdata
@@ -97,6 +108,6 @@ def test_oracle_on_real_r2r_val_unseen():
     graphs = GraphStore(graphs_dir)
     episodes = load_episodes(episodes_file)[::8]
     env = DiscreteEnv(graphs)
-    predictions = run_agent(env, OracleAgent(env), episodes, batch=64)
+    predictions = run_agent(env, OracleAgent(env.teacher_next), episodes, batch=64)
     averages = scored(graphs, episodes, predictions)
     assert averages["SR"] == 100.0 and averages["SPL"] == pytest.approx(100.0)

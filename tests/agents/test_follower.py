@@ -91,7 +91,7 @@ UP_STAIRS = [["g10", "u22"], ["g03", "u02"]]
 
 def run(graph, floors, eps, compass, noise=None, **options) -> list[float]:
     env = DiscreteEnv({"toy": graph}, prompts=ToyPrompts(graph, floors, noise), compass=compass)
-    agent = make_agent("follower", env, **options)
+    agent = make_agent("follower", max_steps=env.max_steps, **options)
     obs = env.reset(eps)
     agent.reset(obs)
     while not all(env.dones()):
@@ -133,7 +133,7 @@ def test_acts_on_observations_alone(toy):
         candidate_views=np.zeros(len(neighbours), int), candidate_headings=np.zeros(len(neighbours)),
         candidate_elevations=np.zeros(len(neighbours)), candidate_distances=np.ones(len(neighbours)),
         candidate_positions=np.array([graph.positions[graph.idx(v)] - here for v in neighbours]),
-        prompts=tuple(prompts))
+        prompts=tuple(p.image for p in prompts))
     agent = Follower()
     agent.reset([obs])
     assert agent.act([obs])[0].viewpoint == "g21"

@@ -1,8 +1,10 @@
-"""The VPNet agent: the known graph it keeps, its model inputs, greedy actions and `vpnav eval --agent vpnet`."""
+"""The VPNet agent: the known graph it keeps, its model inputs, greedy actions and `vpnav eval --agent vpnet`; it
+and the follower act on what an agent may use alone."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -13,13 +15,14 @@ from vpnav.agents.base import make_agent
 from vpnav.agents.baselines import RandomAgent
 from vpnav.agents.vpnet_agent import STOP, GraphMemory, Navigator, VPNetAgent, prompt_tensors
 from vpnav.cli import main
-from vpnav.data.episodes import load_episodes
+from vpnav.data.episodes import Episode, load_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
-from vpnav.data.prompts import DrawnPrompts, PromptImage
+from vpnav.data.prompts import DrawnPrompts
 from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
+from vpnav.eval.runner import run_agent
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.train.checkpoint import save_checkpoint
 from vpnav.train.config import TrainConfig
@@ -76,8 +79,8 @@ def test_graph_memory_matches_the_environments_known_graph(world):
 
 
 def test_prompt_tensors_pad_floors_and_resize():
-    prompts = [[PromptImage(np.full((64, 64, 3), 200, np.uint8), 0)],
-               [PromptImage(np.zeros((32, 32, 3), np.uint8), 0), PromptImage(np.full((32, 32, 3), 9, np.uint8), 1)]]
+    prompts = [[np.full((64, 64, 3), 200, np.uint8)],
+               [np.zeros((32, 32, 3), np.uint8), np.full((32, 32, 3), 9, np.uint8)]]
     images, mask = prompt_tensors(prompts, 32)
     assert images.shape == (2, 2, 3, 32, 32) and images.dtype == torch.uint8
     assert mask.tolist() == [[True, False], [True, True]]
@@ -129,7 +132,7 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
     # The same agent twice gives the same trajectories (greedy decoding), with prompts drawn at the size the
     # checkpoint was trained at (eval's default for vpnet).
     env, episodes = make_env(world, size=TINY.image_size)
-    agent = make_agent("vpnet", env, seed=3, ckpt=ckpt)
+    agent = make_agent("vpnet", seed=3, max_steps=env.max_steps, ckpt=ckpt)
     observations = env.reset(episodes)
     agent.reset(observations)
     while not all(o.done for o in observations):
@@ -192,3 +195,62 @@ def test_an_agent_with_bf16_weights_runs_under_autocast_and_agrees_with_fp32(wor
     finite = torch.isfinite(scores["fp32"])
     assert torch.equal(finite, torch.isfinite(scores["bf16"]))
     assert torch.allclose(scores["bf16"][finite], scores["fp32"][finite], atol=0.1, rtol=0.05)
+
+
+@dataclass(frozen=True)
+class PixelsOnly:
+    """A prompt image reduced to what an agent may use: its pixels (its place in the list is its order)."""
+
+    image: np.ndarray
+
+
+class PixelPrompts:
+    """A prompt source whose images carry neither the floor index nor the waypoints they were drawn with."""
+
+    def __init__(self, source: DrawnPrompts):
+        self.source = source
+
+    def get(self, episode: Episode, rotation: int = 0) -> list[PixelsOnly]:
+        return [PixelsOnly(p.image) for p in self.source.get(episode, rotation)]
+
+
+class TruthRaises(DiscreteEnv):
+    """An environment whose truth cannot be read while the agents run."""
+
+    def _truth(self, *args, **kwargs):
+        raise AssertionError("an agent read the environment's truth")
+
+    episode = drawn_prompts = distance_to_goal = teacher_next = pseudo_label = _truth
+
+
+def floor_changing_episodes(world, count: int) -> list[Episode]:
+    """The first `count` shortest paths of 4 to 7 viewpoints that change floor, on the val_unseen scan."""
+    scan = load_episodes(world / "R2R_val_unseen.json")[0].scan
+    graph, node2pix = GraphStore(world / "connectivity")[scan], MapStore(world / "maps")[scan].node2pix
+    episodes = []
+    for i in range(len(graph)):
+        for j in range(i + 1, len(graph)):
+            path = [graph.ids[k] for k in graph.shortest_path(i, j)]
+            if 4 <= len(path) <= 7 and len({node2pix[v][2] for v in path}) > 1:
+                episodes.append(Episode(len(episodes), scan, path, 0.5 * len(episodes)))
+                if len(episodes) == count:
+                    return episodes
+    raise AssertionError("the world has too few floor-changing paths")
+
+
+@pytest.mark.parametrize("compass", [True, False])
+def test_agents_act_on_what_an_agent_may_use(world, compass):
+    """The follower and VPNet give the same trajectories when the prompts are reduced to their pixels in order and
+    every truth method of the environment raises (floor changes included)."""
+    episodes = floor_changing_episodes(world, 4) + load_episodes(world / "R2R_val_unseen.json")[:4]
+    source = DrawnPrompts(MapStore(world / "maps"), "e", TINY.image_size)
+    graphs, features = GraphStore(world / "connectivity"), FeatureStore(world / "features.h5")
+    agents = {"follower": lambda: make_agent("follower", max_steps=15, mpp=0.05),
+              "vpnet": lambda: VPNetAgent(VPNet(TINY, seed=2))}
+    for name, build in agents.items():
+        normal = run_agent(DiscreteEnv(graphs, features, source, compass=compass), build(), episodes, batch=3)
+        blind = run_agent(TruthRaises(graphs, features, PixelPrompts(source), compass=compass), build(), episodes,
+                          batch=3)
+        assert blind == normal, name
+        assert any(len(p["trajectory"]) > 1 for p in normal), name
+

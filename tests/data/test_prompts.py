@@ -242,6 +242,26 @@ def test_drop_first_removes_exactly_the_first_arrow():
     np.testing.assert_array_equal(via_noise[0].image, dropped)
 
 
+def test_drop_first_leaves_no_trace_of_the_removed_waypoint():
+    """The crop is centred on the waypoints still drawn: a form-e prompt under drop-first is exactly the prompt of
+    the path without the waypoint the first arrow started from (pixels and points), on whichever floor that is;
+    form d keeps the removed waypoint's numbered dot, so its crop and points stay those of the clean prompt."""
+    shade = (np.indices((400, 400)).sum(0) % 200 + 30).astype(np.uint8)
+    maps = {0: grey_map(), 1: np.repeat(shade[..., None], 3, axis=2)}
+    waypoints = [(0, (60.0, 200.0)), (1, (40.0, 210.0)), (1, (160.0, 210.0)), (1, (250.0, 150.0)),
+                 (1, (300.0, 300.0))]
+    dropped = draw_prompt(maps, waypoints, noise=parse_noise("drop-first"))
+    without = draw_prompt(maps, waypoints[:1] + waypoints[2:])
+    assert len(dropped) == len(without) == 2
+    for got, expected in zip(dropped, without, strict=True):
+        np.testing.assert_array_equal(got.image, expected.image)
+        np.testing.assert_allclose(got.points, expected.points)
+    clean_d = draw_prompt(maps, waypoints, form="d")
+    dropped_d = draw_prompt(maps, waypoints, form="d", noise=parse_noise("drop-first"))
+    np.testing.assert_allclose(dropped_d[1].points, clean_d[1].points)
+    assert (dropped_d[1].image != clean_d[1].image).any()
+
+
 def test_jitter_moves_strokes_reproducibly():
     waypoints = [(0, tuple(p)) for p in POINTS]
     clean = draw_prompt({0: grey_map()}, waypoints)[0].image

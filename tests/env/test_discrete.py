@@ -7,6 +7,7 @@ import pytest
 
 from vpnav.bench.env import measure
 from vpnav.data.episodes import Episode
+from vpnav.data.prompts import PromptImage
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.world.graph import GraphStore, NavGraph, save_graph
@@ -36,12 +37,15 @@ class CodedFeatures:
 
 
 class RecordingPrompts:
+    """One prompt image per episode, its pixels coding the episode and the rotation asked for."""
+
     def __init__(self):
         self.calls = []
 
     def get(self, episode: Episode, rotation: int = 0) -> list:
         self.calls.append((episode.path_id, rotation))
-        return [("image", episode.path_id, rotation, 0)]
+        image = np.full((4, 4, 3), [episode.path_id, rotation // 90, 0], np.uint8)
+        return [PromptImage(image, floor=3, points=np.zeros((2, 2)))]
 
 
 def episode(path: list[str], heading: float = 0.0, path_id: int = 1) -> Episode:
@@ -205,7 +209,22 @@ def test_prompts_are_fetched_once_with_their_rotation(graphs):
     obs = env.reset([episode(["A", "E"]), episode(["A", "C"], path_id=7)], prompt_rotations=[0, 270])
     env.step([Action.move("B"), Action.move("C")])
     assert prompts.calls == [(1, 0), (7, 270)]
-    assert obs[1].prompts == (("image", 7, 270, 0),) and env.observations[1].prompts == obs[1].prompts
+    assert env.observations[1].prompts == obs[1].prompts and len(obs[1].prompts) == 1
+    assert (obs[1].prompts[0] == [7, 3, 0]).all()
+
+
+def test_observations_carry_only_the_prompt_pixels(graphs):
+    """An agent sees each prompt image's pixels (read-only), in order; the floor and the drawn waypoints stay with
+    the environment's truth."""
+    env = DiscreteEnv(graphs, prompts=RecordingPrompts())
+    obs = env.reset([episode(["A", "E"], path_id=5)], prompt_rotations=[90])[0]
+    (pixels,) = obs.prompts
+    assert type(pixels) is np.ndarray and pixels.shape == (4, 4, 3) and (pixels == [5, 1, 0]).all()
+    with pytest.raises(ValueError, match="read-only"):
+        pixels[0, 0, 0] = 9
+    (drawn,) = env.drawn_prompts(0)
+    assert isinstance(drawn, PromptImage) and drawn.floor == 3 and drawn.points.shape == (2, 2)
+    assert np.shares_memory(drawn.image, pixels) and drawn.image.flags.writeable
 
 
 def test_teacher_next_and_pseudo_label(graphs):

@@ -158,7 +158,6 @@ def test_agents_get_the_maps_scale_and_the_prompt_form(dataset):
     with pytest.raises(VpnavError, match="several metres-per-pixel"):
         prompt_scale(SimpleNamespace(maps=mixed, episodes=episodes))
 
-    env = DiscreteEnv({})
-    follower = make_agent("follower", env, seed=0, mpp=0.1, form="e")
-    assert follower.mpp == 0.1
-    make_agent("random", env, seed=0, mpp=0.1, form="e")  # offered options an agent does not take are dropped
+    follower = make_agent("follower", seed=0, max_steps=9, mpp=0.1, form="a", teacher=DiscreteEnv({}).teacher_next)
+    assert (follower.mpp, follower.max_steps, follower.cropped) == (0.1, 9, False)
+    make_agent("random", seed=0, max_steps=9, mpp=0.1, form="e")  # offered options an agent does not take are dropped

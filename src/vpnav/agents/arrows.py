@@ -86,9 +86,8 @@ class PromptScale:
 
 @dataclass(frozen=True)
 class ParsedPrompt:
-    """The trajectory read from one prompt image: waypoints (n, 2) in drawing order, floor, scale, arrows."""
+    """The trajectory read from one prompt image: waypoints (n, 2) in drawing order, scale, arrows."""
 
-    floor: int
     size: tuple[int, int]  # (height, width)
     waypoints: np.ndarray
     arrows: tuple[Arrow, ...]
@@ -514,7 +513,7 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float], cropped: bool
     return _Parse((waypoints + 0.5) * factor - 0.5, unshrunk, scale * factor, lower, confidence, shape_cost)
 
 
-def parse_prompt(image: np.ndarray, floor: int = 0, cropped: bool = True) -> ParsedPrompt:
+def parse_prompt(image: np.ndarray, cropped: bool = True) -> ParsedPrompt:
     """Parse one prompt image (H x W x 3 uint8 RGB) into its ordered waypoints; see the module docstring.
 
     `cropped`: the image is a trajectory crop (forms b-e), so the crop rule bounds the scale; form a shows the
@@ -540,11 +539,11 @@ def parse_prompt(image: np.ndarray, floor: int = 0, cropped: bool = True) -> Par
             if other is not None and other.shape_cost < best.shape_cost:
                 best = other
     if best is None:
-        return ParsedPrompt(floor, (height, width), np.zeros((0, 2)), (), PromptScale(np.ones(2), 0.0, False), 0.0)
-    return ParsedPrompt(floor, (height, width), best.waypoints, tuple(best.arrows),
+        return ParsedPrompt((height, width), np.zeros((0, 2)), (), PromptScale(np.ones(2), 0.0, False), 0.0)
+    return ParsedPrompt((height, width), best.waypoints, tuple(best.arrows),
                         PromptScale(best.scale, best.lower, bool(best.arrows)), best.confidence)
 
 
-def parse_prompts(prompts: Sequence, cropped: bool = True) -> list[ParsedPrompt]:
-    """Parse an episode's prompt images (objects with `.image` and `.floor`), keeping their order."""
-    return [parse_prompt(p.image, int(p.floor), cropped) for p in prompts]
+def parse_prompts(images: Sequence[np.ndarray], cropped: bool = True) -> list[ParsedPrompt]:
+    """Parse an episode's prompt images (their pixels, as observations carry them), keeping their order."""
+    return [parse_prompt(image, cropped) for image in images]

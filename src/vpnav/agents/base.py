@@ -12,7 +12,7 @@ import inspect
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
-from vpnav.env.discrete import Action, DiscreteEnv, Observation
+from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 
 
@@ -25,11 +25,14 @@ class Agent(Protocol):
         """One action per observation."""
 
 
-# name -> "module:factory"; a factory is called as factory(env, **options) and returns an Agent.
-# The options in OFFERED_OPTIONS go to every agent whose factory takes them (an agent without randomness need
-# not take a seed; `mpp` and `form` describe the prompts: the maps' metres per pixel and the prompt form);
-# any other option is the agent's own and an error when its factory does not take it.
-OFFERED_OPTIONS = ("seed", "mpp", "form")
+# name -> "module:factory"; a factory takes keyword options only and returns an Agent. No agent is handed the
+# environment: what it needs of the task comes as plain values, the options in OFFERED_OPTIONS, which go to every
+# agent whose factory takes them: `seed` (an agent without randomness need not take it), `max_steps` (the
+# environment's step limit), `mpp` and `form` (the maps' metres per pixel and the prompt form). The truth is one
+# more offered option, `teacher` (the environment's teacher_next: agent i's next viewpoint on the shortest path
+# to its goal, None there), which only the oracle's factory names. Any other option is the agent's own and an
+# error when its factory does not take it.
+OFFERED_OPTIONS = ("seed", "max_steps", "mpp", "form", "teacher")
 AGENTS = {
     "random": "vpnav.agents.baselines:random_agent",
     "oracle": "vpnav.agents.baselines:oracle_agent",
@@ -62,13 +65,14 @@ def agent_factory(name: str) -> Callable[..., Agent]:
     return factory
 
 
-def make_agent(name: str, env: DiscreteEnv, **options) -> Agent:
-    """Build the agent called `name` for `env`; a VpnavError for an unknown agent or an option it does not take."""
+def make_agent(name: str, **options) -> Agent:
+    """Build the agent called `name` from its options (see OFFERED_OPTIONS); a VpnavError for an unknown agent or
+    an option it does not take."""
     factory = agent_factory(name)
     parameters = inspect.signature(factory).parameters
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
     options = {k: v for k, v in options.items() if takes_any or k in parameters or k not in OFFERED_OPTIONS}
     try:
-        return factory(env, **options)
+        return factory(**options)
     except TypeError as e:
         raise VpnavError(f"agent {name}: {e}") from None

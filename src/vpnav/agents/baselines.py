@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
 
 import numpy as np
 
-from vpnav.env.discrete import Action, DiscreteEnv, Observation
+from vpnav.env.discrete import Action, Observation
+
+Teacher = Callable[[int], str | None]
+"""The truth the oracle is given: agent i's next viewpoint on its shortest path to the goal, None at the goal
+(the environment's ``teacher_next``)."""
 
 
 class RandomAgent:
@@ -38,16 +42,11 @@ class RandomAgent:
         return actions
 
 
-class Teacher(Protocol):
-    def teacher_next(self, i: int) -> str | None:
-        """Next viewpoint of agent i on its shortest path to the goal; None at the goal."""
-
-
 class OracleAgent:
     """Follows the shortest path to the goal and stops there: the upper bound (SR 100).
 
-    The one agent allowed to see the truth: it asks the environment (its `teacher`) for the next viewpoint on
-    the shortest path, so agent i of the batch must be the environment's agent i.
+    The one agent allowed to see the truth: it asks its `teacher` (the environment's ``teacher_next``) for the
+    next viewpoint on the shortest path, so agent i of the batch must be the environment's agent i.
     """
 
     def __init__(self, teacher: Teacher):
@@ -59,14 +58,15 @@ class OracleAgent:
     def act(self, observations: list[Observation]) -> list[Action]:
         actions = []
         for i, obs in enumerate(observations):
-            target = None if obs.done else self.teacher.teacher_next(i)
+            target = None if obs.done else self.teacher(i)
             actions.append(Action.stop() if target is None else Action.move(target))
         return actions
 
 
-def random_agent(env: DiscreteEnv, seed: int = 0) -> RandomAgent:
+def random_agent(seed: int = 0) -> RandomAgent:
     return RandomAgent(seed=seed)
 
 
-def oracle_agent(env: DiscreteEnv) -> OracleAgent:
-    return OracleAgent(env)
+def oracle_agent(teacher: Teacher) -> OracleAgent:
+    """The oracle, with the truth passed by name: ``teacher=env.teacher_next``."""
+    return OracleAgent(teacher)

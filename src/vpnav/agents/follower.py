@@ -1,7 +1,8 @@
 """The training-free follower: reads the arrows off the prompt images and walks them through the graph.
 
 It uses only what a VPN agent may use, the observations (its position and its candidates' positions in the
-episode frame, and the prompt images); it never sees the episode's path or the environment's truth.
+episode frame, and the prompt images' pixels in traversal order); it never sees the episode's path, the floors
+or waypoints the prompts were drawn with, or the environment's truth.
 
 Model. The prompt image of one floor run is the floor map cropped and resized, so a drawn waypoint p (prompt
 px) and its viewpoint's position x (episode frame, metres) are related, relative to the run's first waypoint
@@ -23,13 +24,15 @@ Search. The follower matches waypoints to viewpoints one at a time, depth first,
   its own theta (the one whose fitted scales agree best with the prior), so the rotation hypotheses are the
   neighbours; the steps after it confirm one (its fit stays good) or refute it (no neighbour fits), and the
   follower then returns (the global planner moves to any seen viewpoint) to try the next;
-- between floor runs (the next prompt image) the options are the neighbours that go up or down, as the floor
-  indices say, steepest first; the new run starts there with its own scales and the same theta (or a few
-  stair viewpoints further, when its first step fits nowhere);
+- between floor runs (the next prompt image) the options are the neighbours that go up or down (the images
+  do not say which way: down first after a descending step, else up, steepest first); the new run starts
+  there with its own scales and the same theta (or a few stair viewpoints further the same way, when its first
+  step fits nowhere), and a wrong way fails to fit and is backtracked like any other option;
 - with drop-first noise (the first arrow missing) the agent's start is not the first drawn waypoint but one
   step before it: the start's neighbours become candidates for the first drawn waypoint, tried first when
-  told `drop_first`, else only after every match from the drawn start failed (the crop centres the run with
-  its start, which ranks them);
+  told `drop_first`, else only after every match from the drawn start failed; with the compass they are
+  ranked by how straight the route would go on through them, as a shortest path does (see
+  `_rank_drop_first`: the image itself keeps no trace of the removed waypoint);
 - the follower stops when the last waypoint of the last image is matched; when nothing is left to try, or
   with one move left before the step limit, it goes to the viewpoint that matched the most waypoints.
 """
@@ -43,7 +46,7 @@ import cv2
 import numpy as np
 
 from vpnav.agents.arrows import ParsedPrompt, parse_prompts
-from vpnav.env.discrete import Action, DiscreteEnv, Observation
+from vpnav.env.discrete import Action, Observation
 
 DEFAULT_MPP = 0.05
 THETA_GRID = np.radians(np.arange(0.0, 360.0, 1.0))
@@ -52,6 +55,7 @@ MIN_STAIR_RISE = 0.25  # metres of height change that make a move a floor change
 MAX_CLIMB = 4  # stair viewpoints tried, one above the other, as the start of a floor run
 SAME_LEVEL = 1.0  # viewpoints within this height of a run's anchor are on its floor map
 MAP_WEIGHT = 4.0  # fit cost of each seen viewpoint that a fit puts on the map's black
+SAME_PLACE = 0.75  # metres: a predicted waypoint this near a viewpoint would be that viewpoint
 
 
 @dataclass
@@ -121,7 +125,7 @@ class Follower:
     def reset(self, observations: list[Observation]) -> None:
         self._states = []
         for obs in observations:
-            masks = [walkable_mask(p.image) for p in obs.prompts]
+            masks = [walkable_mask(image) for image in obs.prompts]
             state = EpisodeState([_with_a_waypoint(p) for p in parse_prompts(obs.prompts, self.cropped)], masks)
             self._observe(state, obs)
             state.stack = [Frame(0, 0, self._start_options(state, obs))]
@@ -214,29 +218,28 @@ class Follower:
         """The start's neighbours as the first drawn waypoint, most likely first (with the compass; without it,
         in the order observed).
 
-        The crop is centred on every waypoint of the run, the undrawn start included: a neighbour is likely
-        when the start, placed where it would be drawn if that neighbour were the first drawn waypoint, brings
-        the waypoints' box centre to the image centre (exact without a tight crop). Ties go to neighbours
-        whose drawn continuation meets more seen viewpoints.
+        Nothing in the image tells where the removed start was (the crop is centred on the waypoints drawn), but
+        the route is a shortest path from it: after the first drawn waypoint it passes neither by the start nor by
+        another of the start's neighbours (that one would cut the way short), and it seldom turns sharply. So a
+        neighbour whose drawn continuation comes within SAME_PLACE of the start or of another of its neighbours
+        goes last, and otherwise the straighter the way from the start through it into the first drawn arrow,
+        the likelier it is.
         """
         ids = list(obs.candidate_ids)
-        if obs.heading is None:
-            return ids
         run = state.prompts[0]
-        fit = Fit(0.0, self._prior_scale(run), 0.0)
-        offsets = self._to_frame(run.waypoints[1:] - run.waypoints[:1], fit)
-        seen = np.array([state.positions[v][:2] for v in state.positions])
-        centre = (np.array(run.size[::-1], dtype=np.float64) - 1.0) / 2.0
+        if obs.heading is None or len(run.waypoints) < 2:
+            return ids
+        offsets = self._to_frame(run.waypoints[1:] - run.waypoints[:1], Fit(0.0, self._prior_scale(run), 0.0))
+        start = state.positions[obs.viewpoint][:2]
         scores = []
         for vp in ids:
-            start = -state.positions[vp][:2]  # the agent's start relative to the neighbour, metres
-            drawn_start = run.waypoints[0] + np.array([start[0], -start[1]]) / self.mpp * fit.scale
-            box = np.vstack([run.waypoints, drawn_start])
-            off_centre = float(np.hypot(*((box.min(0) + box.max(0)) / 2 - centre)))
-            predicted = state.positions[vp][:2] + offsets
-            dist = np.linalg.norm(predicted[:, None] - seen[None], axis=-1).min(1) if len(predicted) else np.zeros(0)
-            scores.append(off_centre + float(np.minimum(dist, 1.5).sum()))
-        return [ids[i] for i in np.argsort(scores, kind="stable")]
+            here = state.positions[vp][:2]
+            others = np.array([start] + [state.positions[v][:2] for v in ids if v != vp])
+            shortcut = bool((np.linalg.norm((here + offsets)[:, None] - others[None], axis=-1) < SAME_PLACE).any())
+            step, arrow = here - start, offsets[0]
+            turn = 1.0 - float(step @ arrow) / max(float(np.linalg.norm(step) * np.linalg.norm(arrow)), 1e-9)
+            scores.append((shortcut, turn))
+        return [ids[i] for i in sorted(range(len(ids)), key=scores.__getitem__)]
 
     def _options(self, state: EpisodeState, obs: Observation, image: int, waypoint: int) -> list[tuple[str, Fit]]:
         """Ranked options for waypoint `waypoint` of image `image`, from the current viewpoint."""
@@ -267,8 +270,7 @@ class Follower:
             return []
         if sum(f.image == top.image for f in state.stack) >= MAX_CLIMB:
             return []
-        used = {f.node for f in state.stack}
-        return [o for o in self._stair_options(state, obs, top.image, top.fit.theta) if o[0] not in used]
+        return self._stair_options(state, obs, top.image, top.fit.theta, self._vertical_direction(state))
 
     def _via_options(self, state: EpisodeState, obs: Observation, top: Frame, image: int,
                      waypoint: int) -> list[tuple[str, Fit]]:
@@ -293,15 +295,33 @@ class Follower:
             return THETA_GRID
         return theta + REFINE_WINDOW
 
-    def _stair_options(self, state: EpisodeState, obs: Observation, image: int, theta: float) -> list[tuple[str, Fit]]:
-        """Neighbours that change floor in the direction of the next image's floor, steepest first."""
-        up = state.prompts[image].floor > state.prompts[image - 1].floor
+    def _stair_options(self, state: EpisodeState, obs: Observation, image: int, theta: float,
+                       direction: int | None = None) -> list[tuple[str, Fit]]:
+        """Unmatched neighbours that change floor, as the first waypoint of image `image`.
+
+        The images do not tell whether their floors lie above or below each other, so both ways are options:
+        with `direction` (+1 up, -1 down) only that way; else first the way the route last moved in height
+        (down when its last matched step descended, else up: on R2R's train paths a floor change follows the
+        last step's way in 507 of 675 cases and goes up in 98 of the 168 others), each way steepest first.
+        """
         here = state.positions[obs.viewpoint]
-        rises = [(state.positions[vp][2] - here[2], vp) for vp in obs.candidate_ids]
-        good = [(abs(dz), vp) for dz, vp in rises if (dz > MIN_STAIR_RISE if up else dz < -MIN_STAIR_RISE)]
-        good.sort(key=lambda t: -t[0])
+        used = {f.node for f in state.stack}
+        rises = [(float(state.positions[vp][2] - here[2]), vp) for vp in obs.candidate_ids if vp not in used]
+        rises = [(dz, vp) for dz, vp in rises if abs(dz) > MIN_STAIR_RISE]
+        if direction is not None:
+            rises = [(dz, vp) for dz, vp in rises if np.sign(dz) == direction]
+        first = self._vertical_direction(state) or 1
+        rises.sort(key=lambda t: (np.sign(t[0]) != first, -abs(t[0])))
         prior = Fit(theta, self._prior_scale(state.prompts[image]), 0.0)
-        return [(vp, prior) for _, vp in good]
+        return [(vp, prior) for _, vp in rises]
+
+    def _vertical_direction(self, state: EpisodeState) -> int | None:
+        """+1 when the route's last matched step climbed, -1 when it descended, None when it stayed on a level."""
+        matched = [f.node for f in state.stack if not f.via]
+        if len(matched) < 2:
+            return None
+        dz = float(state.positions[matched[-1]][2] - state.positions[matched[-2]][2])
+        return int(np.sign(dz)) if abs(dz) > MIN_STAIR_RISE else None
 
     def _matches(self, state: EpisodeState, image: int) -> tuple[np.ndarray, list[str]]:
         """The run's anchor position (its first waypoint's viewpoint) and the viewpoints matched after it."""
@@ -378,8 +398,8 @@ def walkable_mask(image: np.ndarray) -> np.ndarray:
     return cv2.dilate((grey > 1).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
 
 
-def follower_agent(env: DiscreteEnv, mpp: float = DEFAULT_MPP, drop_first: bool | None = None,
-                   form: str = "e") -> Follower:
-    """The registry's factory: a Follower; of the environment it reads only the step limit (the follower
-    reads nothing but its observations)."""
-    return Follower(mpp=mpp, drop_first=drop_first, max_steps=env.max_steps, cropped=form != "a")
+def follower_agent(mpp: float = DEFAULT_MPP, drop_first: bool | None = None, form: str = "e",
+                   max_steps: int | None = None) -> Follower:
+    """The registry's factory: a Follower for maps of `mpp` metres per pixel, prompts of `form` and the
+    environment's step limit `max_steps`."""
+    return Follower(mpp=mpp, drop_first=drop_first, max_steps=max_steps, cropped=form != "a")

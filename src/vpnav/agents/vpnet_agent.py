@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from vpnav.env.discrete import Action, DiscreteEnv, Observation
+from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import (
     EpisodeGraph,
@@ -101,18 +101,18 @@ class GraphMemory:
         return STOP if viewpoint is None else 1 + self.rows[viewpoint]
 
 
-def prompt_tensors(prompts: Sequence[Sequence], size: int, device: torch.device | str = "cpu") -> tuple[Tensor,
-                                                                                                        Tensor]:
-    """Episodes' prompt images (PromptImage lists, traversal order) -> uint8 images (B, K, 3, S, S) and a floor
-    mask (B, K); images of another size are resized to S (area filter)."""
+def prompt_tensors(prompts: Sequence[Sequence[np.ndarray]], size: int,
+                   device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
+    """Episodes' prompt images (their pixels, H x W x 3 uint8, in traversal order, as observations carry them) ->
+    uint8 images (B, K, 3, S, S) and a mask (B, K) of the real images (from how many each episode has); images
+    of another size are resized to S (area filter)."""
     if any(len(p) == 0 for p in prompts):
         raise VpnavError("an episode has no prompt images (the environment needs a prompt source)")
     floors = max(len(p) for p in prompts)
     images = np.zeros((len(prompts), floors, size, size, 3), np.uint8)
     mask = np.zeros((len(prompts), floors), bool)
     for b, episode_prompts in enumerate(prompts):
-        for k, prompt in enumerate(episode_prompts):
-            image = prompt.image
+        for k, image in enumerate(episode_prompts):
             if image.shape[:2] != (size, size):
                 image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
             images[b, k] = image
@@ -246,7 +246,7 @@ class VPNetAgent:
         return actions
 
 
-def vpnet_agent(env: DiscreteEnv, seed: int = 0, ckpt: str | os.PathLike | None = None,
+def vpnet_agent(seed: int = 0, ckpt: str | os.PathLike | None = None,
                 device: str = "cpu") -> VPNetAgent:
     """The registry's factory: a VPNet agent from a checkpoint of `vpnav train` (e.g. RUN/best.pt).
 

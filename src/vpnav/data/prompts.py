@@ -23,6 +23,9 @@ Decisions beyond the paper:
   the whole path from 1, continuing across floors.
 - Arrows are drawn on the crop only (plus a margin that holds every arrow head), which gives exactly the
   pixels of drawing on the whole map and cropping after, at a fraction of the cost.
+- Drop-first noise leaves out the path's first arrow; in the forms without dots its first waypoint is then not
+  drawn at all, and the trajectory crop is centred on the waypoints that are, so nothing in the image tells
+  where the removed one was (forms c/d keep its numbered dot, which counts in the crop).
 - Rotation augmentation is np.rot90 of the final S x S images (counter-clockwise by `rotation` degrees); it is
   exact and cheap and makes precomputed and on-the-fly prompts identical.
 """
@@ -67,9 +70,11 @@ Waypoint = tuple[int, tuple[float, float]]  # (floor index, (u, v) pixel)
 
 @dataclass(frozen=True)
 class PromptImage:
-    """One prompt image: S x S x 3 uint8 RGB, the floor it shows and, when known, where its run's waypoints lie
-    in it: (n, 2) float (x, y) pixel positions (pixel centres at integers), after any rotation. Drawn prompts know
-    them; prompts read back from PNG files do not (None)."""
+    """One prompt image: S x S x 3 uint8 RGB, the floor it shows and, when known, where the waypoints drawn on it
+    lie: (n, 2) float (x, y) pixel positions (pixel centres at integers), after any rotation (a waypoint that
+    drop-first noise leaves undrawn is not among them). Drawn prompts know them; prompts read back from PNG files
+    do not (None). Only the pixels are for agents (the environment's observations carry nothing else); the floor
+    and the waypoints are the truth, for training and tests."""
 
     image: np.ndarray
     floor: int
@@ -244,8 +249,12 @@ def render_floor(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarra
 def render_floor_with_points(floor_image: np.ndarray, points: np.ndarray, numbers: np.ndarray,
                              form: str = DEFAULT_FORM, size: int = DEFAULT_SIZE, skip_first_arrow: bool = False,
                              full_canvas: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """`render_floor`'s image and the (n, 2) positions of the waypoints in it (through the crops and the resize,
-    with cv2.resize's pixel-centre mapping x' = (x + 0.5) S / w - 0.5)."""
+    """`render_floor`'s image and the (m, 2) positions of the waypoints drawn in it (through the crops and the
+    resize, with cv2.resize's pixel-centre mapping x' = (x + 0.5) S / w - 0.5).
+
+    `skip_first_arrow` leaves out the arrow from the first waypoint; in the forms without dots that waypoint is
+    then not drawn at all, so it neither counts in the trajectory crop nor among the positions returned.
+    """
     height, width = floor_image.shape[:2]
     lines, with_dots = form in ("a", "d", "e"), form in ("c", "d")
     arrows = _shortened_arrows(points) if lines else np.zeros((0, 2, 2))
@@ -253,8 +262,9 @@ def render_floor_with_points(floor_image: np.ndarray, points: np.ndarray, number
         arrows = arrows[1:]
     rings = points if lines and len(points) == 1 else np.zeros((0, 2))
     dots, dot_numbers = (points, numbers.tolist()) if with_dots else (np.zeros((0, 2)), [])
+    drawn = points[1:] if skip_first_arrow and not with_dots and len(points) > 1 else points
 
-    box = (0, 0, width, height) if form == "a" else crop_box(points, width, height)
+    box = (0, 0, width, height) if form == "a" else crop_box(drawn, width, height)
     if full_canvas or form == "a":
         canvas_box = (0, 0, width, height)
     else:
@@ -272,7 +282,7 @@ def render_floor_with_points(floor_image: np.ndarray, points: np.ndarray, number
         crop = crop[tight[1]: tight[3], tight[0]: tight[2]]
         origin = origin + tight[:2]
     scale = size / np.array([crop.shape[1], crop.shape[0]], dtype=np.float64)
-    return resize_square(crop, size), (points - origin + 0.5) * scale - 0.5
+    return resize_square(crop, size), (drawn - origin + 0.5) * scale - 0.5
 
 
 def draw_prompt(floor_images: dict[int, np.ndarray], waypoints: Sequence[Waypoint], form: str = DEFAULT_FORM,

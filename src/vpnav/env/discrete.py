@@ -20,6 +20,11 @@ Frames and angles (radians):
 - A candidate's view index is the egocentric view that sees it best (MatterSim: nearest heading step, nearest
   elevation row); its heading and elevation are relative to the agent's current heading.
 
+Prompts: an observation carries each prompt image's pixels (read-only), in traversal order, and nothing else of
+them: the floor indices and the waypoints a prompt was drawn with are the truth, like the episode's path and
+goal. The truth stays in the environment, for evaluation and teachers (``episode``, ``drawn_prompts``,
+``distance_to_goal``, ``teacher_next``, ``pseudo_label``); agents get none of it.
+
 Without a feature provider (``features=None``, e.g. the real MP3D graphs with geometry-only prompts) the view
 features are a (36, 0) float32 array, so code that concatenates or projects them keeps working.
 
@@ -64,6 +69,11 @@ _VIEW_ELEVATIONS = _read_only(ELEVATIONS[_VIEW_ROWS])
 _NO_FEATURES = _read_only(np.zeros((NUM_VIEWS, 0), np.float32))
 
 
+def prompt_pixels(prompts: Sequence) -> tuple[np.ndarray, ...]:
+    """What an agent sees of an episode's prompt images: each one's pixels (a read-only view), in order."""
+    return tuple(_read_only(np.asarray(p.image).view()) for p in prompts)
+
+
 class FeatureProvider(Protocol):
     def get(self, scan: str, viewpoint: str) -> np.ndarray:
         """(36, D) float32 view features of a panorama, stored in absolute order (view 12 at heading 0)."""
@@ -71,7 +81,8 @@ class FeatureProvider(Protocol):
 
 class PromptProvider(Protocol):
     def get(self, episode: Episode, rotation: int = 0) -> list:
-        """The episode's prompt images (PromptImage: image S x S x 3 uint8, floor index) in traversal order."""
+        """The episode's prompt images in traversal order: objects with the pixels as ``.image`` (S x S x 3
+        uint8), such as PromptImage, which also carries what the prompt was drawn with (floor index, waypoints)."""
 
 
 @dataclass(frozen=True)
@@ -114,7 +125,7 @@ class Observation:
     candidate_elevations: np.ndarray  # (K,)
     candidate_distances: np.ndarray  # (K,) metres
     candidate_positions: np.ndarray  # (K, 3) episode frame
-    prompts: tuple  # PromptImage objects in traversal order (each with its floor index)
+    prompts: tuple[np.ndarray, ...]  # the prompt images' pixels (S x S x 3 uint8, read-only) in traversal order
 
 
 class _Edges(NamedTuple):
@@ -184,7 +195,8 @@ class _AgentState:
     visited: np.ndarray  # (N,) bool
     visited_set: set[int]
     seen: np.ndarray  # (N,) bool
-    prompts: tuple
+    prompts: tuple  # what the prompt provider gave (the truth: PromptImage objects with their drawn waypoints)
+    prompt_pixels: tuple[np.ndarray, ...]  # what the agent sees of them
     path: list  # traversed viewpoint indices, start first
     path_headings: list
     length: float = 0.0
@@ -257,7 +269,7 @@ class DiscreteEnv:
         frame_positions = (graph.positions - graph.positions[start]) @ frame
         prompts = tuple(self.prompts.get(episode, rotation)) if self.prompts is not None else ()
         return _AgentState(episode, tables, start, goal, heading, frame_positions, offset, visited, {start}, seen,
-                           prompts, [start], [heading])
+                           prompts, prompt_pixels(prompts), [start], [heading])
 
     @property
     def num_agents(self) -> int:
@@ -391,13 +403,18 @@ class DiscreteEnv:
             candidate_elevations=edges.elevations,
             candidate_distances=edges.lengths,
             candidate_positions=frame_positions[:-1],
-            prompts=agent.prompts,
+            prompts=agent.prompt_pixels,
         )
 
     # --- the truth (evaluation, teachers) -----------------------------------------------------------
 
     def episode(self, i: int) -> Episode:
         return self._agents[i].episode
+
+    def drawn_prompts(self, i: int) -> tuple:
+        """Agent i's prompt images as the prompt provider gave them (PromptImage: with the floor index and the
+        waypoints they were drawn with); its observations carry only their pixels."""
+        return self._agents[i].prompts
 
     def trajectory(self, i: int) -> list[str]:
         """Every viewpoint agent i has traversed, the start first."""

@@ -157,7 +157,8 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
     data = load_eval_data(cfg)
     env = DiscreteEnv(data.graphs, data.features, data.prompts, max_steps=cfg.max_steps, compass=cfg.compass,
                       seed=cfg.seed)
-    agent = make_agent(cfg.agent, env, seed=cfg.seed, form=cfg.form, **prompt_scale(data), **cfg.agent_options)
+    agent = make_agent(cfg.agent, seed=cfg.seed, max_steps=cfg.max_steps, form=cfg.form, teacher=env.teacher_next,
+                       **prompt_scale(data), **cfg.agent_options)
     predictions = run_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}")
     scores = score(data.episodes, predictions, data.graphs)
     out = Path(cfg.out)

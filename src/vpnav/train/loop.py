@@ -15,10 +15,12 @@ steps (Eq. 9-10), averaged over episodes, and L = lambda L_BC + (1 - lambda) L_D
 choose (every seen node already visited, so the pseudo label is a visited one) is left out.
 
 The route reader (optional, ``model.route_tokens`` > 0) is taught with the drawn waypoints of each prompt
-(``PromptImage.points``): its loss, weighted by ``route_loss_weight``, is the cross-entropy of the start cell of
-every floor image and of each move (the next waypoint's cell, next floor or end) with its steps standing at the
-drawn waypoints moved by N(0, ``route_jitter``) px (teacher forcing), with Gaussian soft labels over the cells
-(sigma = one cell). The rollouts navigate with the route as the reader decodes it, as at inference.
+(``PromptImage.points``, from the prompt source or the environment's ``drawn_prompts``: the trainer is no agent and
+may read them; the navigator sees only the pixels, as agents do): its loss, weighted by ``route_loss_weight``, is
+the cross-entropy of the start cell of every floor image and of each move (the next waypoint's cell, next floor or
+end) with its steps standing at the drawn waypoints moved by N(0, ``route_jitter``) px (teacher forcing), with
+Gaussian soft labels over the cells (sigma = one cell). The rollouts navigate with the route as the reader decodes
+it, as at inference.
 Route pretraining (``route_pretrain_iters`` > 0): the first iterations train only the prompt encoder and the
 route reader on the prompts of ``route_pretrain_batch`` episodes each (no rollout). Reading the arrows is what a
 model trained from scratch learns slowest, and a prompt costs far less than a rollout. With ``schedule=phases``
@@ -67,7 +69,7 @@ from vpnav.data.episodes import Episode, load_episodes, validate_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import ROTATIONS, DrawnPrompts, PromptImage
-from vpnav.env.discrete import Action, DiscreteEnv
+from vpnav.env.discrete import Action, DiscreteEnv, prompt_pixels
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
@@ -294,7 +296,7 @@ def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch, jitter: fl
     """A route-pretraining iteration's loss (see the module docstring): prompts only, no rollout."""
     device = model.stop_node.device
     prompts = [env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
-    images, floor_mask = prompt_tensors(prompts, model.cfg.image_size, device)
+    images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], model.cfg.image_size, device)
     supervision = route_supervision(prompts, model.route_reader, device, jitter, rng)
     reading = model.read_route(images, floor_mask, supervision.queries)
     loss = route_loss(reading, supervision, model.route_reader)
@@ -339,7 +341,7 @@ class RolloutLoss(nn.Module):
         navigator = Navigator(self.vpnet, device)
         supervision = None
         if self.vpnet.route_reader is not None:  # its loss: teacher-forced at the drawn waypoints of the prompts
-            supervision = route_supervision([obs.prompts for obs in observations[:B]], self.vpnet.route_reader, device,
+            supervision = route_supervision([env.drawn_prompts(i) for i in range(B)], self.vpnet.route_reader, device,
                                             self.route_jitter, jitter_rng)
         navigator.start(observations, copies=copies, route_queries=supervision and supervision.queries)
         slot_loss = torch.zeros(B * copies, device=device)
@@ -430,7 +432,7 @@ def route_reading_accuracy(model: VPNet, data: TrainData, episodes: list[Episode
     try:
         for first in range(0, len(episodes), batch):
             prompts = [source.get(e) for e in episodes[first:first + batch]]
-            images, floor_mask = prompt_tensors(prompts, cfg.model.image_size, device)
+            images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], cfg.model.image_size, device)
             with torch.no_grad(), autocast_for(device, cfg.amp):
                 read = model.encode_prompts(images, floor_mask).route.moves.float().cpu()  # (B, R, 3)
             truth = route_supervision(prompts, reader)
