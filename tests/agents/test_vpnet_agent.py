@@ -116,7 +116,7 @@ def test_agent_refuses_other_feature_dimensions(world):
         agent.reset(env.reset(episodes[:2]))
 
 
-def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
+def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys, success_rate):
     cfg = TrainConfig(model=TINY)
     ckpt = save_checkpoint(tmp_path / "best.pt", {"config": cfg.to_dict(), "model": VPNet(TINY).state_dict(),
                                                   "iteration": 0})
@@ -125,8 +125,10 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys):
                  "--out", str(out), "--batch", "4", "--pictures", "1"])
     assert code == 0
     averages = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert averages["episodes"] == 6 and 0 <= averages["SR"] <= 100
     predictions = json.loads((out / "preds.json").read_text())
+    episodes = load_episodes(world / "R2R_val_unseen.json")
+    assert averages["episodes"] == 6
+    assert averages["SR"] == pytest.approx(success_rate(GraphStore(world / "connectivity"), episodes, predictions))
     assert len(predictions) == 6 and all(len(p["trajectory"]) <= 1 + 15 * 30 for p in predictions)
     assert (out / "metrics.md").is_file()
     # The same agent twice gives the same trajectories (greedy decoding), with prompts drawn at the size the

@@ -2,10 +2,14 @@
 
 import json
 
+import pytest
+
 from vpnav.cli import main
+from vpnav.data.episodes import load_episodes
 from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.eval.ablations import Ablation, paper_grid
 from vpnav.train.config import apply_overrides, preset
+from vpnav.world.graph import GraphStore
 
 WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
              episodes_per_scene={"train": 4, "val_seen": 0, "val_unseen": 3, "test": 0, "aug_in": 0, "aug_out": 0})
@@ -26,7 +30,7 @@ def test_grid_rows_share_runs_and_cover_the_paper_groups():
     assert Ablation("g", "s", ("b=1", "a=2")).run_name == Ablation("g", "t", ("a=2", "b=1")).run_name
 
 
-def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys):
+def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys, success_rate):
     world = tmp_path / "world"
     build_synth(world, SynthConfig(**WORLD), workers=1)
     out = tmp_path / "ablate"
@@ -37,7 +41,11 @@ def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys):
     assert sorted(p.name for p in (out / "runs").iterdir()) == ["base"]
     rows = json.loads((out / "ablations.json").read_text())
     assert [r["setting"] for r in rows] == ["clean", "salt-and-pepper 0.2", "first step removed"]
-    assert all(0 <= r["SR"] <= 100 for r in rows) and "--iters 2" in rows[0]["train_command"]
+    assert "--iters 2" in rows[0]["train_command"]
+    graphs, episodes = GraphStore(world / "connectivity"), load_episodes(world / "R2R_val_unseen.json")
+    for row, ablation in zip(rows, [r for r in paper_grid() if r.group == "noise"], strict=True):
+        predictions = json.loads((out / "eval" / ablation.eval_name / "preds.json").read_text())
+        assert row["SR"] == pytest.approx(success_rate(graphs, episodes, predictions)), row["setting"]
     table = (out / "ablations.md").read_text()
     assert "| noise | first step removed |" in table and "--noise drop-first" in table
     assert main(args) == 0  # everything exists: nothing runs again

@@ -10,10 +10,10 @@ import pytest
 from PIL import Image
 
 from vpnav.cli import main
-from vpnav.data.episodes import Episode, save_episodes
+from vpnav.data.episodes import Episode, load_episodes, save_episodes
 from vpnav.data.features import write_features
 from vpnav.data.maps import MapFrame, write_all_entries, write_floor_image
-from vpnav.world.graph import NavGraph, save_graph
+from vpnav.world.graph import GraphStore, NavGraph, save_graph
 
 MPP = 0.05
 
@@ -103,15 +103,17 @@ def test_oracle_end_to_end(dataset, tmp_path, capsys):
         assert im.size[0] > 200 and im.size[1] > 200
 
 
-def test_random_with_compass_and_noise(dataset, tmp_path, capsys):
+def test_random_with_compass_and_noise(dataset, tmp_path, capsys, success_rate):
     out = tmp_path / "random"
     argv = ["eval", "--data", str(dataset), "--split", "val_unseen", "--agent", "random", "--compass", "--noise",
             "salt-pepper:0.2", "--form", "d", "--size", "96", "--out", str(out), "--pictures", "0", "--seed", "3"]
     code, lines, _ = run_cli(capsys, *argv)
     assert code == 0
     averages = json.loads(lines[-1])
-    assert 0.0 <= averages["SR"] <= 100.0 and averages["TL"] > 0
     first = json.loads((out / "preds.json").read_text())
+    episodes = load_episodes(dataset / "R2R_val_unseen.json")
+    assert averages["SR"] == pytest.approx(success_rate(GraphStore(dataset / "connectivity"), episodes, first))
+    assert averages["TL"] > 0
     assert run_cli(capsys, *argv)[0] == 0
     assert json.loads((out / "preds.json").read_text()) == first
     assert not (out / "trajectories").exists()

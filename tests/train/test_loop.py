@@ -31,9 +31,11 @@ from vpnav.train.loop import (
     make_optimizer,
     resume_config,
     route_loss,
+    route_reading_accuracy,
     route_supervision,
     soft_cell_loss,
     train,
+    validation_episodes,
 )
 
 WORLD = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=1, view_size=16,
@@ -301,7 +303,11 @@ def test_route_pretraining_trains_only_the_prompt_reader_first(world, tmp_path):
     result = train(cfg, world, tmp_path / "run", resume=True, progress=False)
     rows = {row["iteration"]: row for row in result.history}
     assert rows[2]["loss_bc"] is None and rows[2]["loss_route"] > 0 and rows[2]["val_sr"] is None
-    assert 0 <= rows[2]["val_route"] <= 100 and rows[4]["val_route"] is not None  # route reading, validated
+    # route reading, validated: the logged accuracy is the model's at iteration 2 on the validation episodes
+    data = load_train_data(world, cfg)
+    reread = route_reading_accuracy(pretrained.model, data, validation_episodes(data.val, cfg.val_episodes, cfg.seed),
+                                    cfg, torch.device("cpu"))
+    assert rows[2]["val_route"] == round(reread, 2) and rows[4]["val_route"] is not None
     assert rows[4]["loss_bc"] > 0 and rows[4]["val_sr"] is not None
     with pytest.raises(VpnavError, match="route_pretrain_iters needs a route reader"):
         tiny_config("model.route_tokens=0", "route_loss_weight=0", "route_pretrain_iters=2").validate()
