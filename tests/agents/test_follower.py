@@ -87,6 +87,7 @@ def episodes(graph: NavGraph, paths: list[list[str]]) -> list[Episode]:
 
 SAME_FLOOR = [["g00", "g43"], ["g30", "g03"], ["g13", "g40"], ["g42", "g01"], ["g23", "g20"]]
 UP_STAIRS = [["g10", "u22"], ["g03", "u02"]]
+DOWN_STAIRS = [["u22", "g10"], ["u11", "g23"]]
 
 
 def run(graph, floors, eps, compass, noise=None, **options) -> list[float]:
@@ -106,9 +107,11 @@ def test_reaches_goal_on_one_floor(toy, compass):
 
 
 @pytest.mark.parametrize("compass", [True, False])
-def test_goes_up_the_stairs(toy, compass):
+@pytest.mark.parametrize("paths", [UP_STAIRS, DOWN_STAIRS], ids=["up", "down"])
+def test_takes_the_stairs_either_way(toy, compass, paths):
+    """The prompts do not say whether the next floor lies above or below; the follower finds out."""
     graph, floors = toy
-    eps = episodes(graph, UP_STAIRS)
+    eps = episodes(graph, paths)
     assert all(len({floors[v] for v in e.path}) == 2 for e in eps)
     assert run(graph, floors, eps, compass) == [0.0] * len(eps)
 
@@ -118,6 +121,21 @@ def test_copes_with_salt_and_pepper_and_drop_first(toy):
     eps = episodes(graph, SAME_FLOOR)
     assert max(run(graph, floors, eps, True, Noise(salt_pepper=0.2))) < 3.0
     assert max(run(graph, floors, eps, True, Noise(drop_first=True), drop_first=True)) < 3.0
+
+
+@pytest.mark.parametrize("ends", [["g00", "g40"], ["g43", "g03"], ["g02", "g32"]])
+def test_drop_first_start_is_found_from_the_drawn_route(toy, ends):
+    """Under drop-first the image keeps no trace of the start (the crop is centred on the waypoints drawn); told
+    so, the follower with the compass still moves first to the drawn route's first waypoint and walks the path."""
+    graph, floors = toy
+    eps = episodes(graph, [ends])
+    env = DiscreteEnv({"toy": graph}, prompts=ToyPrompts(graph, floors, Noise(drop_first=True)), compass=True)
+    agent = make_agent("follower", max_steps=env.max_steps, drop_first=True)
+    obs = env.reset(eps)
+    agent.reset(obs)
+    while not all(env.dones()):
+        obs, _, _ = env.step(agent.act(obs))
+    assert env.trajectory(0) == eps[0].path
 
 
 def test_acts_on_observations_alone(toy):
