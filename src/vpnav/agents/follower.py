@@ -301,8 +301,9 @@ class Follower:
 
         The images do not tell whether their floors lie above or below each other, so both ways are options:
         with `direction` (+1 up, -1 down) only that way; else first the way the route last moved in height
-        (down when its last matched step descended, else up: on R2R's train paths a floor change follows the
-        last step's way in 507 of 675 cases and goes up in 98 of the 168 others), each way steepest first.
+        (down when its last matched step descended, else up: of the 675 floor changes of R2R's train paths on
+        schematic maps, all 507 that follow a climbing or descending step keep its way, and 98 of the 168 others
+        go up), each way steepest first.
         """
         here = state.positions[obs.viewpoint]
         used = {f.node for f in state.stack}
