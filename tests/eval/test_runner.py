@@ -10,10 +10,10 @@ import pytest
 from PIL import Image
 
 from vpnav.cli import main
-from vpnav.data.episodes import Episode, save_episodes
+from vpnav.data.episodes import Episode, load_episodes, save_episodes
 from vpnav.data.features import write_features
 from vpnav.data.maps import MapFrame, write_all_entries, write_floor_image
-from vpnav.world.graph import NavGraph, save_graph
+from vpnav.world.graph import GraphStore, NavGraph, save_graph
 
 MPP = 0.05
 
@@ -103,15 +103,17 @@ def test_oracle_end_to_end(dataset, tmp_path, capsys):
         assert im.size[0] > 200 and im.size[1] > 200
 
 
-def test_random_with_compass_and_noise(dataset, tmp_path, capsys):
+def test_random_with_compass_and_noise(dataset, tmp_path, capsys, success_rate):
     out = tmp_path / "random"
     argv = ["eval", "--data", str(dataset), "--split", "val_unseen", "--agent", "random", "--compass", "--noise",
             "salt-pepper:0.2", "--form", "d", "--size", "96", "--out", str(out), "--pictures", "0", "--seed", "3"]
     code, lines, _ = run_cli(capsys, *argv)
     assert code == 0
     averages = json.loads(lines[-1])
-    assert 0.0 <= averages["SR"] <= 100.0 and averages["TL"] > 0
     first = json.loads((out / "preds.json").read_text())
+    episodes = load_episodes(dataset / "R2R_val_unseen.json")
+    assert averages["SR"] == pytest.approx(success_rate(GraphStore(dataset / "connectivity"), episodes, first))
+    assert averages["TL"] > 0
     assert run_cli(capsys, *argv)[0] == 0
     assert json.loads((out / "preds.json").read_text()) == first
     assert not (out / "trajectories").exists()
@@ -158,10 +160,9 @@ def test_agents_get_the_maps_scale_and_the_prompt_form(dataset):
     with pytest.raises(VpnavError, match="several metres-per-pixel"):
         prompt_scale(SimpleNamespace(maps=mixed, episodes=episodes))
 
-    env = DiscreteEnv({})
-    follower = make_agent("follower", env, seed=0, mpp=0.1, form="e")
-    assert follower.mpp == 0.1
-    make_agent("random", env, seed=0, mpp=0.1, form="e")  # offered options an agent does not take are dropped
+    follower = make_agent("follower", seed=0, max_steps=9, mpp=0.1, form="a", teacher=DiscreteEnv({}).teacher_next)
+    assert (follower.mpp, follower.max_steps, follower.cropped) == (0.1, 9, False)
+    make_agent("random", seed=0, max_steps=9, mpp=0.1, form="e")  # offered options an agent does not take are dropped
 
 
 def tree(root: Path) -> set[str]:
