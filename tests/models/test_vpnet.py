@@ -1,27 +1,14 @@
 """VPNet: presets, shapes, masks, floor handling, the local-to-global mapping, gradients and a small learning check."""
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 
 from vpnav.errors import VpnavError
+from vpnav.models.route_reader import MOVE_ARROW, MOVE_END, RouteQueries
 from vpnav.models.vit import explicit_attention
-from vpnav.models.vpnet import (
-    MOVE_ARROW,
-    MOVE_END,
-    EpisodeGraph,
-    NodeFeatureBank,
-    RouteQueries,
-    StepInputs,
-    VPNet,
-    VPNetConfig,
-    angle_features,
-    build_vpnet,
-    collate_steps,
-    load_pretrained_vit,
-    panorama_tokens,
-)
+from vpnav.models.vpnet import StepInputs, VPNet, VPNetConfig, angle_features, build_vpnet, load_pretrained_vit
+from vpnav.models.vpnet_policy import EpisodeGraph, NodeFeatureBank, collate_steps
 
 TINY = dict(hidden=32, n_heads=2, dropout=0.0, image_size=32, patch_size=16, prompt_layers=1, pano_layers=1,
             graph_layers=1, local_layers=1, view_feature_dim=8, prompt_stem="patch", route_tokens=0)  # the paper's
@@ -184,43 +171,6 @@ def test_local_scores_map_to_the_global_space_with_backtracking():
     mapped = VPNet._map_local_to_global(view_scores, view_to_node, visited, 6)
     backtrack = -1.0 + 9.0  # the sum over the views that lead to visited neighbours (Eq. 11, DUET)
     assert mapped[0, 0] == 0.5 and mapped[0, 3] == 2.0 and mapped[0, 4] == 3.0 and mapped[0, 5] == backtrack
-
-
-def test_node_feature_bank_and_collate():
-    bank = NodeFeatureBank(hidden=2)
-    views = torch.tensor([[1.0, 0.0], [3.0, 0.0], [0.0, 6.0]])
-    bank.visit(0, views, torch.tensor([1, 2, -1]), num_nodes=3)  # node 0 visited, sees nodes 1 and 2
-    bank.visit(1, torch.tensor([[5.0, 5.0], [7.0, 1.0]]), torch.tensor([0, 2]), num_nodes=3)
-    feats = bank.features()
-    torch.testing.assert_close(feats[0], views.mean(0))  # visited: all its views, not the later partial view
-    torch.testing.assert_close(feats[1], torch.tensor([6.0, 3.0]))  # visited at the second visit
-    torch.testing.assert_close(feats[2], torch.tensor([5.0, 0.5]))  # mean of the partial views [3, 0], [7, 1]
-
-    graph = EpisodeGraph(node_feats=feats, node_step_ids=torch.tensor([1, 2, 0]),
-                         node_xyz=torch.tensor([[0.0, 0.0, 0.0], [0.0, 2.0, 0.0], [3.0, 2.0, 0.0]]),
-                         pair_dist=torch.tensor([[0.0, 2.0, 5.0], [2.0, 0.0, 3.0], [5.0, 3.0, 0.0]]), current=1,
-                         heading=0.0, view_embeds=torch.zeros(2, 2), view_nodes=torch.tensor([0, 2]))
-    step = collate_steps([graph, EpisodeGraph(feats[:1], torch.tensor([1]), torch.zeros(1, 3), torch.zeros(1, 1), 0,
-                                              0.0, torch.zeros(1, 2), torch.tensor([-1]))])
-    assert step.node_feats.shape == (2, 4, 2) and step.view_embeds.shape == (2, 2, 2)
-    assert step.node_mask.tolist() == [[True] * 4, [True, True, False, False]]
-    assert step.visited_mask.tolist() == [[False, True, True, False], [False, True, False, False]]
-    assert step.view_to_node.tolist() == [[1, 3], [0, 0]] and step.view_mask.tolist() == [[True, True], [True, False]]
-    torch.testing.assert_close(step.pair_dist[0, 1:, 1:], graph.pair_dist)
-    assert float(step.pair_dist[0, 0].abs().sum()) == 0.0
-    # Node 3 (row 2) is 3 m to the right of the current node (agent faces +y): heading +90 deg, path 3 m.
-    torch.testing.assert_close(step.node_pos[0, 3], torch.tensor([1.0, 0.0, 0.0, 1.0, 3.0, 3.0]), atol=1e-6, rtol=0)
-
-
-def test_panorama_tokens_keep_one_token_per_candidate():
-    feats = np.arange(36, dtype=np.float32)[:, None] * np.ones((1, 3), np.float32)
-    headings = np.linspace(-np.pi, np.pi, 36, endpoint=False)
-    tokens, angles, nav_types, cand = panorama_tokens(feats, headings, np.zeros(36), np.array([14, 14, 20]),
-                                                      np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, 0.1]))
-    assert tokens.shape == (36 + 3 - 2, 3) and angles.shape == (37, 4)
-    assert tokens[:3, 0].tolist() == [14, 14, 20] and 14 not in tokens[3:, 0] and 20 not in tokens[3:, 0]
-    assert nav_types.tolist() == [1, 1, 1] + [0] * 34 and cand[:4].tolist() == [0, 1, 2, -1]
-    np.testing.assert_allclose(angles[1], [np.sin(0.2), np.cos(0.2), 0.0, 1.0], atol=1e-6)
 
 
 def test_gradient_reaches_every_parameter_through_the_whole_pipeline():
@@ -394,18 +344,6 @@ def test_route_reader_refines_the_start_from_the_start_heads_guess():
     torch.testing.assert_close(memory.route.move_logits[:, 0], first)
     plain = tiny(route_tokens=2, prompt_stem="conv")
     assert plain.encode_prompts(images, floor_mask).route.refined_start_logits is None
-
-
-def test_route_reader_looks_at_the_fine_map_as_grid_sample_does():
-    reader = tiny(route_tokens=2, prompt_stem="conv").route_reader
-    gen = torch.Generator().manual_seed(0)
-    fine = torch.randn(3, 8, 4, 4, generator=gen)  # 3 images, 8 channels, a 4 x 4 map of a 32 px image
-    image = torch.tensor([2, 0, 2, 1])
-    points = torch.rand(4, 5, 2, generator=gen) * 44 - 6  # inside and up to 6 px outside the image
-    where = (points + 0.5) / reader.size * 2.0 - 1.0
-    expected = F.grid_sample(fine[image], where[:, None], align_corners=False)[:, :, 0].transpose(1, 2)
-    looked = reader._look(fine.permute(0, 2, 3, 1).contiguous(), image, points)
-    torch.testing.assert_close(looked, expected, rtol=1e-5, atol=1e-6)
 
 
 def test_explicit_attention_matches_fused_attention():

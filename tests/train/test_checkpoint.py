@@ -9,6 +9,7 @@ import torch
 
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNet
+from vpnav.models.vpnet_policy import VPNetPolicy
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_model, load_weights, save_checkpoint
 from vpnav.train.config import apply_overrides, preset
 
@@ -80,3 +81,14 @@ def test_refuses_mismatched_models_and_configs(saved, tmp_path):
     with pytest.raises(VpnavError, match=r"another config \(differs in lr\)"):
         check_config(state, replace(cfg, lr=1.0), path)
     check_config(state, replace(cfg, iters=5), path, may_differ=("iters",))
+
+
+def test_checkpoints_written_before_model_kind_load_as_vpnet(saved, tmp_path):
+    path, cfg, model = saved
+    config = cfg.to_dict()
+    del config["model"]["kind"]  # as every checkpoint before the policy registry
+    old = save_checkpoint(tmp_path / "old.pt", {"config": config, "model": model.state_dict(), "iteration": 7})
+    loaded = load_model(old)
+    assert type(loaded) is VPNetPolicy and loaded.cfg.kind == "vpnet"
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values(),
+                                                 strict=True))

@@ -1,4 +1,5 @@
-"""VPNet training: a real overfit check, exact resume, config overrides, batches and the `vpnav train` command."""
+"""Training: a real overfit check, exact resume, config overrides, batches, the `vpnav train` command and a second
+policy trained by the same loop."""
 
 from __future__ import annotations
 
@@ -11,30 +12,23 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from torch import nn
+from torch.nn.utils.rnn import pad_sequence
 
 from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, save_episodes
-from vpnav.data.prompts import DrawnPrompts, PromptImage
+from vpnav.data.prompts import DrawnPrompts
 from vpnav.data.synth import SynthConfig, build_synth
-from vpnav.env.discrete import DiscreteEnv
+from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent, score
-from vpnav.models.vpnet import RouteReader, RouteReading, VPNet, VPNetConfig
+from vpnav.models.policy import POLICIES, ParameterGroup, StepScores
+from vpnav.models.vpnet import VPNet
+from vpnav.models.vpnet_policy import VPNetPolicy
+from vpnav.train.checkpoint import load_model
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
-from vpnav.train.loop import (
-    IGNORE,
-    Batch,
-    EpisodeSampler,
-    draw_batch,
-    load_train_data,
-    make_optimizer,
-    resume_config,
-    route_loss,
-    route_supervision,
-    soft_cell_loss,
-    train,
-)
+from vpnav.train.loop import Batch, EpisodeSampler, draw_batch, load_train_data, make_optimizer, resume_config, train
 
 WORLD = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=1, view_size=16,
              episodes_per_scene={"train": 6, "val_seen": 2, "val_unseen": 6, "test": 0, "aug_in": 8, "aug_out": 4})
@@ -69,7 +63,7 @@ def four_episodes(world, tmp_path_factory):
     return out
 
 
-def greedy_sr(model: VPNet, data_dir, cfg: TrainConfig) -> float:
+def greedy_sr(model: VPNetPolicy, data_dir, cfg: TrainConfig) -> float:
     data = load_train_data(data_dir, cfg)
     env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, "e", cfg.model.image_size), max_steps=15)
     predictions = run_agent(env, VPNetAgent(model), data.val)
@@ -81,7 +75,7 @@ def test_overfits_a_handful_of_episodes(four_episodes, tmp_path):
     cfg = tiny_config("model.dropout=0", "iters=60", "bc_only_iters=20", "lr=3e-3", "warmup_iters=0",
                       "schedule=constant", "prompt_rotation=false", "random_heading=false", "val_every=20",
                       "ckpt_every=60", "model.route_tokens=0", "route_loss_weight=0")
-    untrained = VPNet(replace(cfg.model, view_feature_dim=152), seed=cfg.seed)
+    untrained = VPNetPolicy(replace(cfg.model, view_feature_dim=152), seed=cfg.seed)
     assert greedy_sr(untrained, four_episodes, cfg) < 100
     result = train(cfg, four_episodes, tmp_path / "run", progress=False)
     assert result.history[-1]["loss_bc"] < result.history[0]["loss_bc"] / 3  # the navigation loss
@@ -177,7 +171,7 @@ def test_scaled_configs_keep_the_recipe():
 
 
 def test_learning_rate_schedules():
-    model = VPNet(apply_overrides(preset("small"), TINY_MODEL).model)
+    model = VPNetPolicy(apply_overrides(preset("small"), TINY_MODEL).model)
 
     def rates(**values) -> list[list[float]]:
         """Per parameter group, the factor of every iteration."""
@@ -225,53 +219,9 @@ def test_train_command_writes_the_run_folder(world, tmp_path, capsys):
     assert "unknown config key 'model.wide'" in capsys.readouterr().err
 
 
-def test_route_supervision_reads_the_drawn_waypoints():
-    reader = RouteReader(VPNetConfig.preset("small", route_tokens=4, prompt_stem="conv"))  # 112 px, 4 px cells
-    size = 224  # prompts drawn at twice the model's size: points are rescaled
-    first = PromptImage(np.zeros((size, size, 3), np.uint8), 0, np.array([[10.5, 20.5], [100.5, 40.5]]))
-    second = PromptImage(np.zeros((size, size, 3), np.uint8), 1, np.array([[60.5, 60.5]]))
-    sup = route_supervision([[first, second], [first]], reader)
-    C = reader.num_cells
-    to_model = lambda uv: (np.asarray(uv) + 0.5) / 2 - 0.5  # noqa: E731
-    assert torch.allclose(sup.queries.xy[0, :3], torch.tensor(to_model([[10.5, 20.5], [100.5, 40.5], [60.5, 60.5]]),
-                                                               dtype=torch.float32))
-    assert sup.queries.image[0, :3].tolist() == [0, 0, 1] and sup.queries.valid.tolist() == [
-        [True, True, True, False], [True, True, False, False]]
-    next_cell = int(reader.cell_of(torch.tensor(to_model([100.5, 40.5]), dtype=torch.float32)))
-    assert sup.moves.tolist() == [[next_cell, C, C + 1, IGNORE], [next_cell, C + 1, IGNORE, IGNORE]]
-    assert sup.starts[1, 1] == IGNORE and sup.starts[0, 1] == reader.cell_of(torch.tensor(to_model([60.5, 60.5])))
-    shaken = route_supervision([[first, second], [first]], reader, jitter=3.0, rng=np.random.default_rng(1))
-    moved = (shaken.queries.xy - sup.queries.xy)[sup.queries.valid].norm(dim=-1)
-    assert 0 < moved.mean() < 10 and torch.equal(shaken.moves, sup.moves) and torch.equal(shaken.starts, sup.starts)
-    with pytest.raises(VpnavError, match="drawn prompts"):
-        route_supervision([[PromptImage(first.image, 0)]], reader)
+def test_route_loss_weight_needs_a_route_reader():
     with pytest.raises(VpnavError, match="route_loss_weight"):
         apply_overrides(preset("small"), ["model.route_tokens=0", "route_loss_weight=1"]).validate()
-
-
-def test_soft_cell_loss_spreads_cell_targets_and_ignores_padding():
-    cells = torch.tensor([[0.0, 0.0], [4.0, 0.0], [40.0, 0.0]])
-    logits = torch.tensor([[0.0, 0.0, -9.0, -9.0], [0.0, 0.0, 0.0, 5.0], [1.0, 1.0, 1.0, 1.0]])
-    targets = torch.tensor([0, 3, IGNORE])
-    loss = soft_cell_loss(logits, targets, cells, sigma=4.0)
-    spread = torch.tensor([1.0, math.exp(-0.5), math.exp(-50.0)])
-    spread = torch.cat([spread / spread.sum(), torch.zeros(1)])
-    expected = -(spread * logits[0].log_softmax(-1)).sum() - logits[1].log_softmax(-1)[3]
-    torch.testing.assert_close(loss, expected / 2)
-
-
-def test_route_loss_adds_the_refined_start_when_the_reader_refines():
-    reader = RouteReader(VPNetConfig.preset("small", route_refine_start=True))
-    C, gen = reader.num_cells, torch.Generator().manual_seed(0)
-    first = PromptImage(np.zeros((112, 112, 3), np.uint8), 0, np.array([[10.0, 20.0], [60.0, 40.0]]))
-    sup = route_supervision([[first]], reader)
-    reading = RouteReading(torch.randn(1, 1, C, generator=gen), torch.randn(1, reader.moves, C + 2, generator=gen),
-                           torch.zeros(1, reader.moves, 3), torch.zeros(1, reader.moves, 8))
-    refined = torch.randn(1, 1, C + 2, generator=gen)
-    sigma = float(reader.cell_xy[1, 0] - reader.cell_xy[0, 0])
-    extra = soft_cell_loss(refined.flatten(0, 1), sup.starts.flatten(), reader.cell_xy, sigma)
-    torch.testing.assert_close(route_loss(replace(reading, refined_start_logits=refined), sup, reader),
-                               route_loss(reading, sup, reader) + extra)
 
 
 def test_the_prompt_encoder_starts_from_local_vit_weights(world, tmp_path):
@@ -314,3 +264,90 @@ def test_configs_of_the_retired_learned_query_reader():
     saved["model"]["route_tokens"] = 3
     with pytest.raises(VpnavError, match="retired learned-query route reader"):
         TrainConfig.from_dict(saved)
+
+
+class CandidateContext:
+    """The toy policy's memory of its episodes: each one's candidates at its last step (action k >= 1 moves to
+    candidate k - 1, 0 stops)."""
+
+    def __init__(self, episodes: int):
+        self.candidates: list[tuple[str, ...]] = [()] * episodes
+
+    def logit_index(self, i: int, viewpoint: str | None) -> int | None:
+        if viewpoint is None:
+            return 0
+        ids = self.candidates[i]
+        return 1 + ids.index(viewpoint) if viewpoint in ids else None  # a pseudo label it cannot reach in one move
+
+    def action(self, i: int, index: int) -> Action:
+        return Action.stop() if index == 0 else Action.move(self.candidates[i][index - 1])
+
+
+class CandidateMLP(nn.Module):
+    """A second policy (model.kind "toy"): an MLP scores each candidate by the view it is seen in, a learned bias
+    scores stopping. Nothing of VPNet: it only implements vpnav.models.policy.NavigationPolicy."""
+
+    def __init__(self, cfg, seed: int = 0, pretrained: str | None = None):
+        super().__init__()
+        if pretrained:
+            raise VpnavError("the toy policy has no pretrained part")
+        self.cfg = cfg
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            self.score = nn.Sequential(nn.Linear(cfg.view_feature_dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 1))
+        self.stop = nn.Parameter(torch.zeros(1))
+
+    auxiliary_tasks = ()
+
+    def start(self, observations, copies=1, supervision=None) -> CandidateContext:
+        return CandidateContext(len(observations))
+
+    def step(self, context: CandidateContext, observations, active) -> StepScores:
+        rows = []
+        for i in active:
+            obs = observations[i]
+            context.candidates[i] = tuple(obs.candidate_ids)
+            views = torch.from_numpy(obs.view_features[obs.candidate_views])  # (K, F), a copy
+            rows.append(torch.cat([self.stop, self.score(views).squeeze(-1)]))
+        return StepScores(pad_sequence(rows, batch_first=True, padding_value=-math.inf))
+
+    def auxiliary_supervision(self, prompts, jitter, generator):
+        return None
+
+    def auxiliary_losses(self, context, supervision):
+        return {}
+
+    def pretraining_losses(self, prompts, supervision):
+        return {}
+
+    def auxiliary_accuracy(self, prompts):
+        return {}
+
+    def parameter_groups(self) -> list[ParameterGroup]:
+        return [ParameterGroup("all", list(self.parameters()), learns_in_pretraining=False)]
+
+
+def test_a_second_policy_trains_with_vpnav_train(world, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(POLICIES, "toy", f"{__name__}:CandidateMLP")
+    run = tmp_path / "toy"
+    toy = ["model.kind=toy", "route_loss_weight=0", "route_pretrain_iters=0", "bc_only_iters=2", "batch_size=2",
+           "val_every=2", "val_episodes=2", "log_every=1", "aug_in_ratio=0", "warmup_iters=0", "lr=0.01"]
+    args = ["train", "--data", str(world), "--out", str(run), "--iters", "4"]
+    assert main([*args, *(item for setting in toy for item in ("--set", setting))]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["iterations"] == 4
+    with open(run / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["iteration"] for r in rows] == ["1", "2", "3", "4"]
+    assert all(float(r["loss_bc"]) > 0 and r["loss_route"] == "" and r["val_route"] == "" for r in rows)
+    assert rows[0]["loss_dag"] == "" and float(rows[3]["loss_dag"]) > 0 and rows[3]["train_sr"] != ""  # DAgger
+    assert rows[1]["val_sr"] != "" and rows[3]["val_spl"] != "" and rows[2]["val_sr"] == ""  # the greedy toy
+    trained = load_model(run / "last.pt")
+    assert type(trained) is CandidateMLP and trained.cfg.kind == "toy"
+    start = CandidateMLP(trained.cfg, seed=0)
+    assert not torch.equal(trained.score[0].weight, start.score[0].weight)  # it learned
+    assert main(["train", "--data", str(world), "--out", str(run), "--resume", "--iters", "5"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["iterations"] == 5
+    # What only a policy that reads the drawn route can train is refused up front, in one line.
+    code = main([*args[:4], str(tmp_path / "reader"), "--iters", "2",
+                 *(item for setting in ["model.kind=toy", "route_pretrain_iters=0"] for item in ("--set", setting))])
+    assert code == 2 and "the toy policy does not read the drawn route" in capsys.readouterr().err

@@ -25,13 +25,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from vpnav.agents.vpnet_agent import Navigator, inference_precision
 from vpnav.cli.args import positive_int
 from vpnav.data.episodes import Episode
 from vpnav.data.prompts import PromptImage
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
-from vpnav.models.vpnet import VPNet, VPNetConfig
+from vpnav.models.precision import autocast_for, bf16_is_fast, inference_precision
+from vpnav.models.vpnet import VPNetConfig
+from vpnav.models.vpnet_policy import Navigator, VPNetPolicy
 from vpnav.train.config import TrainConfig, apply_overrides, preset
 from vpnav.world.graph import NavGraph
 
@@ -179,21 +180,17 @@ def bench_config(config: str, overrides: Sequence[str] = ()) -> TrainConfig:
     return apply_overrides(preset(config), list(overrides))
 
 
-def bench_model(cfg: TrainConfig, device: torch.device, seed: int = 0) -> VPNet:
+def bench_model(cfg: TrainConfig, device: torch.device, seed: int = 0) -> VPNetPolicy:
     """A freshly initialised VPNet of a config (weights do not change the timings)."""
-    return VPNet(cfg.model, seed=seed).to(device)
+    return VPNetPolicy(cfg.model, seed=seed).to(device)
 
 
 def autocast(cfg: TrainConfig, device: torch.device):
     """The precision a config trains and evaluates in on ``device`` (bf16 autocast or full precision)."""
-    from vpnav.train.loop import autocast_for
-
     return autocast_for(device, cfg.amp)
 
 
 def uses_bf16(cfg: TrainConfig, device: torch.device) -> bool:
-    from vpnav.train.loop import bf16_is_fast
-
     return cfg.amp and bf16_is_fast(device)
 
 

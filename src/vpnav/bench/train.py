@@ -8,7 +8,7 @@ route-pretraining iteration (``route_pretrain_batch`` prompts, the reader's loss
 
 The fraction of the machine is the iteration's floating-point rate against a large matmul measured in the same
 run (same threads, same device) in the precision the preset trains in: fp32, or bf16 where the preset enables
-autocast and bf16 is fast (GPUs, CPUs with AMX; see vpnav.train.loop.bf16_is_fast); the fp32 rate is always
+autocast and bf16 is fast (GPUs, CPUs with AMX; see vpnav.models.precision.bf16_is_fast); the fp32 rate is always
 printed too. The iteration's FLOPs are counted with torch.utils.flop_counter (matmuls, convolutions and
 attention, forward and backward).
 
@@ -42,7 +42,7 @@ from vpnav.bench.infer import (
     uses_bf16,
 )
 from vpnav.bench.infer import add_arguments as add_inference_arguments
-from vpnav.train.loop import Batch, RolloutLoss, make_optimizer, route_pretrain_loss
+from vpnav.train.loop import Batch, RolloutLoss, make_optimizer
 
 REFERENCE = {"encode_s": 1.38, "step_s": 0.37, "episode_s": 3.86, "bc_iteration_s": 13.7, "bc_peak_gib": 7.5}
 TARGET_TIME, TARGET_MEMORY = 0.5, 0.7
@@ -69,7 +69,7 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     cfg = bench_config(config, overrides)
     model = bench_model(cfg, device, seed).train()
     world = SyntheticWorld(model.cfg.view_feature_dim, model.cfg.image_size, seed)
-    loss_module = RolloutLoss(model, world.env(max_steps=steps), cfg.branch_loss_weight)
+    loss_module = RolloutLoss(model, world.env(max_steps=steps), cfg.branch_loss_weight, route_jitter=cfg.route_jitter)
     optimizer, _ = make_optimizer(model, cfg)
     episodes = world.episodes(batch, steps)
     generator = torch.Generator().manual_seed(seed)
@@ -92,12 +92,11 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     pretrain_s = math.nan
     if model.route_reader is not None:
         prompts = Batch(world.episodes(cfg.route_pretrain_batch, steps), [0] * cfg.route_pretrain_batch)
-        rng = np.random.default_rng(seed)
 
         def pretrain_iteration() -> None:
             optimizer.zero_grad(set_to_none=True)
             with autocast(cfg, device):
-                loss = route_pretrain_loss(model, loss_module.env, prompts, cfg.route_jitter, rng)["loss"]
+                loss = loss_module(prompts, 1.0, generator, prompts_only=True)["loss"]
             loss.backward()
             optimizer.step()
 

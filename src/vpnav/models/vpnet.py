@@ -1,32 +1,9 @@
 """VPNet: the Visual Prompt Navigation network for the discrete setting (paper section "VPNet" and its appendix).
 
-VPNet follows DUET (Chen et al. 2022, "Think Global, Act Local") with the instruction replaced by top-view maps
-carrying a drawn route. One episode step runs in three stages:
-
-1. ``encode_prompts`` (once per episode): a ViT encodes each floor image, the tokens of the k-th floor image
-   get an order embedding b_k, and all floors are concatenated (Order-Aware Floor Concatenation, Eq. 1-2)
-   -> ``PromptMemory`` (B, L = K*T, H) with a padding mask, plus each cross-modal layer's key/value projection
-   of these tokens, so no step projects the prompt again.
-2. ``encode_panorama`` (once per visited node): each view token is LN(Linear(feature) + Linear(direction) +
-   navigability type embedding) and a small transformer contextualises the node's views (Eq. 3-4).
-3. ``forward`` (every step): the node embeddings of the agent's known graph (Eq. 5) go through the
-   graph-aware cross-modal encoder (cross-attention to the prompt, then self-attention whose logits add a
-   learned function of the pairwise graph distances, Eq. 6-7) and a global score head (Eq. 8); the current
-   node's views go through the local cross-modal encoder and a local score head; the local scores are mapped
-   into the global action space with the backtrack score (Eq. 11) and fused with sigma = sigmoid(FFN([global
-   stop token; local stop token])) (Eq. 12; a 2-layer FFN as in DUET, which gives the reference's 178.7 M).
-
-The agent's known graph lives outside the model: ``NodeFeatureBank`` keeps the Eq. 5 view averages of one
-episode, ``EpisodeGraph`` is what a graph memory hands over at a step, and ``collate_steps`` pads a batch of
-them into ``StepInputs``, so the model's forward is pure tensors with no Python loop over nodes or episodes.
-
-Conventions. Node index 0 of every per-step tensor is the stop node; nodes 1..n are the known graph. View
-tokens are either the 36 views or DUET's layout (``panorama_tokens``: one token per candidate, so two neighbours
-seen in the same view keep separate tokens, then the other views), padded with a mask. Angles are radians
-relative to the agent's heading; distances are metres. All blocks are pre-norm (LN before attention and MLP, a
-final LN per encoder), unlike DUET's post-norm BERT layers: pre-norm is the stabler choice from scratch and is
-the layout of the ViT checkpoints. Logits are masked with -inf (not a large negative number)
-so that masked actions have probability exactly 0.
+DUET with the instruction replaced by top-view maps carrying a drawn route, in three stages: ``encode_prompts``
+(once per episode), ``encode_panorama`` (once per visit) and ``forward`` (every step, pure tensors: ``StepInputs``
+-> ``VPNetOutput``). The episode memory and the policy interface are in vpnav.models.vpnet_policy, the route
+reader in vpnav.models.route_reader; the design notes in docs/architecture.md ("VPNet").
 
 Shapes: B episodes, K floor images, T tokens per image, L = K*T prompt tokens, V view tokens per panorama,
 N = 1 + nodes (stop first), H hidden width, P = POS_DIM position features, h heads.
@@ -39,13 +16,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
-from torch.nn.utils.rnn import pad_sequence
 
 from vpnav.errors import VpnavError
+from vpnav.models.route_reader import RouteQueries, RouteReader, RouteReading
 from vpnav.models.vit import (
     LN_EPS,
     MLP,
@@ -62,9 +38,6 @@ CHECKPOINTING = ("none", "prompt", "all")  # VPNetConfig.grad_checkpoint: which 
 POS_DIM = 6  # node position features: sin/cos heading, sin/cos elevation, straight-line and path distance
 ANGLE_DIM = 4  # view direction features: sin/cos heading, sin/cos elevation
 NUM_NAV_TYPES = 2  # 0 = the view leads nowhere, 1 = the view sees a navigable neighbour
-MOVE_ARROW, MOVE_NEXT_FLOOR, MOVE_END = 0, 1, 2  # route reader: what move r of the drawn route is
-ROUTE_FREQS = 4  # route reader: Fourier frequencies of a patch's offset from the reading point
-GLIMPSE = (-8.0, 0.0, 8.0)  # route reader: sample offsets (px, both axes) of its look at the stem's fine map
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -97,6 +70,8 @@ class VPNetConfig:
     route_cells: int = 4  # route reader: position cells per patch side (16 px patches, 4 -> 4 px cells)
     route_refine_start: bool = False  # route reader: one pointer step from the start head's guess places the start
     grad_checkpoint: str = "none"  # gradient checkpointing: "none", "prompt" (the ViT) or "all" (every encoder)
+    kind: str = "vpnet"  # the policy these sizes build (vpnav.models.policy.POLICIES); another one reads the sizes
+    # it has (e.g. hidden, view_feature_dim)
 
     @classmethod
     def preset(cls, name: str, **overrides: object) -> VPNetConfig:
@@ -162,33 +137,8 @@ class PromptMemory:
 
 
 @dataclass
-class RouteQueries:
-    """Teacher forcing of the route reader: where waypoint r of each episode's drawn route lies (training)."""
-
-    image: Tensor  # (B, R) long, the floor image holding waypoint r
-    xy: Tensor  # (B, R, 2) float, its pixel position in the model's image size (pixel centres at integers)
-    valid: Tensor  # (B, R) bool, False past the route's last waypoint
-
-
-@dataclass
-class RouteReading:
-    """The route reader's output for a batch of episodes (C position cells per image, R moves)."""
-
-    start_logits: Tensor  # (B, K, C) where each floor image's run of waypoints starts
-    move_logits: Tensor  # (B, R, C + 2) move r: the cell of waypoint r + 1 on the same image, next floor, end
-    moves: Tensor  # (B, R, 3) the moves read: kind (MOVE_*), then dx, dy in pixels (0 unless an arrow)
-    tokens: Tensor  # (B, R, H) one token per move, for the navigation encoders
-    refined_start_logits: Tensor | None = None  # (B, K, C + 2) the start placed from the start head's guess
-
-    def select(self, index: Tensor) -> RouteReading:
-        refined = None if self.refined_start_logits is None else self.refined_start_logits[index]
-        return RouteReading(self.start_logits[index], self.move_logits[index], self.moves[index], self.tokens[index],
-                            refined)
-
-
-@dataclass
 class StepInputs:
-    """One navigation step of a batch of episodes (``collate_steps`` builds it); node 0 is the stop node."""
+    """One navigation step of a batch of episodes (vpnet_policy.collate_steps builds it); node 0 is the stop node."""
 
     node_feats: Tensor  # (B, N, H) mean contextual view per node (Eq. 5); row 0 is ignored (learned stop)
     node_step_ids: Tensor  # (B, N) long, visit order (1 = start node), 0 = never visited / stop / padding
@@ -214,7 +164,7 @@ class VPNetOutput:
 
 
 # --------------------------------------------------------------------------------------------------------------
-# The graph-side helpers (outside the model: they prepare per-step tensors)
+# Position and direction features
 # --------------------------------------------------------------------------------------------------------------
 
 
@@ -233,124 +183,6 @@ def relative_position_features(node_xyz: Tensor, current_xyz: Tensor, heading: f
     rel_elevation = torch.atan2(delta[:, 2], horizontal)
     straight = torch.linalg.vector_norm(delta, dim=-1)
     return torch.cat([angle_features(rel_heading, rel_elevation), straight[:, None], path_dist[:, None]], dim=-1)
-
-
-class NodeFeatureBank:
-    """The Eq. 5 view averages of one episode's known nodes, updated once per visit.
-
-    A visited node's feature is the mean of all its contextual view tokens at the visit; an unvisited node's is
-    the mean of the candidate view tokens that pointed at it, from every visit so far. Out-of-place updates keep
-    the autograd graph, so a training loop can back-propagate through every stored view.
-    """
-
-    def __init__(self, hidden: int):
-        self.hidden = hidden
-        self._sums: Tensor | None = None  # (n, H) sum of partial views per node
-        self._counts: Tensor | None = None  # (n,) number of partial views
-        self._visited_feats: Tensor | None = None  # (n, H)
-        self._visited: Tensor | None = None  # (n,) bool
-
-    def __len__(self) -> int:
-        return 0 if self._sums is None else self._sums.shape[0]
-
-    def _grow(self, num_nodes: int, like: Tensor) -> None:
-        if self._sums is None:
-            self._sums = like.new_zeros(0, self.hidden)
-            self._counts = like.new_zeros(0)
-            self._visited_feats = like.new_zeros(0, self.hidden)
-            self._visited = torch.zeros(0, dtype=torch.bool, device=like.device)
-        extra = num_nodes - len(self)
-        if extra > 0:
-            self._sums = F.pad(self._sums, (0, 0, 0, extra))
-            self._counts = F.pad(self._counts, (0, extra))
-            self._visited_feats = F.pad(self._visited_feats, (0, 0, 0, extra))
-            self._visited = F.pad(self._visited, (0, extra))
-
-    def visit(self, node: int, view_embeds: Tensor, view_nodes: Tensor, num_nodes: int) -> None:
-        """Record a visit to ``node``: ``view_embeds`` (V, H) its real view tokens, ``view_nodes`` (V,) long the
-        known-node index each token leads to (-1 = none); ``num_nodes`` the known graph's size after the visit."""
-        self._grow(max(num_nodes, node + 1), view_embeds)
-        leads = view_nodes >= 0
-        targets = view_nodes[leads]
-        self._sums = self._sums.index_add(0, targets, view_embeds[leads].to(self._sums.dtype))
-        self._counts = self._counts.index_add(0, targets, torch.ones_like(targets, dtype=self._counts.dtype))
-        is_node = torch.arange(len(self), device=view_embeds.device) == node
-        self._visited_feats = torch.where(is_node[:, None], view_embeds.mean(0).to(self._sums.dtype),
-                                          self._visited_feats)
-        self._visited = self._visited | is_node
-
-    def features(self) -> Tensor:
-        """(n, H) node features: visited -> full panorama mean, others -> mean of partial views (0 if none)."""
-        if self._sums is None:
-            raise ValueError("no node has been visited yet")
-        partial = self._sums / self._counts.clamp(min=1)[:, None]
-        return torch.where(self._visited[:, None], self._visited_feats, partial)
-
-
-@dataclass
-class EpisodeGraph:
-    """One episode's known graph at one step, as a graph memory hands it over (no stop node; node i = row i)."""
-
-    node_feats: Tensor  # (n, H) e.g. NodeFeatureBank.features()
-    node_step_ids: Tensor  # (n,) long visit order (1 = start); the current node is visited, 0 = unvisited
-    node_xyz: Tensor  # (n, 3) camera centres
-    pair_dist: Tensor  # (n, n) shortest-path distances in the known graph, metres
-    current: int  # row of the current node
-    heading: float  # the agent's heading in the frame of node_xyz, radians
-    view_embeds: Tensor  # (V, H) the current node's contextual view tokens
-    view_nodes: Tensor  # (V,) long row of the node each view token leads to, -1 = none
-
-
-def collate_steps(graphs: Sequence[EpisodeGraph]) -> StepInputs:
-    """Pad a batch of episode graphs into StepInputs (stop node prepended at index 0, padding masked).
-
-    All tensors of the graphs are expected on one device (the model's); visited = a step id above 0."""
-    if not graphs:
-        raise ValueError("collate_steps needs at least one episode")
-    sizes = [g.node_feats.shape[0] for g in graphs]
-    B, N = len(graphs), 1 + max(sizes)
-    ref = graphs[0].node_feats
-    node_feats = pad_sequence([F.pad(g.node_feats, (0, 0, 1, 0)) for g in graphs], batch_first=True)
-    step_ids = pad_sequence([F.pad(g.node_step_ids.long(), (1, 0)) for g in graphs], batch_first=True)
-
-    def positions(g: EpisodeGraph) -> Tensor:  # (1 + n, P), zeros for the stop node
-        xyz = g.node_xyz.to(ref.dtype)
-        return F.pad(relative_position_features(xyz, xyz[g.current], g.heading, g.pair_dist[g.current].to(ref.dtype)),
-                     (0, 0, 1, 0))
-
-    node_pos = pad_sequence([positions(g) for g in graphs], batch_first=True)
-    pair_dist = ref.new_zeros(B, N, N)
-    for b, g in enumerate(graphs):
-        pair_dist[b, 1:sizes[b] + 1, 1:sizes[b] + 1] = g.pair_dist
-    node_mask = torch.arange(N, device=ref.device)[None, :] <= torch.tensor(sizes, device=ref.device)[:, None]
-    view_embeds = pad_sequence([g.view_embeds for g in graphs], batch_first=True)
-    view_counts = torch.tensor([g.view_embeds.shape[0] for g in graphs], device=ref.device)
-    view_mask = torch.arange(view_embeds.shape[1], device=ref.device)[None, :] < view_counts[:, None]
-    view_to_node = pad_sequence([g.view_nodes.long() + 1 for g in graphs], batch_first=True)  # -1 -> 0 = none
-    return StepInputs(node_feats=node_feats, node_step_ids=step_ids, node_pos=node_pos, node_mask=node_mask,
-                      visited_mask=step_ids > 0, pair_dist=pair_dist, view_embeds=view_embeds, view_mask=view_mask,
-                      view_to_node=view_to_node)
-
-
-def panorama_tokens(view_features: np.ndarray, view_headings: np.ndarray, view_elevations: np.ndarray,
-                    candidate_views: np.ndarray, candidate_headings: np.ndarray,
-                    candidate_elevations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """DUET's view-token layout for one panorama: one token per candidate (the feature of the view it is seen in,
-    its exact direction), then the views that see no candidate.
-
-    Returns features (V, F), angle features (V, 4), navigability types (V,) and candidate index per token (V,)
-    (-1 for plain views); V = K + 36 - (distinct candidate views).
-    """
-    candidate_views = np.asarray(candidate_views, dtype=np.int64)
-    plain = np.setdiff1d(np.arange(len(view_features)), candidate_views)
-    feats = np.concatenate([view_features[candidate_views], view_features[plain]], axis=0)
-    heading = np.concatenate([candidate_headings, view_headings[plain]])
-    elevation = np.concatenate([candidate_elevations, view_elevations[plain]])
-    angles = np.stack([np.sin(heading), np.cos(heading), np.sin(elevation), np.cos(elevation)], -1)
-    k = len(candidate_views)
-    nav_types = np.concatenate([np.ones(k, np.int64), np.zeros(len(plain), np.int64)])
-    candidate_index = np.concatenate([np.arange(k), np.full(len(plain), -1)])
-    return feats.astype(np.float32), angles.astype(np.float32), nav_types, candidate_index
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -412,176 +244,8 @@ class ScoreHead(nn.Module):
         return self.net(x).squeeze(-1)  # (...,)
 
 
-class RouteReader(nn.Module):
-    """Reads the drawn route from the prompt as a chain of waypoints (beyond the paper; off in `paper`).
-
-    Positions are a row-major grid of C cells per image, ``route_cells`` per patch side. A start head scores every
-    cell of every floor image for the first waypoint drawn on it (from the patch tokens). Step r stands at
-    waypoint r (pixel p on image k) and scores every patch j of image k with MLP(W_t token_j + W_o fourier(c_j -
-    p) + query_r) -> its cells as waypoint r + 1, plus "next floor image" and "the route ends" from the
-    max-pooled pair features; query_r = step embedding + a linear look at the convolutional stem's stride-8 map on
-    a 3 x 3 grid around p (the ViT's tokens are too coarse to tell where a 2 px stroke leaves p). Training
-    teacher-forces p with the drawn waypoints (RouteQueries); inference decodes greedily from the start head's
-    argmax. With ``route_refine_start`` one more pointer step (its own query) stands at the start head's argmax
-    and points at the start cell: a patch token places a stroke's end only roughly, the pointer with its glimpse
-    of the fine map places it to the cell (its input is the argmax in training too, so it learns the start
-    head's real errors). Each move becomes a token for the navigation encoders: MLP(kind, dx, dy, unit direction,
-    length) + the step's pooled features.
-    """
-
-    def __init__(self, cfg: VPNetConfig):
-        super().__init__()
-        H = cfg.hidden
-        self.size, self.moves = cfg.image_size, cfg.route_tokens
-        self.grid, self.sub = cfg.image_size // cfg.patch_size, cfg.route_cells  # patches, cells per patch side
-        self.side = self.grid * self.sub  # cells per side
-        self.num_cells = self.side ** 2
-        self.token_in = nn.Linear(H, H)
-        self.start_head = nn.Sequential(nn.LayerNorm(H, eps=LN_EPS), nn.Linear(H, H), nn.GELU(),
-                                        nn.Linear(H, self.sub ** 2))
-        self.offset_in = nn.Linear(2 + 4 * ROUTE_FREQS, H)
-        self.step_query = nn.Embedding(cfg.route_tokens, H)
-        self.refine_query = nn.Parameter(torch.zeros(H)) if cfg.route_refine_start else None
-        self.glimpse = nn.Linear(len(GLIMPSE) ** 2 * H, H)
-        self.pair = nn.Sequential(nn.GELU(), nn.Linear(H, H), nn.GELU())
-        self.cell_head = nn.Linear(H, self.sub ** 2)
-        self.special_head = nn.Linear(H, 2)  # next floor, end
-        self.move_embed = nn.Sequential(nn.Linear(8, H), nn.GELU(), nn.Linear(H, H))
-        patch = torch.arange(self.grid ** 2)
-        self.register_buffer("patch_xy", torch.stack([patch % self.grid, patch // self.grid], -1).float()
-                             * cfg.patch_size + (cfg.patch_size - 1) / 2, persistent=False)  # (G^2, 2) centres
-        cell = torch.arange(self.num_cells)
-        cell_size = cfg.image_size / self.side
-        self.register_buffer("cell_xy", (torch.stack([cell % self.side, cell // self.side], -1).float() + 0.5)
-                             * cell_size - 0.5, persistent=False)  # (C, 2) cell centres, pixel centres at integers
-        offsets = torch.tensor([(dx, dy) for dy in GLIMPSE for dx in GLIMPSE])
-        self.register_buffer("glimpse_offsets", offsets, persistent=False)  # (9, 2)
-
-    def _to_cells(self, per_patch: Tensor) -> Tensor:
-        """(..., G^2, U^2) scores per patch and cell within it -> (..., C) in the row-major cell grid."""
-        g, u = self.grid, self.sub
-        x = per_patch.reshape(*per_patch.shape[:-2], g, g, u, u)
-        return x.transpose(-3, -2).reshape(*per_patch.shape[:-2], self.num_cells)
-
-    def _offset_features(self, offset: Tensor) -> Tensor:
-        """(..., 2) pixel offsets -> (..., 2 + 4F) the offsets in image units and their Fourier features."""
-        rel = offset / self.size
-        angles = rel[..., None] * (math.pi * 2.0 ** torch.arange(ROUTE_FREQS, device=rel.device))  # (..., 2, F)
-        return torch.cat([rel, angles.sin().flatten(-2), angles.cos().flatten(-2)], dim=-1)
-
-    def _look(self, fine: Tensor, image: Tensor, points: Tensor) -> Tensor:
-        """Bilinear samples (M, P, H) of the channels-last fine maps (N, s, s, H) of N images at pixel positions
-        ``points`` (M, P, 2) of images ``image`` (M,) long; zero outside the map (F.grid_sample's zero padding,
-        align_corners=False). Gathering only the samples, not a whole map per step, keeps the backward pass
-        cheap."""
-        N, s, _, H = fine.shape
-        grid = (points + 0.5) * (s / self.size) - 0.5  # (M, P, 2) in map cells, cell centres at integers
-        low = grid.floor()
-        frac = grid - low
-        low = low.long()
-        flat = fine.reshape(N * s * s, H)
-        out = fine.new_zeros(*points.shape[:2], H)
-        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
-            x, y = low[..., 0] + dx, low[..., 1] + dy
-            weight = (frac[..., 0] if dx else 1 - frac[..., 0]) * (frac[..., 1] if dy else 1 - frac[..., 1])
-            weight = weight * ((x >= 0) & (x < s) & (y >= 0) & (y < s))
-            index = image[:, None] * (s * s) + y.clamp(0, s - 1) * s + x.clamp(0, s - 1)  # (M, P)
-            out = out + flat.index_select(0, index.flatten()).view_as(out) * weight[..., None].to(fine.dtype)
-        return out
-
-    def _step(self, tokens: Tensor, fine: Tensor, image: Tensor, point: Tensor, step_query: Tensor
-              ) -> tuple[Tensor, Tensor]:
-        """Step logits (M, C + 2) and pooled pair features (M, H) of M steps, step m standing at pixel
-        ``point[m]`` of image ``image[m]``; ``tokens`` (N, G^2, H) the images' projected patch tokens, ``fine``
-        (N, s, s, H) their channels-last stride-8 maps, ``step_query`` (M, H) which step it is."""
-        look = self._look(fine, image, point[:, None] + self.glimpse_offsets)  # (M, 9, H)
-        query = step_query.to(look.dtype) + self.glimpse(look.flatten(1))  # (M, H)
-        offsets = self._offset_features(self.patch_xy[None] - point[:, None]).to(tokens.dtype)  # (M, G^2, 2+4F)
-        pairs = self.pair(tokens.index_select(0, image) + self.offset_in(offsets) + query[:, None])  # (M, G^2, H)
-        pooled = pairs.amax(1)  # (M, H)
-        return torch.cat([self._to_cells(self.cell_head(pairs)), self.special_head(pooled)], dim=1), pooled + query
-
-    def _moves(self, logits: Tensor, point: Tensor, done: Tensor) -> Tensor:
-        """(M, 3) kind, dx, dy of the argmax moves from ``point``; ``done`` (M,) bool forces the end."""
-        best = logits.argmax(-1)
-        kind = torch.where(best < self.num_cells, MOVE_ARROW, torch.where(best == self.num_cells, MOVE_NEXT_FLOOR,
-                                                                          MOVE_END))
-        kind = torch.where(done, MOVE_END, kind)
-        delta = torch.where((kind == MOVE_ARROW)[:, None], self.cell_xy[best.clamp(max=self.num_cells - 1)] - point,
-                            0.0)
-        return torch.cat([kind[:, None].to(delta.dtype), delta], dim=1)
-
-    def _tokens(self, moves: Tensor, pooled: Tensor) -> Tensor:
-        """(M, H) move tokens from moves (M, 3) and the steps' pooled features (M, H)."""
-        kind, delta = moves[:, 0].long(), moves[:, 1:] / self.size
-        length = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
-        unit = delta / length.clamp(min=1e-6)
-        geometry = torch.cat([F.one_hot(kind, 3).to(delta.dtype), delta, unit, length], dim=-1)  # (M, 8)
-        return self.move_embed(geometry.to(pooled.dtype)) + pooled
-
-    def place_starts(self, patches: Tensor, fine: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
-        """Where each floor image's run of waypoints starts, from patch tokens (B, K, G^2, H) and fine maps
-        (B, K, H, S/8, S/8): the start head's logits (B, K, C), the refined logits (B, K, C + 2) or None without
-        ``route_refine_start``, and the start pixels read (B, K, 2)."""
-        return self._starts(patches, *self._per_image(patches, fine))
-
-    def _per_image(self, patches: Tensor, fine: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, K, G^2, H), (B, K, H, s, s) -> the steps' inputs: projected tokens (B*K, G^2, H), channels-last
-        fine maps (B*K, s, s, H)."""
-        return self.token_in(patches).flatten(0, 1), fine.flatten(0, 1).permute(0, 2, 3, 1).contiguous()
-
-    def _starts(self, patches: Tensor, tokens: Tensor, fine: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
-        """``place_starts`` with the steps' inputs of ``_per_image`` already made."""
-        B, K = patches.shape[:2]
-        start_logits = self._to_cells(self.start_head(patches))  # (B, K, C)
-        starts = self.cell_xy[start_logits.argmax(-1)]  # (B, K, 2)
-        if self.refine_query is None:
-            return start_logits, None, starts
-        every = torch.arange(B * K, device=patches.device)
-        refined, _ = self._step(tokens, fine, every, starts.flatten(0, 1), self.refine_query.expand(B * K, -1))
-        refined = refined.view(B, K, -1)  # (B, K, C + 2)
-        return start_logits, refined, self.cell_xy[refined[..., :self.num_cells].argmax(-1)]
-
-    def forward(self, patches: Tensor, fine: Tensor, queries: RouteQueries | None = None) -> RouteReading:
-        """patches (B, K, G^2, H) patch tokens, fine (B, K, H, S/8, S/8) stem maps -> RouteReading; with
-        ``queries`` the steps stand at the given waypoints (teacher forcing), else at the decoded ones."""
-        B, K = patches.shape[:2]
-        R = self.moves
-        rows = torch.arange(B, device=patches.device)
-        tokens, fine = self._per_image(patches, fine)  # (B*K, G^2, H), (B*K, s, s, H)
-        start_logits, refined, starts = self._starts(patches, tokens, fine)  # (B, K, C), ..., (B, K, 2)
-        steps = self.step_query(torch.arange(R, device=patches.device))  # (R, H)
-        if queries is not None:
-            image = (rows[:, None] * K + queries.image.clamp(max=K - 1)).flatten()  # (B*R,)
-            logits, pooled = self._step(tokens, fine, image, queries.xy.flatten(0, 1),
-                                        steps.repeat(B, 1))  # (B*R, C + 2), (B*R, H)
-            moves = self._moves(logits, queries.xy.flatten(0, 1), ~queries.valid.flatten())
-            move_tokens = self._tokens(moves, pooled).view(B, R, -1)
-            return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), move_tokens, refined)
-        image = torch.zeros(B, dtype=torch.long, device=patches.device)
-        point, done = starts[:, 0], torch.zeros(B, dtype=torch.bool, device=patches.device)
-        all_logits, all_moves, all_tokens = [], [], []
-        for r in range(R):
-            logits, pooled = self._step(tokens, fine, rows * K + image, point, steps[r].expand(B, -1))
-            move = self._moves(logits, point, done)
-            all_logits.append(logits)
-            all_moves.append(move)
-            all_tokens.append(self._tokens(move, pooled))
-            kind = move[:, 0].long()
-            done = done | (kind == MOVE_END) | ((kind == MOVE_NEXT_FLOOR) & (image == K - 1))
-            image = torch.where(kind == MOVE_NEXT_FLOOR, (image + 1).clamp(max=K - 1), image)
-            point = torch.where((kind == MOVE_NEXT_FLOOR)[:, None], starts[rows, image], point + move[:, 1:])
-        return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
-                            torch.stack(all_tokens, 1), refined)
-
-    def cell_of(self, xy: Tensor) -> Tensor:
-        """(...) long cell index of pixel positions (..., 2), clamped to the image."""
-        col, row = ((xy + 0.5) * (self.side / self.size)).floor().long().clamp(0, self.side - 1).unbind(-1)
-        return row * self.side + col
-
-
 class VPNet(nn.Module):
-    """The VPNet policy network; see the module docstring for the data flow."""
+    """The VPNet network (data flow: docs/architecture.md, "VPNet"; its policy: vpnet_policy.VPNetPolicy)."""
 
     def __init__(self, cfg: VPNetConfig, seed: int = 0):
         super().__init__()

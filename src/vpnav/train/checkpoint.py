@@ -19,7 +19,8 @@ import torch
 
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path
-from vpnav.models.vpnet import VPNet, VPNetConfig
+from vpnav.models.policy import NavigationPolicy, build_policy
+from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
@@ -67,7 +68,7 @@ def check_config(state: dict[str, Any], expected: TrainConfig, path: str | os.Pa
         raise VpnavError(f"checkpoint {path} was trained with another config (differs in {', '.join(differences)})")
 
 
-def load_weights(model: VPNet, state: dict[str, Any], path: str | os.PathLike) -> None:
+def load_weights(model: NavigationPolicy, state: dict[str, Any], path: str | os.PathLike) -> None:
     """Copy the checkpoint's weights into ``model``; a model of other sizes raises VpnavError."""
     saved = state["config"].model
     if asdict(saved) != asdict(model.cfg):
@@ -81,15 +82,16 @@ def load_weights(model: VPNet, state: dict[str, Any], path: str | os.PathLike) -
         raise VpnavError(f"checkpoint {path}: the weights do not fit the model ({first_line})") from None
 
 
-def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[VPNet, TrainConfig]:
-    """The VPNet of a checkpoint, in eval mode on ``device``, and the training config it was trained with."""
+def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[NavigationPolicy,
+                                                                                      TrainConfig]:
+    """The policy of a checkpoint, in eval mode on ``device``, and the training config it was trained with."""
     state = load_checkpoint(path, device="cpu")
     cfg: VPNetConfig = state["config"].model
-    model = VPNet(cfg)
+    model = build_policy(cfg)
     load_weights(model, state, path)
     return model.to(device).eval(), state["config"]
 
 
-def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> VPNet:
-    """The VPNet of a checkpoint (its own config), in eval mode on ``device``."""
+def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> NavigationPolicy:
+    """The policy of a checkpoint (its own config), in eval mode on ``device``."""
     return load_trained(path, device)[0]

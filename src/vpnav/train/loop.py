@@ -1,43 +1,12 @@
-"""VPNet training: behaviour cloning plus DAgger (paper Eq. 9-10) in one explicit loop, CleanRL style.
+"""Training a navigation policy (VPNet unless ``model.kind`` names another): behaviour cloning plus DAgger
+(paper Eq. 9-10) in one explicit loop, CleanRL style.
 
-Each iteration draws a batch of episodes (train, mixed with aug_in / aug_out at the configured ratios), draws
-its view-level augmentation (one prompt rotation per episode, a random initial heading), and runs two rollouts
-of every episode side by side in one environment, sharing the episode's encoded prompt:
-
-- BC (teacher forcing): the agent walks the reference path; at step t the label is the next reference
-  viewpoint, at its end stop.
-- DAgger: the agent moves by actions sampled from the policy; at every step the label is the environment's
-  pseudo label (the known node minimising d(current, n) + d(n, goal); stop once at the goal).
-
-Each step's loss is the cross-entropy of the fused logits against the label (optionally plus the global and
-local logits, DUET's ``loss_nav_3``, weighted by ``branch_loss_weight``); a rollout's loss is the sum over its
-steps (Eq. 9-10), averaged over episodes, and L = lambda L_BC + (1 - lambda) L_DAG. A label the model cannot
-choose (every seen node already visited, so the pseudo label is a visited one) is left out.
-
-The route reader (optional, ``model.route_tokens`` > 0) is taught with the drawn waypoints of each prompt
-(``PromptImage.points``): its loss, weighted by ``route_loss_weight``, is the cross-entropy of the start cell of
-every floor image and of each move (the next waypoint's cell, next floor or end) with its steps standing at the
-drawn waypoints moved by N(0, ``route_jitter``) px (teacher forcing), with Gaussian soft labels over the cells
-(sigma = one cell). The rollouts navigate with the route as the reader decodes it, as at inference.
-Route pretraining (``route_pretrain_iters`` > 0): the first iterations train only the prompt encoder and the
-route reader on the prompts of ``route_pretrain_batch`` episodes each (no rollout). Reading the arrows is what a
-model trained from scratch learns slowest, and a prompt costs far less than a rollout. With ``schedule=phases``
-the navigation layers, which route pretraining leaves untouched, warm up and decay on their own from the end of
-route pretraining while the prompt encoder and reader keep one decay over the run (log.csv's ``lr`` is the
-prompt encoder's).
-
-Run folder RUN: config.json, log.csv, curves.png, last.pt (every ``ckpt_every`` iterations, for --resume),
-best.pt (best SPL on val_unseen, greedy decoding, every ``val_every`` iterations).
-
-Reproducibility. Everything random derives from the seed: the data order (one permutation per pool and
-epoch, from (seed, pool, epoch)), each iteration's augmentation (from (seed, iteration)), each rank's action
-sampling (from (seed, iteration, rank)). A checkpoint stores the model, the optimiser, the schedule, how many
-episodes each pool has handed out, the torch / CUDA / Python random states of every rank (dropout) and the
-log, so a resumed run continues exactly as if it had not stopped.
-
-Several processes: the same code under ``torchrun`` (DistributedDataParallel over the module that computes an
-iteration's loss, so one forward and one backward per iteration; gloo on CPU, nccl on GPU). Every rank draws
-the same global batch and rolls out its own shard ``batch[rank::world]``; rank 0 validates and writes files.
+``train`` reads top to bottom: ``set_up`` (data, policy, optimiser and the ``RunState``, resumed from last.pt or
+freshly seeded), then per iteration ``run_iteration`` (a batch, its BC and DAgger rollouts in ``RolloutLoss``,
+one update), ``log_row``, ``validate_row`` and ``save_last``. The loop talks to the policy only through
+vpnav.models.policy. Run folder RUN: config.json, log.csv, curves.png, last.pt (for --resume), best.pt (best
+SPL on val_unseen). The recipe, the reproducibility rules and the DDP layout: docs/architecture.md, "Training
+and the policy interface".
 """
 
 from __future__ import annotations
@@ -49,8 +18,6 @@ import math
 import os
 import random
 import time
-from collections.abc import Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -62,26 +29,18 @@ import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from vpnav.agents.vpnet_agent import Navigator, VPNetAgent, prompt_tensors
+from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.data.episodes import Episode, load_episodes, validate_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
-from vpnav.data.prompts import ROTATIONS, DrawnPrompts, PromptImage
+from vpnav.data.prompts import ROTATIONS, DrawnPrompts
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
 from vpnav.fileio import atomic_path, write_json
-from vpnav.models.vpnet import (
-    MOVE_ARROW,
-    MOVE_END,
-    MOVE_NEXT_FLOOR,
-    RouteQueries,
-    RouteReader,
-    RouteReading,
-    VPNet,
-    load_pretrained_vit,
-)
+from vpnav.models.policy import IGNORE, ROUTE_READING, NavigationPolicy, build_policy, device_of
+from vpnav.models.precision import autocast_for
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences
 
@@ -89,9 +48,10 @@ POOLS = ("train", "aug_in", "aug_out")
 RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads",
                   "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
-LOG_COLUMNS = ("iteration", "loss", "loss_bc", "loss_dag", "loss_route", "train_sr", "lr", "val_sr", "val_spl",
-               "val_ne", "val_route", "elapsed_s")
-IGNORE = -100  # cross-entropy target of a step left out
+STATS = {"loss": 5, "loss_bc": 5, "loss_dag": 5, "loss_route": 5, "train_sr": 2}
+"""The statistics of every iteration (RolloutLoss's results), in the order the statistics window of a checkpoint
+holds them, with the digits log.csv rounds their means to."""
+LOG_COLUMNS = ("iteration", *STATS, "lr", "val_sr", "val_spl", "val_ne", "val_route", "elapsed_s")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -210,176 +170,98 @@ def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: 
     return Batch(episodes, [int(r) for r in rotations])
 
 
-@dataclass
-class RouteSupervision:
-    """Teacher forcing and targets of the route reader for a batch of episodes (see ``route_supervision``)."""
-
-    queries: RouteQueries
-    moves: Tensor  # (B, R) long: cell of waypoint r + 1, C = next floor image, C + 1 = end; IGNORE past the end
-    starts: Tensor  # (B, K) long: cell of the first waypoint of each floor image; IGNORE for padding images
-
-
-def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader,
-                      device: torch.device | str = "cpu", jitter: float = 0.0,
-                      rng: np.random.Generator | None = None) -> RouteSupervision:
-    """The route reader's teacher forcing and targets from the waypoints drawn on each episode's prompt images
-    (their ``points``, rescaled to the model's image size). ``jitter`` > 0 moves every teacher-forced point by
-    N(0, jitter) px (drawn from ``rng``) while the targets stay the drawn waypoints: decoding stands at points
-    a few pixels off the drawing (its own earlier guesses), and a reader taught only at exact points drifts."""
-    R, size, C = reader.moves, reader.size, reader.num_cells
-    B, K = len(prompts), max(len(p) for p in prompts)
-    image, xy = np.zeros((B, R), np.int64), np.zeros((B, R, 2), np.float32)
-    valid = np.zeros((B, R), bool)
-    next_xy, kind = np.zeros((B, R, 2), np.float32), np.full((B, R), IGNORE, np.int64)
-    start_xy, has_start = np.zeros((B, K, 2), np.float32), np.zeros((B, K), bool)
-    for b, episode in enumerate(prompts):
-        waypoints: list[tuple[int, np.ndarray]] = []
-        for k, prompt in enumerate(episode):
-            if prompt.points is None:
-                raise VpnavError("the route reader learns from drawn prompts (they know their waypoints); prompts "
-                                 "read back from PNG files do not")
-            points = (np.asarray(prompt.points, np.float64) + 0.5) * (size / prompt.image.shape[1]) - 0.5
-            waypoints += [(k, point) for point in points]
-            start_xy[b, k], has_start[b, k] = points[0], True
-        for r in range(min(len(waypoints), R)):
-            (k, point), valid[b, r] = waypoints[r], True
-            image[b, r], xy[b, r] = k, point
-            if r + 1 == len(waypoints):
-                kind[b, r] = C + 1
-            elif waypoints[r + 1][0] != k:
-                kind[b, r] = C
-            else:
-                kind[b, r], next_xy[b, r] = 0, waypoints[r + 1][1]
-    if jitter > 0:
-        rng = rng if rng is not None else np.random.default_rng(0)
-        xy = np.clip(xy + rng.normal(0.0, jitter, xy.shape), 0, size - 1).astype(np.float32)
-    cells = reader.cell_of(torch.from_numpy(next_xy).to(device))
-    kind_t = torch.from_numpy(kind).to(device)
-    moves = torch.where(kind_t == 0, cells, kind_t)
-    starts = torch.where(torch.from_numpy(has_start).to(device), reader.cell_of(torch.from_numpy(start_xy).to(device)),
-                         IGNORE)
-    queries = RouteQueries(torch.from_numpy(image).to(device), torch.from_numpy(xy).to(device),
-                           torch.from_numpy(valid).to(device))
-    return RouteSupervision(queries, moves, starts)
-
-
-def soft_cell_loss(logits: Tensor, targets: Tensor, cell_xy: Tensor, sigma: float) -> Tensor:
-    """Cross-entropy of logits (M, C + extra) against targets (M,): a cell target spreads over the cells as a
-    Gaussian of ``sigma`` px around its centre, an extra class (>= C) is one-hot; IGNORE targets are left out."""
-    keep = targets != IGNORE
-    logits, targets = logits[keep].float(), targets[keep]
-    C = cell_xy.shape[0]
-    is_cell = targets < C
-    d2 = (cell_xy[targets.clamp(max=C - 1)][:, None] - cell_xy[None]).square().sum(-1)  # (M, C)
-    spread = torch.exp(-d2 / (2.0 * sigma ** 2))
-    spread = F.pad(spread / spread.sum(-1, keepdim=True), (0, logits.shape[1] - C))
-    soft = torch.where(is_cell[:, None], spread, F.one_hot(targets, logits.shape[1]).float())
-    return -(soft * logits.log_softmax(-1)).sum(-1).mean()
-
-
-def route_loss(reading: RouteReading, supervision: RouteSupervision, reader: RouteReader) -> Tensor:
-    """The route reader's loss: soft-cell cross-entropy of every move and of every floor image's start (the
-    start head's and, with ``route_refine_start``, the refined one)."""
-    sigma = float(reader.cell_xy[1, 0] - reader.cell_xy[0, 0])  # one cell
-    starts = supervision.starts.flatten()
-    loss = soft_cell_loss(reading.move_logits.flatten(0, 1), supervision.moves.flatten(), reader.cell_xy, sigma)
-    loss = loss + soft_cell_loss(reading.start_logits.flatten(0, 1), starts, reader.cell_xy, sigma)
-    if reading.refined_start_logits is not None:
-        loss = loss + soft_cell_loss(reading.refined_start_logits.flatten(0, 1), starts, reader.cell_xy, sigma)
-    return loss
-
-
-def route_pretrain_loss(model: VPNet, env: DiscreteEnv, batch: Batch, jitter: float = 0.0,
-                        rng: np.random.Generator | None = None) -> dict[str, Tensor]:
-    """A route-pretraining iteration's loss (see the module docstring): prompts only, no rollout."""
-    device = model.stop_node.device
-    prompts = [env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
-    images, floor_mask = prompt_tensors(prompts, model.cfg.image_size, device)
-    supervision = route_supervision(prompts, model.route_reader, device, jitter, rng)
-    reading = model.read_route(images, floor_mask, supervision.queries)
-    loss = route_loss(reading, supervision, model.route_reader)
-    absent = loss.new_tensor(math.nan).detach()
-    return {"loss": loss, "loss_bc": absent, "loss_dag": absent, "loss_route": loss.detach(), "train_sr": absent}
-
-
 # --------------------------------------------------------------------------------------------------------------
-# One iteration's loss: BC and DAgger rollouts
+# One iteration's loss: BC and DAgger rollouts, or prompt-only pretraining
 # --------------------------------------------------------------------------------------------------------------
 
 
 class RolloutLoss(nn.Module):
-    """The forward pass of one iteration: rollouts of a batch in the environment -> losses (see module doc).
+    """The forward pass of one iteration: rollouts of a batch in the environment -> losses by name (the STATS).
 
-    Wrapping this module (not VPNet) in DistributedDataParallel gives one forward and one backward per
+    Wrapping this module (not the policy) in DistributedDataParallel gives one forward and one backward per
     iteration, however many steps the rollouts take.
     """
 
-    def __init__(self, vpnet: VPNet, env: DiscreteEnv, branch_loss_weight: float = 0.0,
+    def __init__(self, policy: NavigationPolicy, env: DiscreteEnv, branch_loss_weight: float = 0.0,
                  route_loss_weight: float = 0.0, route_jitter: float = 0.0):
         super().__init__()
-        self.vpnet = vpnet
+        self.policy = policy
         self.env = env
         self.branch_loss_weight = branch_loss_weight
-        self.route_loss_weight = route_loss_weight
+        self.auxiliary_weights = {ROUTE_READING: route_loss_weight}  # the config's weight of each auxiliary task
         self.route_jitter = route_jitter
 
     def forward(self, batch: Batch, bc_weight: float, generator: torch.Generator,
                 prompts_only: bool = False) -> dict[str, Tensor]:
-        # The route reader's jitter draws from the iteration's generator (only models with a reader draw).
-        jitter_rng = None if self.vpnet.route_reader is None else np.random.default_rng(
-            int(torch.randint(2 ** 62, (1,), generator=generator)))
         if prompts_only:
-            return route_pretrain_loss(self.vpnet, self.env, batch, self.route_jitter, jitter_rng)
+            return self.pretraining_loss(batch, generator)
+        return self.rollout_loss(batch, bc_weight, generator)
+
+    def pretraining_loss(self, batch: Batch, generator: torch.Generator) -> dict[str, Tensor]:
+        """A route-pretraining iteration's loss: the auxiliary tasks' losses from the batch's prompts alone."""
+        prompts = [self.env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
+        supervision = self.policy.auxiliary_supervision(prompts, self.route_jitter, generator)
+        auxiliary = self.policy.pretraining_losses(prompts, supervision)
+        loss = functools.reduce(torch.add, auxiliary.values())
+        absent = loss.new_tensor(math.nan).detach()
+        return {"loss": loss, "loss_bc": absent, "loss_dag": absent, **self._auxiliary_stats(auxiliary, absent),
+                "train_sr": absent}
+
+    def rollout_loss(self, batch: Batch, bc_weight: float, generator: torch.Generator) -> dict[str, Tensor]:
+        """The iteration's loss L = lambda L_BC + (1 - lambda) L_DAG (lambda = ``bc_weight``) plus the weighted
+        auxiliary losses, from a teacher-forced and a sampled rollout of every episode side by side."""
         B = len(batch.episodes)
         modes = (["bc"] if bc_weight > 0 else []) + (["dag"] if bc_weight < 1 else [])
         copies = len(modes)
         env = self.env
         observations = env.reset(batch.episodes * copies, prompt_rotations=batch.rotations * copies)
-        device = self.vpnet.stop_node.device
-        navigator = Navigator(self.vpnet, device)
-        supervision = None
-        if self.vpnet.route_reader is not None:  # its loss: teacher-forced at the drawn waypoints of the prompts
-            supervision = route_supervision([obs.prompts for obs in observations[:B]], self.vpnet.route_reader, device,
-                                            self.route_jitter, jitter_rng)
-        navigator.start(observations, copies=copies, route_queries=supervision and supervision.queries)
+        device = device_of(self.policy)
+        # The auxiliary tasks learn from the prompts as drawn (their waypoints), the first copy's.
+        supervision = self.policy.auxiliary_supervision([obs.prompts for obs in observations[:B]],
+                                                        self.route_jitter, generator)
+        context = self.policy.start(observations, copies=copies, supervision=supervision)
         slot_loss = torch.zeros(B * copies, device=device)
         teacher = [k < B and modes[0] == "bc" for k in range(B * copies)]
         active = list(range(B * copies))
         while active:
-            out = navigator.step(observations, active)
+            scores = self.policy.step(context, observations, active)
             labels = [self._label(i, observations[i].step, teacher[i]) for i in active]
-            targets = torch.tensor([navigator.memories[i].logit_index(v) for i, v in zip(active, labels, strict=True)],
-                                   device=device)
-            choosable = torch.isfinite(out.fused_logits.gather(1, targets[:, None])).squeeze(1)
+            indices = [context.logit_index(i, label) for i, label in zip(active, labels, strict=True)]
+            targets = torch.tensor([IGNORE if k is None else k for k in indices], device=device)
+            known = targets != IGNORE
+            choosable = known & torch.isfinite(scores.logits.gather(1, targets.clamp(min=0)[:, None])).squeeze(1)
             targets = torch.where(choosable, targets, IGNORE)
-            step_loss = F.cross_entropy(out.fused_logits.float(), targets, ignore_index=IGNORE, reduction="none")
+            step_loss = F.cross_entropy(scores.logits.float(), targets, ignore_index=IGNORE, reduction="none")
             if self.branch_loss_weight > 0:
-                for logits in (out.global_logits, out.local_logits):
+                for logits in scores.branch_logits:
                     step_loss = step_loss + self.branch_loss_weight * F.cross_entropy(
                         logits.float(), targets, ignore_index=IGNORE, reduction="none")
             slot_loss = slot_loss.index_add(0, torch.tensor(active, device=device), step_loss)
-            probs = out.fused_logits.detach().float().softmax(-1).cpu()
+            probs = scores.logits.detach().float().softmax(-1).cpu()
             sampled = torch.multinomial(probs, 1, generator=generator).squeeze(1).tolist()
             actions: list[Action | None] = [None] * len(observations)
             for r, i in enumerate(active):
                 actions[i] = (Action.stop() if labels[r] is None else Action.move(labels[r])) if teacher[i] \
-                    else navigator.action(i, sampled[r])
+                    else context.action(i, sampled[r])
             observations, _, _ = env.step(actions)
             active = [i for i, obs in enumerate(observations) if not obs.done]
         losses = {mode: slot_loss[k * B:(k + 1) * B].sum() / B for k, mode in enumerate(modes)}
         loss = sum(weight * losses[mode] for mode, weight in (("bc", bc_weight), ("dag", 1.0 - bc_weight))
                    if mode in losses)
         absent = slot_loss.new_tensor(math.nan)  # a loss this iteration did not compute (logged as empty)
-        reading = absent
-        if self.route_loss_weight > 0:
-            reading = route_loss(navigator.prompt.route_taught.select(torch.arange(B, device=device)), supervision,
-                                 self.vpnet.route_reader)  # the first copy's prompts
-            loss = loss + self.route_loss_weight * reading
+        weighted = {task: weight for task, weight in self.auxiliary_weights.items() if weight > 0}
+        auxiliary = self.policy.auxiliary_losses(context, supervision) if weighted else {}
+        for task, weight in weighted.items():
+            loss = loss + weight * auxiliary[task]
         explored = [i for i in range(B * copies) if not teacher[i]]
         success = [env.distance_to_goal(i) < THRESHOLD for i in explored]
         return {"loss": loss, "loss_bc": losses.get("bc", absent).detach(),
-                "loss_dag": losses.get("dag", absent).detach(), "loss_route": reading.detach(),
+                "loss_dag": losses.get("dag", absent).detach(), **self._auxiliary_stats(auxiliary, absent),
                 "train_sr": torch.tensor(100.0 * float(np.mean(success)) if success else math.nan, device=device)}
+
+    def _auxiliary_stats(self, auxiliary: dict[str, Tensor], absent: Tensor) -> dict[str, Tensor]:
+        """loss_<task> of every auxiliary task the config weighs (absent when not computed)."""
+        return {f"loss_{task}": auxiliary.get(task, absent).detach() for task in self.auxiliary_weights}
 
     def _label(self, i: int, step: int, teacher: bool) -> str | None:
         """The supervised action of slot i at its step: the next reference viewpoint (BC) or the pseudo label."""
@@ -402,53 +284,41 @@ def validation_episodes(episodes: list[Episode], count: int, seed: int) -> list[
     return [episodes[k] for k in chosen]
 
 
-def validate(model: VPNet, data: TrainData, episodes: list[Episode], cfg: TrainConfig, device: torch.device,
-             batch: int = 32) -> dict[str, float]:
-    """Greedy VPNet on ``episodes`` (their own headings, unrotated prompts): the averaged R2R metrics."""
+def validate(policy: NavigationPolicy, data: TrainData, episodes: list[Episode], cfg: TrainConfig,
+             device: torch.device, batch: int = 32) -> dict[str, float]:
+    """The greedy policy on ``episodes`` (their own headings, unrotated prompts): the averaged R2R metrics."""
     prompts = DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size)
     env = DiscreteEnv(data.graphs, data.features, prompts, max_steps=cfg.max_steps, compass=cfg.compass,
                       seed=cfg.seed)
-    was_training = model.training
-    agent = VPNetAgent(model, device)
+    was_training = policy.training
+    agent = VPNetAgent(policy)
     try:
         with autocast_for(device, cfg.amp):
             predictions = run_agent(env, agent, episodes, batch, desc="validation")
     finally:
-        model.train(was_training)
+        policy.train(was_training)
     return score(episodes, predictions, data.graphs).averages
 
 
-def route_reading_accuracy(model: VPNet, data: TrainData, episodes: list[Episode], cfg: TrainConfig,
-                           device: torch.device, batch: int = 64) -> float:
-    """Percent of the moves of ``episodes``' drawn routes (unrotated prompts) that the route reader decodes right:
-    the kind (arrow, next floor image, end) and, for an arrow, a direction within 22.5 degrees of the drawn one."""
-    reader = model.route_reader
+def auxiliary_accuracy(policy: NavigationPolicy, data: TrainData, episodes: list[Episode], cfg: TrainConfig,
+                       device: torch.device, batch: int = 64) -> dict[str, float]:
+    """Per auxiliary task of the policy, the percentage of what ``episodes``' drawn prompts (unrotated) ask that
+    it gets right (ROUTE_READING: the moves of the drawn routes the route reader decodes right)."""
     source = DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size)
-    right = total = 0
-    was_training = model.training
-    model.eval()
+    counts: dict[str, tuple[int, int]] = {}
+    was_training = policy.training
+    policy.eval()
     try:
         for first in range(0, len(episodes), batch):
             prompts = [source.get(e) for e in episodes[first:first + batch]]
-            images, floor_mask = prompt_tensors(prompts, cfg.model.image_size, device)
             with torch.no_grad(), autocast_for(device, cfg.amp):
-                read = model.encode_prompts(images, floor_mask).route.moves.float().cpu()  # (B, R, 3)
-            truth = route_supervision(prompts, reader)
-            C, R = reader.num_cells, reader.moves
-            for b, r in zip(*np.nonzero(truth.queries.valid.numpy()), strict=True):
-                target = int(truth.moves[b, r])
-                kind = MOVE_END if target == C + 1 else MOVE_NEXT_FLOOR if target == C else MOVE_ARROW
-                if kind == MOVE_ARROW and r + 1 >= R:
-                    continue  # the route goes on past the reader's last move: no drawn end point to compare
-                good = int(read[b, r, 0]) == kind
-                if good and kind == MOVE_ARROW:
-                    drawn = truth.queries.xy[b, r + 1] - truth.queries.xy[b, r]
-                    turn = torch.atan2(drawn[0] * read[b, r, 2] - drawn[1] * read[b, r, 1], drawn @ read[b, r, 1:])
-                    good = abs(float(turn)) < math.pi / 8
-                right, total = right + good, total + 1
+                scored = policy.auxiliary_accuracy(prompts)
+            for task, (right, total) in scored.items():
+                before = counts.get(task, (0, 0))
+                counts[task] = (before[0] + right, before[1] + total)
     finally:
-        model.train(was_training)
-    return 100.0 * right / max(total, 1)
+        policy.train(was_training)
+    return {task: 100.0 * right / max(total, 1) for task, (right, total) in counts.items()}
 
 
 def write_log(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -521,22 +391,6 @@ def setup_distributed(device: str | None) -> Distributed:
     return Distributed(rank, world, target)
 
 
-def bf16_is_fast(device: torch.device) -> bool:
-    """Whether bf16 matrix products beat fp32 on ``device``: GPUs, and CPUs with AMX tiles (several times faster
-    there); elsewhere bf16 would only add conversions."""
-    if device.type == "cuda":
-        return True
-    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    return bool(probe is not None and probe())
-
-
-def autocast_for(device: torch.device, amp: bool):
-    """bf16 autocast when enabled and fast on ``device`` (see bf16_is_fast); otherwise full precision."""
-    if amp and bf16_is_fast(device):
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return nullcontext()
-
-
 def _rounded(value: float, digits: int) -> float | None:
     """A logged number; None (an empty CSV cell) for NaN, a quantity the iterations did not measure."""
     return None if math.isnan(value) else round(value, digits)
@@ -576,23 +430,29 @@ def _mean_across_ranks(values: Tensor, world: int) -> Tensor:
     return values
 
 
-PROMPT_SIDE = ("vit.", "floor_order.", "route_reader.")  # parameter names of the prompt encoder and route reader
+# --------------------------------------------------------------------------------------------------------------
+# The optimiser and its learning-rate schedule
+# --------------------------------------------------------------------------------------------------------------
 
 
-def make_optimizer(model: VPNet, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+def make_optimizer(policy: NavigationPolicy, cfg: TrainConfig
+                   ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
     """AdamW with weight decay on matrices only (the fused kernel: 15 % faster than the default for `paper` on a
     CPU), and the learning-rate schedule: warm-up, then constant or cosine decay to 0 over the run. With
-    ``phases`` the prompt encoder and route reader decay over the whole run, while the navigation layers, which
-    route pretraining leaves untouched, get their own warm-up and cosine from the end of route pretraining."""
-    named = list(model.named_parameters())
+    ``phases`` the policy's parameter groups that prompt-only pretraining trains (VPNet: the prompt encoder and
+    route reader) decay over the whole run, while the others, which it leaves untouched, get their own warm-up
+    and cosine from the end of route pretraining."""
+    if cfg.schedule == "phases":
+        sides = [(group.params, 0 if group.learns_in_pretraining else cfg.route_pretrain_iters)
+                 for group in policy.parameter_groups()]
+    else:
+        sides = [(list(policy.parameters()), 0)]
     groups: list[dict[str, Any]] = []
     schedules = []
-    for side in ("prompt", "navigation") if cfg.schedule == "phases" else ("all",):
-        mine = [p for n, p in named if side == "all" or (side == "prompt") == n.startswith(PROMPT_SIDE)]
-        begin = cfg.route_pretrain_iters if side == "navigation" else 0
+    for params, begin in sides:
         for decayed in (True, False):
-            params = [p for p in mine if (p.dim() >= 2) == decayed]
-            groups.append({"params": params, "weight_decay": cfg.weight_decay if decayed else 0.0})
+            chosen = [p for p in params if (p.dim() >= 2) == decayed]
+            groups.append({"params": chosen, "weight_decay": cfg.weight_decay if decayed else 0.0})
             schedules.append(functools.partial(_lr_factor, cfg, begin))
     optimizer = torch.optim.AdamW(groups, lr=cfg.lr, fused=True)
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedules)
@@ -612,13 +472,74 @@ def _lr_factor(cfg: TrainConfig, begin: int, step: int) -> float:
 
 
 # --------------------------------------------------------------------------------------------------------------
-# The loop
+# The loop: set-up, one iteration, log, validation, checkpoint
 # --------------------------------------------------------------------------------------------------------------
 
 
 @dataclass
+class RunState:
+    """What a run carries from one iteration to the next: the policy, its optimiser and schedule, the data
+    position, the log, the best validation and the statistics since the last log row. ``state_dict`` is what
+    last.pt holds of it (every rank's random states included) and ``load_state_dict`` continues from that exactly.
+    """
+
+    policy: NavigationPolicy
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    sampler: EpisodeSampler
+    ddp: Distributed  # this process's place in the run (not saved)
+    iteration: int = 0  # iterations done
+    history: list[dict[str, Any]] = field(default_factory=list)  # the log rows
+    best: dict[str, Any] = field(default_factory=lambda: {"spl": -1.0, "sr": None, "iteration": None})  # best.pt's
+    window: list[Tensor] = field(default_factory=list)  # each iteration's STATS since the last log row
+    elapsed_before: float = 0.0  # seconds the run's earlier sessions trained
+    clock: float = field(default_factory=time.perf_counter)  # when this session's iterations began
+
+    def elapsed_s(self) -> float:
+        return self.elapsed_before + time.perf_counter() - self.clock
+
+    def state_dict(self) -> dict[str, Any]:
+        """The fields of last.pt besides the config. Every rank calls it: it gathers their random states and
+        statistics windows."""
+        rng = _gather(_rng_state(self.ddp.device), self.ddp.world)
+        windows = _gather(self.window, self.ddp.world)
+        return {"model": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "iteration": self.iteration,
+                "data": self.sampler.state_dict(), "rng": rng, "history": self.history, "best": self.best,
+                "window": windows, "elapsed_s": self.elapsed_s()}
+
+    def load_state_dict(self, state: dict[str, Any], path: str | os.PathLike) -> None:
+        """Continue from a checkpoint read from ``path`` (a run of as many or of one process)."""
+        load_weights(self.policy, state, path)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.sampler.load_state_dict(state["data"])
+        self.history, self.best, self.iteration = list(state["history"]), dict(state["best"]), int(state["iteration"])
+        self.elapsed_before = float(state["elapsed_s"])
+        rank, world = self.ddp.rank, self.ddp.world
+        windows, ranks = state["window"], state["rng"]
+        self.window = list(windows[rank] if len(windows) == world else windows[0])
+        _set_rng_state(ranks[rank] if len(ranks) == world else ranks[0], self.ddp.device)
+
+
+@dataclass
+class Session:
+    """One training session (``set_up`` builds it): the config, the run folder, this process's place, the data,
+    the loss module (in DistributedDataParallel with several processes), the validation episodes and the run
+    state."""
+
+    cfg: TrainConfig
+    out: Path
+    ddp: Distributed
+    data: TrainData
+    loss: nn.Module
+    val_episodes: list[Episode]
+    state: RunState
+
+
+@dataclass
 class TrainResult:
-    model: VPNet  # the trained model (this rank's copy)
+    model: NavigationPolicy  # the trained policy (this rank's copy)
     iteration: int  # iterations done
     history: list[dict[str, Any]]  # the log rows
     best: dict[str, Any]  # {"spl", "sr", "iteration"} of best.pt (spl -1 before any validation)
@@ -640,14 +561,10 @@ def resume_config(out: str | os.PathLike, overrides: list[str] = (), iters: int 
     return cfg
 
 
-def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
-          device: str | None = None, stop_after: int | None = None, progress: bool = True) -> TrainResult:
-    """Train VPNet on the dataset in ``data_dir``, writing the run folder ``out`` (see the module docstring).
-
-    ``resume`` continues from out/last.pt (``cfg`` may differ from the saved config only in RESUMABLE_KEYS).
-    ``stop_after`` ends the session after that iteration (writing last.pt), as an interruption would.
-    ``cfg.model.view_feature_dim`` is set to the dataset's feature dimension.
-    """
+def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
+           device: str | None = None) -> Session:
+    """Everything a session needs: the process group, the data, the policy, its optimiser and the run state,
+    resumed from out/last.pt (``resume``) or seeded afresh; writes out/config.json."""
     cfg.validate()
     out = Path(out)
     ddp = setup_distributed(device)
@@ -656,121 +573,162 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
     data = load_train_data(data_dir, cfg)
     if cfg.model.view_feature_dim != data.feature_dim:
         cfg = replace(cfg, model=replace(cfg.model, view_feature_dim=data.feature_dim))
-    last_path, best_path = out / "last.pt", out / "best.pt"
-    state: dict[str, Any] | None = None
+    last_path = out / "last.pt"
+    checkpoint: dict[str, Any] | None = None
     if resume:
-        state = load_checkpoint(last_path)
-        check_config(state, cfg, last_path, may_differ=RESUMABLE_KEYS)
+        checkpoint = load_checkpoint(last_path)
+        check_config(checkpoint, cfg, last_path, may_differ=RESUMABLE_KEYS)
     elif last_path.exists():
         raise VpnavError(f"{out} already holds a run (last.pt): pass --resume to continue it or choose a new --out")
 
-    model = VPNet(cfg.model, seed=cfg.seed)
-    if cfg.prompt_weights and state is None:
-        load_pretrained_vit(model, cfg.prompt_weights)
-    model = model.to(ddp.device).train()
-    optimizer, scheduler = make_optimizer(model, cfg)
+    policy = build_policy(cfg.model, seed=cfg.seed, pretrained=cfg.prompt_weights if checkpoint is None else None)
+    _check_auxiliary_tasks(cfg, policy)
+    policy = policy.to(ddp.device).train()
+    optimizer, scheduler = make_optimizer(policy, cfg)
     sampler = EpisodeSampler(data.pools, {"train": 1.0 - cfg.aug_in_ratio - cfg.aug_out_ratio,
                                           "aug_in": cfg.aug_in_ratio, "aug_out": cfg.aug_out_ratio}, cfg.seed)
-    history: list[dict[str, Any]] = []
-    window: list[Tensor] = []  # per-iteration statistics since the last log row
-    best: dict[str, Any] = {"spl": -1.0, "sr": None, "iteration": None}
-    start, elapsed_before = 0, 0.0
-    if state is not None:
-        load_weights(model, state, last_path)
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        sampler.load_state_dict(state["data"])
-        history, best, start = list(state["history"]), dict(state["best"]), int(state["iteration"])
-        elapsed_before = float(state["elapsed_s"])
-        windows = state["window"]
-        window = list(windows[ddp.rank] if len(windows) == ddp.world else windows[0])
-        ranks = state["rng"]
-        _set_rng_state(ranks[ddp.rank] if len(ranks) == ddp.world else ranks[0], ddp.device)
+    state = RunState(policy, optimizer, scheduler, sampler, ddp)
+    if checkpoint is not None:
+        state.load_state_dict(checkpoint, last_path)
     else:
         torch.manual_seed(_seed_of(cfg.seed, ddp.rank))  # dropout draws from torch's generator
         random.seed(_seed_of(cfg.seed, ddp.rank, 1))
 
     env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size),
                       max_steps=cfg.max_steps, compass=cfg.compass, seed=cfg.seed)
-    rollout: nn.Module = RolloutLoss(model, env, cfg.branch_loss_weight, cfg.route_loss_weight, cfg.route_jitter)
+    loss: nn.Module = RolloutLoss(policy, env, cfg.branch_loss_weight, cfg.route_loss_weight, cfg.route_jitter)
     if ddp.world > 1:
         # Iterations that leave parameters without a gradient: route pretraining (no navigation layers), and
-        # rollouts of a model whose route head has no loss.
-        unused = cfg.route_pretrain_iters > 0 or (cfg.model.route_tokens > 0 and cfg.route_loss_weight == 0)
-        rollout = nn.parallel.DistributedDataParallel(
-            rollout, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None,
+        # rollouts of a policy whose route reading has no loss.
+        unused = cfg.route_pretrain_iters > 0 or (ROUTE_READING in policy.auxiliary_tasks
+                                                  and cfg.route_loss_weight == 0)
+        loss = nn.parallel.DistributedDataParallel(
+            loss, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None,
             find_unused_parameters=unused)
     val_episodes = validation_episodes(data.val, cfg.val_episodes, cfg.seed)
     if ddp.main:
         write_json(out / "config.json", cfg.to_dict(), indent=1)
+    return Session(cfg, out, ddp, data, loss, val_episodes, state)
 
+
+def _check_auxiliary_tasks(cfg: TrainConfig, policy: NavigationPolicy) -> None:
+    """A VpnavError when the config trains an auxiliary task the policy does not have."""
+    if (cfg.route_loss_weight > 0 or cfg.route_pretrain_iters > 0) and ROUTE_READING not in policy.auxiliary_tasks:
+        raise VpnavError(f"the {cfg.model.kind} policy does not read the drawn route: set route_loss_weight=0 and "
+                         f"route_pretrain_iters=0")
+
+
+def run_iteration(session: Session, iteration: int) -> dict[str, float]:
+    """Iteration ``iteration`` (from 0): its batch (the same on every rank, each rolling out its shard), the
+    forward pass (rollouts, or prompts only while route pretraining), the backward pass and the update. Returns
+    its statistics by name (also kept in the run state's window for the next log row)."""
+    cfg, state, ddp = session.cfg, session.state, session.ddp
+    pretraining = iteration < cfg.route_pretrain_iters
+    batch = (draw_batch(state.sampler, cfg, iteration, cfg.route_pretrain_batch, cfg.route_pretrain_rotation)
+             if pretraining else draw_batch(state.sampler, cfg, iteration))
+    batch = batch.shard(ddp.rank, ddp.world)
+    generator = torch.Generator().manual_seed(_seed_of(cfg.seed, iteration, ddp.rank))  # action sampling
+    bc_weight = 1.0 if iteration < cfg.bc_only_iters else cfg.bc_weight
+    state.optimizer.zero_grad(set_to_none=True)  # before the forward pass: the old gradients never meet activations
+    with autocast_for(ddp.device, cfg.amp):
+        result = session.loss(batch, bc_weight, generator, prompts_only=pretraining)
+    result["loss"].backward()
+    if cfg.grad_clip > 0:
+        nn.utils.clip_grad_norm_(state.policy.parameters(), cfg.grad_clip)
+    state.optimizer.step()
+    state.scheduler.step()
+    stats = torch.stack([result[name].detach().float() for name in STATS])
+    state.window.append(stats)
+    state.iteration = iteration + 1
+    return dict(zip(STATS, stats.tolist(), strict=True))
+
+
+def log_row(session: Session) -> dict[str, Any]:
+    """The log row of the iterations since the last row: their mean statistics (over the ranks too), the
+    learning rate (the first parameter group's) and the elapsed time; the validation columns empty."""
+    state = session.state
+    means = _mean_across_ranks(torch.stack(state.window).nanmean(0), session.ddp.world).tolist()
+    state.window = []
+    row: dict[str, Any] = dict.fromkeys(LOG_COLUMNS)
+    row["iteration"] = state.iteration
+    for (name, digits), mean in zip(STATS.items(), means, strict=True):
+        row[name] = _rounded(mean, digits)
+    row["lr"] = state.scheduler.get_last_lr()[0]
+    row["elapsed_s"] = round(state.elapsed_s(), 1)
+    return row
+
+
+def validate_row(session: Session, row: dict[str, Any]) -> None:
+    """Validation when due (every ``val_every`` iterations and at the end; rank 0 runs it): the policy's
+    auxiliary tasks from the start, greedy navigation once route pretraining is over (or at the end); best.pt
+    when the SPL is the best so far. Fills the row's validation columns."""
+    cfg, state, ddp = session.cfg, session.state, session.ddp
+    done = state.iteration
+    if not (done % cfg.val_every == 0 or done == cfg.iters):
+        return
+    if ddp.main and state.policy.auxiliary_tasks:
+        accuracy = auxiliary_accuracy(state.policy, session.data, session.val_episodes, cfg, ddp.device)
+        row.update({f"val_{task}": round(value, 2) for task, value in accuracy.items()})
+    if done <= cfg.route_pretrain_iters and done != cfg.iters:
+        return
+    if ddp.main:
+        metrics = validate(state.policy, session.data, session.val_episodes, cfg, ddp.device)
+        row.update(val_sr=round(metrics["SR"], 2), val_spl=round(metrics["SPL"], 2), val_ne=round(metrics["NE"], 3))
+        if metrics["SPL"] > state.best["spl"]:
+            state.best = {"spl": metrics["SPL"], "sr": metrics["SR"], "iteration": done}
+            save_checkpoint(session.out / "best.pt", {"config": cfg.to_dict(), "model": state.policy.state_dict(),
+                                                      "iteration": done, "val": metrics})
+    if ddp.world > 1:
+        dist.barrier()
+
+
+def write_logs(session: Session, row: dict[str, Any]) -> None:
+    """Add the row to the history; rank 0 rewrites log.csv, and curves.png after a validation."""
+    session.state.history.append(row)
+    if session.ddp.main:
+        write_log(session.out / "log.csv", session.state.history)
+        if any(row[column] is not None for column in LOG_COLUMNS if column.startswith("val_")):
+            write_curves(session.out / "curves.png", session.state.history)
+
+
+def save_last(session: Session) -> None:
+    """RUN/last.pt: the config and the run state (every rank takes part)."""
+    snapshot = session.state.state_dict()
+    if session.ddp.main:
+        save_checkpoint(session.out / "last.pt", {"config": session.cfg.to_dict(), **snapshot})
+    if session.ddp.world > 1:
+        dist.barrier()
+
+
+def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
+          device: str | None = None, stop_after: int | None = None, progress: bool = True) -> TrainResult:
+    """Train the policy ``cfg.model`` names on the dataset in ``data_dir``, writing the run folder ``out``.
+
+    ``resume`` continues from out/last.pt (``cfg`` may differ from the saved config only in RESUMABLE_KEYS).
+    ``stop_after`` ends the session after that iteration (writing last.pt), as an interruption would.
+    ``cfg.model.view_feature_dim`` is set to the dataset's feature dimension.
+    """
+    session = set_up(cfg, data_dir, out, resume, device)
+    cfg, state = session.cfg, session.state
     end = cfg.iters if stop_after is None else min(cfg.iters, stop_after)
-    clock = time.perf_counter()
     losses: list[float] = []
-    latest = {"sr": best["sr"], "spl": None if best["iteration"] is None else best["spl"]}
-    bar = tqdm(total=cfg.iters, initial=start, desc="train", unit="it", disable=None if progress and ddp.main else True)
-    for iteration in range(start, end):
-        pretraining = iteration < cfg.route_pretrain_iters
-        batch = (draw_batch(sampler, cfg, iteration, cfg.route_pretrain_batch, cfg.route_pretrain_rotation)
-                 if pretraining else draw_batch(sampler, cfg, iteration))
-        batch = batch.shard(ddp.rank, ddp.world)
-        generator = torch.Generator().manual_seed(_seed_of(cfg.seed, iteration, ddp.rank))
-        bc_weight = 1.0 if iteration < cfg.bc_only_iters else cfg.bc_weight
-        optimizer.zero_grad(set_to_none=True)  # before the forward pass: the old gradients never meet activations
-        with autocast_for(ddp.device, cfg.amp):
-            result = rollout(batch, bc_weight, generator, prompts_only=pretraining)
-        result["loss"].backward()
-        if cfg.grad_clip > 0:
-            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        optimizer.step()
-        scheduler.step()
-        stats = torch.stack([result["loss"].detach().float(), result["loss_bc"].float(), result["loss_dag"].float(),
-                             result["loss_route"].float(), result["train_sr"].float()])
-        window.append(stats)
-        losses.append(float(stats[0]))
-        done = iteration + 1
+    latest = {"sr": state.best["sr"], "spl": None if state.best["iteration"] is None else state.best["spl"]}
+    bar = tqdm(total=cfg.iters, initial=state.iteration, desc="train", unit="it",
+               disable=None if progress and session.ddp.main else True)
+    state.clock = time.perf_counter()
+    for iteration in range(state.iteration, end):
+        stats = run_iteration(session, iteration)
+        losses.append(stats["loss"])
         bar.update()
-        bar.set_postfix(loss=f"{float(stats[0]):.3f}", val_sr=latest["sr"], val_spl=latest["spl"])
-
+        bar.set_postfix(loss=f"{stats['loss']:.3f}", val_sr=latest["sr"], val_spl=latest["spl"])
+        done = state.iteration
         if done % cfg.log_every == 0 or done % cfg.val_every == 0 or done == cfg.iters:
-            mean = _mean_across_ranks(torch.stack(window).nanmean(0), ddp.world).tolist()
-            window = []
-            row = {"iteration": done, "loss": _rounded(mean[0], 5), "loss_bc": _rounded(mean[1], 5),
-                   "loss_dag": _rounded(mean[2], 5), "loss_route": _rounded(mean[3], 5),
-                   "train_sr": _rounded(mean[4], 2),
-                   "lr": scheduler.get_last_lr()[0], "val_sr": None, "val_spl": None, "val_ne": None,
-                   "val_route": None, "elapsed_s": round(elapsed_before + time.perf_counter() - clock, 1)}
-            validating = done % cfg.val_every == 0 or done == cfg.iters
-            if validating and ddp.main and model.route_reader is not None:
-                row["val_route"] = round(route_reading_accuracy(model, data, val_episodes, cfg, ddp.device), 2)
-            if (validating and done > cfg.route_pretrain_iters) or done == cfg.iters:
-                if ddp.main:
-                    metrics = validate(model, data, val_episodes, cfg, ddp.device)
-                    row.update(val_sr=round(metrics["SR"], 2), val_spl=round(metrics["SPL"], 2),
-                               val_ne=round(metrics["NE"], 3))
-                    latest = {"sr": row["val_sr"], "spl": row["val_spl"]}
-                    if metrics["SPL"] > best["spl"]:
-                        best = {"spl": metrics["SPL"], "sr": metrics["SR"], "iteration": done}
-                        save_checkpoint(best_path, {"config": cfg.to_dict(), "model": model.state_dict(),
-                                                    "iteration": done, "val": metrics})
-                if ddp.world > 1:
-                    dist.barrier()
-            history.append(row)
-            if ddp.main:
-                write_log(out / "log.csv", history)
-                if row["val_sr"] is not None or row["val_route"] is not None:
-                    write_curves(out / "curves.png", history)
-
+            row = log_row(session)
+            validate_row(session, row)
+            if row["val_sr"] is not None:
+                latest = {"sr": row["val_sr"], "spl": row["val_spl"]}
+            write_logs(session, row)
         if done % cfg.ckpt_every == 0 or done == end:
-            rng_states = _gather(_rng_state(ddp.device), ddp.world)
-            windows = _gather(window, ddp.world)
-            if ddp.main:
-                save_checkpoint(last_path, {
-                    "config": cfg.to_dict(), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(), "iteration": done, "data": sampler.state_dict(),
-                    "rng": rng_states, "history": history, "best": best, "window": windows,
-                    "elapsed_s": elapsed_before + time.perf_counter() - clock})
-            if ddp.world > 1:
-                dist.barrier()
+            save_last(session)
     bar.close()
-    return TrainResult(model, max(start, end), history, best, losses, ddp.rank)
+    return TrainResult(state.policy, state.iteration, state.history, state.best, losses, session.ddp.rank)

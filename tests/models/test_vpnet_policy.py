@@ -1,0 +1,231 @@
+"""VPNet as a policy: the known graph it keeps, the node features and per-step inputs it builds, the policy
+interface the trainer and the agent use."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.sparse.csgraph import shortest_path
+
+from vpnav.agents.baselines import RandomAgent
+from vpnav.data.episodes import load_episodes
+from vpnav.data.features import FeatureStore
+from vpnav.data.maps import MapStore
+from vpnav.data.prompts import DrawnPrompts, PromptImage
+from vpnav.data.synth import SynthConfig, build_synth
+from vpnav.env.discrete import DiscreteEnv
+from vpnav.errors import VpnavError
+from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
+from vpnav.models.vpnet import VPNet, VPNetConfig
+from vpnav.models.vpnet_policy import (
+    STOP,
+    EpisodeGraph,
+    GraphMemory,
+    Navigator,
+    NodeFeatureBank,
+    VPNetPolicy,
+    collate_steps,
+    panorama_tokens,
+    prompt_tensors,
+)
+from vpnav.world.graph import GraphStore
+
+WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
+             episodes_per_scene={"train": 2, "val_seen": 2, "val_unseen": 6, "test": 0, "aug_in": 0, "aug_out": 0})
+TINY = VPNetConfig.preset("small", hidden=32, n_heads=2, dropout=0.0, image_size=32, prompt_layers=1, pano_layers=1,
+                          graph_layers=1, local_layers=1, view_feature_dim=152)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vpnet_policy") / "world"
+    build_synth(out, SynthConfig(**WORLD), workers=1)
+    return out
+
+
+def make_env(world, size: int = 32, **options) -> tuple[DiscreteEnv, list]:
+    graphs = GraphStore(world / "connectivity")
+    env = DiscreteEnv(graphs, FeatureStore(world / "features.h5"), DrawnPrompts(MapStore(world / "maps"), "e", size),
+                      **options)
+    return env, load_episodes(world / "R2R_val_unseen.json")
+
+
+def test_node_feature_bank_and_collate():
+    bank = NodeFeatureBank(hidden=2)
+    views = torch.tensor([[1.0, 0.0], [3.0, 0.0], [0.0, 6.0]])
+    bank.visit(0, views, torch.tensor([1, 2, -1]), num_nodes=3)  # node 0 visited, sees nodes 1 and 2
+    bank.visit(1, torch.tensor([[5.0, 5.0], [7.0, 1.0]]), torch.tensor([0, 2]), num_nodes=3)
+    feats = bank.features()
+    torch.testing.assert_close(feats[0], views.mean(0))  # visited: all its views, not the later partial view
+    torch.testing.assert_close(feats[1], torch.tensor([6.0, 3.0]))  # visited at the second visit
+    torch.testing.assert_close(feats[2], torch.tensor([5.0, 0.5]))  # mean of the partial views [3, 0], [7, 1]
+
+    graph = EpisodeGraph(node_feats=feats, node_step_ids=torch.tensor([1, 2, 0]),
+                         node_xyz=torch.tensor([[0.0, 0.0, 0.0], [0.0, 2.0, 0.0], [3.0, 2.0, 0.0]]),
+                         pair_dist=torch.tensor([[0.0, 2.0, 5.0], [2.0, 0.0, 3.0], [5.0, 3.0, 0.0]]), current=1,
+                         heading=0.0, view_embeds=torch.zeros(2, 2), view_nodes=torch.tensor([0, 2]))
+    step = collate_steps([graph, EpisodeGraph(feats[:1], torch.tensor([1]), torch.zeros(1, 3), torch.zeros(1, 1), 0,
+                                              0.0, torch.zeros(1, 2), torch.tensor([-1]))])
+    assert step.node_feats.shape == (2, 4, 2) and step.view_embeds.shape == (2, 2, 2)
+    assert step.node_mask.tolist() == [[True] * 4, [True, True, False, False]]
+    assert step.visited_mask.tolist() == [[False, True, True, False], [False, True, False, False]]
+    assert step.view_to_node.tolist() == [[1, 3], [0, 0]] and step.view_mask.tolist() == [[True, True], [True, False]]
+    torch.testing.assert_close(step.pair_dist[0, 1:, 1:], graph.pair_dist)
+    assert float(step.pair_dist[0, 0].abs().sum()) == 0.0
+    # Node 3 (row 2) is 3 m to the right of the current node (agent faces +y): heading +90 deg, path 3 m.
+    torch.testing.assert_close(step.node_pos[0, 3], torch.tensor([1.0, 0.0, 0.0, 1.0, 3.0, 3.0]), atol=1e-6, rtol=0)
+
+
+def test_panorama_tokens_keep_one_token_per_candidate():
+    feats = np.arange(36, dtype=np.float32)[:, None] * np.ones((1, 3), np.float32)
+    headings = np.linspace(-np.pi, np.pi, 36, endpoint=False)
+    tokens, angles, nav_types, cand = panorama_tokens(feats, headings, np.zeros(36), np.array([14, 14, 20]),
+                                                      np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, 0.1]))
+    assert tokens.shape == (36 + 3 - 2, 3) and angles.shape == (37, 4)
+    assert tokens[:3, 0].tolist() == [14, 14, 20] and 14 not in tokens[3:, 0] and 20 not in tokens[3:, 0]
+    assert nav_types.tolist() == [1, 1, 1] + [0] * 34 and cand[:4].tolist() == [0, 1, 2, -1]
+    np.testing.assert_allclose(angles[1], [np.sin(0.2), np.cos(0.2), 0.0, 1.0], atol=1e-6)
+
+
+def test_graph_memory_matches_the_environments_known_graph(world):
+    env, episodes = make_env(world, max_steps=8)
+    observations = env.reset(episodes)
+    memories = [GraphMemory(hidden=4) for _ in episodes]
+    walker = RandomAgent(seed=0, min_moves=8, max_moves=8)
+    walker.reset(observations)
+    while True:
+        for memory, obs in zip(memories, observations, strict=True):
+            if memory.current < 0 or memory.ids[memory.current] != obs.viewpoint:  # arrived somewhere new
+                rows = memory.observe(obs)
+                assert [memory.ids[r] for r in rows] == list(obs.candidate_ids)
+        if all(obs.done for obs in observations):
+            break
+        observations, _, _ = env.step(walker.act(observations))
+    for i, memory in enumerate(memories):
+        graph = env.tables(episodes[i].scan).graph
+        assert set(memory.ids) == set(env.seen(i))
+        visited = [memory.ids[r] for r in np.flatnonzero(memory.step_ids)]
+        assert set(visited) == set(env.visited(i))
+        # Known edges: those with a visited end; their all-pairs shortest paths, computed independently.
+        index = np.array([graph.index[v] for v in memory.ids])
+        lengths = graph.edge_lengths[np.ix_(index, index)]
+        known = graph.edge_mask[np.ix_(index, index)] & (memory.step_ids[:, None] > 0 | (memory.step_ids[None, :] > 0))
+        expected = shortest_path(np.where(known, lengths, 0.0), directed=False)
+        np.testing.assert_allclose(memory.dist, expected, rtol=1e-9, atol=1e-9)
+        assert sorted(memory.step_ids[memory.step_ids > 0].tolist()) == list(range(1, len(visited) + 1))
+        assert memory.viewpoint(STOP) is None and memory.viewpoint(memory.logit_index(memory.ids[-1])) == memory.ids[-1]
+
+
+def test_prompt_tensors_pad_floors_and_resize():
+    prompts = [[PromptImage(np.full((64, 64, 3), 200, np.uint8), 0)],
+               [PromptImage(np.zeros((32, 32, 3), np.uint8), 0), PromptImage(np.full((32, 32, 3), 9, np.uint8), 1)]]
+    images, mask = prompt_tensors(prompts, 32)
+    assert images.shape == (2, 2, 3, 32, 32) and images.dtype == torch.uint8
+    assert mask.tolist() == [[True, False], [True, True]]
+    assert int(images[0, 0].min()) == 200 and int(images[1, 1].max()) == 9
+    with pytest.raises(VpnavError, match="no prompt images"):
+        prompt_tensors([[]], 32)
+
+
+def test_navigator_scores_only_what_the_agent_may_choose(world):
+    env, episodes = make_env(world, size=64)  # prompts of another size are resized to the model's
+    model = VPNet(TINY).eval()
+    navigator = Navigator(model)
+    observations = env.reset(episodes[:3])
+    with torch.no_grad():
+        navigator.start(observations)
+        out = navigator.step(observations, [0, 2])
+    assert out.fused_logits.shape[0] == 2
+    for row, i in enumerate([0, 2]):
+        memory = navigator.memories[i]
+        logits = out.fused_logits[row]
+        allowed = torch.isfinite(logits).nonzero().squeeze(1).tolist()
+        # Stop and every candidate of the start; the start itself (visited) and padding are masked.
+        assert allowed == [STOP] + [memory.logit_index(c) for c in observations[i].candidate_ids]
+        assert navigator.action(i, STOP).is_stop
+        assert navigator.action(i, allowed[1]).viewpoint == observations[i].candidate_ids[0]
+    assert len(navigator.memories[1]) == 0  # not stepped
+
+
+@pytest.mark.parametrize("compass", [True, False])
+def test_with_the_compass_the_inputs_are_allocentric(world, compass):
+    """Turning the agent in place by whole view steps changes nothing the model sees when it has the compass
+    (angles relative to the maps' up), and changes its egocentric inputs without it."""
+    from dataclasses import replace
+
+    env, episodes = make_env(world, compass=compass)
+    model = VPNet(TINY).eval()
+    turned = [replace(episodes[0], heading=0.0), replace(episodes[0], heading=np.pi / 2)]
+    navigator = Navigator(model)
+    observations = env.reset(turned)
+    with torch.no_grad():
+        navigator.start(observations)
+        logits = navigator.step(observations, [0, 1]).fused_logits
+    if compass:
+        torch.testing.assert_close(logits[0], logits[1], rtol=1e-4, atol=1e-4)
+    else:
+        assert not torch.allclose(logits[0], logits[1], atol=1e-3)
+
+
+def test_vpnet_is_a_navigation_policy_with_vpnets_weights(world):
+    policy = build_policy(TINY, seed=1)  # model.kind "vpnet"
+    assert isinstance(policy, VPNetPolicy) and isinstance(policy, NavigationPolicy) and policy.training
+    plain = VPNet(TINY, seed=1).state_dict()
+    assert list(policy.state_dict()) == list(plain)  # checkpoints of either load into the other
+    assert all(torch.equal(value, plain[name]) for name, value in policy.state_dict().items())
+    assert policy.auxiliary_tasks == (ROUTE_READING,)
+    assert build_policy(VPNetConfig.preset("small", **{**TINY.__dict__, "route_tokens": 0})).auxiliary_tasks == ()
+    # The groups of the phases schedule: every parameter once, each group in the policy's parameter order.
+    groups = policy.parameter_groups()
+    assert [(g.name, g.learns_in_pretraining) for g in groups] == [("prompt", True), ("navigation", False)]
+    order = {id(p): k for k, p in enumerate(policy.parameters())}
+    assert sorted(id(p) for g in groups for p in g.params) == sorted(order)
+    assert all([order[id(p)] for p in g.params] == sorted(order[id(p)] for p in g.params) for g in groups)
+    prompt_side = [*policy.vit.parameters(), policy.floor_order.weight, *policy.route_reader.parameters()]
+    assert {id(p) for p in groups[0].params} == {id(p) for p in prompt_side}
+
+    # A step through the interface gives the navigator's fused logits, the branches to train alongside.
+    env, episodes = make_env(world)
+    observations = env.reset(episodes[:2])
+    with torch.no_grad():
+        context = policy.eval().start(observations)
+        scores = policy.step(context, observations, [0, 1])
+        navigator = Navigator(policy)
+        navigator.start(observations)
+        out = navigator.step(observations, [0, 1])
+    assert isinstance(scores, StepScores) and isinstance(context, Navigator)
+    torch.testing.assert_close(scores.logits, out.fused_logits)
+    torch.testing.assert_close(scores.branch_logits[0], out.global_logits)
+    torch.testing.assert_close(scores.branch_logits[1], out.local_logits)
+    assert context.logit_index(0, None) == STOP
+    assert context.action(0, context.logit_index(0, observations[0].candidate_ids[0])).viewpoint == \
+        observations[0].candidate_ids[0]
+
+
+def test_vpnet_policy_route_supervision_losses_and_accuracy(world):
+    policy = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "route_tokens": 3}), seed=0)
+    env, episodes = make_env(world)
+    prompts = [env.prompts.get(e) for e in episodes[:3]]
+    draws = torch.Generator().manual_seed(0)
+    supervision = policy.auxiliary_supervision(prompts, 3.0, draws)
+    assert supervision.queries.xy.shape == (3, 3, 2)
+    again = policy.auxiliary_supervision(prompts, 3.0, torch.Generator().manual_seed(0))
+    assert torch.equal(supervision.queries.xy, again.queries.xy)  # the jitter comes from the generator
+    pretraining = policy.pretraining_losses(prompts, supervision)
+    assert set(pretraining) == {ROUTE_READING} and pretraining[ROUTE_READING] > 0
+    observations = env.reset(episodes[:3] * 2)
+    context = policy.start(observations, copies=2, supervision=supervision)
+    rollout = policy.auxiliary_losses(context, supervision)
+    torch.testing.assert_close(rollout[ROUTE_READING], pretraining[ROUTE_READING])  # the same reader, teacher-forced
+    policy.eval()
+    with torch.no_grad():
+        right, total = policy.auxiliary_accuracy(prompts)[ROUTE_READING]
+    assert 0 <= right <= total and total > 0
+    with pytest.raises(VpnavError, match="drawn prompts"):
+        policy.auxiliary_supervision([[PromptImage(p.image, p.floor) for p in prompts[0]]], 0.0, draws)
+    without = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "route_tokens": 0}))
+    untouched = torch.Generator().manual_seed(0)
+    assert without.auxiliary_supervision(prompts, 3.0, untouched) is None
+    assert torch.equal(untouched.get_state(), torch.Generator().manual_seed(0).get_state())  # nothing drawn
+    assert without.auxiliary_accuracy(prompts) == {} and without.auxiliary_losses(context, None) == {}
