@@ -13,7 +13,8 @@ import torch
 from vpnav.cli import main
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNet
-from vpnav.train.checkpoint import check_config, load_checkpoint, load_model, load_weights, save_checkpoint
+from vpnav.models.vpnet_policy import VPNetPolicy
+from vpnav.train.checkpoint import FORMAT, check_config, load_checkpoint, load_model, load_weights, save_checkpoint
 from vpnav.train.config import apply_overrides, preset
 
 TINY_MODEL = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1",
@@ -114,3 +115,15 @@ def test_refuses_mismatched_models_and_configs(saved, tmp_path):
     with pytest.raises(VpnavError, match=r"another config \(differs in lr\)"):
         check_config(state, replace(cfg, lr=1.0), path)
     check_config(state, replace(cfg, iters=5), path, may_differ=("iters",))
+
+
+def test_checkpoints_written_before_model_kind_load_as_vpnet(saved, tmp_path):
+    path, cfg, model = saved
+    config = cfg.to_dict()
+    del config["model"]["kind"]  # as every checkpoint before the policy registry (format version 1)
+    old = tmp_path / "old.pt"
+    torch.save({"format": FORMAT, "version": 1, "config": config, "model": model.state_dict(), "iteration": 7}, old)
+    loaded = load_model(old)
+    assert type(loaded) is VPNetPolicy and loaded.cfg.kind == "vpnet"
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values(),
+                                                 strict=True))

@@ -55,9 +55,14 @@ TINY_MODEL = {"hidden": 32, "n_heads": 2, "image_size": 32, "prompt_layers": 1, 
               "local_layers": 1, "view_feature_dim": 8}
 
 
+def with_kind(config: dict) -> dict:
+    """A config of main as this version writes it: the policy registry added model.kind (VPNet's)."""
+    return {**config, "model": {**config["model"], "kind": "vpnet"}}
+
+
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
-    assert preset("small").to_dict() == SMALL_ON_MAIN
-    assert preset("paper").to_dict() == PAPER_ON_MAIN
+    assert preset("small").to_dict() == with_kind(SMALL_ON_MAIN)
+    assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)
     assert TrainConfig() == PRESETS["small"] == preset("small")
     assert preset("small") is not PRESETS["small"] and preset("small").model is not PRESETS["small"].model
 
@@ -151,14 +156,15 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
     model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
     _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
-    assert load_checkpoint(tmp_path / "main.pt")["config"].to_dict() == written_by_main
+    assert load_checkpoint(tmp_path / "main.pt")["config"].to_dict() == with_kind(written_by_main)
     loaded = load_model(tmp_path / "main.pt")
     for a, b in zip(model.state_dict().values(), loaded.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     # Version 1 let fields out; they stood for the bare config of then, not for today's defaults.
     _version_1_checkpoint(tmp_path / "sparse.pt", {"model": dict(SMALL_ON_MAIN["model"])})
-    assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == BARE_ON_MAIN
-    assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**PAPER_ON_MAIN["model"], "grad_checkpoint": "none"}
+    assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == with_kind(BARE_ON_MAIN)
+    assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**with_kind(PAPER_ON_MAIN)["model"],
+                                                                   "grad_checkpoint": "none"}
     # This version writes version 2, whose configs are complete.
     save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
     assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 2

@@ -25,7 +25,8 @@ import torch
 
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path
-from vpnav.models.vpnet import VPNet, VPNetConfig
+from vpnav.models.policy import NavigationPolicy, build_policy
+from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
@@ -42,7 +43,7 @@ V1_DEFAULTS: dict[str, Any] = {
               "image_size": 224, "patch_size": 16, "prompt_layers": 12, "pano_layers": 2, "graph_layers": 4,
               "local_layers": 4, "view_feature_dim": 768, "max_floors": None, "max_floor_positions": 8,
               "max_steps": 100, "distance_scale": 30.0, "prompt_stem": "patch", "route_tokens": 0, "route_cells": 4,
-              "route_refine_start": False, "grad_checkpoint": "none"},
+              "route_refine_start": False, "grad_checkpoint": "none", "kind": "vpnet"},
 }
 """The value of every field a version-1 config left out (a missing model field took VPNetConfig's default)."""
 
@@ -118,7 +119,7 @@ def check_config(state: dict[str, Any], expected: TrainConfig, path: str | os.Pa
         raise VpnavError(f"checkpoint {path} was trained with another config (differs in {', '.join(differences)})")
 
 
-def load_weights(model: VPNet, state: dict[str, Any], path: str | os.PathLike) -> None:
+def load_weights(model: NavigationPolicy, state: dict[str, Any], path: str | os.PathLike) -> None:
     """Copy the checkpoint's weights into ``model``; a model of other sizes raises VpnavError."""
     saved = state["config"].model
     if asdict(saved) != asdict(model.cfg):
@@ -132,15 +133,16 @@ def load_weights(model: VPNet, state: dict[str, Any], path: str | os.PathLike) -
         raise VpnavError(f"checkpoint {path}: the weights do not fit the model ({first_line})") from None
 
 
-def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[VPNet, TrainConfig]:
-    """The VPNet of a checkpoint, in eval mode on ``device``, and the training config it was trained with."""
+def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[NavigationPolicy,
+                                                                                      TrainConfig]:
+    """The policy of a checkpoint, in eval mode on ``device``, and the training config it was trained with."""
     state = load_checkpoint(path, device="cpu")
     cfg: VPNetConfig = state["config"].model
-    model = VPNet(cfg)
+    model = build_policy(cfg)
     load_weights(model, state, path)
     return model.to(device).eval(), state["config"]
 
 
-def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> VPNet:
-    """The VPNet of a checkpoint (its own config), in eval mode on ``device``."""
+def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> NavigationPolicy:
+    """The policy of a checkpoint (its own config), in eval mode on ``device``."""
     return load_trained(path, device)[0]

@@ -68,7 +68,7 @@ class TrainConfig:
     log_every: int = 10  # RUN/log.csv row every N iterations
     seed: int = 0
     threads: int = 2  # torch CPU threads per process (0 = torch default)
-    amp: bool = False  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.train.loop.bf16_is_fast)
+    amp: bool = False  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.models.precision.bf16_is_fast)
     prompt_weights: str | None = None  # local Hugging Face ViT folder the prompt encoder starts from (paper: ViT-B/16)
 
     def __post_init__(self) -> None:
