@@ -17,9 +17,9 @@ from vpnav.data.episodes import load_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import DrawnPrompts, PromptImage
-from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.train.checkpoint import save_checkpoint
 from vpnav.train.config import TrainConfig

@@ -3,8 +3,8 @@
 import json
 
 from vpnav.cli import main
-from vpnav.data.synth import SynthConfig, build_synth
-from vpnav.eval.ablations import Ablation, paper_grid
+from vpnav.experiments.ablations import Ablation, paper_grid
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.train.config import apply_overrides, preset
 
 WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,

@@ -11,8 +11,8 @@ from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, validate_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
-from vpnav.data.synth import SPLIT_FILES, SynthConfig, build_synth
 from vpnav.errors import VpnavError
+from vpnav.experiments.synth import SPLIT_FILES, SynthConfig, build_synth
 from vpnav.world.graph import GraphStore
 
 TINY = dict(seed=3, train_scenes=2, val_unseen_scenes=1, test_scenes=1, aug_out_scenes=1, view_size=16,

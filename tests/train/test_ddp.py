@@ -11,7 +11,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from vpnav.data.synth import SynthConfig, build_synth
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.train.checkpoint import load_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, preset
 from vpnav.train.loop import train

@@ -16,10 +16,10 @@ from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, save_episodes
 from vpnav.data.prompts import DrawnPrompts, PromptImage
-from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent, score
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.vpnet import RouteReader, RouteReading, VPNet, VPNetConfig
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
 from vpnav.train.loop import (

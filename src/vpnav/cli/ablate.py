@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vpnav.errors import VpnavError
-    from vpnav.eval.ablations import paper_grid, run_grid
+    from vpnav.experiments.ablations import paper_grid, run_grid
     from vpnav.fileio import check_output_path
     from vpnav.train.config import apply_overrides, preset
 

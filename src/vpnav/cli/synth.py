@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from vpnav.data.synth import SynthConfig, build_synth
+    from vpnav.experiments.synth import SynthConfig, build_synth
     from vpnav.fileio import check_output_path
 
     check_output_path(args.out, folder=True, what="output folder")

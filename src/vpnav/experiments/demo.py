@@ -1,4 +1,4 @@
-"""`vpnav demo`: the whole pipeline on VPN-Synth, from an empty folder to DIR/report.md.
+"""The demo: the whole pipeline on VPN-Synth, from an empty folder to DIR/report.md.
 
 Stages: build the default world, render a panorama, build prompts, train VPNet `small`, evaluate the
 baselines and VPNet on val_seen and val_unseen, and write a report with the metrics table, the learning
@@ -8,67 +8,67 @@ that reproduce it; finished stages are skipped when the demo is run again on the
 
 from __future__ import annotations
 
-import argparse
-import json
 import shlex
 import shutil
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
-from vpnav.cli.args import positive_int
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path, check_output_path, read_json
+from vpnav.fileio import atomic_path, read_json
 
 SPLITS = ("val_seen", "val_unseen")
 BASELINES = ("random", "follower", "oracle")
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 
+Command = Callable[[list[str]], int]  # runs `vpnav ARGV` in-process, returns its exit status (vpnav.cli.main)
 
-def register(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("demo", help="run the whole pipeline on VPN-Synth and write DIR/report.md")
-    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
-    parser.add_argument("--train-scenes", type=positive_int, default=60)
-    parser.add_argument("--val-unseen-scenes", type=positive_int, default=10)
-    parser.add_argument("--iters", type=positive_int, default=None, help="VPNet training iterations "
-                        "(default: the small config's)")
-    parser.add_argument("--no-vpnet", action="store_true", help="skip training and evaluating VPNet")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.set_defaults(func=run)
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The demo's options: the world's size and seed, VPNet's iterations (None: the small config's), VPNet or not."""
+
+    train_scenes: int = 60
+    val_unseen_scenes: int = 10
+    iters: int | None = None
+    vpnet: bool = True
+    seed: int = 0
 
 
 class Stages:
     """Runs vpnav commands in-process, timing each and remembering the command line for the report."""
 
-    def __init__(self) -> None:
+    def __init__(self, command: Command) -> None:
+        self.command = command
         self.log: list[tuple[str, str, float]] = []
 
     def run(self, name: str, argv: list[str], done: bool = False) -> None:
-        from vpnav.cli import main
-
         command = shlex.join(["vpnav", *argv])
         if done:
             self.log.append((name, command, 0.0))
             return
         print(f"== {name}: {command}", flush=True)
         start = time.perf_counter()
-        if main(argv) != 0:
+        if self.command(argv) != 0:
             raise VpnavError(f"demo stage '{name}' failed (command: {command})")
         self.log.append((name, command, time.perf_counter() - start))
 
 
-def run(args: argparse.Namespace) -> int:
+def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[tuple[str, str], dict]]:
+    """Run every stage into `out` (skipping the finished ones); returns the report's path and the average
+    metrics of every (agent, split)."""
     from vpnav.world.graph import connectivity_path
 
-    out = check_output_path(args.out, folder=True, what="output folder")
     world, evals = out / "world", out / "eval"
-    stages = Stages()
+    stages = Stages(command)
     start = time.perf_counter()
 
     manifest = world / "manifest.json"
     built = manifest.exists() and read_json(manifest, "manifest").get("complete", False)
-    stages.run("build the world", ["synth", "build", "--out", str(world), "--seed", str(args.seed),
-                                   "--train-scenes", str(args.train_scenes),
-                                   "--val-unseen-scenes", str(args.val_unseen_scenes)], done=built)
+    stages.run("build the world", ["synth", "build", "--out", str(world), "--seed", str(cfg.seed),
+                                   "--train-scenes", str(cfg.train_scenes),
+                                   "--val-unseen-scenes", str(cfg.val_unseen_scenes)], done=built)
     scans = read_json(manifest, "manifest")["scenes"]
     scan = scans["val_unseen"][0]
     viewpoint = read_json(connectivity_path(world / "connectivity", scan), "graph")[0]["image_id"]
@@ -83,14 +83,14 @@ def run(args: argparse.Namespace) -> int:
 
     agents: list[tuple[str, list[str]]] = [(name, []) for name in BASELINES]
     run_dir = out / "vpnet"
-    if not args.no_vpnet:
+    if cfg.vpnet:
         train = ["train", "--data", str(world), "--config", "small", "--out", str(run_dir)]
-        if args.iters:  # the preset's phases scale with it
-            train += ["--iters", str(args.iters)]
+        if cfg.iters:  # the preset's phases scale with it
+            train += ["--iters", str(cfg.iters)]
         stages.run("train VPNet small", train, done=(run_dir / "best.pt").exists())
         agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
     # Every agent gets what VPNet was trained with: the compass when its config has it.
-    compass = not args.no_vpnet and bool(read_json(run_dir / "config.json", "training config").get("compass"))
+    compass = cfg.vpnet and bool(read_json(run_dir / "config.json", "training config").get("compass"))
 
     results: dict[tuple[str, str], dict] = {}
     for name, extra in agents:
@@ -100,12 +100,9 @@ def run(args: argparse.Namespace) -> int:
                                                         "--agent", name, "--out", str(target), *extra,
                                                         "--compass" if compass else "--no-compass"])
             results[name, split] = _averages(target)
-    report = write_report(out, stages, results, run_dir if not args.no_vpnet else None,
-                          time.perf_counter() - start, compass)
-    print(f"wrote {report}")
-    print(json.dumps({f"{name}/{split}": {k: round(v[k], 2) for k in ("SR", "SPL")}
-                      for (name, split), v in results.items()}))
-    return 0
+    report = write_report(out, stages, results, run_dir if cfg.vpnet else None, time.perf_counter() - start,
+                          compass)
+    return report, results
 
 
 def _averages(eval_dir: Path) -> dict:

@@ -1,0 +1,36 @@
+"""`vpnav demo`: the whole pipeline on VPN-Synth (vpnav.experiments.demo), from an empty folder to DIR/report.md."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from vpnav.cli.args import positive_int
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("demo", help="run the whole pipeline on VPN-Synth and write DIR/report.md")
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    parser.add_argument("--train-scenes", type=positive_int, default=60)
+    parser.add_argument("--val-unseen-scenes", type=positive_int, default=10)
+    parser.add_argument("--iters", type=positive_int, default=None, help="VPNet training iterations "
+                        "(default: the small config's)")
+    parser.add_argument("--no-vpnet", action="store_true", help="skip training and evaluating VPNet")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vpnav.cli import main
+    from vpnav.experiments.demo import DemoConfig, run_demo
+    from vpnav.fileio import check_output_path
+
+    out = check_output_path(args.out, folder=True, what="output folder")
+    cfg = DemoConfig(train_scenes=args.train_scenes, val_unseen_scenes=args.val_unseen_scenes, iters=args.iters,
+                     vpnet=not args.no_vpnet, seed=args.seed)
+    report, results = run_demo(out, cfg, command=main)
+    print(f"wrote {report}")
+    print(json.dumps({f"{name}/{split}": {k: round(v[k], 2) for k in ("SR", "SPL")}
+                      for (name, split), v in results.items()}))
+    return 0

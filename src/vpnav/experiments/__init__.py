@@ -1,0 +1,1 @@
+"""Experiments: the VPN-Synth world build, the ablation grid and the demo, each a sequence of stages."""
