@@ -8,10 +8,10 @@ import pytest
 from vpnav.agents.base import make_agent
 from vpnav.agents.follower import Follower
 from vpnav.data.episodes import Episode
-from vpnav.data.maps import MapFrame
 from vpnav.data.prompts import Noise, draw_prompt
 from vpnav.env.discrete import DiscreteEnv, Observation
 from vpnav.world.graph import NavGraph
+from vpnav.world.mapframe import MapFrame
 
 MPP = 0.05
 SPACING = 2.0

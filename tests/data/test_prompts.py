@@ -10,7 +10,7 @@ import pytest
 
 from vpnav.cli import main
 from vpnav.data.episodes import ContinuousEpisode, Episode, save_episodes
-from vpnav.data.maps import MapFrame, MapStore, floor_image_path, write_all_entries, write_floor_image
+from vpnav.data.maps import MapStore, write_all_entries
 from vpnav.data.prompts import (
     ARROW_SHORTEN,
     ARROW_TIP,
@@ -29,6 +29,7 @@ from vpnav.data.prompts import (
     salt_and_pepper,
 )
 from vpnav.errors import VpnavError
+from vpnav.world.mapframe import MapFrame, floor_image_path, write_floor_image
 
 GREY = 150
 POINTS = np.array([[100.0, 100.0], [250.0, 130.0], [200.0, 280.0]])

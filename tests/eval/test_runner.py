@@ -12,8 +12,9 @@ from PIL import Image
 from vpnav.cli import main
 from vpnav.data.episodes import Episode, save_episodes
 from vpnav.data.features import write_features
-from vpnav.data.maps import MapFrame, write_all_entries, write_floor_image
+from vpnav.data.maps import write_all_entries
 from vpnav.world.graph import NavGraph, save_graph
+from vpnav.world.mapframe import MapFrame, write_floor_image
 
 MPP = 0.05
 

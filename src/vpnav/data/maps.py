@@ -1,8 +1,6 @@
 """Top-view floor maps in LED's layout: floor_{k}/{scan}_{k}.png, allScans_Node2pix.json, meta.json.
 
-Pixel convention: column u grows with world x, row v grows towards -y (north, +y, is up in the image):
-    u = (x - x_min) / mpp,   v = (y_max - y) / mpp
-Every floor of a scan shares one MapFrame, so a viewpoint keeps its pixel across floors.
+The map frame (the pixel convention) and the floor images' files are vpnav.world.mapframe's.
 """
 
 from __future__ import annotations
@@ -15,40 +13,11 @@ import numpy as np
 from PIL import Image
 
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path, read_json, safe_name, write_json
+from vpnav.fileio import read_json, write_json
+from vpnav.world.mapframe import MapFrame, floor_image_path
 
 NODE2PIX_FILE = "allScans_Node2pix.json"
 META_FILE = "meta.json"
-
-
-@dataclass(frozen=True)
-class MapFrame:
-    """Where a scan's floor maps sit in the world: origin of pixel (0, 0), metres per pixel, size."""
-
-    x_min: float
-    y_max: float
-    mpp: float
-    width: int
-    height: int
-
-    def to_pixels(self, xy: np.ndarray) -> np.ndarray:
-        """(..., 2) world x, y in metres -> (..., 2) float pixel u, v."""
-        xy = np.asarray(xy, dtype=np.float64)
-        return np.stack([(xy[..., 0] - self.x_min) / self.mpp, (self.y_max - xy[..., 1]) / self.mpp], -1)
-
-    def to_world(self, uv: np.ndarray) -> np.ndarray:
-        """(..., 2) pixel u, v -> (..., 2) world x, y in metres."""
-        uv = np.asarray(uv, dtype=np.float64)
-        return np.stack([self.x_min + uv[..., 0] * self.mpp, self.y_max - uv[..., 1] * self.mpp], -1)
-
-    @classmethod
-    def around(cls, xy_min: np.ndarray, xy_max: np.ndarray, mpp: float, margin: float = 1.0) -> MapFrame:
-        """A frame covering the box [xy_min, xy_max] plus `margin` metres on each side."""
-        x_min, y_min = np.asarray(xy_min, float) - margin
-        x_max, y_max = np.asarray(xy_max, float) + margin
-        width = int(np.ceil((x_max - x_min) / mpp))
-        height = int(np.ceil((y_max - y_min) / mpp))
-        return cls(float(x_min), float(y_max), float(mpp), width, height)
 
 
 @dataclass
@@ -72,19 +41,6 @@ class ScanMaps:
                 return np.asarray(im.convert("RGB"))
         except (OSError, ValueError) as e:
             raise VpnavError(f"floor map {path} of scan {self.scan} cannot be read ({e})") from None
-
-
-def floor_image_path(root: str | os.PathLike, scan: str, floor: int) -> Path:
-    """`{root}/floor_{floor}/{scan}_{floor}.png`; a VpnavError for a scan id that cannot name a file there."""
-    return Path(root) / f"floor_{floor}" / f"{safe_name(scan, 'scan')}_{floor}.png"
-
-
-def write_floor_image(root: str | os.PathLike, scan: str, floor: int, image: np.ndarray) -> Path:
-    """Write one floor map PNG atomically."""
-    path = floor_image_path(root, scan, floor)
-    with atomic_path(path) as tmp:
-        Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(tmp, format="PNG")
-    return path
 
 
 def merge_scan_entries(root: str | os.PathLike, scan: str, frame: MapFrame, floors: list[dict],

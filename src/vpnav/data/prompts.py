@@ -40,9 +40,10 @@ import cv2
 import numpy as np
 
 from vpnav.data.episodes import ContinuousEpisode, Episode
-from vpnav.data.maps import MapFrame, MapStore, ScanMaps
+from vpnav.data.maps import MapStore, ScanMaps
 from vpnav.errors import VpnavError
 from vpnav.fileio import safe_name
+from vpnav.world.mapframe import MapFrame
 
 FORMS = ("a", "b", "c", "d", "e")
 DEFAULT_FORM = "e"

@@ -17,9 +17,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from vpnav.data.maps import MapFrame, merge_all_entries, write_floor_image
+from vpnav.data.maps import merge_all_entries
 from vpnav.errors import VpnavError
 from vpnav.world.graph import NavGraph, list_scans, load_graph
+from vpnav.world.mapframe import MapFrame, write_floor_image
 
 WALKABLE_COLOR = (180, 180, 180)
 DEFAULT_MPP = 0.05

@@ -26,12 +26,13 @@ from tqdm import tqdm
 import vpnav
 from vpnav.data.episodes import make_splits, save_episodes
 from vpnav.data.features import FeatureStore, encode_scene_panoramas, get_encoder, merge_feature_parts
-from vpnav.data.maps import MapFrame, write_all_entries
+from vpnav.data.maps import write_all_entries
 from vpnav.errors import VpnavError
 from vpnav.fileio import read_json, write_json
 from vpnav.render.topview import write_scene_maps
 from vpnav.world.graph import load_graph, save_graph
 from vpnav.world.house import STYLES, generate_house
+from vpnav.world.mapframe import MapFrame
 from vpnav.world.meshio import save_scene
 from vpnav.world.navgraph import build_navgraph
 

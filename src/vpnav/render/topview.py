@@ -1,6 +1,6 @@
 """Top-view floor maps: one orthographic picture per floor, cast straight down from that floor's clip plane.
 
-Every floor of a scan shares one MapFrame covering the mesh's xy bounds plus a margin (data/maps.py). A
+Every floor of a scan shares one MapFrame covering the mesh's xy bounds plus a margin (world/mapframe.py). A
 pixel's ray starts at the floor's z_ceiling, so everything above the clip plane (the ceiling, the storeys
 above) is gone, and takes the colour of the first face below, shaded mildly:
 
@@ -18,10 +18,10 @@ import os
 
 import numpy as np
 
-from vpnav.data.maps import MapFrame, write_floor_image
 from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer
 from vpnav.world.graph import NavGraph
+from vpnav.world.mapframe import MapFrame, write_floor_image
 from vpnav.world.navgraph import floor_of_viewpoints
 from vpnav.world.scene import Floor, Scene
 
