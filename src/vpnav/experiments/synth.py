@@ -113,14 +113,7 @@ def _build_scene(job: tuple) -> tuple[str, float]:
 
 def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> dict:
     """Build (or finish) a VPN-Synth dataset in `out`; returns the manifest."""
-    for style in (cfg.style, cfg.aug_out_style):
-        if style not in STYLES:
-            raise VpnavError(f"unknown style {style!r}: choose from {', '.join(STYLES)}")
-    if cfg.train_scenes < 1 or cfg.val_unseen_scenes < 1:
-        raise VpnavError("a build needs at least one train scene and one val-unseen scene")
-    if not 8 <= cfg.view_size <= 1024:
-        raise VpnavError(f"view size {cfg.view_size} px is out of range (8 to 1024)")
-    get_encoder(cfg.encoder, cfg.encoder_weights)  # fail now, not in a worker, on a bad encoder or weights
+    _check_config(cfg)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
@@ -134,19 +127,7 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
     plan = cfg.scene_plan()
     todo = [(str(out), scan, style, seed, cfg_dict) for scan, _, style, seed in plan
             if not (out / "parts" / f"{scan}.json").exists()]
-    timings: list[float] = []
-    if todo:
-        bar = tqdm(total=len(todo), desc="scenes", unit="scene", disable=None)
-        if workers > 1:
-            with mp.get_context("fork").Pool(workers) as pool:
-                for _, seconds in pool.imap_unordered(_build_scene, todo):
-                    timings.append(seconds)
-                    bar.update()
-        else:
-            for job in todo:
-                timings.append(_build_scene(job)[1])
-                bar.update()
-        bar.close()
+    timings = _build_scenes(todo, workers)
     parts = {scan: read_json(out / "parts" / f"{scan}.json", "scene part") for scan, *_ in plan}
     write_all_entries(out / "maps", {s: (MapFrame(**p["frame"]), p["floors"], p["node2pix"]) for s, p in parts.items()})
     merge_feature_parts([out / "parts" / f"{scan}.h5" for scan, *_ in plan], out / "features.h5")
@@ -171,3 +152,33 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
     }
     write_json(manifest_path, manifest, indent=1)
     return manifest
+
+
+def _check_config(cfg: SynthConfig) -> None:
+    """Refuse a config that cannot build, before any scene is started (an encoder's weights load here)."""
+    for style in (cfg.style, cfg.aug_out_style):
+        if style not in STYLES:
+            raise VpnavError(f"unknown style {style!r}: choose from {', '.join(STYLES)}")
+    if cfg.train_scenes < 1 or cfg.val_unseen_scenes < 1:
+        raise VpnavError("a build needs at least one train scene and one val-unseen scene")
+    if not 8 <= cfg.view_size <= 1024:
+        raise VpnavError(f"view size {cfg.view_size} px is out of range (8 to 1024)")
+    get_encoder(cfg.encoder, cfg.encoder_weights)  # fail now, not in a worker, on a bad encoder or weights
+
+
+def _build_scenes(jobs: list[tuple], workers: int) -> list[float]:
+    """Run `_build_scene` on every job (in `workers` processes when more than one); returns their seconds."""
+    timings: list[float] = []
+    if jobs:
+        bar = tqdm(total=len(jobs), desc="scenes", unit="scene", disable=None)
+        if workers > 1:
+            with mp.get_context("fork").Pool(workers) as pool:
+                for _, seconds in pool.imap_unordered(_build_scene, jobs):
+                    timings.append(seconds)
+                    bar.update()
+        else:
+            for job in jobs:
+                timings.append(_build_scene(job)[1])
+                bar.update()
+        bar.close()
+    return timings

@@ -500,43 +500,74 @@ def furnish_room(rng: np.random.Generator, room_type: str, interior: Rect, keepo
     for rect in obstacles:
         space.free = space.without(rect)
     space.initial_area = int(space.free.sum())
-    placed: list[Placed] = []
+    room = _Room(rng, interior, keepouts, space)
     for step in PROGRAMS.get(room_type, []):
         if rng.random() >= step.prob:
             continue
-        ref = next((p for p in reversed(placed) if p.kind == step.ref), None)
+        ref = next((p for p in reversed(room.placed) if p.kind == step.ref), None)
         if step.ref is not None and ref is None:
             continue
-        kind = KINDS[step.kind]
-        if step.kind == "bed" and interior.width < 3.2 and interior.depth < 3.2:
-            kind = KINDS["single_bed"]
-        color = kind.palette[int(rng.integers(len(kind.palette)))]
-        if tint is not None:
-            color = tuple(int(round((1 - tint[1]) * c + tint[1] * t)) for c, t in zip(color, tint[0], strict=True))
-        attempts = 24 if step.prob >= 1.0 and step.ref is None else 10
-        for attempt in range(attempts):
-            shrink = 1.0 - 0.5 * attempt / attempts  # later attempts try the smaller end of the size range
-            w, d, h = (lo + (hi - lo) * rng.random() * shrink for lo, hi in (kind.width, kind.depth, kind.height))
-            count = 0
-            for side, rotation, offset in _candidate_poses(rng, step, interior, ref, w, d):
-                rect = _footprint(rotation, offset, w, d)
-                if not interior.contains(rect) or any(rect.overlaps(k) for k in keepouts):
-                    continue
-                if any(rect.overlaps(p.rect) for p in placed):
-                    continue
-                free = space.without(rect)
-                if not space.acceptable(free):
-                    continue
-                shape = Shape()
-                kind.build(shape, w, d, h, color, rng)
-                space.free = free
-                placed.append(Placed(step.kind, kind.category, rect, side, shape.placed(rotation, offset)))
-                count += 1
-                if step.mode != "around":  # "around" seats a chair at every free place
-                    break
-            if count:
-                break
-    return placed
+        kind, color = _kind_and_color(rng, step, interior, tint)
+        _place_step(room, step, ref, kind, color)
+    return room.placed
+
+
+@dataclass
+class _Room:
+    """One room being furnished: its interior, the rectangles furniture may not overlap, the free space left and
+    the pieces placed so far."""
+
+    rng: np.random.Generator
+    interior: Rect
+    keepouts: list[Rect]
+    space: _FreeSpace
+    placed: list[Placed] = field(default_factory=list)
+
+
+def _kind_and_color(rng: np.random.Generator, step: Step, interior: Rect,
+                    tint: tuple[Color, float] | None) -> tuple[FurnitureKind, Color]:
+    """The kind of furniture a step places (a single bed in a small bedroom) and its colour, tinted."""
+    kind = KINDS[step.kind]
+    if step.kind == "bed" and interior.width < 3.2 and interior.depth < 3.2:
+        kind = KINDS["single_bed"]
+    color = kind.palette[int(rng.integers(len(kind.palette)))]
+    if tint is not None:
+        color = tuple(int(round((1 - tint[1]) * c + tint[1] * t)) for c, t in zip(color, tint[0], strict=True))
+    return kind, color
+
+
+def _place_step(room: _Room, step: Step, ref: Placed | None, kind: FurnitureKind, color: Color) -> None:
+    """Place one step's piece (every chair of an "around" step), trying smaller sizes in later attempts."""
+    attempts = 24 if step.prob >= 1.0 and step.ref is None else 10
+    for attempt in range(attempts):
+        shrink = 1.0 - 0.5 * attempt / attempts  # later attempts try the smaller end of the size range
+        w, d, h = (lo + (hi - lo) * room.rng.random() * shrink for lo, hi in (kind.width, kind.depth, kind.height))
+        if _place_at_poses(room, step, ref, kind, color, (w, d, h)):
+            break
+
+
+def _place_at_poses(room: _Room, step: Step, ref: Placed | None, kind: FurnitureKind, color: Color,
+                    size: tuple[float, float, float]) -> int:
+    """Place the piece at the step's first pose that fits (every pose that fits for "around"); returns the count."""
+    w, d, h = size
+    count = 0
+    for side, rotation, offset in _candidate_poses(room.rng, step, room.interior, ref, w, d):
+        rect = _footprint(rotation, offset, w, d)
+        if not room.interior.contains(rect) or any(rect.overlaps(k) for k in room.keepouts):
+            continue
+        if any(rect.overlaps(p.rect) for p in room.placed):
+            continue
+        free = room.space.without(rect)
+        if not room.space.acceptable(free):
+            continue
+        shape = Shape()
+        kind.build(shape, w, d, h, color, room.rng)
+        room.space.free = free
+        room.placed.append(Placed(step.kind, kind.category, rect, side, shape.placed(rotation, offset)))
+        count += 1
+        if step.mode != "around":  # "around" seats a chair at every free place
+            break
+    return count
 
 
 def _candidate_poses(rng: np.random.Generator, step: Step, interior: Rect, ref: Placed | None, w: float,
