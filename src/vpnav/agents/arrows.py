@@ -33,9 +33,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-CUT_MAP_PX = 9.0  # the arrows' pull-back at each end, in map pixels
-CROP_MARGIN_PX = 60.0  # crop side = extent + 60 map pixels
-SHORT_STEP_PX = 36.0  # steps shorter than this are pulled back by a quarter of their length instead
+from vpnav.data.prompts import ARROW_COLOR, ARROW_SHORT_SHARE, ARROW_SHORTEN, ARROW_TIP, CROP_MARGIN
+
+# What the drawing fixes (vpnav.data.prompts), as the parser uses it
+STROKE_CHANNEL = int(np.argmax(ARROW_COLOR))  # the arrows are drawn in this pure channel (green) ...
+RIVAL_CHANNELS = tuple(c for c in range(3) if c != STROKE_CHANNEL)  # ... and hold none of these
+SHORT_CUT = ARROW_SHORT_SHARE / (1 - 2 * ARROW_SHORT_SHARE)  # a short step's cut per length of its drawn arrow
+# Tuned on clean and noisy prompts
 CORE_EXCESS = 150  # G - max(R, B) of a stroke's core pixels (furniture plants reach about 130)
 EDGE_EXCESS = 30  # ... of the faintest rim pixels kept
 MIN_MASS = 2.5  # components lighter than this (summed weight) are noise
@@ -48,8 +52,41 @@ ASPECTS = (1.4, 2.0, 2.8, 4.0, 5.6, 8.0)  # axis shrinks tried on stretched prom
 GOOD_SHAPE = 0.02  # a parse whose shape cost is below this is kept without trying the shrinks
 NECK_PIECE = 0.2  # a component's solid piece at least this share of its mass may be an arrow of its own
 NECK_ANGLE = np.radians(25.0)  # solid pieces within this angle of one line are one stroke
-STROKE_WIDTH = 3.3  # a 2 px anti-aliased stroke's mass per unit length, in map px (measured on clean prompts)
-WING_LENGTH = 0.2  # a wing is at most this share of its shaft (the tip is 0.15 of the arrow), plus the caps
+STROKE_WIDTH = 3.3  # an ARROW_THICKNESS anti-aliased stroke's mass per unit length, in map px (measured)
+SOLID_WEIGHT = 0.3  # greenness weight of a stroke's solid pixels, on which its width is measured
+RIDGE_PERCENTILE = 90  # a stroke's half-width: this percentile of the distance transform on its solid pixels
+MIN_HALF_WIDTH = 0.75  # px, the narrowest half-width a stroke is given
+FALLBACK_HALF_WIDTH = 1.0  # px, the half-width of a stroke too thin to measure
+MAX_RUNS = 12  # straight runs peeled off one component at most
+LEFTOVER_MASS = 0.12  # peeling stops when less than this share of the component's mass is left
+LINE_BAND = 0.9  # half-widths: a line's pixels lie this close to it
+RUN_GAP = 1.5  # half-widths (2 px at least): a longer gap along a line ends its run
+RIM_WIDTH = 1.5  # half-widths: the pixels this close to a run are its rims and go with it
+MIN_RUN = 2.5  # half-widths: a shorter run is neither an arrow nor a wing
+WING_LENGTH = ARROW_TIP + 0.05  # a wing is at most this share of its shaft (the drawn tip, and slack) ...
+WING_CAPS = 2.0  # ... plus this many half-widths (its round caps)
+WING_REACH = (0.1, 4.0, 1.0)  # a wing's near end lies within 0.1 shaft + 4 half-widths + 1 px of the tip ...
+WING_FAR_END = 0.25  # ... and its far end within this share of the shaft more
+WING_BACK = -0.3  # a run pointing on past the tip (cosine with the shaft's way back below this) is no wing
+RING_ROUNDNESS = 0.5  # a ring's mass spreads evenly: its smaller variance above this share of the larger
+RING_HOLLOW = 0.6  # a ring's mean distance from its centre exceeds this share of its radius (an empty centre)
+RING_MIN_RADIUS = 2.0  # px
+SHAFT_MIDDLE = 0.3  # the shaft: within this share of an arrow's span either side of its middle
+PROFILE_BIN = 0.5  # px, bin of the mass profile along an arrow's axis
+SCALE_GRID = (0.8, 12.0, 141)  # scales searched: this range times the crop rule's bound, this many log steps
+SIGMA_EQUAL_AXES = 0.7  # log units: the weak pull of the two axes' scales to one another ...
+SIGMA_BOUND = 1.0  # ... and to the crop rule's bound,
+SIGMA_BELOW_BOUND = 0.03  # ... which a scale below it pays for steeply
+SIGMA_CUT = (0.7, 0.03)  # a cut of c prompt px measures the scale to 0.7 / c + 0.03 log units ...
+SIGMA_DENSITY = 0.12  # ... and a shaft's mass per length to this
+MIN_CUT = 0.5  # prompt px: a shorter cut measures nothing ...
+MAX_CUT_SHARE = 0.4  # ... nor one longer than this share of its arrow (a short step's: it measures the step)
+MIN_DENSITY_LENGTH = 6.0  # prompt px: a shorter arrow's mass per length measures nothing
+MIN_SHRUNK_SIZE = 8  # px, the smallest side of a shrunk image
+BLOB_RATIO = 1.5  # an arrow is longer than this many times its mass per length (else a blob)
+SHRINK_COST = 0.01  # the shape cost of a shrink, times its squared log area
+UNCROPPED_LOWER = 0.3  # form a: the scale grid starts at this share of what the strokes' width says
+STRETCH_RETRY = 1.2  # a best parse stretched more than this is parsed again at its own stretch
 
 
 @dataclass(frozen=True)
@@ -107,7 +144,7 @@ def green_weight(image: np.ndarray) -> np.ndarray:
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected an H x W x 3 image, got shape {rgb.shape}")
     rgb16 = rgb.astype(np.int16)
-    excess = rgb16[..., 1] - np.maximum(rgb16[..., 0], rgb16[..., 2])
+    excess = rgb16[..., STROKE_CHANNEL] - np.maximum(rgb16[..., RIVAL_CHANNELS[0]], rgb16[..., RIVAL_CHANNELS[1]])
     weight = np.clip(excess, 0, 255).astype(np.float32) / 255.0
     white = (rgb == 255).all(-1)
     if white.mean() > NOISE_FRACTION:
@@ -145,10 +182,11 @@ def _stroke_half_width(pts: np.ndarray, w: np.ndarray) -> float:
     size = pts.max(0).astype(np.int64) - lo + 3
     mask = np.zeros((size[1], size[0]), np.uint8)
     ij = pts.astype(np.int64) - lo + 1
-    mask[ij[:, 1], ij[:, 0]] = w >= 0.3
+    mask[ij[:, 1], ij[:, 0]] = w >= SOLID_WEIGHT
     dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
     ridge = dist[ij[:, 1], ij[:, 0]]
-    return max(float(np.percentile(ridge[ridge > 0], 90)) if (ridge > 0).any() else 1.0, 0.75)
+    measured = float(np.percentile(ridge[ridge > 0], RIDGE_PERCENTILE)) if (ridge > 0).any() else FALLBACK_HALF_WIDTH
+    return max(measured, MIN_HALF_WIDTH)
 
 
 def _split_at_necks(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -202,8 +240,8 @@ def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.nd
     remaining = np.ones(len(pts), bool)
     shafts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (pixel mask, end a, end b)
     total = float(w.sum())
-    for _ in range(12):
-        if w[remaining].sum() < 0.12 * total:
+    for _ in range(MAX_RUNS):
+        if w[remaining].sum() < LEFTOVER_MASS * total:
             break
         idx = np.flatnonzero(remaining)
         rho = pts[idx] @ normals.T  # (k, A)
@@ -214,10 +252,10 @@ def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.nd
         votes = sum(np.roll(votes, k, axis=1) for k in range(3))  # a band three bins (1.5 half-widths) wide
         a, b = np.unravel_index(np.argmax(votes), votes.shape)
         centre = offset + (b - 0.5) * bin_px
-        band = np.abs(rho[:, a] - centre) <= 0.9 * half
+        band = np.abs(rho[:, a] - centre) <= LINE_BAND * half
         direction = np.array([-normals[a, 1], normals[a, 0]])
         t = pts[idx] @ direction
-        run = _longest_run(t, band, max(2.0, 1.5 * half))
+        run = _longest_run(t, band, max(2.0, RUN_GAP * half))
         if not run.any():
             break
         members = idx[run]
@@ -225,8 +263,8 @@ def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.nd
         end_a, end_b = pts[members[np.argmin(tt)]], pts[members[np.argmax(tt)]]
         length = float(tt.max() - tt.min())
         remaining[members] = False
-        remaining &= _segment_distance(pts, end_a, end_b) > 1.5 * half  # the run's rims
-        if length < 2.5 * half:
+        remaining &= _segment_distance(pts, end_a, end_b) > RIM_WIDTH * half
+        if length < MIN_RUN * half:
             continue
         if not _is_wing(end_a, end_b, length, shafts, half):
             mask = np.zeros(len(pts), bool)
@@ -262,16 +300,16 @@ def _is_wing(end_a: np.ndarray, end_b: np.ndarray, length: float,
     """Whether a run is the wing of an arrow found before: short, within reach of its tip, not going on."""
     for _, sa, sb in shafts:
         shaft_length = float(np.hypot(*(sb - sa)))
-        if length > WING_LENGTH * shaft_length + 2.0 * half:
+        if length > WING_LENGTH * shaft_length + WING_CAPS * half:
             continue
         for tip, tail in ((sa, sb), (sb, sa)):
             near, far = (end_a, end_b) if np.hypot(*(end_a - tip)) <= np.hypot(*(end_b - tip)) else (end_b, end_a)
-            reach = 0.1 * shaft_length + 4.0 * half + 1.0
-            if np.hypot(*(near - tip)) > reach or np.hypot(*(far - tip)) > 0.25 * shaft_length + reach:
+            reach = WING_REACH[0] * shaft_length + WING_REACH[1] * half + WING_REACH[2]
+            if np.hypot(*(near - tip)) > reach or np.hypot(*(far - tip)) > WING_FAR_END * shaft_length + reach:
                 continue
             back = (tail - tip) / max(shaft_length, 1e-9)
             out = (far - near) / max(float(np.hypot(*(far - near))), 1e-9)
-            if float(back @ out) > -0.3:  # not pointing on past the tip (what is left of a wing may bend)
+            if float(back @ out) > WING_BACK:  # not pointing on past the tip (what is left of a wing may bend)
                 return True
     return False
 
@@ -294,8 +332,8 @@ def _is_ring(pts: np.ndarray, w: np.ndarray) -> bool:
     cov = ((pts - centre) * w[:, None]).T @ (pts - centre) / w.sum()
     low, high = np.linalg.eigvalsh(cov)
     radius = np.sqrt(low + high)
-    hollow = np.average(np.linalg.norm(pts - centre, axis=1), weights=w) > 0.6 * radius
-    return bool(low > 0.5 * high and hollow and radius > 2.0)
+    hollow = np.average(np.linalg.norm(pts - centre, axis=1), weights=w) > RING_HOLLOW * radius
+    return bool(low > RING_ROUNDNESS * high and hollow and radius > RING_MIN_RADIUS)
 
 
 def fit_arrow(pts: np.ndarray, w: np.ndarray) -> Arrow:
@@ -307,12 +345,15 @@ def fit_arrow(pts: np.ndarray, w: np.ndarray) -> Arrow:
     n = (pts - centre) @ normal
     # stroke half-width: weighted spread across the axis near the middle (the shaft)
     span = t.max() - t.min()
-    middle = np.abs(t - (t.max() + t.min()) / 2) < 0.3 * span
-    half_width = float(np.sqrt(3.0 * np.average(n[middle] ** 2, weights=w[middle]))) if middle.any() else 1.0
-    density = float(w[middle].sum()) / max(0.6 * span, 1e-6)
+    middle = np.abs(t - (t.max() + t.min()) / 2) < SHAFT_MIDDLE * span
+    if middle.any():
+        half_width = float(np.sqrt(3.0 * np.average(n[middle] ** 2, weights=w[middle])))
+    else:
+        half_width = FALLBACK_HALF_WIDTH
+    density = float(w[middle].sum()) / max(2 * SHAFT_MIDDLE * span, 1e-6)
     lo, hi = _profile_ends(t, w)
     length = max(hi - lo, 1e-6)
-    zone = 0.2 * length + half_width
+    zone = WING_LENGTH * length + half_width  # where the head's wings lie
     off = np.maximum(np.abs(n) - half_width, 0.0) * w
     at_lo, at_hi = float(off[t < lo + zone].sum()), float(off[t > hi - zone].sum())
     vote = (at_hi - at_lo) / max(at_hi + at_lo, 1e-6)
@@ -324,7 +365,7 @@ def fit_arrow(pts: np.ndarray, w: np.ndarray) -> Arrow:
     return Arrow(centre + (hi - tail_bias) * axis, centre + (lo + head_bias) * axis, -vote, density)
 
 
-def _profile_ends(t: np.ndarray, w: np.ndarray, bin_px: float = 0.5) -> tuple[float, float]:
+def _profile_ends(t: np.ndarray, w: np.ndarray, bin_px: float = PROFILE_BIN) -> tuple[float, float]:
     """Where the mass profile along the axis falls to half of the shaft's level, at both ends."""
     start = t.min() - 1.0
     idx = ((t - start) / bin_px).astype(np.int64)
@@ -397,9 +438,9 @@ def _joint(first: Arrow, second: Arrow) -> tuple[np.ndarray, float, float, float
     how far the two arrows' lines miss each other there (0 for a clean joint)."""
     u, v = first.direction, second.direction
     gap = second.tail - first.head
-    # the cut the strokes' width suggests (9 map px at the scale across the strokes), for hairpins whose
+    # the cut the strokes' width suggests (ARROW_SHORTEN at the scale across the strokes), for hairpins whose
     # nearly opposite lines leave a + b open
-    expected = CUT_MAP_PX * 0.5 * (first.density + second.density) / STROKE_WIDTH
+    expected = ARROW_SHORTEN * 0.5 * (first.density + second.density) / STROKE_WIDTH
     # minimise |a u + b v - gap|^2 + JOINT_PULL (a - b)^2 + CUT_PULL ((a - expected)^2 + (b - expected)^2)
     m = np.array([[1.0 + JOINT_PULL + CUT_PULL, u @ v - JOINT_PULL], [u @ v - JOINT_PULL, 1.0 + JOINT_PULL + CUT_PULL]])
     rhs = np.array([u @ gap, v @ gap]) + CUT_PULL * expected
@@ -414,38 +455,47 @@ def estimate_scale(arrows: Sequence[Arrow], cuts: Sequence[tuple[np.ndarray, flo
     """Per-axis prompt px per map px (sx, sy) that best explains the arrows, by a grid search in log scale.
 
     Evidence, each a residual in log units:
-    - a joint's cut c (prompt px) along unit direction d is 9 map px: c |S^-1 d| = 9 (cuts of short steps,
-      a quarter of the step, are left out: they measure the step, not the scale);
+    - a joint's cut c (prompt px) along unit direction d is ARROW_SHORTEN map px: c |S^-1 d| = ARROW_SHORTEN
+      (cuts of short steps are left out: they measure the step, not the scale);
     - a shaft's mass per prompt px of length is STROKE_WIDTH map px across it: W sqrt(dx^2 sy^2 + dy^2 sx^2);
     - the crop rule's lower bound (no axis is scaled less), and weak pulls to equal axes and to the bound,
       which is the exact scale when the tight crop removed nothing.
     """
     bound = np.log(np.broadcast_to(np.asarray(lower, dtype=np.float64), (2,)))
-    steps = np.linspace(np.log(0.8), np.log(12.0), 141)
+    low, high, count = SCALE_GRID
+    steps = np.linspace(np.log(low), np.log(high), count)
     lx, ly = np.meshgrid(bound[0] + steps, bound[1] + steps, indexing="ij")
     sx, sy = np.exp(lx), np.exp(ly)
-    cost = ((lx - ly) / 0.7) ** 2 + ((lx - bound[0]) / 1.0) ** 2 + ((ly - bound[1]) / 1.0) ** 2
-    cost += (np.minimum(lx - bound[0], 0) / 0.03) ** 2 + (np.minimum(ly - bound[1], 0) / 0.03) ** 2
+    cost = (((lx - ly) / SIGMA_EQUAL_AXES) ** 2 + ((lx - bound[0]) / SIGMA_BOUND) ** 2
+            + ((ly - bound[1]) / SIGMA_BOUND) ** 2)
+    cost += ((np.minimum(lx - bound[0], 0) / SIGMA_BELOW_BOUND) ** 2
+             + (np.minimum(ly - bound[1], 0) / SIGMA_BELOW_BOUND) ** 2)
     for d, c, length in cuts:
-        if c <= 0.5 or c > 0.4 * length:
+        if not _measures_scale(c, length):
             continue
-        predicted = CUT_MAP_PX / np.hypot(d[0] / sx, d[1] / sy)
-        cost += ((np.log(c) - np.log(predicted)) / (0.7 / c + 0.03)) ** 2
+        predicted = ARROW_SHORTEN / np.hypot(d[0] / sx, d[1] / sy)
+        cost += ((np.log(c) - np.log(predicted)) / (SIGMA_CUT[0] / c + SIGMA_CUT[1])) ** 2
     for a in arrows:
-        if a.density <= 0 or a.length < 6.0:
+        if a.density <= 0 or a.length < MIN_DENSITY_LENGTH:
             continue
         d = a.direction
         predicted = STROKE_WIDTH * np.hypot(d[0] * sy, d[1] * sx)
-        cost += ((np.log(a.density) - np.log(predicted)) / 0.12) ** 2
+        cost += ((np.log(a.density) - np.log(predicted)) / SIGMA_DENSITY) ** 2
     i, j = np.unravel_index(np.argmin(cost), cost.shape)
     return np.array([sx[i, j], sy[i, j]])
 
 
+def _measures_scale(cut: float, length: float) -> bool:
+    """Whether a joint's cut (prompt px) beside an arrow of `length` measures the scale (not too short, and not
+    a short step's, which measures the step)."""
+    return MIN_CUT < cut <= MAX_CUT_SHARE * length
+
+
 def _end_cut(arrow: Arrow, scale: np.ndarray) -> float:
-    """The cut beyond an end of `arrow` (prompt px): 9 map px along its direction, or a quarter of a short step."""
+    """The cut beyond an end of `arrow` (prompt px): ARROW_SHORTEN map px along its direction, or a short step's."""
     d = arrow.direction
-    nine = CUT_MAP_PX / float(np.hypot(d[0] / scale[0], d[1] / scale[1]))
-    return min(nine, arrow.length / 2.0)
+    full = ARROW_SHORTEN / float(np.hypot(d[0] / scale[0], d[1] / scale[1]))
+    return min(full, arrow.length * SHORT_CUT)
 
 
 @dataclass(frozen=True)
@@ -467,7 +517,8 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float], cropped: bool
     """
     height, width = weight.shape
     if shrink != (1.0, 1.0):
-        size_xy = (max(int(round(width / shrink[0])), 8), max(int(round(height / shrink[1])), 8))
+        size_xy = (max(int(round(width / shrink[0])), MIN_SHRUNK_SIZE),
+                   max(int(round(height / shrink[1])), MIN_SHRUNK_SIZE))
         weight = cv2.resize(weight, size_xy, interpolation=cv2.INTER_AREA)
     factor = np.array([width / weight.shape[1], height / weight.shape[0]])
     size = float(max(height, width))
@@ -476,7 +527,7 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float], cropped: bool
         return None
     if len(components) == 1 and _is_ring(*components[0]):
         centre = (np.average(components[0][0], axis=0, weights=components[0][1]) + 0.5) * factor - 0.5
-        iso = size / CROP_MARGIN_PX
+        iso = size / CROP_MARGIN
         return _Parse(centre[None], [], np.full(2, iso), iso, 1.0, 0.0)
     parts = [p for pts, w in components for piece in _split_at_necks(pts, w) for p in _split_lines(*piece)]
     arrows, confidence = _chain([fit_arrow(pts, w) for pts, w in parts])
@@ -489,21 +540,21 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float], cropped: bool
     density = np.array([max(a.density, 1e-3) for a in arrows])
     lengths = np.array([a.length for a in arrows])
     evidence = np.concatenate([np.log(density / STROKE_WIDTH),
-                               [np.log(c / CUT_MAP_PX) for _, c, length in cuts if 0.5 < c <= 0.4 * length]])
+                               [np.log(c / ARROW_SHORTEN) for _, c, length in cuts if _measures_scale(c, length)]])
     shape_cost = float(np.mean((evidence - np.median(evidence)) ** 2)) if len(evidence) > 1 else 0.0
     # an arrow is longer than its stroke is wide (a blob says the image is stretched across it)
-    shape_cost += float(np.mean(np.maximum(np.log(1.5 * density / np.maximum(lengths, 1e-3)), 0.0) ** 2))
+    shape_cost += float(np.mean(np.maximum(np.log(BLOB_RATIO * density / np.maximum(lengths, 1e-3)), 0.0) ** 2))
     # chained arrows meet where their lines cross (a gap across them says they are not arrows)
     if misses:
         shape_cost += float(np.mean((np.array(misses) / np.median(density)) ** 2))
-    shape_cost += 0.01 * float(np.log(factor).sum() ** 2)
+    shape_cost += SHRINK_COST * float(np.log(factor).sum() ** 2)
     # crop rule: the waypoints' extent e (prompt px) of an S px image is E S / (E + 60) without a tight crop,
     # so s = (S - e) / 60 there, and no axis is ever scaled less. e includes the end cuts: solve for s.
     extent_arrows = np.ptp(np.array([[a.tail, a.head] for a in arrows]).reshape(-1, 2), axis=0) * factor
     first_d, last_d = np.abs(arrows[0].direction), np.abs(arrows[-1].direction)
-    lower = float(np.min((size - extent_arrows) / (CROP_MARGIN_PX + CUT_MAP_PX * (first_d + last_d))))
+    lower = float(np.min((size - extent_arrows) / (CROP_MARGIN + ARROW_SHORTEN * (first_d + last_d))))
     if not cropped:  # no crop rule: the grid of scales starts well below what the strokes' width says
-        lower = 0.3 * float(np.median(density)) / STROKE_WIDTH
+        lower = UNCROPPED_LOWER * float(np.median(density)) / STROKE_WIDTH
     lower = max(lower, 1e-3)
     scale = estimate_scale(arrows, cuts, lower / factor)
     start = arrows[0].tail - _end_cut(arrows[0], scale) * arrows[0].direction
@@ -535,7 +586,7 @@ def parse_prompt(image: np.ndarray, floor: int = 0, cropped: bool = True) -> Par
                 best = other
         # one more parse at the stretch the best parse measured, between the grid's steps
         ratio = float(best.scale[0] / best.scale[1])
-        if abs(np.log(ratio)) > np.log(1.2):
+        if abs(np.log(ratio)) > np.log(STRETCH_RETRY):
             other = _parse_weight(weight, (ratio, 1.0) if ratio > 1 else (1.0, 1.0 / ratio), cropped)
             if other is not None and other.shape_cost < best.shape_cost:
                 best = other

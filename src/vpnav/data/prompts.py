@@ -51,11 +51,13 @@ DEFAULT_SIZE = 224
 ROTATIONS = (0, 90, 180, 270)
 INDEX_FILE = "index.json"
 
+# The drawing; vpnav.agents.arrows parses it with these same values.
 ARROW_COLOR = (0, 255, 0)
-ARROW_THICKNESS = 2
-ARROW_TIP = 0.15
-ARROW_SHORTEN = 9.0
-CROP_MARGIN = 60
+ARROW_THICKNESS = 2  # px
+ARROW_TIP = 0.15  # the arrow head's share of the arrow
+ARROW_SHORTEN = 9.0  # map px every arrow is pulled back by at both ends ...
+ARROW_SHORT_SHARE = 0.25  # ... or this share of its step when that is less (steps under 36 px)
+CROP_MARGIN = 60  # map px: the trajectory crop's side is the waypoints' extent plus this
 RING_RADIUS = 6
 DOT_COLOR = (255, 0, 0)
 DOT_TEXT_COLOR = (255, 255, 255)
@@ -202,11 +204,11 @@ def salt_and_pepper(image: np.ndarray, ratio: float, rng: np.random.Generator) -
 
 
 def _shortened_arrows(points: np.ndarray) -> np.ndarray:
-    """(n - 1, 2, 2) arrows between consecutive points, pulled back by 9 px (a quarter of short steps) at both ends."""
+    """(n - 1, 2, 2) arrows between consecutive points, pulled back at both ends (ARROW_SHORTEN, ARROW_SHORT_SHARE)."""
     p, q = points[:-1], points[1:]
     d = q - p
     length = np.hypot(d[:, 0], d[:, 1])[:, None]
-    step = d * (np.minimum(ARROW_SHORTEN, length / 4) / np.where(length > 0, length, 1.0))
+    step = d * (np.minimum(ARROW_SHORTEN, length * ARROW_SHORT_SHARE) / np.where(length > 0, length, 1.0))
     return np.stack([p + step, q - step], 1)
 
 
