@@ -31,7 +31,6 @@ from vpnav.world.graph import NavGraph
 
 THRESHOLD = 3.0
 METRICS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
-PERCENT_METRICS = ("SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 
 MALFORMED = "malformed prediction"
 DUPLICATE = "duplicate prediction"

@@ -13,7 +13,7 @@ NUM_HEADINGS = 12
 HEADING_STEP = 2 * np.pi / NUM_HEADINGS
 ELEVATIONS = np.radians([-30.0, 0.0, 30.0])  # row 0 looks down, row 1 at the horizon, row 2 up
 PANO_VFOV_DEG = 60.0
-CAMERA_HEIGHT = 1.5
+CAMERA_HEIGHT = 1.5  # metres above the floor: VPN-Synth's cameras, and a graph record's default height
 
 
 def heading_of(dx: np.ndarray | float, dy: np.ndarray | float) -> np.ndarray | float:

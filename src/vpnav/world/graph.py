@@ -13,6 +13,7 @@ from scipy.sparse.csgraph import connected_components, shortest_path
 
 from vpnav.errors import LONG_VALUE, VpnavError, shorten
 from vpnav.fileio import read_json, safe_name, write_json
+from vpnav.world.geometry import CAMERA_HEIGHT
 
 
 @dataclass
@@ -149,7 +150,7 @@ class NavGraph:
                     raise ValueError("pose must have 16 floats and unobstructed one flag per viewpoint")
                 ids.append(str(r["image_id"]))
                 positions[i] = [pose[3], pose[7], pose[11]]
-                heights[i] = float(r.get("height", 1.5))
+                heights[i] = float(r.get("height", CAMERA_HEIGHT))
                 included[i] = bool(r.get("included", True))
                 adjacency[i] = np.asarray(r["unobstructed"], bool)
                 visible[i] = np.asarray(r.get("visible", r["unobstructed"]), bool)

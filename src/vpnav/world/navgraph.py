@@ -45,6 +45,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from vpnav.errors import VpnavError
+from vpnav.world.geometry import CAMERA_HEIGHT
 from vpnav.world.graph import NavGraph
 from vpnav.world.scene import LABEL_ID, Scene
 
@@ -377,7 +378,7 @@ def build_navgraph(
     seed: int = 0,
     spacing: float = 2.0,
     clearance: float = 0.3,
-    camera_height: float = 1.5,
+    camera_height: float = CAMERA_HEIGHT,
     max_edge: float = 3.5,
 ) -> NavGraph:
     """Viewpoints and edges for a scene mesh (see the module docstring); one connected component.
