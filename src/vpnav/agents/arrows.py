@@ -1,27 +1,9 @@
 """Read a drawn trajectory back out of a visual prompt's pixels: green arrows -> ordered waypoints.
 
-The prompts of vpnav.data.prompts join consecutive waypoints with green (0, 255, 0) arrows, 2 px thick and
-anti-aliased, tip 0.15 of the arrow, each arrow pulled back by 9 map px (a quarter of steps under 36 px) at
-both ends; the map crop is then resized to S x S, possibly with different scales along x and y. Parsing:
-
-1. Greenness: G - max(R, B) of each pixel (the maps hold no saturated green), scaled to a [0, 1] weight.
-   Pure white / pure black pixels, when there are many of them (salt-and-pepper noise), are re-estimated from
-   their valid 3 x 3 neighbours (normalised convolution), so noise neither breaks nor thins a stroke.
-2. Strokes: connected components of the weak mask that hold a strong (core) pixel. A component whose solid
-   pieces only touch by faint rims (short arrows at a sharp turn) is cut between them; a component that
-   bends (arrows touching at a turn or a hairpin) is split into straight runs along weighted Hough lines,
-   a short run beside a tip being that arrow's wing, so each part is one straight arrow.
-3. Each arrow: its axis from the weighted principal direction, its two end points where the mass profile
-   along the axis falls to half of the shaft's level, and a head vote: the head is the end whose neighbourhood
-   holds the wings' extra mass away from the axis.
-4. Order: arrow end points are linked greedily by distance (nearest free end points of two different chains
-   first), which gives one chain; the chain is walked in the direction the head votes agree on (summed over
-   all arrows, so a single tiny head that cannot be read does not decide alone).
-5. Waypoints: between arrows i and i + 1 the waypoint P satisfies P = head_i + a u_i = tail_{i+1} - b u_{i+1}
-   (u the arrows' unit directions); a and b are solved by least squares with a small pull towards a = b (the
-   pull only matters on nearly straight joints). The first and last waypoints lie one cut beyond the chain's
-   ends, the cut measured on the joints (per image axis, see `PromptScale`).
-
+The drawing's constants (colour, pull-back, tip, crop margin) are vpnav.data.prompts'; the parser's tuned numbers
+are the constants below. Steps: each pixel's greenness (salt-and-pepper pixels re-estimated), stroke components
+split into straight arrows, each arrow's ends and head, the arrows chained head to tail, the waypoints solved at
+the joints, the scale of a stretched crop estimated per axis (see docs/architecture.md, "The arrow parser").
 Coordinates are (x, y) = (column, row) of the S x S image, pixel centres at integers.
 """
 

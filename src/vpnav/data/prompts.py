@@ -1,30 +1,10 @@
 """Visual prompts: a trajectory drawn with green arrows on top-view floor maps, cropped, one image per floor.
 
-The pipeline for one floor run (maximal sequence of consecutive waypoints on one floor), following the paper:
-  1. draw arrows between consecutive waypoints (colour (0, 255, 0), 2 px, anti-aliased, tip 0.15 of the
-     arrow, each arrow shortened by 9 px at both ends) and, for forms c/d, numbered waypoint dots;
-  2. trajectory-centred square crop: side = max(w, h) + 60 px around the waypoints' bounding box, clamped
-     to the image (form a skips this step and keeps the whole floor map);
-  3. tight crop to the bounding box of the pixels whose grey value is above 1 (computed with the drawing);
-  4. resize to S x S (box prefilter when shrinking by 3x or more, then bilinear: see `resize_square`).
-
-Forms (the paper's ablation of prompt types): a = whole map + lines, b = cropped map without marks,
-c = cropped + numbered dots, d = cropped + lines + numbered dots, e = cropped + lines (the default).
-
-Decisions beyond the paper:
-- Floors: a path is split into maximal runs on one floor, in traversal order (Order-Aware Floor
-  Concatenation), so up the stairs and back down gives floors [0, 1, 0]. No arrow is drawn for the step that
-  changes floor; each run is drawn on its own floor's map.
-- A run with one waypoint (a floor the path only touches) gets a green ring of radius 6 px around it in the
-  forms with lines, so every image shows where the path is on that floor.
-- A step shorter than 36 px is shortened by a quarter of its length at each end instead of 9 px, so it
-  stays visible.
-- Numbered dots are red (255, 0, 0) discs of radius 7 px with a white number; numbers count the waypoints of
-  the whole path from 1, continuing across floors.
-- Arrows are drawn on the crop only (plus a margin that holds every arrow head), which gives exactly the
-  pixels of drawing on the whole map and cropping after, at a fraction of the cost.
-- Rotation augmentation is np.rot90 of the final S x S images (counter-clockwise by `rotation` degrees); it is
-  exact and cheap and makes precomputed and on-the-fly prompts identical.
+For each floor run (consecutive waypoints on one floor), as in the paper: draw the arrows (numbered dots for
+forms c/d), crop a trajectory-centred square (form a keeps the whole map), crop tight, resize to S x S. Forms:
+a = whole map + lines, b = cropped map without marks, c = cropped + numbered dots, d = cropped + lines +
+numbered dots, e = cropped + lines (the default). The drawing constants below are the arrow parser's too
+(vpnav.agents.arrows); the steps and the decisions beyond the paper: docs/architecture.md, "Visual prompts".
 """
 
 from __future__ import annotations

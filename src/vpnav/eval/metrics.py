@@ -1,21 +1,9 @@
 """R2R-standard navigation metrics (TL, NE, SR, OSR, SPL, nDTW, SDTW, CLS) and the scoring of prediction files.
 
-Definitions (graph distances d are shortest-path metres in the scan's navigation graph, threshold 3 m):
-- TL: metres travelled, the sum of d between consecutive viewpoints of the trajectory.
-- NE: d(final viewpoint, goal). SR: NE < threshold. OSR: some visited viewpoint has d(v, goal) < threshold.
-- SPL: SR * L / max(TL, L) with L = d(start, goal); when both are 0 (start is the goal, the agent stays) it is SR.
-- nDTW (Ilharco et al. 2019): exp(-DTW(trajectory, reference) / (|reference| * threshold)), DTW with d as the
-  local cost. SDTW: SR * nDTW.
-- CLS (Jain et al. 2019): PC * LS; PC = mean over reference viewpoints r of exp(-min_v d(r, v) / threshold),
-  EPL = PC * PL(reference), LS = EPL / (EPL + |EPL - PL(trajectory)|), PL the summed d along a path; LS is 1
-  when EPL and PL(trajectory) are both 0.
-A viewpoint repeated consecutively in a trajectory (the agent turned in place) counts as one visit, so turning
-never changes a metric. SR, OSR, SPL, nDTW, SDTW and CLS are in percent, TL and NE in metres.
-
-Predictions come in the R2R submission format: a list of {"instr_id": "<path_id>_<k>" or "path_id": ...,
-"trajectory": [[viewpoint, heading, elevation], ...] or [viewpoint, ...]}. Each prediction is one scored run
-(in VLN terms one episode): an R2R path with three instructions is scored three times, and the averages weigh
-every prediction equally.
+Distances are shortest-path metres in the scan's navigation graph, success within THRESHOLD (3 m); SR, OSR,
+SPL, nDTW, SDTW and CLS are in percent, TL and NE in metres. A viewpoint repeated consecutively counts as one
+visit, so turning never changes a metric. Each prediction (R2R submission format) is one scored run, and the
+averages weigh every prediction equally. The definitions: docs/architecture.md, "Metrics".
 """
 
 from __future__ import annotations

@@ -1,12 +1,6 @@
 """VPN-Synth: build a whole dataset (scenes, graphs, maps, features, episodes) from procedural houses.
 
-Layout of the output folder DIR:
-    scenes/{scan}.ply + {scan}.json     coloured, labelled meshes (trimesh opens them)
-    connectivity/{scan}_connectivity.json   MP3D schema
-    maps/floor_{k}/{scan}_{k}.png, maps/allScans_Node2pix.json, maps/meta.json   LED layout
-    features.h5                          DUET layout, key {scan}_{viewpoint} -> (36, D) float32
-    R2R_{train,val_seen,val_unseen,test,aug_in,aug_out}.json   R2R schema
-    manifest.json                        version, seed, parameters, scenes per split, counts
+The output folder's layout: docs/architecture.md ("Data flow"), each file's format: docs/data-formats.md.
 A scan is finished when its part file parts/{scan}.json exists (written last, atomically), so an
 interrupted build resumes with the scans still missing; the merged files are rewritten at the end.
 """

@@ -1,15 +1,8 @@
 """Top-view floor maps: one orthographic picture per floor, cast straight down from that floor's clip plane.
 
-Every floor of a scan shares one MapFrame covering the mesh's xy bounds plus a margin (world/mapframe.py). A
-pixel's ray starts at the floor's z_ceiling, so everything above the clip plane (the ceiling, the storeys
-above) is gone, and takes the colour of the first face below, shaded mildly:
-
-- by height above the floor: surfaces near the clip plane (wall tops, tall furniture) are brightest, the
-  floor is a little darker, and what lies below the floor (stairs going down, the storey below seen
-  through a stairwell) fades towards dark the deeper it is, so a descending stair reads as a gradient;
-- by slope: faces seen at a grazing angle (sloped stair strings, ramps) are darker than flat ones.
-
-Rays that hit nothing stay black, so the outside of the house is black. The result is deterministic.
+Every floor of a scan shares one MapFrame (vpnav.world.mapframe). A pixel's ray starts at the floor's
+z_ceiling and takes the colour of the first face below, shaded by height above the floor and by slope; rays
+that hit nothing stay black. Deterministic; the shading in full: docs/architecture.md, "Top-view maps".
 """
 
 from __future__ import annotations

@@ -1,15 +1,9 @@
 """Furniture for the procedural houses: shapes made of boxes and vertical cylinders, and their placement.
 
-Every kind of furniture is built in its own local frame: it spans x in [-w/2, w/2], y in [0, d] and z from 0
-up, with its back at y = d and its front facing -y. Placing it turns it by a multiple of 90 degrees and moves
-it, so boxes stay axis-aligned. A room is furnished by a short program (beds and nightstands in bedrooms,
-a toilet, sink and bathtub in bathrooms, ...): each step puts one piece against a wall, beside or in front of
-a piece already placed, or in the middle of the room. A placement is kept only if it stays out of the
-room's keep-out zones (the clear floor in front of doors, stairs and stair holes) and if the room stays
-navigable for an agent of radius AGENT_RADIUS: on a GRID_RES grid of the room, with obstacles and walls grown
-by CLEARANCE (the radius plus one cell, so gaps are not overrated), every anchor point (just inside
-each door, the foot and head of stairs) stays in one connected piece of the free space, and most of the
-free floor remains.
+Every kind is built in its own frame (x in [-w/2, w/2], y in [0, d], z up, back at y = d, front facing -y) and
+placed turned by a multiple of 90 degrees, so boxes stay axis-aligned. A room is furnished by a short program
+(PROGRAMS); a placement is kept only if it stays out of the keep-out zones and the room stays navigable for an
+agent of radius AGENT_RADIUS (docs/architecture.md, "Procedural houses and furniture").
 """
 
 from __future__ import annotations

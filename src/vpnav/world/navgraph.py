@@ -1,35 +1,9 @@
 """MP3D-style navigation graphs for any scene mesh, built by Embree ray casting.
 
-The method; every test is one batch of rays:
-
-1. Walking surfaces. A grid of vertical columns (0.2 m apart, offset by the seed) is cast downward through
-   every layer of the mesh. A hit is a candidate when its face is horizontal (|n_z| > 0.9), labelled floor or
-   stairs when the scene has labels (so furniture tops are never walked on; an unlabelled scan is judged by
-   its normals alone), and lies between the lowest floor and the top floor's ceiling (a roof is no floor).
-2. Free space. A candidate is free when
-   - headroom: the column above it is clear up to camera height + 0.2 m;
-   - support: downward probes from camera height on a ring of radius ~clearance (48 spokes) and on a ring of
-     half that radius (8) land on walkable faces within 0.45 m of its height: no furniture or railing within
-     reach, no step higher than two risers, no drop into a stairwell or off a landing;
-   - clearance: 48 spokes at three body heights (0.25 m, above a riser, up to camera height) reach the outer
-     ring unobstructed; each ends above its probe's surface, so on stairs the spokes follow the flight.
-   Spokes reach clearance / (cos(pi/48) - sin(pi/48)), so no right-angled corner nearer than the clearance
-   hides between two of them.
-3. Viewpoints. A maximal Poisson-disk subset of the free candidates (radius 0.7 x spacing, 3D distances),
-   taken greedily: candidates on a flight (steps above and below within reach) first, lowest first, so each
-   flight gets an evenly spaced chain anchored on its bottom step; then landings and the floor beside flights;
-   then the rest in seeded random order. Nearest neighbours lie between 0.7 and about 1.4 x spacing.
-4. Edges. Two viewpoints within `max_edge` are joined when (a) straight segments between them at 0.5 m,
-   mid-body and camera height above each endpoint's own surface (so they follow a flight's slope) hit
-   nothing, (b) downward samples every <= 0.2 m along the way land on walkable faces with no jump above
-   0.35 m from one to the next (nothing joins across a stairwell hole or a landing's edge), and (c) the
-   segments 0.3 m above those samples, which follow the walked profile, hit nothing either.
-5. Bridges. When the graph falls apart although free space joins the parts (a doorway, a flight whose chain
-   missed a link), a candidate on the shortest free-space path between them is forced into the Poisson disk
-   (preferably one that straight walks join to both parts, else the one farthest from every viewpoint) and
-   the viewpoints are drawn again.
-6. The largest connected component is kept; a floor of the scene without a viewpoint in it is a VpnavError.
-   `visible` is the line of sight between camera centres, tested up to 15 m.
+Walking surfaces from a grid of downward rays; free space by headroom, support and clearance probes; viewpoints
+a Poisson-disk subset of it (stair flights first); edges by straight and surface-following ray tests; bridges
+where free space joins parts the graph left apart; the largest connected component kept. Every test is one
+batch of rays. The method step by step, with its numbers: docs/architecture.md, "Navigation graphs".
 """
 
 from __future__ import annotations
