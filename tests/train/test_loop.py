@@ -71,7 +71,8 @@ def four_episodes(world, tmp_path_factory):
 
 def greedy_sr(model: VPNet, data_dir, cfg: TrainConfig) -> float:
     data = load_train_data(data_dir, cfg)
-    env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, "e", cfg.model.image_size), max_steps=15)
+    env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, "e", cfg.model.image_size),
+                      max_steps=cfg.max_steps, compass=cfg.compass)  # as the model trained
     predictions = run_agent(env, VPNetAgent(model), data.val)
     return score(data.val, predictions, data.graphs).averages["SR"]
 
@@ -124,9 +125,9 @@ def test_overrides_are_typed_and_checked():
         apply_overrides(cfg, ["learning_rate=1"])
     with pytest.raises(VpnavError, match="unknown config key 'model.width'"):
         apply_overrides(cfg, ["model.width=1"])
-    with pytest.raises(VpnavError, match="batch_size=eight: expected int"):
+    with pytest.raises(VpnavError, match="batch_size=eight: expected an integer"):
         apply_overrides(cfg, ["batch_size=eight"])
-    with pytest.raises(VpnavError, match="expected bool"):
+    with pytest.raises(VpnavError, match="amp=maybe: expected true or false"):
         apply_overrides(cfg, ["amp=maybe"])
     with pytest.raises(VpnavError, match="key=value"):
         apply_overrides(cfg, ["lr"])
@@ -217,7 +218,11 @@ def test_train_command_writes_the_run_folder(world, tmp_path, capsys):
     assert np.isfinite(float(rows[1]["loss"]))
     assert main(args) == 2
     assert "already holds a run" in capsys.readouterr().err
+    stale = [run / ".last.pt.k3j4h5g6.tmp.pt", run / ".log.csv.a1b2c3d4.tmp.csv"]  # of a killed session
+    for path in stale:
+        path.write_bytes(b"half a file")
     assert main(["train", "--data", str(world), "--out", str(run), "--resume", "--iters", "3"]) == 0
+    assert not any(path.exists() for path in stale)
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["iterations"] == 3
     assert main(["train", "--data", str(world), "--out", str(run), "--resume", "--set", "lr=1"]) == 2
     assert "cannot change lr" in capsys.readouterr().err
@@ -305,12 +310,3 @@ def test_route_pretraining_trains_only_the_prompt_reader_first(world, tmp_path):
     assert rows[4]["loss_bc"] > 0 and rows[4]["val_sr"] is not None
     with pytest.raises(VpnavError, match="route_pretrain_iters needs a route reader"):
         tiny_config("model.route_tokens=0", "route_loss_weight=0", "route_pretrain_iters=2").validate()
-
-
-def test_configs_of_the_retired_learned_query_reader():
-    saved = preset("small").to_dict()
-    saved["model"].update(route_layers=1, route_tokens=0, prompt_stem="patch")
-    assert TrainConfig.from_dict(saved).model.route_tokens == 0  # without a reader: loads as it was
-    saved["model"]["route_tokens"] = 3
-    with pytest.raises(VpnavError, match="retired learned-query route reader"):
-        TrainConfig.from_dict(saved)

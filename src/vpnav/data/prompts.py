@@ -12,9 +12,11 @@ from __future__ import annotations
 import collections
 import json
 import os
+import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -25,7 +27,8 @@ from vpnav.errors import VpnavError
 from vpnav.fileio import safe_name
 from vpnav.world.mapframe import MapFrame
 
-FORMS = ("a", "b", "c", "d", "e")
+PromptForm = Literal["a", "b", "c", "d", "e"]
+FORMS: tuple[str, ...] = typing.get_args(PromptForm)
 DEFAULT_FORM = "e"
 DEFAULT_SIZE = 224
 ROTATIONS = (0, 90, 180, 270)
