@@ -17,13 +17,13 @@ from vpnav.data.episodes import Episode, load_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import DrawnPrompts
-from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.models.vpnet_policy import VPNetPolicy
-from vpnav.train.checkpoint import save_checkpoint
+from vpnav.train.checkpoint import load_for_inference, save_checkpoint
 from vpnav.train.config import TrainConfig
 from vpnav.world.graph import GraphStore
 
@@ -73,7 +73,7 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys, success_rate
     # The same agent twice gives the same trajectories (greedy decoding), with prompts drawn at the size the
     # checkpoint was trained at (eval's default for vpnet).
     env, episodes = make_env(world, size=TINY.image_size)
-    agent = make_agent("vpnet", seed=3, max_steps=env.max_steps, ckpt=ckpt)
+    agent = make_agent("vpnet", seed=3, max_steps=env.max_steps, policy=load_for_inference(ckpt)[0])
     observations = env.reset(episodes)
     agent.reset(observations)
     while not all(o.done for o in observations):
@@ -167,7 +167,7 @@ def test_agents_act_on_what_an_agent_may_use(world, compass):
     source = DrawnPrompts(MapStore(world / "maps"), "e", TINY.image_size)
     graphs, features = GraphStore(world / "connectivity"), FeatureStore(world / "features.h5")
     agents = {"follower": lambda: make_agent("follower", max_steps=15, mpp=0.05),
-              "vpnet": lambda: VPNetAgent(VPNet(TINY, seed=2))}
+              "vpnet": lambda: VPNetAgent(VPNetPolicy(TINY, seed=2))}
     for name, build in agents.items():
         normal = run_agent(DiscreteEnv(graphs, features, source, compass=compass), build(), episodes, batch=3)
         blind = run_agent(TruthRaises(graphs, features, PixelPrompts(source), compass=compass), build(), episodes,

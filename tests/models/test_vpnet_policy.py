@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 from scipy.sparse.csgraph import shortest_path
+from vpnav.data.synth import SynthConfig, build_synth
 
 from vpnav.agents.baselines import RandomAgent
 from vpnav.data.episodes import load_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import DrawnPrompts, PromptImage
-from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy

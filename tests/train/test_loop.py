@@ -19,10 +19,10 @@ from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, save_episodes
 from vpnav.data.prompts import DrawnPrompts
-from vpnav.data.synth import SynthConfig, build_synth
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent, score
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.policy import POLICIES, ROUTE_READING, ParameterGroup, StepScores
 from vpnav.models.vpnet import VPNet
 from vpnav.models.vpnet_policy import VPNetPolicy

@@ -1,22 +1,19 @@
 """The VPNet agent: a trained policy (VPNet, or any vpnav.models.policy.NavigationPolicy) acting greedily.
 
-``vpnet_agent`` is the factory the agent registry names ("vpnet"): it loads a checkpoint written by
-``vpnav train``. The policy keeps what it knows of each episode in its episode context (VPNet: the known graph,
-vpnav.models.vpnet_policy), the same code path as in training.
+``vpnet_agent`` is the factory the agent registry names ("vpnet"); it is handed the trained policy (the command
+line reads it from a checkpoint of ``vpnav train``). The policy keeps what it knows of each episode in its
+episode context (VPNet: the known graph, vpnav.models.vpnet_policy), the same code path as in training.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
-from pathlib import Path
 
 import torch
 
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 from vpnav.models.policy import EpisodeContext, NavigationPolicy, device_of
-from vpnav.models.precision import inference_precision
 
 
 class VPNetAgent:
@@ -55,15 +52,12 @@ class VPNetAgent:
         return actions
 
 
-def vpnet_agent(seed: int = 0, ckpt: str | os.PathLike | None = None,
-                device: str = "cpu") -> VPNetAgent:
-    """The registry's factory: a VPNet agent from a checkpoint of `vpnav train` (e.g. RUN/best.pt).
+def vpnet_agent(seed: int = 0, policy: NavigationPolicy | None = None) -> VPNetAgent:
+    """The registry's factory: a greedy agent of a trained policy (vpnav.train.checkpoint.load_for_inference
+    reads one from a checkpoint of `vpnav train`, as `vpnav eval --ckpt` does).
 
     The agent is deterministic (greedy), so ``seed`` changes nothing; it is accepted as every agent's option.
     """
-    from vpnav.train.checkpoint import load_trained  # the training package imports this module
-
-    if ckpt is None:
-        raise VpnavError("the vpnet agent needs a checkpoint: pass --ckpt RUN/best.pt")
-    policy, cfg = load_trained(Path(ckpt), device=device)
-    return VPNetAgent(inference_precision(policy, cfg.amp, device))
+    if policy is None:
+        raise VpnavError("the vpnet agent needs a checkpoint of a trained policy: pass --ckpt RUN/best.pt")
+    return VPNetAgent(policy)

@@ -54,23 +54,20 @@ def command_line(args: argparse.Namespace) -> str:
     return shlex.join(words)
 
 
-def trained_defaults(ckpt: Path) -> tuple[int, bool]:
-    """The prompt image side and compass setting a VPNet checkpoint was trained with: evaluation matches them
-    unless told otherwise."""
-    from vpnav.train.checkpoint import load_checkpoint
-
-    cfg = load_checkpoint(ckpt)["config"]
-    return cfg.model.image_size, cfg.compass
-
-
 def run(args: argparse.Namespace) -> int:
     from vpnav.data.prompts import DEFAULT_SIZE
     from vpnav.eval.runner import EvalConfig, evaluate
+    from vpnav.fileio import check_output_path
 
-    size, compass = trained_defaults(args.ckpt) if args.agent == "vpnet" and args.ckpt else (DEFAULT_SIZE, False)
+    check_output_path(args.out, folder=True, what="output folder")  # before the checkpoint is read
+    size, compass, options = DEFAULT_SIZE, False, {"ckpt": args.ckpt} if args.ckpt else {}
+    if args.agent == "vpnet" and args.ckpt:  # read once: the policy, and the prompt size and compass it trained with
+        from vpnav.train.checkpoint import load_for_inference
+
+        policy, trained = load_for_inference(args.ckpt)
+        size, compass, options = trained.model.image_size, trained.compass, {"policy": policy}
     args.size = size if args.size is None else args.size
     args.compass = compass if args.compass is None else args.compass
-    options = {"ckpt": args.ckpt} if args.ckpt else {}
     cfg = EvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
                      connectivity=args.connectivity, episodes=args.episodes, maps=args.maps, compass=args.compass,
                      noise=args.noise, form=args.form, size=args.size, batch=args.batch, seed=args.seed,

@@ -1,33 +1,10 @@
 """Visual prompts: a trajectory drawn with green arrows on top-view floor maps, cropped, one image per floor.
 
-The pipeline for one floor run (maximal sequence of consecutive waypoints on one floor), following the paper:
-  1. draw arrows between consecutive waypoints (colour (0, 255, 0), 2 px, anti-aliased, tip 0.15 of the
-     arrow, each arrow shortened by 9 px at both ends) and, for forms c/d, numbered waypoint dots;
-  2. trajectory-centred square crop: side = max(w, h) + 60 px around the waypoints' bounding box, clamped
-     to the image (form a skips this step and keeps the whole floor map);
-  3. tight crop to the bounding box of the pixels whose grey value is above 1 (computed with the drawing);
-  4. resize to S x S (box prefilter when shrinking by 3x or more, then bilinear: see `resize_square`).
-
-Forms (the paper's ablation of prompt types): a = whole map + lines, b = cropped map without marks,
-c = cropped + numbered dots, d = cropped + lines + numbered dots, e = cropped + lines (the default).
-
-Decisions beyond the paper:
-- Floors: a path is split into maximal runs on one floor, in traversal order (Order-Aware Floor
-  Concatenation), so up the stairs and back down gives floors [0, 1, 0]. No arrow is drawn for the step that
-  changes floor; each run is drawn on its own floor's map.
-- A run with one waypoint (a floor the path only touches) gets a green ring of radius 6 px around it in the
-  forms with lines, so every image shows where the path is on that floor.
-- A step shorter than 36 px is shortened by a quarter of its length at each end instead of 9 px, so it
-  stays visible.
-- Numbered dots are red (255, 0, 0) discs of radius 7 px with a white number; numbers count the waypoints of
-  the whole path from 1, continuing across floors.
-- Arrows are drawn on the crop only (plus a margin that holds every arrow head), which gives exactly the
-  pixels of drawing on the whole map and cropping after, at a fraction of the cost.
-- Drop-first noise leaves out the path's first arrow; in the forms without dots its first waypoint is then not
-  drawn at all, and the trajectory crop is centred on the waypoints that are, so nothing in the image tells
-  where the removed one was (forms c/d keep its numbered dot, which counts in the crop).
-- Rotation augmentation is np.rot90 of the final S x S images (counter-clockwise by `rotation` degrees); it is
-  exact and cheap and makes precomputed and on-the-fly prompts identical.
+For each floor run (consecutive waypoints on one floor), as in the paper: draw the arrows (numbered dots for
+forms c/d), crop a trajectory-centred square (form a keeps the whole map), crop tight, resize to S x S. Forms:
+a = whole map + lines, b = cropped map without marks, c = cropped + numbered dots, d = cropped + lines +
+numbered dots, e = cropped + lines (the default). The drawing constants below are the arrow parser's too
+(vpnav.agents.arrows); the steps and the decisions beyond the paper: docs/architecture.md, "Visual prompts".
 """
 
 from __future__ import annotations
@@ -45,9 +22,10 @@ import cv2
 import numpy as np
 
 from vpnav.data.episodes import ContinuousEpisode, Episode
-from vpnav.data.maps import MapFrame, MapStore, ScanMaps
+from vpnav.data.maps import MapStore, ScanMaps
 from vpnav.errors import VpnavError
 from vpnav.fileio import safe_name
+from vpnav.world.mapframe import MapFrame
 
 PromptForm = Literal["a", "b", "c", "d", "e"]
 FORMS: tuple[str, ...] = typing.get_args(PromptForm)
@@ -56,11 +34,13 @@ DEFAULT_SIZE = 224
 ROTATIONS = (0, 90, 180, 270)
 INDEX_FILE = "index.json"
 
+# The drawing; vpnav.agents.arrows parses it with these same values.
 ARROW_COLOR = (0, 255, 0)
-ARROW_THICKNESS = 2
-ARROW_TIP = 0.15
-ARROW_SHORTEN = 9.0
-CROP_MARGIN = 60
+ARROW_THICKNESS = 2  # px
+ARROW_TIP = 0.15  # the arrow head's share of the arrow
+ARROW_SHORTEN = 9.0  # map px every arrow is pulled back by at both ends ...
+ARROW_SHORT_SHARE = 0.25  # ... or this share of its step when that is less (steps under 36 px)
+CROP_MARGIN = 60  # map px: the trajectory crop's side is the waypoints' extent plus this
 RING_RADIUS = 6
 DOT_COLOR = (255, 0, 0)
 DOT_TEXT_COLOR = (255, 255, 255)
@@ -209,11 +189,11 @@ def salt_and_pepper(image: np.ndarray, ratio: float, rng: np.random.Generator) -
 
 
 def _shortened_arrows(points: np.ndarray) -> np.ndarray:
-    """(n - 1, 2, 2) arrows between consecutive points, pulled back by 9 px (a quarter of short steps) at both ends."""
+    """(n - 1, 2, 2) arrows between consecutive points, pulled back at both ends (ARROW_SHORTEN, ARROW_SHORT_SHARE)."""
     p, q = points[:-1], points[1:]
     d = q - p
     length = np.hypot(d[:, 0], d[:, 1])[:, None]
-    step = d * (np.minimum(ARROW_SHORTEN, length / 4) / np.where(length > 0, length, 1.0))
+    step = d * (np.minimum(ARROW_SHORTEN, length * ARROW_SHORT_SHARE) / np.where(length > 0, length, 1.0))
     return np.stack([p + step, q - step], 1)
 
 

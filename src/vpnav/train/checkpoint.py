@@ -26,6 +26,7 @@ import torch
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path
 from vpnav.models.policy import NavigationPolicy, build_policy
+from vpnav.models.precision import inference_precision
 from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import TrainConfig, config_differences
 
@@ -141,6 +142,14 @@ def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu") ->
     model = build_policy(cfg)
     load_weights(model, state, path)
     return model.to(device).eval(), state["config"]
+
+
+def load_for_inference(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[NavigationPolicy,
+                                                                                            TrainConfig]:
+    """The policy of a checkpoint ready to act (eval mode, bf16 weights where its config trained with amp and
+    bf16 is fast on ``device``) and its training config."""
+    policy, cfg = load_trained(path, device)
+    return inference_precision(policy, cfg.amp, device), cfg
 
 
 def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> NavigationPolicy:

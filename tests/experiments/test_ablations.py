@@ -6,8 +6,8 @@ import pytest
 
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes
-from vpnav.data.synth import SynthConfig, build_synth
-from vpnav.eval.ablations import Ablation, paper_grid
+from vpnav.experiments.ablations import Ablation, paper_grid
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.train.config import apply_overrides, preset
 from vpnav.world.graph import GraphStore
 

@@ -14,8 +14,8 @@ from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, validate_episodes
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
-from vpnav.data.synth import SPLIT_FILES, SynthConfig, build_synth
 from vpnav.errors import VpnavError
+from vpnav.experiments.synth import SPLIT_FILES, SynthConfig, build_synth
 from vpnav.fileio import atomic_path, is_temporary, remove_temporaries
 from vpnav.world.graph import GraphStore
 
