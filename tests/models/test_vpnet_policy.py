@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 from scipy.sparse.csgraph import shortest_path
-from vpnav.data.synth import SynthConfig, build_synth
 
 from vpnav.agents.baselines import RandomAgent
 from vpnav.data.episodes import load_episodes
@@ -16,6 +15,7 @@ from vpnav.data.maps import MapStore
 from vpnav.data.prompts import DrawnPrompts, PromptImage
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
+from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.models.vpnet_policy import (
