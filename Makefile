@@ -20,12 +20,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/vpnav demo --out runs/demo
 
-test: $(STAMP)
-	$(BIN)/ruff check src tests
+test: lint
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests
+	$(BIN)/mypy
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache .mypy_cache
