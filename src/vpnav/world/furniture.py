@@ -8,8 +8,9 @@ agent of radius AGENT_RADIUS (docs/architecture.md, "Procedural houses and furni
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from scipy import ndimage
@@ -111,8 +112,18 @@ class Shape:
         return out
 
 
+def as_color(channels: Iterable[float]) -> Color:
+    """Three channel values (truncated to int) as a Color."""
+    r, g, b = (int(c) for c in channels)
+    return r, g, b
+
+
+def _random_color(rng: np.random.Generator, lo: int, hi: int) -> Color:
+    return as_color(rng.integers(lo, hi, 3))
+
+
 def _shade(color: Color, factor: float) -> Color:
-    return tuple(int(np.clip(c * factor, 0, 255)) for c in color)
+    return as_color(np.clip(c * factor, 0, 255) for c in color)
 
 
 # --- shapes, in the local frame (front at y = 0, back at y = d) ---------------------------------------------
@@ -128,7 +139,7 @@ def _bed(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.Genera
     s.box(-w / 2, 0, 0, w / 2, d - 0.06, 0.3, c)
     s.box(-w / 2, d - 0.06, 0, w / 2, d, 0.95, _shade(c, 0.85))
     s.box(-w / 2 + 0.03, 0.03, 0.3, w / 2 - 0.03, d - 0.08, h, WHITE)
-    blanket = tuple(int(v) for v in rng.integers(60, 200, 3))
+    blanket = _random_color(rng, 60, 200)
     s.box(-w / 2 + 0.01, 0.01, h - 0.05, w / 2 - 0.01, 0.62 * d, h + 0.03, blanket)
     n_pillows = 2 if w > 1.2 else 1
     pw = (w - 0.2) / n_pillows
@@ -284,7 +295,7 @@ def _bookshelf(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.
             bw = float(rng.uniform(0.03, 0.07))
             bh = float(rng.uniform(0.6, 0.9)) * (gap - t)
             if rng.random() < 0.85:
-                col = tuple(int(v) for v in rng.integers(40, 220, 3))
+                col = _random_color(rng, 40, 220)
                 s.box(x, 0.03, z0, min(x + bw, w / 2 - t), d - t - 0.02, z0 + bh, col)
             x += bw + 0.005
 
@@ -317,7 +328,7 @@ def _shelf(s: Shape, w: float, d: float, h: float, c: Color, rng: np.random.Gene
         s.box(-w / 2, 0, z, w / 2, d, z + 0.025, _shade(c, 1.1))
         for k in range(int(rng.integers(0, 4))):
             bx = -w / 2 + 0.05 + k * (w - 0.1) / 3
-            col = tuple(int(v) for v in rng.integers(60, 230, 3))
+            col = _random_color(rng, 60, 230)
             s.box(bx, 0.04, z + 0.025, bx + 0.2, d - 0.04, z + 0.2, col)
 
 
@@ -383,7 +394,7 @@ class Step:
 
     kind: str
     prob: float = 1.0
-    mode: str = "wall"
+    mode: Literal["wall", "center", "beside", "front", "opposite", "around"] = "wall"
     ref: str | None = None
     gap: float = 0.05
 
@@ -526,7 +537,7 @@ def _kind_and_color(rng: np.random.Generator, step: Step, interior: Rect,
         kind = KINDS["single_bed"]
     color = kind.palette[int(rng.integers(len(kind.palette)))]
     if tint is not None:
-        color = tuple(int(round((1 - tint[1]) * c + tint[1] * t)) for c, t in zip(color, tint[0], strict=True))
+        color = as_color(round((1 - tint[1]) * c + tint[1] * t) for c, t in zip(color, tint[0], strict=True))
     return kind, color
 
 
@@ -583,6 +594,8 @@ def _candidate_poses(rng: np.random.Generator, step: Step, interior: Rect, ref: 
         along = (cx if side < 2 else cy) + jitter[0]
         across = (cy if side < 2 else cx) + jitter[1] + (d / 2 if side in (0, 3) else -d / 2)
         poses.append((side, across, along))
+    elif ref is None:
+        raise AssertionError(f"a {step.mode!r} step of {step.kind!r} needs a ref (every such step in PROGRAMS has one)")
     elif step.mode == "beside":
         side, coord = ref.side, walls[ref.side][1]
         lo, hi = (ref.rect.x0, ref.rect.x1) if side < 2 else (ref.rect.y0, ref.rect.y1)

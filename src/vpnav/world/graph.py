@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, shortest_path
 
@@ -16,7 +17,7 @@ from vpnav.fileio import read_json, safe_name, write_json
 from vpnav.world.geometry import CAMERA_HEIGHT
 
 
-@dataclass
+@dataclass(init=False)
 class NavGraph:
     """Viewpoints (camera positions, z-up metres) and the undirected edges an agent may traverse.
 
@@ -29,18 +30,21 @@ class NavGraph:
     positions: np.ndarray  # (N, 3) float64
     heights: np.ndarray  # (N,) float64
     adjacency: np.ndarray  # (N, N) bool, symmetric, "unobstructed"
-    included: np.ndarray | None = None  # (N,) bool
-    visible: np.ndarray | None = None  # (N, N) bool
-    index: dict[str, int] = field(init=False, repr=False)
+    included: np.ndarray  # (N,) bool, all True unless given
+    visible: np.ndarray  # (N, N) bool, the adjacency unless given
+    index: dict[str, int] = field(repr=False)
 
-    def __post_init__(self) -> None:
-        n = len(self.ids)
-        self.positions = np.asarray(self.positions, dtype=np.float64).reshape(n, 3)
-        self.heights = np.asarray(self.heights, dtype=np.float64).reshape(n)
-        self.adjacency = np.asarray(self.adjacency, dtype=bool).reshape(n, n)
-        self.included = np.ones(n, bool) if self.included is None else np.asarray(self.included, bool)
-        self.visible = self.adjacency.copy() if self.visible is None else np.asarray(self.visible, bool)
-        self.index = {v: i for i, v in enumerate(self.ids)}
+    def __init__(self, scan: str, ids: list[str], positions: ArrayLike, heights: ArrayLike, adjacency: ArrayLike,
+                 included: ArrayLike | None = None, visible: ArrayLike | None = None) -> None:
+        n = len(ids)
+        self.scan = scan
+        self.ids = ids
+        self.positions = np.asarray(positions, dtype=np.float64).reshape(n, 3)
+        self.heights = np.asarray(heights, dtype=np.float64).reshape(n)
+        self.adjacency = np.asarray(adjacency, dtype=bool).reshape(n, n)
+        self.included = np.ones(n, bool) if included is None else np.asarray(included, bool)
+        self.visible = self.adjacency.copy() if visible is None else np.asarray(visible, bool)
+        self.index = {v: i for i, v in enumerate(ids)}
 
     def __len__(self) -> int:
         return len(self.ids)

@@ -31,12 +31,14 @@ from __future__ import annotations
 
 import re
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from vpnav.errors import VpnavError
-from vpnav.world.furniture import Color, Rect, furnish_room
+from vpnav.world.furniture import Color, Rect, as_color, furnish_room
 from vpnav.world.scene import LABEL_ID, Floor, Scene
 
 SLAB = 0.2
@@ -167,7 +169,7 @@ SIDES_ONLY = np.array([True, True, True, True, False, False])
 CYLINDER_SIDES = 10
 
 
-def _per_face(value, n: int, k: int, tail: tuple[int, ...] = ()) -> np.ndarray:
+def _per_face(value: ArrayLike, n: int, k: int, tail: tuple[int, ...] = ()) -> np.ndarray:
     """Broadcast a per-mesh, per-item (n, ...) or per-face (n, k, ...) attribute to (n, k, ...)."""
     a = np.asarray(value)
     if a.ndim == len(tail):
@@ -188,7 +190,8 @@ class MeshBuilder:
         self._room: list[np.ndarray] = []
         self._num_vertices = 0
 
-    def _add(self, vertices: np.ndarray, faces: np.ndarray, colors, category, room) -> None:
+    def _add(self, vertices: np.ndarray, faces: np.ndarray, colors: ArrayLike, category: ArrayLike,
+             room: ArrayLike) -> None:
         n_faces = len(faces)
         self._vertices.append(vertices.reshape(-1, 3))
         self._faces.append(faces + self._num_vertices)
@@ -197,7 +200,8 @@ class MeshBuilder:
         self._room.append(np.broadcast_to(np.asarray(room, np.int16).reshape(-1), (n_faces,)))
         self._num_vertices += len(vertices.reshape(-1, 3))
 
-    def hexahedra(self, corners: np.ndarray, color, category, room=0, keep=None) -> None:
+    def hexahedra(self, corners: ArrayLike, color: ArrayLike, category: ArrayLike, room: ArrayLike = 0,
+                  keep: ArrayLike | None = None) -> None:
         """(n, 8, 3) corners indexed x + 2 y + 4 z (a box or a sheared box); colour and labels for all, per item
         (n, ...) or per face (n, 6, ...); keep: (6,) or (n, 6) bool mask of the faces to emit."""
         corners = np.asarray(corners, np.float64).reshape(-1, 8, 3)
@@ -212,13 +216,14 @@ class MeshBuilder:
         rooms = np.repeat(_per_face(room, n, 6), 2, axis=1)
         self._add(corners, faces[keep_tri], colors[keep_tri], cats[keep_tri], rooms[keep_tri])
 
-    def boxes(self, lo, hi, color, category, room=0, keep=None) -> None:
+    def boxes(self, lo: ArrayLike, hi: ArrayLike, color: ArrayLike, category: ArrayLike, room: ArrayLike = 0,
+              keep: ArrayLike | None = None) -> None:
         """Axis-aligned boxes from (n, 3) lower and upper corners."""
         lo = np.asarray(lo, np.float64).reshape(-1, 3)
         hi = np.asarray(hi, np.float64).reshape(-1, 3)
         self.hexahedra(lo[:, None] + _BOX_UNIT[None] * (hi - lo)[:, None], color, category, room, keep)
 
-    def quads(self, corners: np.ndarray, color, category, room=0) -> None:
+    def quads(self, corners: ArrayLike, color: ArrayLike, category: ArrayLike, room: ArrayLike = 0) -> None:
         """(n, 4, 3) planar quads wound counter-clockwise seen from the side their normal points to."""
         corners = np.asarray(corners, np.float64).reshape(-1, 4, 3)
         n = len(corners)
@@ -228,7 +233,7 @@ class MeshBuilder:
         self._add(corners, faces.reshape(-1, 3), np.repeat(_per_face(color, n, 1, (3,)), 2, 1),
                   np.repeat(_per_face(category, n, 1), 2, 1), np.repeat(_per_face(room, n, 1), 2, 1))
 
-    def cylinders(self, params: np.ndarray, color, category, room=0) -> None:
+    def cylinders(self, params: ArrayLike, color: ArrayLike, category: ArrayLike, room: ArrayLike = 0) -> None:
         """Vertical prisms with CYLINDER_SIDES sides from (n, 5) rows cx, cy, z0, z1, r (with both caps)."""
         params = np.asarray(params, np.float64).reshape(-1, 5)
         n, s = len(params), CYLINDER_SIDES
@@ -404,8 +409,10 @@ def _assign_types(rng: np.random.Generator, rects: list[Rect], role: str) -> lis
         pool = [t for t in (_SMALL_FILL if rects[i].area < 8.0 else _FILL[role])
                 if types.count(t) < _MAX_PER_FLOOR.get(t, len(rects))]
         types[i] = str(rng.choice(pool)) if pool else "bedroom"
-    _gather_living_areas(rects, types)
-    return types
+    assigned = [t for t in types if t is not None]
+    assert len(assigned) == len(rects), "every room gets a type: the fill loop takes the rooms the needs left"
+    _gather_living_areas(rects, assigned)
+    return assigned
 
 
 def _gather_living_areas(rects: list[Rect], types: list[str]) -> None:
@@ -425,7 +432,10 @@ def _gather_living_areas(rects: list[Rect], types: list[str]) -> None:
             types[k], types[w] = types[w], types[k]
 
 
-def _adjacencies(rects: list[Rect]) -> list[tuple[int, int, bool, float, float, float]]:
+Adjacency = tuple[int, int, bool, float, float, float]  # low room, high room, vertical, line, lo, hi
+
+
+def _adjacencies(rects: list[Rect]) -> list[Adjacency]:
     """Shared edges (low room, high room, vertical, line, lo, hi) of rectangles that tile a floor."""
     out = []
     for i, a in enumerate(rects):
@@ -451,7 +461,7 @@ def _door_zones(vertical: bool, line: float, c0: float, c1: float, half_t: float
             Rect(a0, line + half_t, a1, line + half_t + DOOR_CLEAR))
 
 
-def _place_door(rng: np.random.Generator, floor: int, rooms: list[Room], adj, st: HouseStyle, clear: float,
+def _place_door(rng: np.random.Generator, floor: int, rooms: list[Room], adj: Adjacency, st: HouseStyle, clear: float,
                 wide: bool) -> Door | None:
     """A door (or a wide open-plan opening) on one shared edge whose clear zones avoid stairs, or None."""
     i, j, vertical, line, lo, hi = adj
@@ -588,7 +598,8 @@ def _plan_house(rng: np.random.Generator, st: HouseStyle) -> Plan:
     storey = round(float(rng.uniform(*st.storey_range)), 2)
     width = round(float(rng.uniform(*st.side_range)), 1)
     depth = round(float(rng.uniform(*st.side_range)), 1)
-    well, flights = None, []
+    well: Rect | None = None
+    flights: list[Flight] = []
     if n_floors > 1:
         well, flights, depth = _stair_plan(rng, st, storey, n_floors, depth)
         width = max(width, well.width + st.min_room_side)
@@ -776,6 +787,7 @@ class _Painter:
         low_color = self.wall_colors[low_room.type] if low_room else self.st.exterior
         high_color = self.wall_colors[high_room.type] if high_room else self.st.exterior
         inner_room = low_room or high_room
+        assert inner_room is not None, "every wall borders a room on one side at least"
         neutral = self.wall_colors[inner_room.type]
         colors = np.array([neutral] * 6, np.uint8)
         low_face, high_face = (0, 1) if vertical else (2, 3)
@@ -836,6 +848,7 @@ class _Painter:
                 self.mesh.boxes(np.column_stack([np.full(len(picks), xc - 0.02), centers - 0.02, tops]),
                                 np.column_stack([np.full(len(picks), xc + 0.02), centers + 0.02, rail_z]),
                                 self.st.railing, railing, room)
+        assert self.plan.stairwell is not None, "a plan with flights has a stairwell"
         inner = self.plan.stairwell.inset(self.half_t)
         self.flat_railings(_hole_railings(f.holes, inner, f.direction), self.z(f.lower + 1))
 
@@ -874,7 +887,7 @@ class _Painter:
 
 
 def _jittered(color: Color, jitter: np.ndarray) -> Color:
-    return tuple(int(v) for v in np.clip(np.asarray(color) + jitter, 0, 255))
+    return as_color(np.clip(np.asarray(color) + jitter, 0, 255))
 
 
 def _pattern_cells(piece: Rect, room: Rect, finish: Finish) -> tuple[np.ndarray, np.ndarray]:
@@ -936,7 +949,7 @@ def generate_house(seed: int, style: str = "mp3d", scan: str | None = None) -> S
         turn = turn @ np.diag([-1.0, 1.0])
     center = np.array([plan.width / 2, plan.depth / 2])
 
-    def to_world(xy) -> np.ndarray:
+    def to_world(xy: ArrayLike) -> np.ndarray:
         return (np.asarray(xy, np.float64) - center) @ turn.T
 
     vertices[:, :2] = to_world(vertices[:, :2])
@@ -950,17 +963,18 @@ def generate_house(seed: int, style: str = "mp3d", scan: str | None = None) -> S
                  np.ascontiguousarray(room), floors, None, st.name, metadata)
 
 
-def _metadata(plan: Plan, objects: list[dict], to_world) -> dict:
+def _metadata(plan: Plan, objects: list[dict], to_world: Callable[[ArrayLike], np.ndarray]) -> dict:
     """JSON-ready description of rooms, doors, stairs and furniture in world coordinates."""
 
     def bbox(r: Rect) -> list[float]:
         c = to_world([[r.x0, r.y0], [r.x1, r.y1]])
         return [round(float(v), 4) for v in (*c.min(0), *c.max(0))]
 
-    def point(xy, z: float) -> list[float]:
+    def point(xy: tuple[float, float], z: float) -> list[float]:
         return [round(float(v), 4) for v in (*to_world([xy])[0], z)]
 
-    rooms, first_index = [], []
+    rooms: list[dict] = []
+    first_index: list[int] = []
     for floor_rooms in plan.rooms:
         first_index.append(len(rooms))
         rooms += [{"floor": r.floor, "type": r.type, "bbox": bbox(r.rect)} for r in floor_rooms]

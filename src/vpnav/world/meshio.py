@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path, read_json, safe_name, write_json
 from vpnav.world.scene import LABELS, Floor, Scene
+
+if TYPE_CHECKING:
+    import trimesh
 
 _VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
 _FACE_DTYPE = np.dtype([("count", "u1"), ("vertex_indices", "<i4", (3,)), ("red", "u1"), ("green", "u1"),
@@ -122,12 +126,18 @@ def load_scene(directory: str | os.PathLike, scan: str) -> Scene:
     )
 
 
-def _face_colors(mesh) -> np.ndarray:
+def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray:
     """(F, 3) uint8 face colours of a trimesh mesh: its colours, its texture sampled at the vertices, or grey."""
+    from trimesh.visual import ColorVisuals, TextureVisuals
+
     n = len(mesh.faces)
+    visual = mesh.visual
     try:
-        visual = mesh.visual.to_color() if mesh.visual.kind == "texture" else mesh.visual
-        colors = np.asarray(visual.face_colors)[:, :3] if visual.kind is not None else None
+        if isinstance(visual, TextureVisuals):
+            visual = visual.to_color()
+        colors = None
+        if isinstance(visual, ColorVisuals) and visual.kind is not None:
+            colors = np.asarray(visual.face_colors)[:, :3]
     except (AttributeError, ValueError, IndexError, TypeError):
         colors = None
     if colors is None or len(colors) != n:
@@ -158,7 +168,7 @@ def estimate_floors(vertices: np.ndarray, faces: np.ndarray, min_storey: float =
             break
         if all(abs(b - p) * bin_size >= min_storey for p in peaks):
             peaks.append(int(b))
-    levels = []
+    levels: list[float] = []
     for b in sorted(peaks):
         z = float(np.average(heights[bins == b], weights=weights[bins == b]))
         if z < top - 1.0 or not levels:

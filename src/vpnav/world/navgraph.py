@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from embreex import rtcore_scene
@@ -69,7 +70,9 @@ class RayCaster:
         self.normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         self._plane = np.einsum("ij,ij->i", self.normals, triangles[:, 0])
 
-    def _run(self, origins: np.ndarray, directions: np.ndarray, max_dist: np.ndarray | float, **query):
+    def _run(self, origins: np.ndarray, directions: np.ndarray, max_dist: np.ndarray | float,
+             **query: str | int) -> Any:
+        """embreex's answer: an array of primitive ids, or with output=1 a dict of arrays."""
         origins = np.asarray(origins, np.float64).reshape(-1, 3)
         n = len(origins)
         return self._embree.run(
@@ -280,10 +283,10 @@ def _bridge(
     if len(others) == 0:
         return None
     target = others[np.argmin(dist[chosen[others]])]
-    path = [chosen[target]]
-    while pred[path[-1]] >= 0:
-        path.append(pred[path[-1]])
-    path = np.asarray(path)
+    walk = [chosen[target]]
+    while pred[walk[-1]] >= 0:
+        walk.append(pred[walk[-1]])
+    path = np.asarray(walk)
     if bridges:
         path = path[cKDTree(points[bridges]).query(points[path])[0] >= radius]
         if len(path) == 0:
