@@ -84,6 +84,17 @@ def test_failed_write_leaves_no_file(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_writer_used_outside_its_with_block(tmp_path):
+    writer = FeatureWriter(tmp_path / "f.h5")
+    with pytest.raises(VpnavError, match="not open"):
+        writer.add("s", "v", np.zeros((36, 4)))
+    with writer:
+        writer.add("s", "v", np.zeros((36, 4)))
+    with pytest.raises(VpnavError, match="not open"):
+        writer.add("s", "w", np.zeros((36, 4)))
+    assert FeatureStore(tmp_path / "f.h5").keys() == ["s_v"]
+
+
 def test_merge_parts(tmp_path):
     rng = np.random.default_rng(1)
     a = write_features(tmp_path / "a.h5", "A", {"v": random_features(rng)})
@@ -164,3 +175,12 @@ def test_vit_encoder_with_a_tiny_local_model(tmp_path):
     assert feats.shape == (3, 32) and feats.dtype == np.float32 and np.isfinite(feats).all()
     np.testing.assert_allclose(feats[1:2], encoder.encode(rgb[1:2], depth[1:2]), atol=1e-5)
     assert not np.allclose(feats[0], feats[1])
+
+
+def test_vit_encoder_needs_square_inputs(tmp_path):
+    transformers = pytest.importorskip("transformers")
+    config = transformers.ViTConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                                    intermediate_size=64, image_size=[224, 160], patch_size=16)
+    transformers.ViTModel(config, add_pooling_layer=False).save_pretrained(tmp_path / "vit")
+    with pytest.raises(VpnavError, match="image_size"):
+        get_encoder("vit-b16", weights=str(tmp_path / "vit"))

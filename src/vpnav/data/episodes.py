@@ -10,6 +10,7 @@ import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -151,7 +152,7 @@ def load_continuous_episodes(path: str | os.PathLike) -> list[ContinuousEpisode]
     return out
 
 
-def _read_json_any(path: str | os.PathLike, what: str):
+def _read_json_any(path: str | os.PathLike, what: str) -> Any:
     path = Path(path)
     if not path.is_file():
         raise VpnavError(f"{what} not found: {path}")

@@ -31,6 +31,7 @@ import json
 import os
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from types import TracebackType
 from typing import Protocol
 
 import cv2
@@ -71,15 +72,18 @@ class FeatureWriter:
         self._file = self._stack.enter_context(h5py.File(tmp, "w"))
         return self
 
-    def __exit__(self, *exc) -> bool:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 traceback: TracebackType | None) -> bool | None:
         self._file = None
-        return self._stack.__exit__(*exc)
+        return self._stack.__exit__(exc_type, exc, traceback)
 
     def add(self, scan: str, viewpoint: str, features: np.ndarray) -> None:
         """Store one viewpoint's (36, D) features as float32."""
         self.add_key(feature_key(scan, viewpoint), features)
 
     def add_key(self, key: str, features: np.ndarray) -> None:
+        if self._file is None:
+            raise VpnavError(f"feature file {self.path} is not open: add features inside `with FeatureWriter(...)`")
         features = np.asarray(features, dtype=np.float32)
         if features.ndim != 2 or features.shape[0] != NUM_VIEWS:
             raise VpnavError(f"features of {key} must have shape (36, D), got {features.shape}")
@@ -279,7 +283,10 @@ class ViTEncoder:
         self.device = device
         self.batch_size = batch_size
         self.dim = int(self.model.config.hidden_size)
-        self.size = int(self.model.config.image_size)
+        image_size = self.model.config.image_size
+        if not isinstance(image_size, int):
+            raise VpnavError(f"ViT at {folder}: expected one image_size for square inputs, got {image_size}")
+        self.size = image_size
         mean, std = [0.5] * 3, [0.5] * 3
         preprocessor = folder / "preprocessor_config.json"
         if preprocessor.is_file():

@@ -25,7 +25,7 @@ class ScanMaps:
     """One scan's floor maps: frame, floor list (index, z_floor, z_ceiling) and node2pix."""
 
     scan: str
-    frame: MapFrame
+    frame: MapFrame | None  # None without meta.json
     floors: list[dict]
     node2pix: dict[str, list]  # viewpoint -> [[u, v], z, floor_index]
     root: Path

@@ -346,7 +346,7 @@ def floor_of_heights(z: np.ndarray, floors: Sequence[dict]) -> np.ndarray:
     return indices[np.abs(np.asarray(z, dtype=np.float64)[:, None] - levels[None, :]).argmin(1)]
 
 
-def continuous_waypoints(points: np.ndarray, frame: MapFrame, floors: Sequence[dict],
+def continuous_waypoints(points: np.ndarray, frame: MapFrame | None, floors: Sequence[dict],
                          episode: str = "episode") -> list[Waypoint]:
     """Metric (K, 3) floor-level points (z-up) -> (floor, (u, v)) with the map frame's metres per pixel."""
     points = np.asarray(points, dtype=np.float64)

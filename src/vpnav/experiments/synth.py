@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 import vpnav
 from vpnav.data.episodes import make_splits, save_episodes
-from vpnav.data.features import FeatureStore, encode_scene_panoramas, get_encoder, merge_feature_parts
+from vpnav.data.features import Encoder, FeatureStore, encode_scene_panoramas, get_encoder, merge_feature_parts
 from vpnav.data.maps import write_all_entries
 from vpnav.errors import VpnavError
 from vpnav.fileio import read_json, remove_temporaries, write_json
@@ -75,7 +75,7 @@ def _short(group: str) -> str:
 
 
 @functools.lru_cache(maxsize=2)
-def _encoder(name: str, weights: str | None):
+def _encoder(name: str, weights: str | None) -> Encoder:
     """One encoder per worker process, not one per scene (a ViT's weights load once)."""
     return get_encoder(name, weights)
 
