@@ -61,10 +61,11 @@ def _field_annotations(cls: type) -> tuple[tuple[str, Any], ...]:
     return tuple((f.name, hints[f.name]) for f in fields(cls))
 
 
-def check_field_kinds(instance: Any, what: str) -> None:
+def check_field_kinds(instance: object, what: str) -> None:
     """Raise VpnavError ("bad WHAT: NAME must be ..., not VALUE") when a field of the dataclass ``instance``
     holds a value of another kind than its annotation names."""
-    for name, annotation in _field_annotations(type(instance)):
+    # mypy checks a class against Hashable through its unbound __hash__ and rejects it; every class is hashable
+    for name, annotation in _field_annotations(type(instance)):  # type: ignore[arg-type]
         value, options = getattr(instance, name), type_options(annotation)
         if not any(_fits(value, option) for option in options):
             raise VpnavError(f"bad {what}: {name} must be {' or '.join(map(kind_name, options))}, not {value!r}")

@@ -230,7 +230,7 @@ def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.nd
         bins = np.floor((rho - offset) / bin_px).astype(np.int64)
         votes = np.zeros((len(angles), int(bins.max()) + 4))
         np.add.at(votes, (np.broadcast_to(np.arange(len(angles)), bins.shape), bins), w[idx, None] ** 2)
-        votes = sum(np.roll(votes, k, axis=1) for k in range(3))  # a band three bins (1.5 half-widths) wide
+        votes = votes + np.roll(votes, 1, axis=1) + np.roll(votes, 2, axis=1)  # a band 3 bins (1.5 half-widths) wide
         a, b = np.unravel_index(np.argmax(votes), votes.shape)
         centre = offset + (b - 0.5) * bin_px
         band = np.abs(rho[:, a] - centre) <= LINE_BAND * half

@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 import inspect
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
@@ -65,7 +65,7 @@ def agent_factory(name: str) -> Callable[..., Agent]:
     return factory
 
 
-def make_agent(name: str, **options) -> Agent:
+def make_agent(name: str, **options: Any) -> Agent:
     """Build the agent called `name` from its options (see OFFERED_OPTIONS); a VpnavError for an unknown agent or
     an option it does not take."""
     factory = agent_factory(name)

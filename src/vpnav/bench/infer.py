@@ -20,7 +20,9 @@ import resource
 import sys
 import time
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 import torch
@@ -86,7 +88,7 @@ class SyntheticWorld:
         """Random self-avoiding walks of ``length`` viewpoints."""
         if length > len(self.graph):
             raise VpnavError(f"--steps {length} is more than the {len(self.graph)} viewpoints of the benchmark grid")
-        episodes = []
+        episodes: list[Episode] = []
         while len(episodes) < count:
             path = [int(self.rng.integers(len(self.graph)))]
             while len(path) < length:
@@ -134,7 +136,7 @@ class PeakMemory:
                 pass
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             self.peak_bytes = float(torch.cuda.max_memory_allocated(self.device))
@@ -185,7 +187,7 @@ def bench_model(cfg: TrainConfig, device: torch.device, seed: int = 0) -> VPNetP
     return VPNetPolicy(cfg.model, seed=seed).to(device)
 
 
-def autocast(cfg: TrainConfig, device: torch.device):
+def autocast(cfg: TrainConfig, device: torch.device) -> AbstractContextManager[Any]:
     """The precision a config trains and evaluates in on ``device`` (bf16 autocast or full precision)."""
     return autocast_for(device, cfg.amp)
 
@@ -216,8 +218,24 @@ def rollout_no_grad(navigator: Navigator, env: DiscreteEnv, episodes: list[Episo
             active = [i for i, obs in enumerate(observations) if not obs.done]
 
 
+class InferenceNumbers(TypedDict):
+    """What `measure_inference` measures of one preset (times in seconds)."""
+
+    config: str
+    parameters: int
+    batch: int
+    steps: int
+    episodes_per_s: float
+    encode_s: float
+    step_s: float
+    episode_s: float
+    peak_gib: float
+    nodes: float
+    precision: Literal["bf16", "fp32"]
+
+
 def measure_inference(config: str, batch: int, steps: int, repeats: int, device: torch.device,
-                      seed: int = 0, overrides: Sequence[str] = ()) -> dict[str, float]:
+                      seed: int = 0, overrides: Sequence[str] = ()) -> InferenceNumbers:
     """Inference numbers of one preset: episodes/s, prompt encoding, step and episode times, peak memory."""
     train_cfg = bench_config(config, overrides)
     model = inference_precision(bench_model(train_cfg, device, seed).eval(), train_cfg.amp, device)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,16 @@ import numpy as np
 from vpnav.cli.args import existing_dir, positive_float, positive_int
 from vpnav.data.episodes import Episode, load_episodes
 from vpnav.data.maps import MapStore
-from vpnav.data.prompts import DEFAULT_FORM, DEFAULT_SIZE, FORMS, ROTATIONS, DrawnPrompts, draw_prompt
+from vpnav.data.prompts import (
+    DEFAULT_FORM,
+    DEFAULT_SIZE,
+    FORMS,
+    ROTATIONS,
+    DrawnPrompts,
+    PromptImage,
+    Waypoint,
+    draw_prompt,
+)
 from vpnav.data.schematic import build_schematic_maps
 from vpnav.errors import VpnavError
 
@@ -56,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _workload(args: argparse.Namespace, tmp: Path, rng: np.random.Generator):
+def _workload(args: argparse.Namespace, tmp: Path,
+              rng: np.random.Generator) -> tuple[Callable[[Episode, int], list[PromptImage]], list[Episode], str]:
     """(draw(episode, rotation), episodes, description) for the chosen data."""
     if args.data is not None:
         episodes = load_episodes(args.data / f"R2R_{args.split}.json")
@@ -72,10 +83,11 @@ def _workload(args: argparse.Namespace, tmp: Path, rng: np.random.Generator):
     floor_map = np.zeros((600, 800, 3), np.uint8)
     floor_map[40:560, 40:760] = (180, 180, 180)
     paths = [np.cumsum(rng.normal(0, 40, (int(rng.integers(3, 8)), 2)), 0) + [400, 300] for _ in range(500)]
-    waypoints = {i: [(0, tuple(np.clip(p, 50, [750, 550]))) for p in path] for i, path in enumerate(paths)}
+    waypoints: dict[int | str, list[Waypoint]] = {i: [(0, tuple(np.clip(p, 50, [750, 550]))) for p in path]
+                                                  for i, path in enumerate(paths)}
     episodes = [Episode(i, "generated", [], 0.0) for i in waypoints]
 
-    def draw(episode: Episode, rotation: int):
+    def draw(episode: Episode, rotation: int) -> list[PromptImage]:
         return draw_prompt({0: floor_map}, waypoints[episode.path_id], args.form, args.size, rotation)
 
     return draw, episodes, "generated 800x600 map, random paths"

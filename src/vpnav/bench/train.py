@@ -23,6 +23,7 @@ import argparse
 import math
 import time
 from collections.abc import Sequence
+from typing import Literal, TypedDict
 
 import numpy as np
 import torch
@@ -63,8 +64,29 @@ def matmul_flops_per_s(device: torch.device, side: int = 2048, repeats: int = 5,
     return 2.0 * side**3 / seconds
 
 
+class TrainingNumbers(TypedDict):
+    """What `measure_training` measures of one preset (times in seconds; NaN route pretraining without a reader)."""
+
+    config: str
+    parameters: int
+    precision: Literal["bf16", "fp32"]
+    batch: int
+    steps: int
+    episodes_per_s: float
+    iteration_s: float
+    peak_gib: float
+    gflop: float
+    gflops_per_s: float
+    fp32_matmul_gflops_per_s: float
+    matmul_gflops_per_s: float
+    fraction: float
+    bc_iteration_s: float
+    bc_peak_gib: float
+    route_pretrain_iteration_s: float
+
+
 def measure_training(config: str, batch: int, steps: int, repeats: int, device: torch.device, seed: int = 0,
-                     matmul_side: int = 2048, overrides: Sequence[str] = ()) -> dict[str, float]:
+                     matmul_side: int = 2048, overrides: Sequence[str] = ()) -> TrainingNumbers:
     """Training numbers of one preset (see the module docstring)."""
     cfg = bench_config(config, overrides)
     model = bench_model(cfg, device, seed).train()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -83,7 +84,7 @@ def _add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--continuous", action="store_true", help="R2R-CE episodes (reference paths of points)")
 
 
-def _open(args: argparse.Namespace) -> tuple[list[Episode | ContinuousEpisode], DrawnPrompts]:
+def _open(args: argparse.Namespace) -> tuple[Sequence[Episode | ContinuousEpisode], DrawnPrompts]:
     """The split's episodes and an on-the-fly prompt source over its maps."""
     maps = args.maps or args.data / "maps"
     if not maps.is_dir():

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from vpnav.errors import LONG_VALUE, VpnavError, shorten
 from vpnav.fileio import safe_name
-from vpnav.world.graph import NavGraph
+from vpnav.world.graph import GraphSource, NavGraph
 
 
 @dataclass
@@ -291,7 +291,7 @@ def make_splits(graphs_by_group: Mapping[str, Iterable[NavGraph]], seed: int,
 
 # --- validation ----------------------------------------------------------------------------------------
 
-def validate_episodes(episodes: Iterable[Episode], graphs: Mapping[str, NavGraph]) -> list[str]:
+def validate_episodes(episodes: Iterable[Episode], graphs: GraphSource) -> list[str]:
     """Problems of episodes against their graphs, one line each: unknown scan, empty path, a viewpoint not in
     the scan, consecutive viewpoints that are not connected. `graphs` may be a GraphStore. Empty when valid."""
     problems = []

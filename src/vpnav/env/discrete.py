@@ -38,7 +38,7 @@ target of every move). After ``max_steps`` moves the episode ends as if the agen
 from __future__ import annotations
 
 import heapq
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
@@ -47,7 +47,7 @@ import numpy as np
 from vpnav.data.episodes import Episode
 from vpnav.errors import VpnavError
 from vpnav.world.geometry import ELEVATIONS, HEADING_STEP, NUM_HEADINGS, NUM_VIEWS, elevation_of, heading_of
-from vpnav.world.graph import GraphStore, NavGraph
+from vpnav.world.graph import GraphSource, NavGraph
 
 TWO_PI = 2 * np.pi
 
@@ -207,7 +207,7 @@ class _AgentState:
 class DiscreteEnv:
     """A batch of VPN episodes on navigation graphs; see the module docstring for frames and semantics."""
 
-    def __init__(self, graphs: GraphStore | Mapping[str, NavGraph], features: FeatureProvider | None = None,
+    def __init__(self, graphs: GraphSource, features: FeatureProvider | None = None,
                  prompts: PromptProvider | None = None, max_steps: int = 15, compass: bool = False,
                  random_heading: bool = False, seed: int = 0):
         if max_steps < 1:
@@ -306,7 +306,7 @@ class DiscreteEnv:
         return list(self._observations), self.dones(), infos
 
     def _apply(self, agent: _AgentState, action: Action) -> dict[str, Any]:
-        if action.is_stop:
+        if action.viewpoint is None:  # stop
             agent.done = True
             return {"traversed": [], "distance": 0.0, "ended": "stop"}
         path = self._route(agent, action.viewpoint)

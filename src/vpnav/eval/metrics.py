@@ -15,7 +15,7 @@ import numpy as np
 
 from vpnav.data.episodes import Episode, validate_episodes
 from vpnav.errors import VpnavError, shorten
-from vpnav.world.graph import NavGraph
+from vpnav.world.graph import GraphSource, NavGraph
 
 THRESHOLD = 3.0
 METRICS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
@@ -93,7 +93,7 @@ def episode_metrics(graph: NavGraph, reference: Sequence[str], trajectory: Seque
     }
 
 
-def average_metrics(per_episode: Sequence[Mapping[str, float]]) -> dict[str, float]:
+def average_metrics(per_episode: Sequence[Mapping[str, object]]) -> dict[str, float]:
     """Mean of every metric over the scored runs, plus `episodes`, their count."""
     if not per_episode:
         raise VpnavError("no scored predictions to average")
@@ -150,7 +150,7 @@ class Scores:
     problems: dict[str, list[str]] = field(default_factory=dict)
 
 
-def score_predictions(episodes: Iterable[Episode], predictions: Iterable[Prediction], graphs: Mapping[str, NavGraph],
+def score_predictions(episodes: Iterable[Episode], predictions: Iterable[Prediction], graphs: GraphSource,
                       threshold: float = THRESHOLD, allow_partial: bool = False,
                       malformed: Sequence[str] = ()) -> Scores:
     """Score every prediction against its episode's reference path.

@@ -134,7 +134,7 @@ def load_eval_data(cfg: EvalConfig) -> EvalData:
 def run_agent(env: DiscreteEnv, agent: Agent, episodes: Sequence[Episode], batch: int = 32,
               desc: str = "episodes") -> list[dict]:
     """Run `agent` over `episodes`, `batch` at a time, to the end of each; the predictions (submission format)."""
-    predictions = []
+    predictions: list[dict] = []
     with tqdm(total=len(episodes), desc=desc, unit="ep", disable=None) as bar:
         for start in range(0, len(episodes), batch):
             chunk = episodes[start:start + batch]

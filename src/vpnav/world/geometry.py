@@ -6,6 +6,8 @@ World frame is z-up, metres. Angles are radians inside the code.
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
 
 NUM_VIEWS = 36
@@ -16,12 +18,20 @@ PANO_VFOV_DEG = 60.0
 CAMERA_HEIGHT = 1.5  # metres above the floor: VPN-Synth's cameras, and a graph record's default height
 
 
+@overload
+def heading_of(dx: float, dy: float) -> float: ...
+@overload
+def heading_of(dx: np.ndarray, dy: np.ndarray) -> np.ndarray: ...
 def heading_of(dx: np.ndarray | float, dy: np.ndarray | float) -> np.ndarray | float:
     """Heading of a displacement, in [0, 2 pi): 0 towards +y, pi/2 towards +x."""
     return np.mod(np.arctan2(dx, dy), 2 * np.pi)
 
 
-def elevation_of(dx, dy, dz):
+@overload
+def elevation_of(dx: float, dy: float, dz: float) -> float: ...
+@overload
+def elevation_of(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray) -> np.ndarray: ...
+def elevation_of(dx: np.ndarray | float, dy: np.ndarray | float, dz: np.ndarray | float) -> np.ndarray | float:
     """Elevation of a displacement: positive when it rises."""
     return np.arctan2(dz, np.hypot(dx, dy))
 

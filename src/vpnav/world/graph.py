@@ -6,6 +6,7 @@ import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -188,6 +189,12 @@ def list_scans(directory: str | os.PathLike) -> list[str]:
     """Scans with a connectivity file in `directory`, sorted."""
     suffix = "_connectivity.json"
     return sorted(p.name[: -len(suffix)] for p in Path(directory).glob(f"*{suffix}"))
+
+
+class GraphSource(Protocol):
+    """Where graphs are looked up by scan: a GraphStore, or a plain {scan: NavGraph} mapping."""
+
+    def __getitem__(self, scan: str, /) -> NavGraph: ...
 
 
 class GraphStore:
