@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import torch
 from torch import Tensor, nn
@@ -56,9 +56,13 @@ class EpisodeContext(Protocol):
         """The environment action of action index ``index`` for episode i."""
 
 
+ContextT = TypeVar("ContextT", bound=EpisodeContext)
+
+
 @runtime_checkable
-class NavigationPolicy(Protocol):
-    """A trainable discrete navigation policy: a torch module with these members.
+class NavigationPolicy(Protocol[ContextT]):
+    """A trainable discrete navigation policy: a torch module with these members, ``ContextT`` its EpisodeContext
+    (a bare ``NavigationPolicy`` is one of any context: the trainer only hands back what ``start`` returned).
 
     ``auxiliary_tasks`` names what the policy learns besides navigating (VPNet: ROUTE_READING, when it has a
     route reader); each task gets a loss in training (``auxiliary_losses``, and
@@ -73,12 +77,12 @@ class NavigationPolicy(Protocol):
     def auxiliary_tasks(self) -> tuple[str, ...]: ...
 
     def start(self, observations: Sequence[Observation], copies: int = 1,
-              supervision: Any | None = None) -> EpisodeContext:
+              supervision: Any | None = None) -> ContextT:
         """Start episodes at their first observations. With ``copies`` = k the batch is k repetitions of the same
         episodes in the same order (training rolls out each episode twice); ``supervision`` (training, from
         ``auxiliary_supervision`` of the first repetition) lets the policy prepare its auxiliary losses."""
 
-    def step(self, context: EpisodeContext, observations: Sequence[Observation], active: Sequence[int]
+    def step(self, context: ContextT, observations: Sequence[Observation], active: Sequence[int]
              ) -> StepScores:
         """Scores of the episodes ``active`` (indices into the batch) at their current observations."""
 
@@ -88,7 +92,7 @@ class NavigationPolicy(Protocol):
         waypoints), teacher-forced points moved by N(0, jitter) px (TrainConfig.route_jitter) drawn from a seed
         taken from ``generator``; None (and no draw) for a policy without auxiliary tasks."""
 
-    def auxiliary_losses(self, context: EpisodeContext, supervision: Any | None) -> dict[str, Tensor]:
+    def auxiliary_losses(self, context: ContextT, supervision: Any | None) -> dict[str, Tensor]:
         """Each auxiliary task's loss for the episodes started with ``supervision``."""
 
     def pretraining_losses(self, prompts: Sequence[Sequence[PromptImage]], supervision: Any | None

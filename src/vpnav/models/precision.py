@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+from typing import Any, Protocol, TypeVar
 
 import torch
-from torch import nn
 
 
 def bf16_is_fast(device: torch.device) -> bool:
@@ -24,7 +24,16 @@ def autocast_for(device: torch.device, amp: bool) -> contextlib.AbstractContextM
     return contextlib.nullcontext()
 
 
-def inference_precision(model: nn.Module, amp: bool, device: torch.device | str) -> nn.Module:
+class _Castable(Protocol):
+    """What ``.to(dtype)`` casts: a torch module, or a NavigationPolicy."""
+
+    def to(self, *args: Any, **kwargs: Any) -> Any: ...
+
+
+ModelT = TypeVar("ModelT", bound=_Castable)
+
+
+def inference_precision(model: ModelT, amp: bool, device: torch.device | str) -> ModelT:
     """The model in the precision it runs in for inference: with bf16 weights when it was trained in bf16
     autocast (``amp``) and bf16 is fast on ``device`` (no cast of every weight at every step), else as it is."""
     return model.to(torch.bfloat16) if amp and bf16_is_fast(torch.device(device)) else model

@@ -71,6 +71,10 @@ class RouteReader(nn.Module):
     length) + the step's pooled features.
     """
 
+    patch_xy: Tensor  # (G^2, 2) buffers: patch centres, cell centres and the glimpse's pixel offsets
+    cell_xy: Tensor  # (C, 2)
+    glimpse_offsets: Tensor  # (9, 2)
+
     def __init__(self, cfg: VPNetConfig):
         super().__init__()
         H = cfg.hidden

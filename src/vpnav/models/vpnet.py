@@ -15,7 +15,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, cast
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
@@ -76,7 +76,7 @@ class VPNetConfig:
     # it has (e.g. hidden, view_feature_dim)
 
     @classmethod
-    def preset(cls, name: str, **overrides: object) -> VPNetConfig:
+    def preset(cls, name: str, **overrides: Any) -> VPNetConfig:
         """A named configuration with field overrides; unknown names or fields raise VpnavError."""
         if name not in PRESETS:
             raise VpnavError(f"unknown VPNet config {name!r}; choose one of {', '.join(PRESETS)}")
@@ -238,7 +238,8 @@ class CrossModalEncoder(nn.Module):
 
     def project_prompt(self, prompt: Tensor) -> tuple[Tensor, ...]:
         """Each layer's key/value projection (B, L, 2H) of the prompt tokens (B, L, H)."""
-        return tuple(layer.cross.kv(prompt) for layer in self.layers)
+        layers = cast("Sequence[CrossModalLayer]", self.layers)  # what __init__ put in the (untyped) ModuleList
+        return tuple(layer.cross.kv(prompt) for layer in layers)
 
     def forward(self, x: Tensor, prompt_kv: Sequence[Tensor], prompt_mask: Tensor,
                 self_mask: Tensor | None) -> Tensor:
@@ -261,6 +262,8 @@ class ScoreHead(nn.Module):
 
 class VPNet(nn.Module):
     """The VPNet network (data flow: docs/architecture.md, "VPNet"; its policy: vpnet_policy.VPNetPolicy)."""
+
+    pos_scale: Tensor  # (POS_DIM,) a buffer: the scale of each node position feature
 
     def __init__(self, cfg: VPNetConfig, seed: int = 0):
         super().__init__()
@@ -383,6 +386,7 @@ class VPNet(nn.Module):
         tokens = tokens.view(B, K, T, H) + order[None, :, None, :] * floor_mask[:, :, None, None]  # Eq. 1
         fine = None
         if self.route_reader is not None:
+            assert real_fine is not None, "the route reader's conv stem gives the fine map (VPNetConfig checks it)"
             fine = real_fine.new_zeros(B * K, *real_fine.shape[1:])
             fine[flat_mask] = real_fine
             fine = fine.view(B, K, *fine.shape[1:])
@@ -475,7 +479,7 @@ class VPNet(nn.Module):
         return torch.cat([stop, mapped[:, 1:]], dim=1)
 
 
-def build_vpnet(config: str | VPNetConfig = "small", seed: int = 0, **overrides: object) -> VPNet:
+def build_vpnet(config: str | VPNetConfig = "small", seed: int = 0, **overrides: Any) -> VPNet:
     """A VPNet from a preset name (with field overrides) or a config."""
     cfg = VPNetConfig.preset(config, **overrides) if isinstance(config, str) else replace(config, **overrides)
     return VPNet(cfg, seed=seed)

@@ -42,6 +42,16 @@ PROMPT_SIDE = ("vit.", "floor_order.", "route_reader.")  # parameter names of th
 # --------------------------------------------------------------------------------------------------------------
 
 
+@dataclass
+class _NodeTensors:
+    """A NodeFeatureBank's tensors, one row per known node."""
+
+    sums: Tensor  # (n, H) sum of partial views per node
+    counts: Tensor  # (n,) number of partial views
+    visited_feats: Tensor  # (n, H)
+    visited: Tensor  # (n,) bool
+
+
 class NodeFeatureBank:
     """The Eq. 5 view averages of one episode's known nodes, updated once per visit.
 
@@ -52,46 +62,42 @@ class NodeFeatureBank:
 
     def __init__(self, hidden: int):
         self.hidden = hidden
-        self._sums: Tensor | None = None  # (n, H) sum of partial views per node
-        self._counts: Tensor | None = None  # (n,) number of partial views
-        self._visited_feats: Tensor | None = None  # (n, H)
-        self._visited: Tensor | None = None  # (n,) bool
+        self._nodes: _NodeTensors | None = None  # made at the first visit, on its views' device and dtype
 
     def __len__(self) -> int:
-        return 0 if self._sums is None else self._sums.shape[0]
+        return 0 if self._nodes is None else self._nodes.sums.shape[0]
 
-    def _grow(self, num_nodes: int, like: Tensor) -> None:
-        if self._sums is None:
-            self._sums = like.new_zeros(0, self.hidden)
-            self._counts = like.new_zeros(0)
-            self._visited_feats = like.new_zeros(0, self.hidden)
-            self._visited = torch.zeros(0, dtype=torch.bool, device=like.device)
-        extra = num_nodes - len(self)
+    def _grown(self, num_nodes: int, like: Tensor) -> _NodeTensors:
+        """The tensors with at least ``num_nodes`` rows (new rows zero)."""
+        nodes = self._nodes
+        if nodes is None:
+            nodes = _NodeTensors(like.new_zeros(0, self.hidden), like.new_zeros(0), like.new_zeros(0, self.hidden),
+                                 torch.zeros(0, dtype=torch.bool, device=like.device))
+        extra = num_nodes - nodes.sums.shape[0]
         if extra > 0:
-            self._sums = F.pad(self._sums, (0, 0, 0, extra))
-            self._counts = F.pad(self._counts, (0, extra))
-            self._visited_feats = F.pad(self._visited_feats, (0, 0, 0, extra))
-            self._visited = F.pad(self._visited, (0, extra))
+            nodes = _NodeTensors(F.pad(nodes.sums, (0, 0, 0, extra)), F.pad(nodes.counts, (0, extra)),
+                                 F.pad(nodes.visited_feats, (0, 0, 0, extra)), F.pad(nodes.visited, (0, extra)))
+        return nodes
 
     def visit(self, node: int, view_embeds: Tensor, view_nodes: Tensor, num_nodes: int) -> None:
         """Record a visit to ``node``: ``view_embeds`` (V, H) its real view tokens, ``view_nodes`` (V,) long the
         known-node index each token leads to (-1 = none); ``num_nodes`` the known graph's size after the visit."""
-        self._grow(max(num_nodes, node + 1), view_embeds)
+        nodes = self._grown(max(num_nodes, node + 1), view_embeds)
         leads = view_nodes >= 0
         targets = view_nodes[leads]
-        self._sums = self._sums.index_add(0, targets, view_embeds[leads].to(self._sums.dtype))
-        self._counts = self._counts.index_add(0, targets, torch.ones_like(targets, dtype=self._counts.dtype))
-        is_node = torch.arange(len(self), device=view_embeds.device) == node
-        self._visited_feats = torch.where(is_node[:, None], view_embeds.mean(0).to(self._sums.dtype),
-                                          self._visited_feats)
-        self._visited = self._visited | is_node
+        sums = nodes.sums.index_add(0, targets, view_embeds[leads].to(nodes.sums.dtype))
+        counts = nodes.counts.index_add(0, targets, torch.ones_like(targets, dtype=nodes.counts.dtype))
+        is_node = torch.arange(sums.shape[0], device=view_embeds.device) == node
+        visited_feats = torch.where(is_node[:, None], view_embeds.mean(0).to(sums.dtype), nodes.visited_feats)
+        self._nodes = _NodeTensors(sums, counts, visited_feats, nodes.visited | is_node)
 
     def features(self) -> Tensor:
         """(n, H) node features: visited -> full panorama mean, others -> mean of partial views (0 if none)."""
-        if self._sums is None:
+        if self._nodes is None:
             raise ValueError("no node has been visited yet")
-        partial = self._sums / self._counts.clamp(min=1)[:, None]
-        return torch.where(self._visited[:, None], self._visited_feats, partial)
+        nodes = self._nodes
+        partial = nodes.sums / nodes.counts.clamp(min=1)[:, None]
+        return torch.where(nodes.visited[:, None], nodes.visited_feats, partial)
 
 
 @dataclass
@@ -285,6 +291,7 @@ class Navigator:
         output belongs to episode active[r]."""
         if self.prompt is None:
             raise RuntimeError("Navigator.step before start")
+        prompt = self.prompt
         tokens = []
         for i in active:
             obs = observations[i]
@@ -308,15 +315,15 @@ class Navigator:
                 node_xyz=torch.from_numpy(memory.xyz).float().to(self.device),
                 pair_dist=torch.from_numpy(memory.dist).float().to(self.device),
                 current=memory.current, heading=memory.heading, view_embeds=view_embeds, view_nodes=view_nodes))
-        return self.model(self._prompts_of(tuple(active)), collate_steps(graphs))
+        return self.model(self._prompts_of(prompt, tuple(active)), collate_steps(graphs))
 
-    def _prompts_of(self, active: tuple[int, ...]) -> PromptMemory:
+    def _prompts_of(self, prompt: PromptMemory, active: tuple[int, ...]) -> PromptMemory:
         """The prompt memory of the running episodes (selected again only when that set changes)."""
         if self._selected is None or self._selected[0] != active:
-            self._selected = (active, self.prompt.select(torch.as_tensor(active, device=self.device)))
+            self._selected = (active, prompt.select(torch.as_tensor(active, device=self.device)))
         return self._selected[1]
 
-    def _encode_panoramas(self, tokens: list[tuple[np.ndarray, ...]]) -> tuple[Tensor, list[int]]:
+    def _encode_panoramas(self, tokens: Sequence[tuple[np.ndarray, ...]]) -> tuple[Tensor, list[int]]:
         """Pad the view tokens of several panoramas and encode them in one batch -> (B, V, H), real counts."""
         counts = [len(t[0]) for t in tokens]
         B, V, D = len(tokens), max(counts), tokens[0][0].shape[1]
@@ -379,8 +386,10 @@ class VPNetPolicy(VPNet):
     def auxiliary_losses(self, context: Navigator, supervision: RouteSupervision | None) -> dict[str, Tensor]:
         if supervision is None:
             return {}
+        taught = None if context.prompt is None else context.prompt.route_taught
+        assert taught is not None and self.route_reader is not None, "started with the reader's supervision"
         first = torch.arange(supervision.moves.shape[0], device=device_of(self))  # the first copy's prompts
-        return {ROUTE_READING: route_loss(context.prompt.route_taught.select(first), supervision, self.route_reader)}
+        return {ROUTE_READING: route_loss(taught.select(first), supervision, self.route_reader)}
 
     def pretraining_losses(self, prompts: Sequence[Sequence[PromptImage]], supervision: RouteSupervision | None
                            ) -> dict[str, Tensor]:
@@ -389,6 +398,7 @@ class VPNetPolicy(VPNet):
         images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], self.cfg.image_size,
                                             device_of(self))
         reading = self.read_route(images, floor_mask, supervision.queries)
+        assert self.route_reader is not None, "read_route has checked it"
         return {ROUTE_READING: route_loss(reading, supervision, self.route_reader)}
 
     def auxiliary_accuracy(self, prompts: Sequence[Sequence[PromptImage]]) -> dict[str, tuple[int, int]]:
@@ -396,7 +406,9 @@ class VPNetPolicy(VPNet):
             return {}
         images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], self.cfg.image_size,
                                             device_of(self))
-        read = self.encode_prompts(images, floor_mask).route.moves.float().cpu()  # (B, R, 3)
+        route = self.encode_prompts(images, floor_mask).route
+        assert route is not None, "a VPNet with a route reader reads every prompt's route"
+        read = route.moves.float().cpu()  # (B, R, 3)
         return {ROUTE_READING: reading_accuracy(read, route_supervision(prompts, self.route_reader), self.route_reader)}
 
     def parameter_groups(self) -> list[ParameterGroup]:

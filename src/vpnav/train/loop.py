@@ -18,6 +18,7 @@ import math
 import os
 import random
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -199,7 +200,10 @@ class RolloutLoss(nn.Module):
 
     def pretraining_loss(self, batch: Batch, generator: torch.Generator) -> dict[str, Tensor]:
         """A route-pretraining iteration's loss: the auxiliary tasks' losses from the batch's prompts alone."""
-        prompts = [self.env.prompts.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
+        source = self.env.prompts
+        if source is None:
+            raise VpnavError("route pretraining needs an environment with a prompt source")
+        prompts = [source.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
         supervision = self.policy.auxiliary_supervision(prompts, self.route_jitter, generator)
         auxiliary = self.policy.pretraining_losses(prompts, supervision)
         loss = functools.reduce(torch.add, auxiliary.values())
@@ -241,13 +245,15 @@ class RolloutLoss(nn.Module):
             sampled = torch.multinomial(probs, 1, generator=generator).squeeze(1).tolist()
             actions: list[Action | None] = [None] * len(observations)
             for r, i in enumerate(active):
-                actions[i] = (Action.stop() if labels[r] is None else Action.move(labels[r])) if teacher[i] \
+                label = labels[r]
+                actions[i] = (Action.stop() if label is None else Action.move(label)) if teacher[i] \
                     else context.action(i, sampled[r])
             observations, _, _ = env.step(actions)
             active = [i for i, obs in enumerate(observations) if not obs.done]
         losses = {mode: slot_loss[k * B:(k + 1) * B].sum() / B for k, mode in enumerate(modes)}
         loss = sum(weight * losses[mode] for mode, weight in (("bc", bc_weight), ("dag", 1.0 - bc_weight))
                    if mode in losses)
+        assert isinstance(loss, Tensor), "a bc_weight in [0, 1] rolls out one mode at least"
         absent = slot_loss.new_tensor(math.nan)  # a loss this iteration did not compute (logged as empty)
         weighted = {task: weight for task, weight in self.auxiliary_weights.items() if weight > 0}
         auxiliary = self.policy.auxiliary_losses(context, supervision) if weighted else {}
@@ -448,7 +454,7 @@ def make_optimizer(policy: NavigationPolicy, cfg: TrainConfig
     else:
         sides = [(list(policy.parameters()), 0)]
     groups: list[dict[str, Any]] = []
-    schedules = []
+    schedules: list[Callable[[int], float]] = []
     for params, begin in sides:
         for decayed in (True, False):
             chosen = [p for p in params if (p.dim() >= 2) == decayed]
@@ -547,7 +553,7 @@ class TrainResult:
     rank: int = 0  # this process's rank (0 wrote the run folder)
 
 
-def resume_config(out: str | os.PathLike, overrides: list[str] = (), iters: int | None = None) -> TrainConfig:
+def resume_config(out: str | os.PathLike, overrides: Sequence[str] = (), iters: int | None = None) -> TrainConfig:
     """The config of the run in ``out`` (its last.pt) with overrides of the RESUMABLE_KEYS only."""
     path = Path(out) / "last.pt"
     saved = load_checkpoint(path)["config"]
