@@ -8,6 +8,7 @@ import json
 import math
 import os
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from torch import nn
 from torch.nn.utils.rnn import pad_sequence
 
 from vpnav.agents.vpnet_agent import VPNetAgent
+from vpnav.bench.infer import SCAN, SyntheticWorld
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, save_episodes
 from vpnav.data.prompts import DrawnPrompts
@@ -31,6 +33,7 @@ from vpnav.train.config import TrainConfig, apply_overrides, config_differences,
 from vpnav.train.loop import (
     Batch,
     EpisodeSampler,
+    RolloutLoss,
     auxiliary_accuracy,
     draw_batch,
     load_train_data,
@@ -362,3 +365,11 @@ def test_a_second_policy_trains_with_vpnav_train(world, tmp_path, monkeypatch, c
     code = main([*args[:4], str(tmp_path / "reader"), "--iters", "2",
                  *(item for setting in ["model.kind=toy", "route_pretrain_iters=0"] for item in ("--set", setting))])
     assert code == 2 and "the toy policy does not read the drawn route" in capsys.readouterr().err
+
+
+def test_route_pretraining_needs_a_prompt_source():
+    world = SyntheticWorld(feature_dim=8, image_size=32)
+    policy = CandidateMLP(SimpleNamespace(view_feature_dim=8, hidden=4))
+    loss = RolloutLoss(policy, DiscreteEnv({SCAN: world.graph}, world))  # view features, no prompt source
+    with pytest.raises(VpnavError, match="prompt source"):
+        loss(Batch(world.episodes(2, 3), [0, 0]), 1.0, torch.Generator(), prompts_only=True)
