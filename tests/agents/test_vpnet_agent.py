@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import torch
+from tiny_vpnet import TINY, build_world, make_env
 
 from vpnav.agents.base import make_agent
 from vpnav.agents.vpnet_agent import VPNetAgent
@@ -20,32 +21,16 @@ from vpnav.data.prompts import DrawnPrompts
 from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent
-from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.models.vpnet_policy import VPNetPolicy
 from vpnav.train.checkpoint import load_for_inference, save_checkpoint
 from vpnav.train.config import TrainConfig
 from vpnav.world.graph import GraphStore
 
-WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
-             episodes_per_scene={"train": 2, "val_seen": 2, "val_unseen": 6, "test": 0, "aug_in": 0, "aug_out": 0})
-TINY = VPNetConfig.preset("small", hidden=32, n_heads=2, dropout=0.0, image_size=32, prompt_layers=1, pano_layers=1,
-                          graph_layers=1, local_layers=1, view_feature_dim=152)
-
-
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    out = tmp_path_factory.mktemp("vpnet_agent") / "world"
-    build_synth(out, SynthConfig(**WORLD), workers=1)
-    return out
-
-
-def make_env(world, size: int = 32, **options) -> tuple[DiscreteEnv, list]:
-    graphs = GraphStore(world / "connectivity")
-    env = DiscreteEnv(graphs, FeatureStore(world / "features.h5"), DrawnPrompts(MapStore(world / "maps"), "e", size),
-                      **options)
-    return env, load_episodes(world / "R2R_val_unseen.json")
+    return build_world(tmp_path_factory.mktemp("vpnet_agent") / "world")
 
 
 def test_agent_refuses_other_feature_dimensions(world):

@@ -7,15 +7,11 @@ import numpy as np
 import pytest
 import torch
 from scipy.sparse.csgraph import shortest_path
+from tiny_vpnet import TINY, build_world, make_env
 
 from vpnav.agents.baselines import RandomAgent
-from vpnav.data.episodes import load_episodes
-from vpnav.data.features import FeatureStore
-from vpnav.data.maps import MapStore
-from vpnav.data.prompts import DrawnPrompts, PromptImage
-from vpnav.env.discrete import DiscreteEnv
+from vpnav.data.prompts import PromptImage
 from vpnav.errors import VpnavError
-from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.models.vpnet_policy import (
@@ -29,26 +25,11 @@ from vpnav.models.vpnet_policy import (
     panorama_tokens,
     prompt_tensors,
 )
-from vpnav.world.graph import GraphStore
-
-WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
-             episodes_per_scene={"train": 2, "val_seen": 2, "val_unseen": 6, "test": 0, "aug_in": 0, "aug_out": 0})
-TINY = VPNetConfig.preset("small", hidden=32, n_heads=2, dropout=0.0, image_size=32, prompt_layers=1, pano_layers=1,
-                          graph_layers=1, local_layers=1, view_feature_dim=152)
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    out = tmp_path_factory.mktemp("vpnet_policy") / "world"
-    build_synth(out, SynthConfig(**WORLD), workers=1)
-    return out
-
-
-def make_env(world, size: int = 32, **options) -> tuple[DiscreteEnv, list]:
-    graphs = GraphStore(world / "connectivity")
-    env = DiscreteEnv(graphs, FeatureStore(world / "features.h5"), DrawnPrompts(MapStore(world / "maps"), "e", size),
-                      **options)
-    return env, load_episodes(world / "R2R_val_unseen.json")
+    return build_world(tmp_path_factory.mktemp("vpnet_policy") / "world")
 
 
 def test_node_feature_bank_and_collate():
