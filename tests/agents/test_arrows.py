@@ -171,3 +171,17 @@ def test_schematic_prompts_of_real_r2r_paths():
                 close.append(np.abs(parsed.waypoints - expected_pixels(images[floor], points)).max() <= 2.0)
     assert np.mean(counted) >= 0.95
     assert np.mean(close) >= 0.8
+
+
+def test_a_route_that_closes_a_loop_parses_without_error():
+    # Six waypoints round a circle and back next to the first, drawn at 64 px: the stroke is one closed ring,
+    # which the shrunk re-parses used to split into no line piece at all (an IndexError in the chaining).
+    rng = np.random.default_rng(34)
+    centre, radius = rng.uniform(150, 250, 2), rng.uniform(40, 120)
+    angles = np.sort(rng.uniform(0, 2 * np.pi, 6))
+    angles = np.append(angles, angles[0] + 0.05)
+    points = centre + radius * np.stack([np.cos(angles), np.sin(angles)], 1)
+    floor = np.full((400, 400, 3), 128, np.uint8)
+    prompt = draw_prompt({0: floor}, [(0, (float(x), float(y))) for x, y in points], form="e", size=64)[0]
+    parsed = parse_prompt(prompt.image)
+    assert parsed.waypoints.shape[1] == 2 and len(parsed.waypoints) >= 2

@@ -511,6 +511,8 @@ def _parse_weight(weight: np.ndarray, shrink: tuple[float, float], cropped: bool
         iso = size / CROP_MARGIN
         return _Parse(centre[None], [], np.full(2, iso), iso, 1.0, 0.0)
     parts = [p for pts, w in components for piece in _split_at_necks(pts, w) for p in _split_lines(*piece)]
+    if not parts:  # strokes but no line piece (a closed loop squeezed by the shrink): no parse at this scale
+        return None
     arrows, confidence = _chain([fit_arrow(pts, w) for pts, w in parts])
     interior, cuts, misses = [], [], []
     for first, second in zip(arrows[:-1], arrows[1:], strict=True):
