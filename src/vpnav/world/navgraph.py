@@ -141,9 +141,10 @@ class RayCaster:
         return np.concatenate(columns), np.concatenate(faces), np.concatenate(heights)
 
 
-def _walkable_faces(scene: Scene, caster: RayCaster) -> np.ndarray:
-    """(F,) True for faces one may stand on: horizontal, and floor or stairs when the scene is labelled."""
-    walkable = np.abs(caster.normals[:, 2]) > HORIZONTAL_NZ
+def walkable_faces(scene: Scene, normals: np.ndarray) -> np.ndarray:
+    """(F,) True for faces one may stand on: horizontal (unit `normals`), and floor or stairs when the scene is
+    labelled."""
+    walkable = np.abs(normals[:, 2]) > HORIZONTAL_NZ
     category = np.asarray(scene.face_category)
     if category.size and np.any(category != 0):
         walkable &= np.isin(category, [LABEL_ID[name] for name in WALKABLE_LABELS])
@@ -371,7 +372,7 @@ def build_navgraph(
         raise VpnavError(f"navigation graph of scan {scene.scan}: the scene has no faces")
     rng = np.random.default_rng(seed)
     caster = RayCaster(scene.vertices, scene.faces)
-    walkable = _walkable_faces(scene, caster)
+    walkable = walkable_faces(scene, caster.normals)
 
     points = _surface_candidates(scene, caster, walkable, rng)
     free, priority = _free_candidates(points, caster, walkable, clearance, camera_height)
