@@ -8,9 +8,10 @@ A surface is walkable for the continuous agent (a cylinder of radius 0.1 m and h
 - no part of the mesh lies within the agent's radius of the cell at a height the body occupies, i.e. between
   `max_climb` and `height` above the surface (walls, furniture, railings, the side of a flight).
 Nodes of neighbouring cells are joined when their heights differ by at most `max_climb` (a stair riser is one
-such step), so the floors join through the stair cells. The edges are the 8 neighbours plus the 8 knight moves
-(a knight move needs both cells it passes to be joined too), which keeps grid distances within 2.7 % of the
-straight-line length in any direction; geodesic distances are scipy's Dijkstra on this graph.
+such step), so the floors join through the stair cells. The edges are the 8 neighbours plus the 8 knight moves;
+a diagonal move needs both cells beside it and a knight move both cells it passes, so no edge cuts a corner.
+An edge's length is its 3-D length over the surface heights smoothed to a ramp on stairs. Grid distances stay
+within 2.7 % of the straight-line length in any direction; geodesic distances are scipy's Dijkstra on this graph.
 
 The grid is the one truth of walkability: the continuous simulator moves agents from node to node along it and
 the metrics measure distances on it. Details and the rationale: docs/architecture.md ("The continuous setting").
@@ -41,6 +42,7 @@ HEIGHT_BIN = 0.02  # surfaces within one bin share their obstacle mask (metres)
 RASTER_SHIFT = 4  # sub-pixel bits of the triangle rasteriser
 SNAP_RADIUS = 0.5  # a point this near the walkable area snaps onto it (metres)
 SAME_SURFACE = 0.5  # a point at most this far above or below a node stands on it (metres)
+RAMP_ITERATIONS = 16  # neighbour averagings of the heights the path lengths use (about 0.3 m of smoothing)
 
 # Neighbour offsets (dy, dx): 0-7 the 8-neighbourhood, 8-15 the knight moves.
 STEPS = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
@@ -147,7 +149,9 @@ class Occupancy:
 
     @cached_property
     def neighbours(self) -> np.ndarray:
-        """(16, N) the node reached by each move of STEPS + KNIGHTS from each node (-1: blocked or off grid)."""
+        """(16, N) the node reached by each move of STEPS + KNIGHTS from each node (-1: blocked or off grid).
+
+        Rows 0-7 are also the moves of the simulator's sub-steps."""
         h, w = self.shape
         iy, ix = np.divmod(self.node_cell, w)
         table = np.full((len(STEPS) + len(KNIGHTS), len(self)), -1, np.int64)
@@ -159,12 +163,32 @@ class Occupancy:
             best = climb.argmin(0)
             ok = inside & (climb[best, np.arange(len(self))] <= self.agent.max_climb + 1e-6)
             table[k] = np.where(ok, candidates[best, np.arange(len(self))], -1)
+        every = np.arange(len(self))
+        for k, (dy, dx) in enumerate(STEPS):
+            if dy and dx:  # no corner cutting: a diagonal move needs both cells beside it
+                across = _STEP_INDEX[(dy, 0)], _STEP_INDEX[(0, dx)]
+                a = _follow(table, _follow(table, every, across[0]), across[1])
+                b = _follow(table, _follow(table, every, across[1]), across[0])
+                table[k] = np.where((a == table[k]) & (b == table[k]), table[k], -1)
         for k, (dy, dx) in enumerate(KNIGHTS):
             first, second = _knight_legs(dy, dx)
-            a = _follow(table, _follow(table, np.arange(len(self)), _STEP_INDEX[first]), _STEP_INDEX[second])
-            b = _follow(table, _follow(table, np.arange(len(self)), _STEP_INDEX[second]), _STEP_INDEX[first])
+            a = _follow(table, _follow(table, every, _STEP_INDEX[first]), _STEP_INDEX[second])
+            b = _follow(table, _follow(table, every, _STEP_INDEX[second]), _STEP_INDEX[first])
             table[len(STEPS) + k] = np.where((a >= 0) & (a == b), a, -1)
         return table
+
+    @cached_property
+    def ramp_z(self) -> np.ndarray:
+        """(N,) surface heights smoothed over about 0.3 m: a flight of steps becomes the ramp a person
+        walks, so a path's length over stairs is its slope length (as on Habitat's navmesh), not the sum of
+        the risers and treads."""
+        z = self.node_z.copy()
+        table = self.neighbours[: len(STEPS)]
+        present = table >= 0
+        count = 1 + present.sum(0)
+        for _ in range(RAMP_ITERATIONS):
+            z = (z + np.where(present, z[np.maximum(table, 0)], 0.0).sum(0)) / count
+        return z
 
     @cached_property
     def graph(self) -> csr_matrix:
@@ -175,7 +199,7 @@ class Occupancy:
             sources.append(keep)
             targets.append(row[keep])
         src, dst = np.concatenate(sources), np.concatenate(targets)
-        positions = self.node_positions
+        positions = np.column_stack([self.node_xy, self.ramp_z])
         weights = np.linalg.norm(positions[src] - positions[dst], axis=1)
         return csr_matrix((weights, (src, dst)), shape=(len(self), len(self)))
 
@@ -243,14 +267,15 @@ class DistanceField:
     def goal(self) -> np.ndarray:
         return self.occupancy.node_positions[self.goal_node]
 
-    def path_from(self, point: np.ndarray) -> np.ndarray:
-        """(K, 3) node positions of the shortest path from the node nearest `point` to the goal (empty when
-        there is none)."""
+    def path_from(self, point: np.ndarray, max_length: float = np.inf) -> np.ndarray:
+        """(K, 3) node positions of the shortest path from the node nearest `point` towards the goal, up to the
+        goal or the first node more than `max_length` metres along it (empty when there is none)."""
         node = int(self.occupancy.snap(np.asarray(point, np.float64).reshape(1, 3))[0])
         if node < 0 or not np.isfinite(self.distances[node]):
             return np.zeros((0, 3))
         chain = [node]
-        while chain[-1] != self.goal_node:
+        stop_at = self.distances[node] - max_length
+        while chain[-1] != self.goal_node and self.distances[chain[-1]] >= stop_at:
             chain.append(int(self.predecessors[chain[-1]]))
         return self.occupancy.node_positions[chain]
 
