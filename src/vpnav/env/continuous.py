@@ -297,8 +297,8 @@ class ContinuousEnv:
         cameras = np.repeat(np.asarray(positions, np.float64) + [0.0, 0.0, CAMERA_HEIGHT], self.num_views, 0)
         view_headings = (np.asarray(headings)[:, None] + np.arange(self.num_views) * TWO_PI / self.num_views)
         s = self.view_size
-        view = self.world.renderer(scan).render_many(cameras, np.mod(view_headings, TWO_PI).reshape(-1), 0.0,
-                                                     VIEW_FOV_DEG, s, s)
+        view = self.world.renderer(scan).render_many(cameras, np.mod(view_headings, TWO_PI).reshape(-1),
+                                                     np.zeros(p * self.num_views), VIEW_FOV_DEG, s, s)
         return view.rgb.reshape(p, self.num_views, s, s, 3), view.depth.reshape(p, self.num_views, s, s)
 
     def _encode(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:

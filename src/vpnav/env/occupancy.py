@@ -4,7 +4,8 @@ The grid covers the scene's footprint in square cells of `resolution` metres. A 
 walking surfaces (the storeys, the steps of a flight above the floor under it); each walkable surface is a node.
 A surface is walkable for the continuous agent (a cylinder of radius 0.1 m and height 1.5 m) when
 - vertical rays find it: a horizontal face one may stand on (floor or stairs when the mesh is labelled);
-- nothing lies less than the agent's height above it in its column (no table top, no low ceiling, no solid step);
+- nothing lies less than the agent's height above it in its column (no table top, no low ceiling, no solid step),
+  and the first surface above it does not face up (it is not inside a solid box such as a wall or a cupboard);
 - no part of the mesh lies within the agent's radius of the cell at a height the body occupies, i.e. between
   `max_climb` and `height` above the surface (walls, furniture, railings, the side of a flight).
 Nodes of neighbouring cells are joined when their heights differ by at most `max_climb` (a stair riser is one
@@ -295,9 +296,11 @@ def build_occupancy(scene: Scene, agent: AgentShape | None = None) -> Occupancy:
     column, face, z = caster.all_hits_down(centres, hi[2] + 1.0)
     order = np.argsort(column, kind="stable")  # top-down within each column
     column, face, z = column[order], face[order], z[order]
-    above = np.concatenate([[np.inf], z[:-1]])
-    above[np.concatenate([[True], column[1:] != column[:-1]])] = np.inf
-    standable = walkable_faces(scene, caster.normals)[face] & (above - z >= agent.height)
+    topmost = np.concatenate([[True], column[1:] != column[:-1]])
+    above = np.where(topmost, np.inf, np.concatenate([[np.inf], z[:-1]]))
+    # Seen from below, a surface facing up is the inside of a solid (a wall, a cupboard without a bottom).
+    inside = ~topmost & (caster.normals[np.concatenate([face[:1], face[:-1]]), 2] > 0.5)
+    standable = walkable_faces(scene, caster.normals)[face] & (above - z >= agent.height) & ~inside
     column, z = column[standable], z[standable]
     rank = np.arange(len(column)) - np.searchsorted(column, column, side="left")
     column, z = column[rank < MAX_SURFACES], z[rank < MAX_SURFACES]

@@ -1,0 +1,167 @@
+"""The continuous simulator: collisions and sliding against a known wall, stairs up and down, the geodesic
+teacher, goto, observations, frames and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.env.box_scenes import two_storeys, wall_room
+from vpnav.data.episodes import ContinuousEpisode
+from vpnav.env.continuous import (
+    FORWARD_STEP,
+    MOVE_FORWARD,
+    STOP,
+    TURN_ANGLE,
+    TURN_LEFT,
+    TURN_RIGHT,
+    ContinuousEnv,
+    SceneWorld,
+)
+from vpnav.env.occupancy import load_occupancy
+from vpnav.errors import VpnavError
+from vpnav.world.meshio import save_scene
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> SceneWorld:
+    root = tmp_path_factory.mktemp("ce_world")
+    for scene in (wall_room(), two_storeys()):
+        save_scene(scene, root / "scenes")
+        load_occupancy(root, scene.scan)
+    return SceneWorld(root)
+
+
+def episode(scan: str, start: tuple, heading: float, goal: tuple, episode_id: int = 0) -> ContinuousEpisode:
+    start_point, goal_point = np.array(start, float), np.array(goal, float)
+    return ContinuousEpisode(episode_id, episode_id, scan, np.stack([start_point, goal_point]), goal_point,
+                             start_position=start_point, start_heading=heading)
+
+
+def walk(env: ContinuousEnv, action: int, times: int) -> None:
+    for _ in range(times):
+        env.step([action] * env.num_agents)
+
+
+def test_forward_into_a_wall_stops_at_the_body_radius_and_counts_collisions(world):
+    env = ContinuousEnv(world, observe=False)
+    env.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (3.0, 2.0, 0.0))])  # facing +x, the wall at x = 2
+    walk(env, MOVE_FORWARD, 8)
+    x = env.trajectory(0)[:, 0]
+    assert np.all(np.diff(x) >= 0)
+    assert 2.0 - 0.1 - 0.1 <= x[-1] < 2.0 - 0.1  # the radius, within two cells
+    assert env.collisions(0)[-3:].all() and not env.collisions(0)[0]
+    assert np.allclose(env.trajectory(0)[:, 1], 2.0, atol=0.03)  # head-on: no slide
+
+
+def test_a_slanted_forward_move_slides_along_the_wall(world):
+    env = ContinuousEnv(world, observe=False)
+    env.reset([episode("wallroom", (1.5, 1.0, 0.0), np.radians(45.0), (1.5, 3.5, 0.0))])
+    walk(env, MOVE_FORWARD, 10)
+    path = env.trajectory(0)
+    assert path[:, 0].max() < 2.0 - 0.1
+    assert env.collisions(0).any()
+    # Once against the wall it keeps moving along it (+y), by the move's component along the wall.
+    after = np.flatnonzero(env.collisions(0))[0] + 1
+    gains = np.diff(path[after:, 1])
+    assert np.all(gains > 0.5 * FORWARD_STEP * np.cos(np.radians(45.0)))
+
+
+def test_turns_and_stop(world):
+    env = ContinuousEnv(world, observe=False, max_steps=50)
+    env.reset([episode("wallroom", (1.0, 1.0, 0.0), 0.0, (1.0, 3.0, 0.0))])
+    env.step([TURN_RIGHT])
+    assert env.world_heading(0) == pytest.approx(TURN_ANGLE)
+    env.step([TURN_LEFT])
+    env.step([TURN_LEFT])
+    assert env.world_heading(0) == pytest.approx(2 * np.pi - TURN_ANGLE)
+    _, dones, _ = env.step([STOP])
+    assert dones == [True] and env.actions(0) == [TURN_RIGHT, TURN_LEFT, TURN_LEFT, STOP]
+    env.step([MOVE_FORWARD])  # ignored once done
+    assert len(env.trajectory(0)) == 5
+
+
+def test_the_step_limit_ends_an_episode(world):
+    env = ContinuousEnv(world, observe=False, max_steps=3)
+    env.reset([episode("wallroom", (1.0, 1.0, 0.0), 0.0, (1.0, 3.0, 0.0))])
+    walk(env, TURN_LEFT, 3)
+    assert env.dones() == [True]
+
+
+def test_up_and_down_the_stairs_the_height_follows_the_steps(world):
+    up = episode("storeys", (0.5, 1.0, 0.0), 0.0, (0.5, 9.0, 2.8))
+    down = episode("storeys", (0.5, 9.0, 2.8), np.pi, (0.5, 1.0, 0.0), 1)
+    env = ContinuousEnv(world, observe=False)
+    env.reset([up, down])
+    walk(env, MOVE_FORWARD, 40)
+    climb, descent = env.trajectory(0)[:, 2], env.trajectory(1)[:, 2]
+    assert climb[0] == 0.0 and climb[-1] == pytest.approx(2.8)
+    assert descent[0] == pytest.approx(2.8) and descent[-1] == 0.0
+    assert np.all(np.diff(climb) >= 0) and np.all(np.diff(descent) <= 0)
+    assert np.abs(np.diff(climb)).max() <= 0.2 + 1e-9  # one riser at a time
+    occupancy = world.occupancy("storeys")
+    assert np.all(occupancy.locate(env.trajectory(0)) >= 0)  # always on a walkable surface
+
+
+def test_the_upper_floor_edge_is_not_a_way_down(world):
+    env = ContinuousEnv(world, observe=False)
+    env.reset([episode("storeys", (2.0, 7.5, 2.8), np.pi, (2.0, 9.0, 2.8))])  # facing -y, towards the open edge
+    walk(env, MOVE_FORWARD, 10)
+    path = env.trajectory(0)
+    assert np.allclose(path[:, 2], 2.8) and path[:, 1].min() > 6.8
+    assert env.collisions(0)[-1]
+
+
+def test_the_teacher_reaches_the_goal_on_another_floor(world):
+    env = ContinuousEnv(world, observe=False, max_steps=200)
+    env.reset([episode("storeys", (2.5, 1.0, 0.0), 0.0, (1.5, 9.0, 2.8))])
+    while not env.dones()[0]:
+        env.step([env.teacher_action(0)])
+    assert env.actions(0)[-1] == STOP
+    assert env.distance_to_goal(0) <= 0.5
+    travelled = np.linalg.norm(np.diff(env.trajectory(0), axis=0), axis=1).sum()
+    assert travelled <= 1.1 * env.goal_field(0)(np.array([[2.5, 1.0, 0.0]]))[0]
+
+
+def test_goto_drives_to_a_point_in_the_episode_frame(world):
+    env = ContinuousEnv(world, observe=False)
+    env.reset([episode("wallroom", (0.5, 0.5, 0.0), np.pi / 2, (1.5, 3.5, 0.0))])
+    # Without the compass the episode frame's +y is the start heading (+x in the world).
+    _, _, infos = env.goto(np.array([[1.0, 1.0]]))
+    assert infos[0]["reached"]
+    assert np.allclose(env.world_position(0)[:2], [1.5, -0.5 + 1.0], atol=0.2)
+    assert env.actions(0).count(MOVE_FORWARD) >= 5
+
+
+def test_observations_are_read_only_panoramas_in_the_episode_frame(world):
+    env = ContinuousEnv(world, view_size=16, compass=False)
+    obs = env.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (3.0, 2.0, 0.0))])[0]
+    assert obs.rgb.shape == (12, 16, 16, 3) and obs.depth.shape == (12, 16, 16)
+    assert obs.view_features.shape == (12, 0) and obs.heading is None
+    assert np.allclose(obs.position, 0.0) and obs.frame_heading == 0.0
+    assert np.degrees(obs.view_headings[3]) == pytest.approx(90.0)
+    # View 0 faces the wall 1 m ahead (minus nothing: the camera is at the body's centre).
+    centre = obs.depth[0, 7:9, 7:9].mean()
+    assert centre == pytest.approx(1.0, abs=0.05)
+    with pytest.raises(ValueError):
+        obs.rgb[0, 0, 0, 0] = 1
+    obs = env.step([MOVE_FORWARD])[0][0]
+    assert obs.position[1] == pytest.approx(FORWARD_STEP) and abs(obs.position[0]) < 1e-9
+    compass = ContinuousEnv(world, view_size=16, compass=True)
+    seen = compass.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (3.0, 2.0, 0.0))])[0]
+    assert seen.heading == pytest.approx(np.pi / 2) and seen.frame_heading == pytest.approx(np.pi / 2)
+
+
+def test_a_start_off_the_walkable_area_is_one_clear_error(world):
+    env = ContinuousEnv(world, observe=False)
+    with pytest.raises(VpnavError, match="episode 7 .*start_position .* not on the walkable area"):
+        env.reset([episode("wallroom", (8.0, 8.0, 0.0), 0.0, (1.0, 1.0, 0.0), 7)])
+    with pytest.raises(VpnavError, match="unknown low-level action"):
+        env.reset([episode("wallroom", (1.0, 1.0, 0.0), 0.0, (1.0, 3.0, 0.0))])
+        env.step([7])
+
+
+def test_an_unknown_scene_is_one_clear_error(world):
+    env = ContinuousEnv(world, observe=False)
+    with pytest.raises(VpnavError, match="no mesh"):
+        env.reset([episode("nowhere", (1.0, 1.0, 0.0), 0.0, (1.0, 3.0, 0.0))])
