@@ -8,7 +8,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -141,13 +141,15 @@ def write_json(path: str | os.PathLike, obj: Any, indent: int | None = None) -> 
             json.dump(obj, f, indent=indent)
 
 
-def read_json(path: str | os.PathLike, what: str = "file") -> Any:
-    """Read JSON, turning a missing or malformed file into a one-line VpnavError."""
+def read_json(path: str | os.PathLike, what: str = "file",
+              object_pairs_hook: Callable[[list[tuple[str, Any]]], Any] | None = None) -> Any:
+    """Read JSON, turning a missing or malformed file into a one-line VpnavError; `object_pairs_hook` as in
+    json.load (to see a key given twice)."""
     path = Path(path)
     if not path.is_file():
         raise VpnavError(f"{what} not found: {path}")
     try:
         with open(path) as f:
-            return json.load(f)
+            return json.load(f, object_pairs_hook=object_pairs_hook)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise VpnavError(f"{what} {path} is not valid JSON: {e}") from None

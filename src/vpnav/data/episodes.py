@@ -7,7 +7,7 @@ import gzip
 import json
 import os
 import zlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpnav.errors import LONG_VALUE, VpnavError, shorten
-from vpnav.fileio import safe_name
+from vpnav.fileio import atomic_path, safe_name, write_json
 from vpnav.world.graph import GraphSource, NavGraph
 
 
@@ -43,9 +43,23 @@ class Episode:
         return record
 
 
+STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
+"""VLN-CE's low-level action ids."""
+
+SCENE_PATH_TEMPLATE = "mp3d/{scan}/{scan}.glb"
+"""R2R-CE's scene_id of a scan; loading takes the scan from the file name's stem."""
+
+QUATERNION_TOLERANCE = 1e-4
+"""How far a start_rotation may be from a unit quaternion of a pure yaw about +y (float32 files round)."""
+
+
 @dataclass
 class ContinuousEpisode:
-    """An R2R-CE episode in the MP3D frame (z-up): a reference path of metric points on the floor."""
+    """An R2R-CE episode in the MP3D frame (z-up metres, floor level) with vpnav's heading convention.
+
+    `start_position` defaults to the reference path's first point (as in every R2R-CE episode) and
+    `geodesic_distance` (the start's shortest walkable distance to the goal, R2R-CE's info.geodesic_distance) to
+    None, unknown."""
 
     episode_id: int | str
     trajectory_id: int | str
@@ -54,12 +68,227 @@ class ContinuousEpisode:
     goal: np.ndarray  # (3,)
     goal_radius: float = 3.0
     instruction: str = ""
+    start_position: np.ndarray = field(default_factory=lambda: np.empty(0))  # (3,); empty: reference_path[0]
+    start_heading: float = 0.0
+    geodesic_distance: float | None = None
+
+    def __post_init__(self) -> None:
+        self.reference_path = np.asarray(self.reference_path, dtype=np.float64).reshape(-1, 3)
+        self.goal = np.asarray(self.goal, dtype=np.float64).reshape(3)
+        start = np.asarray(self.start_position, dtype=np.float64)
+        self.start_position = (self.reference_path[0] if start.size == 0 else start).reshape(3).copy()
+
+
+@dataclass
+class GroundTruth:
+    """One episode's dense reference of an R2R-CE `{split}_gt.json.gz` file: the positions (MP3D frame) a shortest
+    path follower passes (its start and the place after each forward step) and its VLN-CE actions."""
+
+    locations: np.ndarray  # (N, 3) float, z-up metres
+    actions: list[int] = field(default_factory=list)
+
+    @property
+    def forward_steps(self) -> int:
+        """The number of MOVE_FORWARD actions (the file's `forward_steps`)."""
+        return sum(1 for a in self.actions if a == MOVE_FORWARD)
 
 
 def habitat_to_mp3d(points: np.ndarray) -> np.ndarray:
     """Habitat's y-up (x, y, z) -> MP3D's z-up (x, -z, y)."""
     p = np.asarray(points, dtype=np.float64)
     return np.stack([p[..., 0], -p[..., 2], p[..., 1]], -1)
+
+
+def mp3d_to_habitat(points: np.ndarray) -> np.ndarray:
+    """MP3D's z-up (x, y, z) -> Habitat's y-up (x, z, -y); the inverse of habitat_to_mp3d."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.stack([p[..., 0], p[..., 2], -p[..., 1]], -1)
+
+
+def habitat_yaw(heading: float) -> float:
+    """Habitat's yaw (counter-clockwise about +y, 0 facing -z) of a vpnav heading, in [0, 2 pi); also the inverse.
+
+    Habitat's forward at yaw t is (-sin t, 0, -cos t), in MP3D (-sin t, cos t, 0), whose heading atan2(dx, dy) is
+    -t: so both directions are the negation modulo 2 pi."""
+    return float(np.mod(-float(heading), 2.0 * np.pi))
+
+
+def heading_to_habitat_rotation(heading: float) -> list[float]:
+    """The Habitat start_rotation [x, y, z, w] of a vpnav heading: the yaw quaternion [0, sin(t/2), 0, cos(t/2)]
+    with t = habitat_yaw(heading). Heading 0 gives the identity."""
+    half = habitat_yaw(heading) / 2.0
+    return [0.0, float(np.sin(half)), 0.0, float(np.cos(half))]
+
+
+def habitat_rotation_to_heading(rotation: Sequence[float]) -> float:
+    """The vpnav heading in [0, 2 pi) of a Habitat rotation [x, y, z, w] (q and -q alike); a VpnavError for
+    anything but 4 finite numbers making a unit quaternion of a yaw about +y."""
+    q = finite_vector(rotation, 4, "start_rotation")
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+        raise VpnavError(f"start_rotation {_show(rotation)} is not a unit quaternion (norm {norm:.6g})")
+    if max(abs(q[0]), abs(q[2])) > QUATERNION_TOLERANCE:
+        raise VpnavError(f"start_rotation {_show(rotation)} is not a yaw about +y (x and z must be 0)")
+    return habitat_yaw(2.0 * float(np.arctan2(q[1], q[3])))
+
+
+def _show(value: object) -> str:
+    return shorten(json.dumps(value) if isinstance(value, list | tuple | dict) else repr(value))
+
+
+def finite_vector(value: object, length: int, name: str) -> np.ndarray:
+    """`value` as `length` finite floats, or a VpnavError naming `name`."""
+    if (not isinstance(value, list | tuple) or len(value) != length
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
+        raise VpnavError(f"{name} must be a list of {length} numbers, not {_show(value)}")
+    vector = np.asarray(value, dtype=np.float64)
+    if not np.isfinite(vector).all():
+        raise VpnavError(f"{name} {_show(value)} holds a non-finite number")
+    return vector
+
+
+def finite_points(value: object, name: str) -> np.ndarray:
+    """`value` as a (K >= 1, 3) array of finite floats, or a VpnavError naming `name` and the bad point."""
+    if not isinstance(value, list) or not value:
+        raise VpnavError(f"{name} must be a non-empty list of [x, y, z] points, not {_show(value)}")
+    return np.stack([finite_vector(p, 3, f"{name}[{k}]") for k, p in enumerate(value)])
+
+
+def finite_number(value: object, name: str, minimum: float = -np.inf) -> float:
+    """`value` as a finite float of at least `minimum`, or a VpnavError naming `name`."""
+    if not isinstance(value, int | float) or isinstance(value, bool) or not np.isfinite(value) or value < minimum:
+        bound = "" if minimum == -np.inf else f" >= {minimum:g}"
+        raise VpnavError(f"{name} must be a finite number{bound}, not {_show(value)}")
+    return float(value)
+
+
+CE_REQUIRED = ("episode_id", "trajectory_id", "scene_id", "start_position", "start_rotation", "goals",
+               "reference_path")
+"""The fields every R2R-CE episode record must have (info and instruction are optional)."""
+
+
+def _parse_ce_record(record: object, where: str) -> ContinuousEpisode:
+    """One R2R-CE episode record; a VpnavError `where (episode ID): FIELD ...` when malformed."""
+    if not isinstance(record, dict):
+        raise VpnavError(f"{where}: an episode must be a JSON object, not {_show(record)}")
+    label = f"{where} (episode {shorten(record.get('episode_id'))})"
+    try:
+        missing = [key for key in CE_REQUIRED if key not in record]
+        if missing:
+            raise VpnavError(f"missing {', '.join(missing)}")
+        for key in ("episode_id", "trajectory_id"):
+            if not isinstance(record[key], int | str) or isinstance(record[key], bool):
+                raise VpnavError(f"{key} must be an integer or a string, not {_show(record[key])}")
+        if not isinstance(record["scene_id"], str):
+            raise VpnavError(f"scene_id must be a string, not {_show(record['scene_id'])}")
+        goals = record["goals"]
+        if not isinstance(goals, list) or len(goals) != 1 or not isinstance(goals[0], dict):
+            raise VpnavError(f"goals must be a list of one {{position, radius}} object, not {_show(goals)}")
+        goal = habitat_to_mp3d(finite_vector(goals[0].get("position"), 3, "goals[0].position"))
+        radius = finite_number(goals[0].get("radius", 3.0), "goals[0].radius", 0.0)
+        info = record.get("info") or {}
+        if not isinstance(info, dict):
+            raise VpnavError(f"info must be an object, not {_show(info)}")
+        geodesic = info.get("geodesic_distance")
+        geodesic = None if geodesic is None else finite_number(geodesic, "info.geodesic_distance", 0.0)
+        instruction = record.get("instruction", {})
+        text = instruction.get("instruction_text", "") if isinstance(instruction, dict) else instruction
+        if not isinstance(text, str):
+            raise VpnavError(f"instruction.instruction_text must be a string, not {_show(text)}")
+        return ContinuousEpisode(
+            record["episode_id"], record["trajectory_id"], Path(record["scene_id"]).stem,
+            habitat_to_mp3d(finite_points(record["reference_path"], "reference_path")), goal, radius, text,
+            habitat_to_mp3d(finite_vector(record["start_position"], 3, "start_position")),
+            habitat_rotation_to_heading(record["start_rotation"]), geodesic)
+    except VpnavError as e:
+        raise VpnavError(f"{label}: {e}") from None
+
+
+def continuous_episode_record(episode: ContinuousEpisode,
+                              scene_path_template: str = SCENE_PATH_TEMPLATE) -> dict[str, Any]:
+    """The R2R-CE (Habitat, y-up) record of an episode; scene_id is `scene_path_template` with {scan} filled in."""
+    return {
+        "episode_id": episode.episode_id,
+        "trajectory_id": episode.trajectory_id,
+        "scene_id": scene_path_template.format(scan=episode.scan),
+        "start_position": mp3d_to_habitat(episode.start_position).tolist(),
+        "start_rotation": heading_to_habitat_rotation(episode.start_heading),
+        "info": {} if episode.geodesic_distance is None else {"geodesic_distance": float(episode.geodesic_distance)},
+        "goals": [{"position": mp3d_to_habitat(episode.goal).tolist(), "radius": float(episode.goal_radius)}],
+        "reference_path": mp3d_to_habitat(episode.reference_path).tolist(),
+        "instruction": {"instruction_text": episode.instruction},
+    }
+
+
+def save_continuous_episodes(path: str | os.PathLike, episodes: Iterable[ContinuousEpisode],
+                             scene_path_template: str = SCENE_PATH_TEMPLATE) -> None:
+    """Write an R2R-CE episode file `{"episodes": [...]}` (gzip when the name ends in .gz), atomically; the
+    positions go to Habitat's frame and the start headings to yaw quaternions. load_continuous_episodes reads it
+    back as it was written."""
+    _write_json_any(path, {"episodes": [continuous_episode_record(e, scene_path_template) for e in episodes]})
+
+
+def load_continuous_episodes(path: str | os.PathLike) -> list[ContinuousEpisode]:
+    """Read an R2R-CE (VLN-CE) episode file, converting positions to the MP3D z-up frame and start rotations to
+    vpnav headings. A malformed record is a one-line VpnavError naming the file, the episode and the field; ids
+    are checked as load_episodes checks them."""
+    data = _read_json_any(path, "R2R-CE episode file")
+    if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
+        raise VpnavError(f"R2R-CE episode file {path}: expected an object with an 'episodes' list")
+    out = []
+    for i, record in enumerate(data["episodes"]):
+        where = f"R2R-CE episode file {path}, record {i}"
+        episode = _parse_ce_record(record, where)
+        _check_ids(where, episode.episode_id, "episode_id", episode.scan)
+        out.append(episode)
+    _check_unique([str(e.episode_id) for e in out], f"R2R-CE episode file {path}", "episode_id")
+    return out
+
+
+def save_ground_truth(path: str | os.PathLike, ground_truth: Mapping[int | str, GroundTruth]) -> None:
+    """Write an R2R-CE `{split}_gt.json.gz` file `{episode_id: {locations (Habitat frame), forward_steps,
+    actions}}` (gzip when the name ends in .gz), atomically."""
+    _write_json_any(path, {str(key): {"locations": mp3d_to_habitat(gt.locations).tolist(),
+                                      "forward_steps": gt.forward_steps, "actions": [int(a) for a in gt.actions]}
+                           for key, gt in ground_truth.items()})
+
+
+def load_ground_truth(path: str | os.PathLike) -> dict[str, GroundTruth]:
+    """Read an R2R-CE ground-truth file, keyed by episode id (as text), locations in the MP3D frame. A malformed
+    entry is a one-line VpnavError naming the file, the episode and the field."""
+    data = _read_json_any(path, "R2R-CE ground-truth file")
+    if not isinstance(data, dict):
+        raise VpnavError(f"R2R-CE ground-truth file {path}: expected an object {{episode_id: {{locations, ...}}}}")
+    return {str(key): _parse_ground_truth(value, f"R2R-CE ground-truth file {path} (episode {shorten(key)})")
+            for key, value in data.items()}
+
+
+def _parse_ground_truth(entry: object, where: str) -> GroundTruth:
+    try:
+        if not isinstance(entry, dict):
+            raise VpnavError(f"an entry must be an object {{locations, forward_steps, actions}}, not {_show(entry)}")
+        locations = habitat_to_mp3d(finite_points(entry.get("locations"), "locations"))
+        actions = entry.get("actions")
+        if not isinstance(actions, list) or not all(type(a) is int and STOP <= a <= TURN_RIGHT for a in actions):
+            raise VpnavError(f"actions must be a list of VLN-CE action ids 0-3, not {_show(actions)}")
+        gt = GroundTruth(locations, actions)
+        steps = entry.get("forward_steps")
+        if steps != gt.forward_steps or type(steps) is not int:
+            raise VpnavError(f"forward_steps {_show(steps)} is not the {gt.forward_steps} MOVE_FORWARD actions")
+        return gt
+    except VpnavError as e:
+        raise VpnavError(f"{where}: {e}") from None
+
+
+def _write_json_any(path: str | os.PathLike, obj: Any) -> None:
+    """Write JSON atomically, gzip-compressed (with no name or time in the header) when `path` ends in .gz."""
+    path = Path(path)
+    if path.suffix != ".gz":
+        write_json(path, obj)
+        return
+    with atomic_path(path) as tmp, open(tmp, "wb") as raw, \
+            gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as packed:
+        packed.write(json.dumps(obj).encode("utf-8"))
 
 
 def _parse_r2r_record(record: dict, where: str) -> Episode:
@@ -122,34 +351,7 @@ def load_episodes(path: str | os.PathLike) -> list[Episode]:
 
 def save_episodes(path: str | os.PathLike, episodes: list[Episode]) -> None:
     """Write episodes in the R2R schema (atomically)."""
-    from vpnav.fileio import write_json
-
     write_json(path, [e.to_r2r() for e in episodes])
-
-
-def load_continuous_episodes(path: str | os.PathLike) -> list[ContinuousEpisode]:
-    """Read an R2R-CE (VLN-CE) episode file, converting positions to the MP3D z-up frame; ids are checked as
-    load_episodes checks them."""
-    data = _read_json_any(path, "R2R-CE episode file")
-    if not isinstance(data, dict) or "episodes" not in data:
-        raise VpnavError(f"R2R-CE episode file {path}: expected an object with an 'episodes' list")
-    out = []
-    for i, e in enumerate(data["episodes"]):
-        try:
-            scan = Path(e["scene_id"]).stem
-            ref = habitat_to_mp3d(np.asarray(e["reference_path"], dtype=np.float64))
-            goal = e["goals"][0]
-            instr = e.get("instruction", {})
-            text = instr.get("instruction_text", "") if isinstance(instr, dict) else str(instr)
-            out.append(ContinuousEpisode(e["episode_id"], e.get("trajectory_id", e["episode_id"]), scan, ref,
-                                         habitat_to_mp3d(np.asarray(goal["position"])),
-                                         float(goal.get("radius", 3.0)), text))
-        except (KeyError, TypeError, ValueError, IndexError) as err:
-            raise VpnavError(f"R2R-CE episode file {path}, episode {i}: malformed ({shorten(err, LONG_VALUE)})"
-                             ) from None
-        _check_ids(f"R2R-CE episode file {path}, episode {i}", out[-1].episode_id, "episode_id", scan)
-    _check_unique([str(e.episode_id) for e in out], f"R2R-CE episode file {path}", "episode_id")
-    return out
 
 
 def _read_json_any(path: str | os.PathLike, what: str) -> Any:

@@ -93,11 +93,11 @@ def episode_metrics(graph: NavGraph, reference: Sequence[str], trajectory: Seque
     }
 
 
-def average_metrics(per_episode: Sequence[Mapping[str, object]]) -> dict[str, float]:
-    """Mean of every metric over the scored runs, plus `episodes`, their count."""
+def average_metrics(per_episode: Sequence[Mapping[str, object]], keys: Sequence[str] = METRICS) -> dict[str, float]:
+    """Mean of every metric in `keys` over the scored runs, plus `episodes`, their count."""
     if not per_episode:
         raise VpnavError("no scored predictions to average")
-    means = {key: float(np.mean([row[key] for row in per_episode])) for key in METRICS}
+    means = {key: float(np.mean([row[key] for row in per_episode])) for key in keys}
     return {**means, "episodes": len(per_episode)}
 
 
@@ -195,12 +195,20 @@ def score_predictions(episodes: Iterable[Episode], predictions: Iterable[Predict
         metrics = episode_metrics(graph, episode.path, prediction.trajectory, threshold)
         rows.append({"instr_id": prediction.instr_id, "path_id": episode.path_id, "scan": episode.scan, **metrics})
 
-    problems = {kind: ids for kind, ids in problems.items() if ids}
-    if problems and not allow_partial:
-        raise VpnavError(f"{format_problems(problems)} (score only the valid predictions with --allow-partial)")
+    found = settle_problems(problems, rows, allow_partial)
+    return Scores(rows, average_metrics(rows), found)
+
+
+def settle_problems(problems: Mapping[str, Sequence[str]], rows: Sequence[object],
+                    allow_partial: bool) -> dict[str, list[str]]:
+    """The problem kinds that have ids; a VpnavError naming them unless `allow_partial`, and one when no
+    prediction could be scored (`rows` empty)."""
+    found = {kind: list(ids) for kind, ids in problems.items() if ids}
+    if found and not allow_partial:
+        raise VpnavError(f"{format_problems(found)} (score only the valid predictions with --allow-partial)")
     if not rows:
-        raise VpnavError(f"no valid prediction to score; {format_problems(problems)}")
-    return Scores(rows, average_metrics(rows), problems)
+        raise VpnavError(f"no valid prediction to score; {format_problems(found)}")
+    return found
 
 
 def _episode_id(prediction: Prediction, by_id: Mapping[str, Episode]) -> str | None:
