@@ -146,7 +146,8 @@ def r2r_record(path_id: object = 1, scan: str = "g") -> dict:
 
 
 def ce_record(episode_id: object = 1, scene: str = "mp3d/g/g.glb") -> dict:
-    return {"episode_id": episode_id, "scene_id": scene, "reference_path": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+    return {"episode_id": episode_id, "trajectory_id": 3, "scene_id": scene, "start_position": [0.0, 0.0, 0.0],
+            "start_rotation": [0.0, 0.0, 0.0, 1.0], "reference_path": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
             "goals": [{"position": [1.0, 0.0, 0.0], "radius": 3.0}], "instruction": {"instruction_text": "go"}}
 
 
@@ -192,7 +193,7 @@ def test_a_path_id_used_twice_is_refused(tmp_path):
 
 def test_continuous_episode_ids_are_checked_as_r2r_ones(tmp_path):
     path = tmp_path / "ce.json"
-    for episodes, message in (([ce_record(1), ce_record("../x")], r"episode 1: episode_id '../x' would leave"),
+    for episodes, message in (([ce_record(1), ce_record("../x")], r"record 1: episode_id '../x' would leave"),
                               ([ce_record(1, "mp3d/../../..")], r"scan '\.\.' cannot name a file"),
                               ([ce_record(1), ce_record(1)], "episode_id 1 is in records 0 and 1")):
         path.write_text(json.dumps({"episodes": episodes}))
