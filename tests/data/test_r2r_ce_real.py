@@ -2,6 +2,7 @@
 lies under, the start rotations convert both ways, the ground truth starts at the start, and a re-save reads back
 as it was. Skipped when ../shared/data/r2r_ce is absent."""
 
+import functools
 import gzip
 import json
 from pathlib import Path
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from vpnav.data.episodes import (
-    habitat_rotation_to_heading,
+    ContinuousEpisode,
     heading_to_habitat_rotation,
     load_continuous_episodes,
     load_episodes,
@@ -22,6 +23,12 @@ REAL = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 CE = REAL / "r2r_ce"
 
 pytestmark = pytest.mark.realdata
+
+
+@functools.cache
+def real_episodes(split: str) -> list[ContinuousEpisode]:
+    """The split's R2R-CE episodes through the adapter (read once for all tests)."""
+    return load_continuous_episodes(CE / f"{split}.json.gz")
 
 
 def need(*paths: Path) -> None:
@@ -39,7 +46,7 @@ def viewpoint_positions(scan: str, cache: dict) -> dict[str, np.ndarray]:
 @pytest.mark.parametrize("split", ["val_unseen", "train"])
 def test_reference_paths_lie_under_the_viewpoints_of_their_r2r_path(split):
     need(CE / f"{split}.json.gz", REAL / "r2r" / f"R2R_{split}.json", REAL / "mp3d_connectivity")
-    episodes = load_continuous_episodes(CE / f"{split}.json.gz")
+    episodes = real_episodes(split)
     r2r = {e.path_id: e for e in load_episodes(REAL / "r2r" / f"R2R_{split}.json")}
     poses: dict = {}
     horizontal, heights, r2r_rotation = [], [], []
@@ -52,13 +59,14 @@ def test_reference_paths_lie_under_the_viewpoints_of_their_r2r_path(split):
         assert len(cameras) == len(episode.reference_path)
         horizontal.append(np.linalg.norm(cameras[:, :2] - episode.reference_path[:, :2], axis=1))
         heights.append(cameras[:, 2] - episode.reference_path[:, 2])
-        # The files' start rotation is [0, cos h, 0, sin h] of R2R's heading h, a yaw of pi - 2h (not R2R's h).
-        r2r_rotation.append(habitat_rotation_to_heading(heading_to_habitat_rotation(2 * path.heading - np.pi)))
+        # The files' start rotation is [0, cos h, 0, sin h] of R2R's heading h: a yaw of pi - 2h, heading 2h - pi.
+        r2r_rotation.append(2 * path.heading - np.pi)
     distances = np.concatenate(horizontal)
     within = float(np.mean(distances < 0.01))
     assert within > 0.98  # measured: 98.69 % (val_unseen), 98.63 % (train)
     assert np.median(np.concatenate(heights)) == pytest.approx(1.4, abs=0.05)  # camera above the floor point
-    np.testing.assert_allclose(np.unwrap([e.start_heading for e in episodes]), np.unwrap(r2r_rotation), atol=1e-9)
+    turn = np.array([e.start_heading for e in episodes]) - np.array(r2r_rotation)
+    np.testing.assert_allclose((turn + np.pi) % (2 * np.pi) - np.pi, 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("split", ["val_unseen", "train"])
@@ -67,7 +75,7 @@ def test_start_rotations_convert_both_ways_and_a_resave_reads_back(split, tmp_pa
     need(source)
     with gzip.open(source, "rt") as f:
         raw = json.load(f)["episodes"]
-    episodes = load_continuous_episodes(source)
+    episodes = real_episodes(split)
     rotations = np.array([r["start_rotation"] for r in raw], dtype=np.float64)
     again = np.array([heading_to_habitat_rotation(e.start_heading) for e in episodes])
     sign = np.where(np.sum(rotations * again, axis=1) < 0, -1.0, 1.0)[:, None]  # q and -q are one rotation
@@ -84,7 +92,7 @@ def test_start_rotations_convert_both_ways_and_a_resave_reads_back(split, tmp_pa
 
 def test_the_ground_truth_starts_at_each_episodes_start():
     need(CE / "val_unseen.json.gz", CE / "val_unseen_gt.json.gz")
-    episodes = load_continuous_episodes(CE / "val_unseen.json.gz")
+    episodes = real_episodes("val_unseen")
     truth = load_ground_truth(CE / "val_unseen_gt.json.gz")
     assert set(truth) == {str(e.episode_id) for e in episodes}
     steps = []
