@@ -126,10 +126,12 @@ def test_the_teacher_reaches_the_goal_on_another_floor(world):
 def test_goto_drives_to_a_point_in_the_episode_frame(world):
     env = ContinuousEnv(world, observe=False)
     env.reset([episode("wallroom", (0.5, 0.5, 0.0), np.pi / 2, (1.5, 3.5, 0.0))])
-    # Without the compass the episode frame's +y is the start heading (+x in the world).
-    _, _, infos = env.goto(np.array([[1.0, 1.0]]))
+    # Without the compass the episode frame's +y is the start heading (world +x) and its +x lies to the right
+    # of it (world -y): frame (-1, 1) is world (1.5, 1.5).
+    _, _, infos = env.goto(np.array([[-1.0, 1.0]]))
     assert infos[0]["reached"]
-    assert np.allclose(env.world_position(0)[:2], [1.5, -0.5 + 1.0], atol=0.2)
+    assert np.allclose(env.world_position(0)[:2], [1.5, 1.5], atol=0.2)
+    assert np.allclose(env.to_world(0, np.array([-1.0, 1.0])), [[1.5, 1.5]])
     assert env.actions(0).count(MOVE_FORWARD) >= 5
 
 

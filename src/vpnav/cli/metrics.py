@@ -4,17 +4,20 @@ on navigation graphs) or the continuous one (VLN-CE trajectories on R2R-CE episo
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
-from collections.abc import Callable, Sequence
-from pathlib import Path
-from typing import Any
+from collections.abc import Sequence
 
 from vpnav.cli.args import existing_dir, existing_file, positive_float
-from vpnav.data.episodes import ContinuousEpisode, load_continuous_episodes, load_episodes, load_ground_truth
+from vpnav.data.episodes import load_continuous_episodes, load_episodes, load_ground_truth
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import METRICS, THRESHOLD, Scores, parse_predictions, score_predictions
-from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS, GeodesicToGoal, load_ce_predictions, score_ce_predictions
+from vpnav.eval.metrics_ce import (
+    CE_METRICS,
+    COLLISIONS,
+    load_ce_predictions,
+    occupancy_geodesics,
+    score_ce_predictions,
+)
 from vpnav.fileio import check_output_path, read_json, write_json
 from vpnav.world.graph import GraphStore
 
@@ -53,21 +56,6 @@ def _require(args: argparse.Namespace, names: Sequence[str]) -> None:
     missing = [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) is None]
     if missing:
         raise VpnavError(f"vpnav metrics --setting {args.setting} needs {' and '.join(missing)}")
-
-
-def occupancy_geodesics(data_dir: Path) -> Callable[[ContinuousEpisode], GeodesicToGoal]:
-    """Each episode's geodesic distance to its goal on its scene's occupancy grid in `data_dir` (one grid per scan,
-    loaded when first needed): `vpnav.env.occupancy.load_occupancy(data_dir, scan).distance_field(goal)`."""
-    occupancy_module: Any = importlib.import_module("vpnav.env.occupancy")
-    grids: dict[str, Any] = {}
-
-    def to_goal(episode: ContinuousEpisode) -> GeodesicToGoal:
-        if episode.scan not in grids:
-            grids[episode.scan] = occupancy_module.load_occupancy(data_dir, episode.scan)
-        field: GeodesicToGoal = grids[episode.scan].distance_field(episode.goal)
-        return field
-
-    return to_goal
 
 
 def score_continuous(args: argparse.Namespace) -> Scores:

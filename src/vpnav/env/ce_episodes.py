@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vpnav.data.episodes import ContinuousEpisode, Episode
-from vpnav.env.continuous import FORWARD_STEP, MOVE_FORWARD, STOP, TURN_ANGLE, TURN_LEFT, TURN_RIGHT
+from vpnav.data.episodes import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, ContinuousEpisode, Episode
+from vpnav.env.continuous import FORWARD_STEP, TURN_ANGLE
 from vpnav.env.occupancy import Occupancy
 from vpnav.world.geometry import heading_of, wrap_angle
 from vpnav.world.graph import NavGraph

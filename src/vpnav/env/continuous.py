@@ -26,13 +26,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from vpnav.data.episodes import ContinuousEpisode
+from vpnav.data.episodes import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, ContinuousEpisode
 from vpnav.data.features import Encoder
-from vpnav.env.discrete import PromptProvider, prompt_pixels
+from vpnav.env.discrete import prompt_pixels
 from vpnav.env.occupancy import DistanceField, Occupancy, load_occupancy
 from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer
@@ -40,7 +40,6 @@ from vpnav.world.geometry import direction, heading_of, wrap_angle
 from vpnav.world.meshio import load_scene
 from vpnav.world.scene import Scene
 
-STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
 FORWARD_STEP = 0.25
 TURN_ANGLE = np.radians(15.0)
@@ -57,6 +56,11 @@ _STEP_OF = np.array([[5, 6, 7], [4, -1, 0], [3, 2, 1]])
 def _read_only(array: np.ndarray) -> np.ndarray:
     array.flags.writeable = False
     return array
+
+
+class ContinuousPromptProvider(Protocol):
+    def get(self, episode: ContinuousEpisode, rotation: int = 0) -> list:
+        """The episode's prompt images in traversal order (objects with the pixels as ``.image``)."""
 
 
 class SceneWorld:
@@ -124,7 +128,7 @@ class _Agent:
 class ContinuousEnv:
     """A batch of agents in continuous scenes (reset / step / goto); see the module docstring."""
 
-    def __init__(self, world: SceneWorld, prompts: PromptProvider | None = None, encoder: Encoder | None = None,
+    def __init__(self, world: SceneWorld, prompts: ContinuousPromptProvider | None = None, encoder: Encoder | None = None,
                  compass: bool = False, max_steps: int = DEFAULT_MAX_STEPS, num_views: int = DEFAULT_VIEWS,
                  view_size: int = 64, observe: bool = True):
         if num_views < 1 or max_steps < 1:
@@ -137,7 +141,7 @@ class ContinuousEnv:
         self.num_views = num_views
         self.view_size = view_size
         self.observe = observe
-        self.view_headings = _read_only(wrap_angle(np.arange(num_views) * TWO_PI / num_views))
+        self.view_headings = _read_only(np.asarray(wrap_angle(np.arange(num_views) * TWO_PI / num_views)))
         self._agents: list[_Agent] = []
         self._fields: dict[tuple[str, tuple[float, ...]], DistanceField] = {}
 

@@ -44,7 +44,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from vpnav.data.episodes import ContinuousEpisode, Episode
+from vpnav.data.episodes import Episode
 from vpnav.errors import VpnavError
 from vpnav.world.geometry import ELEVATIONS, HEADING_STEP, NUM_HEADINGS, NUM_VIEWS, elevation_of, heading_of
 from vpnav.world.graph import GraphSource, NavGraph
@@ -80,7 +80,7 @@ class FeatureProvider(Protocol):
 
 
 class PromptProvider(Protocol):
-    def get(self, episode: Episode | ContinuousEpisode, rotation: int = 0) -> list:
+    def get(self, episode: Episode, rotation: int = 0) -> list:
         """The episode's prompt images in traversal order: objects with the pixels as ``.image`` (S x S x 3
         uint8), such as PromptImage, which also carries what the prompt was drawn with (floor index, waypoints)."""
 

@@ -31,6 +31,7 @@ from vpnav.data.episodes import (
     habitat_yaw,
     mp3d_to_habitat,
 )
+from vpnav.env.occupancy import Occupancy, load_occupancy
 from vpnav.errors import LONG_VALUE, VpnavError, shorten
 from vpnav.eval.metrics import (
     DUPLICATE,
@@ -282,3 +283,16 @@ def score_ce_predictions(episodes: Iterable[ContinuousEpisode], ground_truth: Ma
         rows.append({"episode_id": episode.episode_id, "scan": episode.scan, **metrics})
     found = settle_problems(problems, rows, allow_partial)
     return Scores(rows, average_metrics(rows, CE_METRICS + ((COLLISIONS,) if flagged else ())), found)
+
+
+def occupancy_geodesics(data_dir: str | os.PathLike) -> Callable[[ContinuousEpisode], GeodesicToGoal]:
+    """Each episode's geodesic distance to its goal on its scene's occupancy grid in `data_dir` (one grid per scan,
+    loaded when first needed)."""
+    grids: dict[str, Occupancy] = {}
+
+    def to_goal(episode: ContinuousEpisode) -> GeodesicToGoal:
+        if episode.scan not in grids:
+            grids[episode.scan] = load_occupancy(data_dir, episode.scan)
+        return grids[episode.scan].distance_field(episode.goal)
+
+    return to_goal
