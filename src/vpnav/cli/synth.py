@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     build.add_argument("--mpp", type=positive_float, default=0.05, help="metres per pixel of the floor maps")
     build.add_argument("--encoder", default="pixstats", help="view feature encoder: pixstats (default) or vit-b16")
     build.add_argument("--encoder-weights", default=None, help="local folder of ViT weights for --encoder vit-b16")
+    build.add_argument("--no-continuous", dest="continuous", action="store_false",
+                       help="skip the occupancy grids and the R2R-CE episodes of the continuous setting")
     build.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1))
     build.set_defaults(func=run_build)
 
@@ -39,7 +41,8 @@ def run_build(args: argparse.Namespace) -> int:
     cfg = SynthConfig(seed=args.seed, train_scenes=args.train_scenes, val_unseen_scenes=args.val_unseen_scenes,
                       test_scenes=args.test_scenes, aug_out_scenes=args.aug_out_scenes, style=args.style,
                       aug_out_style=args.aug_out_style, view_size=args.view_size, mpp=args.mpp,
-                      encoder=args.encoder, encoder_weights=args.encoder_weights)
+                      encoder=args.encoder, encoder_weights=args.encoder_weights,
+                      continuous=args.continuous)
     manifest = build_synth(args.out, cfg, workers=args.workers)
     print(json.dumps(manifest["counts"]))
     return 0

@@ -15,7 +15,7 @@ from vpnav.world.geometry import heading_of, wrap_angle
 from vpnav.world.graph import NavGraph
 
 GOAL_RADIUS = 3.0
-SEGMENT_SLACK = 3.0  # a segment's geodesic may be this many times its straight length (plus 2 m) before it is dropped
+DETOUR = 2.0  # a search reaches this many times the straight length it must cover (plus 2 m)
 
 
 @dataclass
@@ -36,51 +36,65 @@ def floor_points(graph: NavGraph, path: Sequence[str]) -> np.ndarray:
     return points
 
 
-def convert_episode(episode: Episode, graph: NavGraph, occupancy: Occupancy
-                    ) -> tuple[ContinuousEpisode, np.ndarray, list[int]] | str:
-    """One discrete episode as an R2R-CE episode with its dense ground truth, or the reason it cannot be one
-    (a viewpoint off the walkable area, a segment with no walkable path)."""
-    points = floor_points(graph, episode.path)
-    nodes = occupancy.snap(points)
-    if np.any(nodes < 0):
-        k = int(np.flatnonzero(nodes < 0)[0])
-        return f"viewpoint {k} ({episode.path[k]}) is not on the walkable area"
-    on_grid = occupancy.locate(points)
-    reference = np.where((on_grid >= 0)[:, None], points, occupancy.node_positions[nodes])
-    reference[:, 2] = occupancy.node_z[nodes]
-    pieces = [reference[:1]]
-    for k in range(1, len(reference)):
-        straight = float(np.linalg.norm(reference[k, :2] - reference[k - 1, :2]))
-        field = occupancy.distance_field(reference[k], limit=SEGMENT_SLACK * straight + 2.0)
-        segment = field.path_from(reference[k - 1])
-        if len(segment) == 0:
-            return f"no walkable path from viewpoint {k - 1} to viewpoint {k}"
-        pieces.append(segment[1:])
-    dense = np.concatenate(pieces)
-    along = float(np.linalg.norm(np.diff(dense, axis=0), axis=1).sum())
-    goal_field = occupancy.distance_field(reference[-1], limit=along + 1.0)
-    d0 = float(goal_field(reference[:1])[0])
-    locations = resample(dense, FORWARD_STEP)
-    converted = ContinuousEpisode(
-        episode_id=episode.path_id, trajectory_id=episode.path_id, scan=episode.scan, reference_path=reference,
-        goal=reference[-1].copy(), goal_radius=GOAL_RADIUS, instruction=" ".join(episode.instructions[:1]),
-        start_position=reference[0].copy(), start_heading=float(episode.heading), geodesic_distance=d0)
-    return converted, locations, follower_actions(locations, float(episode.heading))
-
-
 def convert_episodes(episodes: Sequence[Episode], graph: NavGraph, occupancy: Occupancy) -> Conversion:
-    """convert_episode for episodes of one scan; the ones that cannot be converted are dropped and counted."""
+    """R2R-CE episodes with their dense ground truth from discrete episodes of one scan; an episode with a viewpoint
+    off the walkable area or a segment with no walkable path is dropped, with the reason.
+
+    One Dijkstra search per viewpoint that ends a segment or an episode serves every episode that needs it."""
     out = Conversion([], {}, {}, {})
+    references: dict[str, np.ndarray] = {}
     for episode in episodes:
-        result = convert_episode(episode, graph, occupancy)
-        if isinstance(result, str):
-            out.dropped[str(episode.path_id)] = result
+        points = floor_points(graph, episode.path)
+        nodes = occupancy.snap(points)
+        if np.any(nodes < 0):
+            k = int(np.flatnonzero(nodes < 0)[0])
+            out.dropped[str(episode.path_id)] = f"viewpoint {k} ({episode.path[k]}) is not on the walkable area"
             continue
-        converted, locations, actions = result
+        reference = np.where((occupancy.locate(points) >= 0)[:, None], points, occupancy.node_positions[nodes])
+        reference[:, 2] = occupancy.node_z[nodes]
+        references[str(episode.path_id)] = reference
+    segments: dict[str, dict[str, np.ndarray]] = {}  # path_id -> "k" -> grid path from viewpoint k - 1 to k
+    starts: dict[str, float] = {}
+    searches: dict[str, list[tuple[str, int]]] = {}  # viewpoint -> (path_id, k) of the segments and goals it ends
+    by_id = {str(e.path_id): e for e in episodes}
+    for pid, reference in references.items():
+        for k, viewpoint in enumerate(by_id[pid].path[1:], start=1):
+            searches.setdefault(viewpoint, []).append((pid, k))
+    for viewpoint, uses in searches.items():
+        pid, k = uses[0]
+        field = occupancy.distance_field(references[pid][k], limit=max(_reach(references[p], j) for p, j in uses))
+        for pid, k in uses:
+            reference = references[pid]
+            path = field.path_from(reference[k - 1])
+            segments.setdefault(pid, {})[str(k)] = path
+            if k == len(reference) - 1:
+                starts[pid] = float(field(reference[:1])[0])
+                if not np.isfinite(starts[pid]) and len(path):  # a detour beyond the search's reach
+                    starts[pid] = float(occupancy.distance_field(reference[k])(reference[:1])[0])
+    for pid, reference in references.items():
+        episode, pieces = by_id[pid], segments.get(pid, {})
+        broken = [k for k in range(1, len(reference)) if len(pieces.get(str(k), ())) == 0]
+        if broken:
+            out.dropped[pid] = f"no walkable path from viewpoint {broken[0] - 1} to viewpoint {broken[0]}"
+            continue
+        dense = np.concatenate([reference[:1]] + [pieces[str(k)][1:] for k in range(1, len(reference))])
+        locations = resample(dense, FORWARD_STEP)
+        converted = ContinuousEpisode(
+            episode_id=episode.path_id, trajectory_id=episode.path_id, scan=episode.scan,
+            reference_path=reference, goal=reference[-1].copy(), goal_radius=GOAL_RADIUS,
+            instruction=" ".join(episode.instructions[:1]), start_position=reference[0].copy(),
+            start_heading=float(episode.heading), geodesic_distance=starts[pid])
         out.episodes.append(converted)
-        out.locations[str(converted.episode_id)] = locations
-        out.actions[str(converted.episode_id)] = actions
+        out.locations[pid] = locations
+        out.actions[pid] = follower_actions(locations, float(episode.heading))
     return out
+
+
+def _reach(reference: np.ndarray, k: int) -> float:
+    """How far a search from point k of a reference path must reach: around its segment from point k - 1, and
+    back to the start when k is the goal (metres, with room for detours)."""
+    straight = np.linalg.norm(np.diff(reference[: k + 1, :2], axis=0), axis=1)
+    return float(DETOUR * (straight.sum() if k == len(reference) - 1 else straight[-1]) + 2.0)
 
 
 def resample(polyline: np.ndarray, step: float) -> np.ndarray:

@@ -93,13 +93,13 @@ class Occupancy:
 
     # --- geometry of the grid --------------------------------------------------------------------------
 
-    @property
+    @cached_property
     def node_xy(self) -> np.ndarray:
         """(N, 2) cell centres of the nodes."""
         iy, ix = np.divmod(self.node_cell, self.shape[1])
         return self.origin + (np.column_stack([ix, iy]) + 0.5) * self.resolution
 
-    @property
+    @cached_property
     def node_positions(self) -> np.ndarray:
         """(N, 3) cell centres on their surfaces."""
         return np.column_stack([self.node_xy, self.node_z])
@@ -202,7 +202,8 @@ class Occupancy:
         src, dst = np.concatenate(sources), np.concatenate(targets)
         positions = np.column_stack([self.node_xy, self.ramp_z])
         weights = np.linalg.norm(positions[src] - positions[dst], axis=1)
-        return csr_matrix((weights, (src, dst)), shape=(len(self), len(self)))
+        directed = csr_matrix((weights, (src, dst)), shape=(len(self), len(self)))
+        return directed.maximum(directed.T).tocsr()  # an edge found from either end joins both ways
 
     def distance_field(self, goal: np.ndarray, limit: float = np.inf) -> DistanceField:
         """Geodesic distance from every node to the walkable node nearest `goal` (x, y, z); a VpnavError when the
@@ -210,7 +211,7 @@ class Occupancy:
         node = int(self.snap(np.asarray(goal, np.float64).reshape(1, 3))[0])
         if node < 0:
             raise VpnavError(f"scan {self.scan}: goal {np.round(goal, 2).tolist()} is not on the walkable area")
-        distances, predecessors = dijkstra(self.graph, directed=False, indices=node, return_predecessors=True,
+        distances, predecessors = dijkstra(self.graph, indices=node, return_predecessors=True,
                                              limit=limit)
         return DistanceField(self, node, distances, predecessors)
 

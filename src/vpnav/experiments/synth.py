@@ -19,9 +19,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 import vpnav
-from vpnav.data.episodes import make_splits, save_episodes
+from vpnav.data.episodes import GroundTruth, make_splits, save_continuous_episodes, save_episodes, save_ground_truth
 from vpnav.data.features import Encoder, FeatureStore, encode_scene_panoramas, get_encoder, merge_feature_parts
 from vpnav.data.maps import write_all_entries
+from vpnav.env.ce_episodes import convert_episodes
+from vpnav.env.occupancy import build_occupancy, load_occupancy, occupancy_path
 from vpnav.errors import VpnavError
 from vpnav.fileio import read_json, remove_temporaries, write_json
 from vpnav.render.topview import write_scene_maps
@@ -32,7 +34,7 @@ from vpnav.world.meshio import save_scene
 from vpnav.world.navgraph import build_navgraph
 
 SPLIT_FILES = ("train", "val_seen", "val_unseen", "test", "aug_in", "aug_out")
-BUILD_FOLDERS = ("parts", "scenes", "connectivity", "maps")  # and maps/floor_{k}
+BUILD_FOLDERS = ("parts", "scenes", "connectivity", "maps", "occupancy")  # and maps/floor_{k}
 MAX_HOUSE_TRIES = 8
 
 
@@ -52,6 +54,7 @@ class SynthConfig:
     encoder: str = "pixstats"
     encoder_weights: str | None = None
     episodes_per_scene: dict = field(default_factory=dict)
+    continuous: bool = True  # also the occupancy grids and the R2R-CE episodes (VPN-CE)
 
     def scene_plan(self) -> list[tuple[str, str, str, int]]:
         """(scan, split group, style, house seed) for every scene of the build, in a fixed order."""
@@ -98,6 +101,9 @@ def _build_scene(job: tuple) -> tuple[str, float]:
         raise VpnavError(f"scan {scan}: no navigable house after {MAX_HOUSE_TRIES} tries ({last_error})")
     save_scene(scene, out / "scenes")
     save_graph(scene.graph, out / "connectivity")
+    if cfg.continuous:
+        occupancy_path(out, scan).parent.mkdir(parents=True, exist_ok=True)
+        build_occupancy(scene).save(occupancy_path(out, scan))
     frame, floors, node2pix = write_scene_maps(scene, out / "maps", mpp=cfg.mpp)
     encoder = _encoder(cfg.encoder, cfg.encoder_weights)
     encode_scene_panoramas(scene, encoder, size=cfg.view_size, out_path=out / "parts" / f"{scan}.h5")
@@ -116,7 +122,7 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
     cfg_dict = asdict(cfg)
     if manifest_path.exists():
         old = read_json(manifest_path, "manifest")
-        if old.get("config") != cfg_dict:
+        if {**asdict(SynthConfig()), **old.get("config", {})} != cfg_dict:  # a key added since: its default
             raise VpnavError(f"{out} holds a build with other parameters (see {manifest_path}); use a new folder")
         for folder in (out, *(out / name for name in BUILD_FOLDERS), *(out / "maps").glob("floor_*")):
             remove_temporaries(folder)  # what an interrupted build was writing
@@ -135,6 +141,7 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
     splits = make_splits(graphs_by_group, seed=cfg.seed, per_scene=cfg.episodes_per_scene or None)
     for name in SPLIT_FILES:
         save_episodes(out / f"R2R_{name}.json", splits.get(name, []))
+    dropped = _write_continuous(out, splits, workers) if cfg.continuous else {}
     manifest = {
         "version": vpnav.__version__,
         "config": cfg_dict,
@@ -145,6 +152,8 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
             "viewpoints": sum(p["viewpoints"] for p in parts.values()),
             "faces": sum(p["faces"] for p in parts.values()),
             "feature_dim": FeatureStore(out / "features.h5").dim,
+            **({"continuous_episodes": {name: len(splits.get(name, [])) - len(dropped[name]) for name in SPLIT_FILES},
+                "continuous_dropped": {name: len(dropped[name]) for name in SPLIT_FILES}} if cfg.continuous else {}),
         },
         "build_seconds_this_run": round(sum(timings), 1),
     }
@@ -180,3 +189,44 @@ def _build_scenes(jobs: list[tuple], workers: int) -> list[float]:
                 bar.update()
         bar.close()
     return timings
+
+
+def _convert_scan(job: tuple) -> tuple[str, dict]:
+    """The R2R-CE conversion of one scan's episodes of every split (runs in a worker process)."""
+    out, scan, episodes_by_split = job
+    graph = load_graph(Path(out) / "connectivity", scan)
+    occupancy = load_occupancy(out, scan)
+    return scan, {name: convert_episodes(episodes, graph, occupancy) for name, episodes in episodes_by_split.items()}
+
+
+def _write_continuous(out: Path, splits: dict[str, list], workers: int) -> dict[str, dict[str, str]]:
+    """R2R-CE_{split}.json.gz and {split}_gt.json.gz from the discrete splits; returns the dropped path_ids of each
+    split with the reason."""
+    by_scan: dict[str, dict[str, list]] = {}
+    for name in SPLIT_FILES:
+        for episode in splits.get(name, []):
+            by_scan.setdefault(episode.scan, {}).setdefault(name, []).append(episode)
+    jobs = [(str(out), scan, episodes) for scan, episodes in by_scan.items()]
+    results: dict[str, dict] = {}
+    bar = tqdm(total=len(jobs), desc="continuous episodes", unit="scene", disable=None)
+    if workers > 1 and len(jobs) > 1:
+        with mp.get_context("fork").Pool(workers) as pool:
+            for scan, converted in pool.imap_unordered(_convert_scan, jobs):
+                results[scan] = converted
+                bar.update()
+    else:
+        for job in jobs:
+            scan, converted = _convert_scan(job)
+            results[scan] = converted
+            bar.update()
+    bar.close()
+    dropped: dict[str, dict[str, str]] = {}
+    for name in SPLIT_FILES:
+        parts = [results[scan][name] for scan in sorted(results) if name in results[scan]]
+        by_id = {str(e.episode_id): e for part in parts for e in part.episodes}
+        episodes = [by_id[str(e.path_id)] for e in splits.get(name, []) if str(e.path_id) in by_id]
+        save_continuous_episodes(out / f"R2R-CE_{name}.json.gz", episodes)
+        save_ground_truth(out / f"{name}_gt.json.gz", {
+            key: GroundTruth(part.locations[key], part.actions[key]) for part in parts for key in part.locations})
+        dropped[name] = {key: why for part in parts for key, why in part.dropped.items()}
+    return dropped
