@@ -12,6 +12,7 @@ import inspect
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
+from vpnav.env.continuous import ContinuousObservation
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 
@@ -23,6 +24,15 @@ class Agent(Protocol):
 
     def act(self, observations: list[Observation]) -> list[Action]:
         """One action per observation."""
+
+
+@runtime_checkable
+class ContinuousAgent(Protocol):
+    def reset(self, observations: list[ContinuousObservation]) -> None:
+        """Start a new batch of continuous episodes; `observations` are their first observations."""
+
+    def act(self, observations: list[ContinuousObservation]) -> list[int]:
+        """One low-level action id (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT) per observation."""
 
 
 # name -> "module:factory"; a factory takes keyword options only and returns an Agent. No agent is handed the
@@ -39,10 +49,24 @@ AGENTS = {
     "follower": "vpnav.agents.follower:follower_agent",
     "vpnet": "vpnav.agents.vpnet_agent:vpnet_agent",
 }
+# The continuous setting's agents map ContinuousObservations to low-level action ids (vpnav.env.continuous); the
+# oracle's `teacher` is then the environment's teacher_action (agent i's next low-level action on its geodesic).
+CE_AGENTS = {
+    "random": "vpnav.agents.baselines_ce:random_agent",
+    "oracle": "vpnav.agents.baselines_ce:oracle_agent",
+    "follower": "vpnav.agents.follower_ce:follower_agent",
+}
+SETTINGS = {"discrete": AGENTS, "ce": CE_AGENTS}
 
 
-def _factory(name: str) -> Callable[..., Agent] | None:
-    module_name, attribute = AGENTS[name].split(":")
+def _registry(setting: str) -> dict[str, str]:
+    if setting not in SETTINGS:
+        raise VpnavError(f"unknown setting {setting!r} (discrete or ce)")
+    return SETTINGS[setting]
+
+
+def _factory(name: str, setting: str = "discrete") -> Callable[..., Any] | None:
+    module_name, attribute = _registry(setting)[name].split(":")
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
@@ -52,23 +76,35 @@ def _factory(name: str) -> Callable[..., Agent] | None:
     return getattr(module, attribute, None)
 
 
-def agent_names() -> list[str]:
-    """The registered agents whose code is present."""
-    return [name for name in AGENTS if _factory(name) is not None]
+def agent_names(setting: str = "discrete") -> list[str]:
+    """The registered agents of a setting whose code is present."""
+    return [name for name in _registry(setting) if _factory(name, setting) is not None]
 
 
-def agent_factory(name: str) -> Callable[..., Agent]:
+def agent_factory(name: str, setting: str = "discrete") -> Callable[..., Any]:
     """The factory of a registered agent; a VpnavError naming the available ones when it is unknown."""
-    factory = _factory(name) if name in AGENTS else None
+    factory = _factory(name, setting) if name in _registry(setting) else None
     if factory is None:
-        raise VpnavError(f"unknown agent {name!r} (available: {', '.join(agent_names())})")
+        where = "" if setting == "discrete" else f" in the {setting} setting"
+        raise VpnavError(f"unknown agent {name!r}{where} (available: {', '.join(agent_names(setting))})")
     return factory
 
 
 def make_agent(name: str, **options: Any) -> Agent:
-    """Build the agent called `name` from its options (see OFFERED_OPTIONS); a VpnavError for an unknown agent or
-    an option it does not take."""
-    factory = agent_factory(name)
+    """Build the discrete agent called `name` from its options (see OFFERED_OPTIONS); a VpnavError for an unknown
+    agent or an option it does not take."""
+    agent: Agent = _build(name, "discrete", options)
+    return agent
+
+
+def make_continuous_agent(name: str, **options: Any) -> ContinuousAgent:
+    """Build the continuous-setting agent called `name` (CE_AGENTS) as make_agent builds a discrete one."""
+    agent: ContinuousAgent = _build(name, "ce", options)
+    return agent
+
+
+def _build(name: str, setting: str, options: dict[str, Any]) -> Any:
+    factory = agent_factory(name, setting)
     parameters = inspect.signature(factory).parameters
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
     options = {k: v for k, v in options.items() if takes_any or k in parameters or k not in OFFERED_OPTIONS}

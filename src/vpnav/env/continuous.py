@@ -128,9 +128,9 @@ class _Agent:
 class ContinuousEnv:
     """A batch of agents in continuous scenes (reset / step / goto); see the module docstring."""
 
-    def __init__(self, world: SceneWorld, prompts: ContinuousPromptProvider | None = None, encoder: Encoder | None = None,
-                 compass: bool = False, max_steps: int = DEFAULT_MAX_STEPS, num_views: int = DEFAULT_VIEWS,
-                 view_size: int = 64, observe: bool = True):
+    def __init__(self, world: SceneWorld, prompts: ContinuousPromptProvider | None = None,
+                 encoder: Encoder | None = None, compass: bool = False, max_steps: int = DEFAULT_MAX_STEPS,
+                 num_views: int = DEFAULT_VIEWS, view_size: int = 64, observe: bool = True):
         if num_views < 1 or max_steps < 1:
             raise VpnavError("the continuous environment needs at least one view and one step")
         self.world = world

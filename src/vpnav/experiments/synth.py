@@ -22,7 +22,7 @@ import vpnav
 from vpnav.data.episodes import GroundTruth, make_splits, save_continuous_episodes, save_episodes, save_ground_truth
 from vpnav.data.features import Encoder, FeatureStore, encode_scene_panoramas, get_encoder, merge_feature_parts
 from vpnav.data.maps import write_all_entries
-from vpnav.env.ce_episodes import convert_episodes
+from vpnav.env.episodes_ce import convert_episodes
 from vpnav.env.occupancy import build_occupancy, load_occupancy, occupancy_path
 from vpnav.errors import VpnavError
 from vpnav.fileio import read_json, remove_temporaries, write_json

@@ -57,10 +57,10 @@ def convert_episodes(episodes: Sequence[Episode], graph: NavGraph, occupancy: Oc
     starts: dict[str, float] = {}
     searches: dict[str, list[tuple[str, int]]] = {}  # viewpoint -> (path_id, k) of the segments and goals it ends
     by_id = {str(e.path_id): e for e in episodes}
-    for pid, reference in references.items():
+    for pid in references:
         for k, viewpoint in enumerate(by_id[pid].path[1:], start=1):
             searches.setdefault(viewpoint, []).append((pid, k))
-    for viewpoint, uses in searches.items():
+    for uses in searches.values():
         pid, k = uses[0]
         field = occupancy.distance_field(references[pid][k], limit=max(_reach(references[p], j) for p, j in uses))
         for pid, k in uses:

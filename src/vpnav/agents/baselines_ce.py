@@ -1,0 +1,58 @@
+"""The continuous setting's baselines: the random walker (lower bound) and the geodesic oracle (upper bound)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from vpnav.data.episodes import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from vpnav.env.continuous import ContinuousObservation
+
+ContinuousTeacher = Callable[[int], int]
+"""The truth the oracle is given: agent i's next low-level action on its geodesic path (the environment's
+``teacher_action``)."""
+
+RANDOM_ACTION_SHARES = {STOP: 0.02, MOVE_FORWARD: 0.68, TURN_LEFT: 0.15, TURN_RIGHT: 0.15}
+"""VLN-CE's random baseline draws actions with about these shares (those of its training trajectories)."""
+
+
+class RandomWalker:
+    """Low-level actions drawn at random with RANDOM_ACTION_SHARES until it draws STOP (or the step limit comes).
+    Deterministic for a seed and a sequence of batches."""
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+        self.actions = np.array(list(RANDOM_ACTION_SHARES))
+        self.shares = np.array(list(RANDOM_ACTION_SHARES.values()))
+
+    def reset(self, observations: list[ContinuousObservation]) -> None:
+        """Nothing to remember."""
+
+    def act(self, observations: list[ContinuousObservation]) -> list[int]:
+        draws = self.rng.choice(self.actions, size=len(observations), p=self.shares)
+        return [STOP if obs.done else int(a) for obs, a in zip(observations, draws, strict=True)]
+
+
+class GeodesicOracle:
+    """Follows the geodesic shortest path to the goal with the low-level actions and stops near it: the upper
+    bound. The one continuous agent that sees the truth, through its `teacher` (agent i of the batch is the
+    environment's agent i)."""
+
+    def __init__(self, teacher: ContinuousTeacher):
+        self.teacher = teacher
+
+    def reset(self, observations: list[ContinuousObservation]) -> None:
+        """Nothing to remember: the teacher knows where each agent is."""
+
+    def act(self, observations: list[ContinuousObservation]) -> list[int]:
+        return [STOP if obs.done else self.teacher(i) for i, obs in enumerate(observations)]
+
+
+def random_agent(seed: int = 0) -> RandomWalker:
+    return RandomWalker(seed)
+
+
+def oracle_agent(teacher: ContinuousTeacher) -> GeodesicOracle:
+    """The oracle, with the truth passed by name: ``teacher=env.teacher_action``."""
+    return GeodesicOracle(teacher)
