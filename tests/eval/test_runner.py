@@ -155,11 +155,11 @@ def test_agents_get_the_maps_scale_and_the_prompt_form(dataset):
 
     episodes = [SimpleNamespace(scan="a"), SimpleNamespace(scan="b")]
     one = SimpleNamespace(meta={"a": {"mpp": 0.1}, "b": {"mpp": 0.1}}, root=Path("maps"))
-    assert prompt_scale(SimpleNamespace(maps=one, episodes=episodes)) == {"mpp": 0.1}
-    assert prompt_scale(SimpleNamespace(maps=SimpleNamespace(meta={}, root=Path("m")), episodes=episodes)) == {}
+    assert prompt_scale(one, episodes) == {"mpp": 0.1}
+    assert prompt_scale(SimpleNamespace(meta={}, root=Path("m")), episodes) == {}
     mixed = SimpleNamespace(meta={"a": {"mpp": 0.1}, "b": {"mpp": 0.05}}, root=Path("maps"))
     with pytest.raises(VpnavError, match="several metres-per-pixel"):
-        prompt_scale(SimpleNamespace(maps=mixed, episodes=episodes))
+        prompt_scale(mixed, episodes)
 
     follower = make_agent("follower", seed=0, max_steps=9, mpp=0.1, form="a", teacher=DiscreteEnv({}).teacher_next)
     assert (follower.mpp, follower.max_steps, follower.cropped) == (0.1, 9, False)

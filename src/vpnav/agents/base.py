@@ -32,7 +32,10 @@ class ContinuousAgent(Protocol):
         """Start a new batch of continuous episodes; `observations` are their first observations."""
 
     def act(self, observations: list[ContinuousObservation]) -> list[int]:
-        """One low-level action id (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT) per observation."""
+        """One low-level action id (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT) per observation.
+
+        An agent whose class sets `observes = False` looks at none of the views, and the runner then renders
+        none (the random walker, the oracle)."""
 
 
 # name -> "module:factory"; a factory takes keyword options only and returns an Agent. No agent is handed the

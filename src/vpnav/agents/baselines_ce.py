@@ -21,6 +21,8 @@ class RandomWalker:
     """Low-level actions drawn at random with RANDOM_ACTION_SHARES until it draws STOP (or the step limit comes).
     Deterministic for a seed and a sequence of batches."""
 
+    observes = False  # it looks at nothing, so the runner renders no panoramas for it
+
     def __init__(self, seed: int = 0):
         self.rng = np.random.default_rng(seed)
         self.actions = np.array(list(RANDOM_ACTION_SHARES))
@@ -38,6 +40,8 @@ class GeodesicOracle:
     """Follows the geodesic shortest path to the goal with the low-level actions and stops near it: the upper
     bound. The one continuous agent that sees the truth, through its `teacher` (agent i of the batch is the
     environment's agent i)."""
+
+    observes = False
 
     def __init__(self, teacher: ContinuousTeacher):
         self.teacher = teacher

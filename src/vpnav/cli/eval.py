@@ -19,6 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "(R2R submission format), OUT/metrics_per_episode.json, OUT/metrics.md and "
                     "OUT/trajectories/{path_id}.png, replacing an earlier evaluation's (other files in OUT stay); "
                     "the last line of output is one JSON object of the averages.")
+    parser.add_argument("--setting", choices=("discrete", "ce"), default="discrete",
+                        help="discrete (graph moves, R2R_{split}.json) or ce, the continuous setting (low-level "
+                             "actions on the meshes, R2R-CE_{split}.json.gz)")
     parser.add_argument("--data", type=existing_dir, help="a dataset folder (VPN-Synth layout)")
     parser.add_argument("--split", help="split name: episodes from DIR/R2R_{split}.json")
     parser.add_argument("--agent", required=True, help="agent name (random, oracle, follower, ...)")
@@ -36,7 +39,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch", type=positive_int, default=32, help="episodes run together (default 32)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pictures", type=non_negative_int, default=8, help="trajectory pictures (default 8)")
-    parser.add_argument("--max-steps", type=positive_int, default=15, help="moves before a forced stop (default 15)")
+    parser.add_argument("--max-steps", type=positive_int,
+                        help="moves before a forced stop (default 15; ce: low-level actions, default 500)")
+    parser.add_argument("--gt", type=existing_file,
+                        help="ce: dense ground-truth file (default DIR/{split}_gt.json.gz)")
+    parser.add_argument("--view-size", type=positive_int, default=64, help="ce: pixels per side of the 12 views")
     parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet)")
     parser.set_defaults(func=run)
 
@@ -44,8 +51,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def command_line(args: argparse.Namespace) -> str:
     """The command that reproduces this evaluation: every option given or defaulted, flags when set."""
     words = ["vpnav", "eval"]
-    for name in ("data", "split", "connectivity", "episodes", "maps", "agent", "ckpt", "noise", "form", "size",
-                 "batch", "seed", "max_steps", "pictures", "out"):
+    if args.setting != "discrete":
+        words += ["--setting", args.setting]
+    for name in ("data", "split", "connectivity", "episodes", "gt", "maps", "agent", "ckpt", "noise", "form", "size",
+                 "batch", "seed", "max_steps", "view_size", "pictures", "out"):
         value = getattr(args, name)
         if value is not None:
             words += [f"--{name.replace('_', '-')}", str(value)]
@@ -55,6 +64,8 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.setting == "ce":
+        return run_continuous(args)
     from vpnav.data.prompts import DEFAULT_SIZE
     from vpnav.eval.runner import EvalConfig, evaluate
     from vpnav.fileio import check_output_path
@@ -68,12 +79,40 @@ def run(args: argparse.Namespace) -> int:
         size, compass, options = trained.model.image_size, trained.compass, {"policy": policy}
     args.size = size if args.size is None else args.size
     args.compass = compass if args.compass is None else args.compass
+    args.max_steps = 15 if args.max_steps is None else args.max_steps
     cfg = EvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
                      connectivity=args.connectivity, episodes=args.episodes, maps=args.maps, compass=args.compass,
                      noise=args.noise, form=args.form, size=args.size, batch=args.batch, seed=args.seed,
                      pictures=args.pictures, max_steps=args.max_steps, agent_options=options,
                      command=command_line(args))
     averages = evaluate(cfg)
+    print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
+    print(json.dumps({key: round(value, 4) for key, value in averages.items()}))
+    return 0
+
+
+def run_continuous(args: argparse.Namespace) -> int:
+    from vpnav.data.prompts import DEFAULT_SIZE
+    from vpnav.env.continuous import DEFAULT_MAX_STEPS
+    from vpnav.errors import VpnavError
+    from vpnav.eval.runner_ce import ContinuousEvalConfig, evaluate_continuous
+    from vpnav.fileio import check_output_path
+
+    check_output_path(args.out, folder=True, what="output folder")
+    for name in ("connectivity", "maps", "ckpt"):
+        if getattr(args, name) is not None:
+            raise VpnavError(f"--{name} is not an option of the continuous setting (it reads DIR/scenes and DIR/maps)")
+    if args.data is None:
+        raise VpnavError("the continuous setting needs --data DIR (its scenes, occupancy grids and maps)")
+    args.size = DEFAULT_SIZE if args.size is None else args.size
+    args.compass = bool(args.compass)
+    args.max_steps = DEFAULT_MAX_STEPS if args.max_steps is None else args.max_steps
+    cfg = ContinuousEvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
+                               episodes=args.episodes, gt=args.gt, compass=args.compass, noise=args.noise,
+                               form=args.form, size=args.size, batch=args.batch, seed=args.seed,
+                               pictures=args.pictures, max_steps=args.max_steps, view_size=args.view_size,
+                               command=command_line(args))
+    averages = evaluate_continuous(cfg)
     print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
     print(json.dumps({key: round(value, 4) for key, value in averages.items()}))
     return 0

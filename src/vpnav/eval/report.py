@@ -21,18 +21,18 @@ PICTURE_MARGIN = 40  # pixels of map around the paths
 MIN_PICTURE_SIDE = 160  # pixels
 
 
-def metrics_table(averages: Mapping[str, float]) -> str:
-    """A one-row markdown table of the averaged metrics (TL, NE in metres, the rest in percent)."""
-    head = "| " + " | ".join(METRICS) + " | episodes |"
-    rule = "|" + "---:|" * (len(METRICS) + 1)
-    row = "| " + " | ".join(f"{averages[key]:.2f}" for key in METRICS) + f" | {int(averages['episodes'])} |"
+def metrics_table(averages: Mapping[str, float], keys: Sequence[str] = METRICS) -> str:
+    """A one-row markdown table of the averaged metrics `keys` (TL, NE in metres, the rest in percent)."""
+    head = "| " + " | ".join(keys) + " | episodes |"
+    rule = "|" + "---:|" * (len(keys) + 1)
+    row = "| " + " | ".join(f"{averages[key]:.2f}" for key in keys) + f" | {int(averages['episodes'])} |"
     return "\n".join([head, rule, row])
 
 
 def write_metrics_markdown(path: str | os.PathLike, averages: Mapping[str, float], title: str, command: str = "",
-                           options: Mapping[str, str] | None = None) -> None:
+                           options: Mapping[str, str] | None = None, keys: Sequence[str] = METRICS) -> None:
     """metrics.md: title, the table, the options and the command that produced it (atomically)."""
-    lines = [f"# {title}", "", metrics_table(averages), ""]
+    lines = [f"# {title}", "", metrics_table(averages, keys), ""]
     if options:
         lines += ["Options: " + ", ".join(f"{k} {v}" for k, v in options.items()), ""]
     if command:
@@ -73,6 +73,30 @@ def write_trajectory_picture(path: str | os.PathLike, scan_maps: ScanMaps, refer
     reference and the predicted trajectory in two colours, the start and the goal marked."""
     ref_uv, ref_floor = _pixels(scan_maps, reference)
     pred_uv, pred_floor = _pixels(scan_maps, predicted)
+    _draw_paths(path, scan_maps, (ref_uv, ref_floor), (pred_uv, pred_floor), title, "--o")
+
+
+def write_metric_trajectory_picture(path: str | os.PathLike, scan_maps: ScanMaps, reference: np.ndarray,
+                                    predicted: np.ndarray, title: str = "") -> None:
+    """write_trajectory_picture for metric paths (K, 3) of the continuous setting, placed on the floor maps by
+    their frame and floor heights."""
+    frame = scan_maps.frame
+    if frame is None:
+        raise VpnavError(f"the maps of scan {scan_maps.scan} have no frame, so metric paths cannot be drawn")
+    heights = np.array([f["z_floor"] for f in scan_maps.floors], np.float64)
+    indices = np.array([f["index"] for f in scan_maps.floors])
+
+    def placed(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        points = np.asarray(points, np.float64)
+        floors = indices[np.abs(points[:, 2:3] - heights[None]).argmin(1)]
+        return frame.to_pixels(points[:, :2]), floors
+
+    _draw_paths(path, scan_maps, placed(reference), placed(predicted), title, "--")
+
+
+def _draw_paths(path: str | os.PathLike, scan_maps: ScanMaps, reference: tuple[np.ndarray, np.ndarray],
+                predicted: tuple[np.ndarray, np.ndarray], title: str, predicted_style: str) -> None:
+    (ref_uv, ref_floor), (pred_uv, pred_floor) = reference, predicted
     floors = list(dict.fromkeys([*ref_floor.tolist(), *pred_floor.tolist()]))
     figure = Figure(figsize=(4.5 * len(floors), 4.8), dpi=100)
     FigureCanvasAgg(figure)
@@ -85,7 +109,7 @@ def write_trajectory_picture(path: str | os.PathLike, scan_maps: ScanMaps, refer
         ref = _on_floor(ref_uv, ref_floor, floor)
         pred = _on_floor(pred_uv, pred_floor, floor)
         ax.plot(ref[:, 0], ref[:, 1], "-o", color=REFERENCE_COLOR, lw=2.5, ms=4, label="reference")
-        ax.plot(pred[:, 0], pred[:, 1], "--o", color=PREDICTED_COLOR, lw=1.8, ms=3, label="predicted")
+        ax.plot(pred[:, 0], pred[:, 1], predicted_style, color=PREDICTED_COLOR, lw=1.8, ms=3, label="predicted")
         if ref_floor[0] == floor:
             ax.plot(*ref_uv[0], "s", color="white", mec="black", ms=9, label="start")
         if ref_floor[-1] == floor:

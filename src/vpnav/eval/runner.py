@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpnav.agents.base import Agent, agent_factory, make_agent
-from vpnav.data.episodes import Episode, load_episodes, validate_episodes
+from vpnav.data.episodes import ContinuousEpisode, Episode, load_episodes, validate_episodes
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import (
     DEFAULT_FORM,
@@ -30,6 +30,7 @@ from vpnav.data.prompts import (
     DrawnPrompts,
     Noise,
     PrecomputedPrompts,
+    episode_key,
     parse_noise,
     prompt_dir,
 )
@@ -82,8 +83,8 @@ class NoisyPrompts:
     def __init__(self, source: DrawnPrompts | PrecomputedPrompts, noise: Noise, seed: int = 0):
         self.source, self.noise, self.seed = source, noise, seed
 
-    def get(self, episode: Episode, rotation: int = 0) -> list:
-        rng = np.random.default_rng([self.seed, zlib.crc32(str(episode.path_id).encode())])
+    def get(self, episode: Episode | ContinuousEpisode, rotation: int = 0) -> list:
+        rng = np.random.default_rng([self.seed, zlib.crc32(episode_key(episode).encode())])
         return self.source.get(episode, rotation, self.noise, rng)
 
 
@@ -162,7 +163,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
     env = DiscreteEnv(data.graphs, data.features, data.prompts, max_steps=cfg.max_steps, compass=cfg.compass,
                       seed=cfg.seed)
     agent = make_agent(cfg.agent, seed=cfg.seed, max_steps=cfg.max_steps, form=cfg.form, teacher=env.teacher_next,
-                       **prompt_scale(data), **cfg.agent_options)
+                       **prompt_scale(data.maps, data.episodes), **cfg.agent_options)
     predictions = run_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}")
     scores = score(data.episodes, predictions, data.graphs)
     with staging_dir(out / PICTURES_DIR) as pictures:
@@ -178,11 +179,11 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
     return scores.averages
 
 
-def prompt_scale(data: EvalData) -> dict[str, float]:
+def prompt_scale(maps: MapStore, episodes: Sequence[Episode | ContinuousEpisode]) -> dict[str, float]:
     """{"mpp": metres per pixel} when the maps' meta.json gives one value for every scan evaluated, else {}."""
-    values = {data.maps.meta[scan]["mpp"] for scan in {e.scan for e in data.episodes} if scan in data.maps.meta}
+    values = {maps.meta[scan]["mpp"] for scan in {e.scan for e in episodes} if scan in maps.meta}
     if len(values) > 1:
-        raise VpnavError(f"maps {data.maps.root} mix several metres-per-pixel values ({sorted(values)}); "
+        raise VpnavError(f"maps {maps.root} mix several metres-per-pixel values ({sorted(values)}); "
                          "evaluate scans of one resolution at a time")
     return {"mpp": float(values.pop())} if values else {}
 
@@ -210,6 +211,12 @@ def _title(cfg: EvalConfig) -> str:
 
 
 def _options(cfg: EvalConfig) -> dict[str, str]:
-    return {"compass": "on" if cfg.compass else "off", "noise": cfg.noise or "none", "prompt form": cfg.form,
-            "prompt size": str(cfg.size), "max steps": str(cfg.max_steps), "seed": str(cfg.seed),
-            "data": os.fspath(cfg.data) if cfg.data else "-"}
+    return options_summary(cfg.compass, cfg.noise, cfg.form, cfg.size, cfg.max_steps, cfg.seed, cfg.data)
+
+
+def options_summary(compass: bool, noise: str | None, form: str, size: int, max_steps: int, seed: int,
+                    data: Path | None) -> dict[str, str]:
+    """The options line of metrics.md."""
+    return {"compass": "on" if compass else "off", "noise": noise or "none", "prompt form": form,
+            "prompt size": str(size), "max steps": str(max_steps), "seed": str(seed),
+            "data": os.fspath(data) if data else "-"}
