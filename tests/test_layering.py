@@ -24,6 +24,7 @@ STAGES = {
     "eval": 7,  # eval never starts training ...
     "train": 8,  # ... training validates with eval's runner and metrics
     "experiments": 9,
+    "app": 10,  # the web page: below the command line, which starts it
     "cli": 10,
     "bench": 10,
 }

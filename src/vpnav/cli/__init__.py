@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "vpnav.cli.eval",
     "vpnav.cli.prompts",
     "vpnav.cli.render",
+    "vpnav.cli.serve",
     "vpnav.cli.train",
 )
 

@@ -372,35 +372,67 @@ def episode_waypoints(episode: Episode | ContinuousEpisode, scan_maps: ScanMaps)
 def prompt_from_taps(floor_image: np.ndarray, taps: Sequence[tuple[float, float]], floor: int,
                      node2pix: dict[str, list] | None = None, mode: str = "discrete", form: str = DEFAULT_FORM,
                      size: int = DEFAULT_SIZE) -> tuple[list[PromptImage], list[str] | np.ndarray]:
-    """A prompt from pixel positions a person tapped on one floor map.
+    """A prompt from pixel positions a person tapped on one floor map (`route_prompt_from_taps` on one floor).
 
     discrete: each tap snaps to the nearest viewpoint of that floor in `node2pix` (repeated snaps collapse);
     returns the prompt and the viewpoint ids. continuous: taps are kept as free points; returns the prompt and
     the (n, 2) pixel points. Taps outside the map raise a VpnavError.
     """
-    h, w = floor_image.shape[:2]
-    pts = np.asarray(taps, dtype=np.float64).reshape(-1, 2)
-    outside = (pts[:, 0] < 0) | (pts[:, 0] > w - 1) | (pts[:, 1] < 0) | (pts[:, 1] > h - 1)
-    if outside.any():
-        i = int(np.flatnonzero(outside)[0])
-        raise VpnavError(f"tap {i} at ({pts[i, 0]:.1f}, {pts[i, 1]:.1f}) lies outside the {w}x{h} map of floor {floor}")
+    prompts, route = route_prompt_from_taps({floor: floor_image}, [(floor, (u, v)) for u, v in taps], node2pix,
+                                            mode, form, size)
     if mode == "continuous":
-        return draw_prompt({floor: floor_image}, [(floor, tuple(p)) for p in pts], form, size, episode="taps"), pts
+        return prompts, np.array([uv for _, uv in route], dtype=np.float64).reshape(-1, 2)
+    return prompts, route
+
+
+def route_prompt_from_taps(floor_images: dict[int, np.ndarray], taps: Sequence[Waypoint],
+                           node2pix: dict[str, list] | None = None, mode: str = "discrete", form: str = DEFAULT_FORM,
+                           size: int = DEFAULT_SIZE) -> tuple[list[PromptImage], list]:
+    """A prompt from taps (floor, (u, v)) on the floor maps of one scan, in the order they were tapped: one image
+    per floor run, so a route that changes floor mid-way gives its floors in traversal order.
+
+    discrete: each tap snaps to the nearest viewpoint of its floor in `node2pix` (`snap_taps`); returns the
+    prompt and the viewpoint ids. continuous: taps stay free points; returns the prompt and the taps. A tap on a
+    floor without a map, or outside its map, raises a VpnavError.
+    """
+    check_taps(floor_images, taps)
+    if mode == "continuous":
+        return draw_prompt(floor_images, list(taps), form, size, episode="taps"), list(taps)
     if mode != "discrete":
         raise VpnavError(f"tap mode must be 'discrete' or 'continuous', got {mode!r}")
+    snapped = snap_taps(taps, node2pix)
+    return draw_prompt(floor_images, discrete_waypoints(snapped, node2pix or {}, "taps"), form, size,
+                       episode="taps"), snapped
+
+
+def check_taps(floor_images: dict[int, np.ndarray], taps: Sequence[Waypoint]) -> None:
+    """A VpnavError naming the first tap on a floor without a map or outside its floor's map."""
+    for i, (floor, (u, v)) in enumerate(taps):
+        if floor not in floor_images:
+            raise VpnavError(f"tap {i} is on floor {floor}, which has no map")
+        h, w = floor_images[floor].shape[:2]
+        if not (0 <= u <= w - 1 and 0 <= v <= h - 1):
+            raise VpnavError(f"tap {i} at ({u:.1f}, {v:.1f}) lies outside the {w}x{h} map of floor {floor}")
+
+
+def snap_taps(taps: Sequence[Waypoint], node2pix: dict[str, list] | None) -> list[str]:
+    """The viewpoint each tap (floor, (u, v)) snaps to: the nearest one of its floor in `node2pix`
+    ({viewpoint: [[u, v], z, floor]}); a tap snapping where the previous one did adds nothing."""
     if not node2pix:
         raise VpnavError("discrete taps need the scan's node2pix table")
-    ids = [vp for vp, entry in node2pix.items() if int(entry[2]) == floor]
-    if not ids:
-        raise VpnavError(f"no viewpoint of node2pix lies on floor {floor}")
-    cand = np.array([node2pix[vp][0] for vp in ids], dtype=np.float64)
-    nearest = np.linalg.norm(pts[:, None, :] - cand[None, :, :], axis=-1).argmin(1)
-    snapped = [ids[nearest[0]]] if len(nearest) else []
-    for j in nearest[1:]:
-        if ids[j] != snapped[-1]:
-            snapped.append(ids[j])
-    waypoints = discrete_waypoints(snapped, node2pix, "taps")
-    return draw_prompt({floor: floor_image}, waypoints, form, size, episode="taps"), snapped
+    by_floor: dict[int, tuple[list[str], np.ndarray]] = {}
+    snapped: list[str] = []
+    for floor, uv in taps:
+        if floor not in by_floor:
+            ids = [vp for vp, entry in node2pix.items() if int(entry[2]) == floor]
+            if not ids:
+                raise VpnavError(f"no viewpoint of node2pix lies on floor {floor}")
+            by_floor[floor] = ids, np.array([node2pix[vp][0] for vp in ids], dtype=np.float64)
+        ids, pixels = by_floor[floor]
+        nearest = ids[int(np.linalg.norm(pixels - np.asarray(uv, dtype=np.float64), axis=1).argmin())]
+        if not snapped or snapped[-1] != nearest:
+            snapped.append(nearest)
+    return snapped
 
 
 # --- prompt sources for training and evaluation ---------------------------------------------------------------

@@ -1,0 +1,1 @@
+"""The tap-to-navigate web page."""
