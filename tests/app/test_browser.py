@@ -88,8 +88,8 @@ def test_tap_three_points_navigate_and_see_the_path(world):
                     page.touchscreen.tap(x, y)
                 else:
                     page.mouse.click(x, y)
-                page.wait_for_function("n => document.querySelector('#message').textContent.startsWith(n + ' waypoint')",
-                                       arg=k + 1)
+                page.wait_for_function("n => document.querySelector('#message').textContent"
+                                       ".startsWith(n + ' waypoint')", arg=k + 1)
             assert page.locator("#prompts img").count() == 1
             page.click("#navigate")
             page.wait_for_selector("body[data-state=done]", timeout=60_000)
@@ -98,10 +98,11 @@ def test_tap_three_points_navigate_and_see_the_path(world):
             assert page.text_content("#ne") == f"{expected['NE']:.2f} m"
             assert page.get_attribute("#view", "src").startswith("data:image/jpeg;base64,")
             path_pixels = page.evaluate("""rgb => {
-                const c = document.querySelector('#map'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                const c = document.querySelector('#map');
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
                 let n = 0;
                 for (let i = 0; i < d.length; i += 4)
-                    if (Math.abs(d[i] - rgb[0]) < 8 && Math.abs(d[i + 1] - rgb[1]) < 8 && Math.abs(d[i + 2] - rgb[2]) < 8) n++;
+                    if ([0, 1, 2].every(k => Math.abs(d[i + k] - rgb[k]) < 8)) n++;
                 return n; }""", list(AGENT_RGB))
             assert path_pixels > 50  # the agent's path is drawn over the map
             page.screenshot(path=str(SCREENSHOT))
