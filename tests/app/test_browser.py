@@ -19,6 +19,13 @@ from vpnav.data.episodes import load_episodes
 
 SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "tap-to-navigate.png"
 AGENT_RGB = (255, 157, 46)  # the agent's path on the map (app.js, AGENT)
+COUNT_PIXELS = """rgb => {
+    const c = document.querySelector('#map');
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let n = 0;
+    for (let i = 0; i < d.length; i += 4)
+        if ([0, 1, 2].every(k => Math.abs(d[i + k] - rgb[k]) < 8)) n++;
+    return n; }"""
 
 
 def chromium() -> str | None:
@@ -91,20 +98,14 @@ def test_tap_three_points_navigate_and_see_the_path(world):
                 page.wait_for_function("n => document.querySelector('#message').textContent"
                                        ".startsWith(n + ' waypoint')", arg=k + 1)
             assert page.locator("#prompts img").count() == 1
+            assert page.evaluate(COUNT_PIXELS, list(AGENT_RGB)) == 0
             page.click("#navigate")
             page.wait_for_selector("body[data-state=done]", timeout=60_000)
             assert page.text_content("#steps") == str(expected["steps"])
             assert page.text_content("#path-count") == f"{visited} viewpoints"
             assert page.text_content("#ne") == f"{expected['NE']:.2f} m"
             assert page.get_attribute("#view", "src").startswith("data:image/jpeg;base64,")
-            path_pixels = page.evaluate("""rgb => {
-                const c = document.querySelector('#map');
-                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-                let n = 0;
-                for (let i = 0; i < d.length; i += 4)
-                    if ([0, 1, 2].every(k => Math.abs(d[i + k] - rgb[k]) < 8)) n++;
-                return n; }""", list(AGENT_RGB))
-            assert path_pixels > 50  # the agent's path is drawn over the map
+            assert page.evaluate(COUNT_PIXELS, list(AGENT_RGB)) > 50  # the agent's path is drawn over the map
             page.screenshot(path=str(SCREENSHOT))
         finally:
             browser.close()
