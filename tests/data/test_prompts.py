@@ -26,6 +26,7 @@ from vpnav.data.prompts import (
     prompt_dir,
     prompt_from_taps,
     render_floor,
+    route_prompt_from_taps,
     salt_and_pepper,
 )
 from vpnav.errors import VpnavError
@@ -303,6 +304,23 @@ def test_taps_snap_to_viewpoints_of_that_floor_or_stay_free():
         prompt_from_taps(grey_map(), [(10, 10), (400, 10)], 0, NODE2PIX)
     with pytest.raises(VpnavError, match="at least 2"):
         prompt_from_taps(grey_map(), [(100, 100), (101, 99)], 0, NODE2PIX)
+
+
+def test_taps_across_floors_give_one_image_per_floor_run_in_tapping_order():
+    floors = {0: grey_map(), 1: grey_map()}
+    taps = [(0, (103, 98)), (0, (240, 140)), (1, (100, 100)), (1, (290, 310)), (0, (195, 275))]
+    prompts, snapped = route_prompt_from_taps(floors, taps, NODE2PIX)
+    assert snapped == ["a", "b", "up", "d", "c"]  # (100, 100) on floor 1 is "up", not "a"
+    expected = draw_prompt(floors, [(NODE2PIX[v][2], tuple(NODE2PIX[v][0])) for v in snapped])
+    assert [p.floor for p in prompts] == [0, 1, 0]
+    for got, want in zip(prompts, expected, strict=True):
+        np.testing.assert_array_equal(got.image, want.image)
+    with pytest.raises(VpnavError, match="tap 1 is on floor 2, which has no map"):
+        route_prompt_from_taps(floors, [(0, (10, 10)), (2, (10, 10))], NODE2PIX)
+    with pytest.raises(VpnavError, match="tap 1 at .* outside the 400x400 map of floor 1"):
+        route_prompt_from_taps(floors, [(0, (10, 10)), (1, (10, 400))], NODE2PIX)
+    free, points = route_prompt_from_taps(floors, [(0, (10.5, 20.0)), (1, (30.0, 40.0))], mode="continuous")
+    assert [p.floor for p in free] == [0, 1] and points == [(0, (10.5, 20.0)), (1, (30.0, 40.0))]
 
 
 def test_continuous_points_use_the_metric_frame_and_floor_heights():

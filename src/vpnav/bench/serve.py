@@ -1,0 +1,158 @@
+"""`vpnav bench serve`: the tap-to-navigate server's latencies on one core, over real HTTP.
+
+The server (vpnav.app) runs under uvicorn in this process, pinned with it to one CPU core (one torch and one
+OpenCV thread); a keep-alive HTTP client asks it for
+- floor maps (GET .../map.png; every floor of every scan in turn),
+- prompt renders (POST /api/prompt with three taps: the start, a middle viewpoint and the goal of an episode
+  of the split, each a little beside its viewpoint so it snaps),
+- navigations of VPNet (POST /api/navigate, --steps moves at most): the time until the first step's event has
+  arrived (the model read the prompt, chose its first move, the view there was rendered) and until the end.
+
+The data is --data DIR (its --split) or, by default, a small VPN-Synth world built into a temporary folder;
+the checkpoint is --ckpt or, by default, an untrained VPNet `small` over the data's view features (its cost is
+a trained one's). Each figure is the median and the 95th percentile over the requests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import torch
+
+from vpnav.app.server import background_server, create_app
+from vpnav.app.service import FEATURES_FILE, TapService
+from vpnav.cli.args import existing_dir, existing_file, positive_int
+from vpnav.data.episodes import Episode, load_episodes
+from vpnav.data.features import FeatureStore
+from vpnav.errors import VpnavError
+from vpnav.experiments.synth import SynthConfig, build_synth
+from vpnav.models.vpnet import VPNet
+from vpnav.train.checkpoint import save_checkpoint
+from vpnav.train.config import apply_overrides, preset
+
+WORLD = SynthConfig(seed=0, train_scenes=1, val_unseen_scenes=2, test_scenes=0, aug_out_scenes=0, view_size=32,
+                    episodes_per_scene={"train": 2, "val_seen": 0, "val_unseen": 10, "test": 0, "aug_in": 0,
+                                        "aug_out": 0})
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", type=existing_dir, help="dataset folder (default: a small VPN-Synth world, built "
+                        "into a temporary folder)")
+    parser.add_argument("--split", default="val_unseen", help="split whose episodes are tapped (default val_unseen)")
+    parser.add_argument("--ckpt", type=existing_file, help="VPNet checkpoint (default: an untrained VPNet small)")
+    parser.add_argument("--requests", type=positive_int, default=100, help="map and prompt requests (default 100)")
+    parser.add_argument("--navigations", type=positive_int, default=10, help="navigations (default 10)")
+    parser.add_argument("--steps", type=positive_int, default=15, help="moves per navigation at most (default 15)")
+
+
+def run(args: argparse.Namespace) -> int:
+    cores = _one_core()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    with tempfile.TemporaryDirectory(prefix="vpnav-bench-serve-") as tmp:
+        data = args.data
+        if data is None:
+            data = Path(tmp) / "world"
+            build_synth(data, WORLD, workers=1)
+        ckpt = args.ckpt or _untrained_small(data, Path(tmp) / "small.pt")
+        where = f"{data if args.data else 'a small VPN-Synth world'}, split {args.split}"
+        model = f"VPNet {'from ' + str(args.ckpt) if args.ckpt else 'small (untrained)'}"
+        print(f"vpnav bench serve: {where}, {model}, {cores}, HTTP on 127.0.0.1")
+        for service, agent in ((TapService(data), "follower"), (TapService(data, ckpt=ckpt), "vpnet")):
+            _measure(service, agent, args)
+    return 0
+
+
+def _measure(service: TapService, agent: str, args: argparse.Namespace) -> None:
+    """Time map, prompt and navigation requests to a server of `service`, navigating with `agent`; print them."""
+    episodes = [e for e in load_episodes(service.data / f"R2R_{args.split}.json") if e.scan in service.floors]
+    if not episodes:
+        raise VpnavError(f"no episode of {service.data} split {args.split} lies on a served scan")
+    bodies = [_route_body(service, e) for e in episodes]
+    with background_server(create_app(service)) as url, httpx.Client(base_url=url, timeout=60) as client:
+        maps = [f"/api/scans/{s}/floors/{f}/map.png" for s, floors in service.floors.items() for f in floors]
+        map_times = _timed([lambda p=p: _ok(client.get(p)) for p in maps], args.requests)
+        prompt_times = _timed([lambda b=b: _ok(client.post("/api/prompt", json=b)) for b in bodies], args.requests)
+        runs = [_navigation(client, {**body, "agent": agent, "max_steps": args.steps})
+                for body in (bodies * args.navigations)[:args.navigations]]
+    firsts, totals, steps = (list(column) for column in zip(*runs, strict=True))
+    print(f"{agent} (prompts at {service.prompt_size} px):")
+    print(f"  map request      median {_ms(map_times, 50)}, p95 {_ms(map_times, 95)}  ({len(map_times)} requests, "
+          f"{len(maps)} floor maps)")
+    print(f"  prompt render    median {_ms(prompt_times, 50)}, p95 {_ms(prompt_times, 95)}  ({len(prompt_times)} "
+          f"requests, 3 taps)")
+    views = "first-person views rendered" if service.scenes is not None else "no scene meshes, so no views"
+    print(f"  first nav. step  median {_ms(firsts, 50)}, p95 {_ms(firsts, 95)}; a whole navigation median "
+          f"{_ms(totals, 50)} for {np.median(steps):.0f} steps ({len(runs)} navigations of at most {args.steps} "
+          f"steps, {views})")
+
+
+def _one_core() -> str:
+    """Pin this process to its first allowed core where the OS lets us; says what it runs on."""
+    if hasattr(os, "sched_setaffinity"):
+        core = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {core})
+        return f"pinned to core {core}"
+    return "not pinned (no sched_setaffinity)"
+
+
+def _untrained_small(data: Path, path: Path) -> Path:
+    features = Path(data) / FEATURES_FILE
+    dim = FeatureStore(features).dim if features.is_file() else 0
+    cfg = apply_overrides(preset("small"), [f"model.view_feature_dim={dim}"])
+    return save_checkpoint(path, {"config": cfg.to_dict(), "model": VPNet(cfg.model).state_dict(), "iteration": 0})
+
+
+def _route_body(service: TapService, episode: Episode) -> dict:
+    node2pix = service.node2pix(episode.scan)
+    path = [v for v in episode.path if v in node2pix]
+    taps = [{"floor": node2pix[v][2], "u": node2pix[v][0][0] + 1.5, "v": node2pix[v][0][1] - 1.5}
+            for v in (path[0], path[len(path) // 2], path[-1])]
+    return {"scan": episode.scan, "taps": taps}
+
+
+def _ok(response: httpx.Response) -> None:
+    if response.status_code != 200:
+        raise VpnavError(f"the server answered {response.status_code}: {response.text[:200]}")
+
+
+def _timed(requests: list, count: int) -> list[float]:
+    """Seconds of `count` requests taken in turn from `requests`, after one warm-up round."""
+    for request in requests:
+        request()
+    times = []
+    for k in range(count):
+        start = time.perf_counter()
+        requests[k % len(requests)]()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def _navigation(client: httpx.Client, body: dict) -> tuple[float, float, int]:
+    """(seconds to the first step's event, seconds to the end, steps) of one navigation."""
+    start = time.perf_counter()
+    first, steps = float("nan"), 0
+    with client.stream("POST", "/api/navigate", json=body) as response:
+        _ok(response)
+        for line in response.iter_lines():
+            event = json.loads(line)
+            if event["event"] == "error":
+                raise VpnavError(f"navigation failed: {event['error']}")
+            if event["event"] == "step" and steps == 0:
+                first = time.perf_counter() - start
+            if event["event"] == "step":
+                steps += 1
+    return first, time.perf_counter() - start, steps
+
+
+def _ms(times: list[float], percentile: float) -> str:
+    finite = [t for t in times if np.isfinite(t)]
+    return f"{1000 * np.percentile(finite, percentile):.1f} ms" if finite else "-"
