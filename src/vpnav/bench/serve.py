@@ -16,10 +16,12 @@ a trained one's). Each figure is the median and the 95th percentile over the req
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -54,10 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cores = _one_core()
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-    with tempfile.TemporaryDirectory(prefix="vpnav-bench-serve-") as tmp:
+    with _one_core() as cores, tempfile.TemporaryDirectory(prefix="vpnav-bench-serve-") as tmp:
         data = args.data
         if data is None:
             data = Path(tmp) / "world"
@@ -95,13 +94,25 @@ def _measure(service: TapService, agent: str, args: argparse.Namespace) -> None:
           f"steps, {views})")
 
 
-def _one_core() -> str:
-    """Pin this process to its first allowed core where the OS lets us; says what it runs on."""
-    if hasattr(os, "sched_setaffinity"):
-        core = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {core})
-        return f"pinned to core {core}"
-    return "not pinned (no sched_setaffinity)"
+@contextlib.contextmanager
+def _one_core() -> Iterator[str]:
+    """Pin this process to its first allowed core (where the OS lets it) with one torch and one OpenCV thread;
+    yields what it runs on, and restores all three after."""
+    threads, cv2_threads = torch.get_num_threads(), cv2.getNumThreads()
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    try:
+        if allowed is None:
+            yield "not pinned to a core (no sched_setaffinity here)"
+        else:
+            os.sched_setaffinity(0, {min(allowed)})
+            yield f"pinned to core {min(allowed)}"
+    finally:
+        if allowed is not None:
+            os.sched_setaffinity(0, allowed)
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(cv2_threads)
 
 
 def _untrained_small(data: Path, path: Path) -> Path:
