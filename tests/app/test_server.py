@@ -289,3 +289,25 @@ def test_serve_refuses_an_unfit_checkpoint_with_one_line(world, tmp_path, capsys
     assert main(["serve", "--data", str(world), "--ckpt", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("vpnav serve: error:") and "is not a vpnav VPNet checkpoint" in err and "\n" not in err
+
+
+def test_an_unexpected_failure_is_a_json_500_and_the_server_keeps_answering(world, monkeypatch):
+    service = TapService(world)
+    client = TestClient(create_app(service), raise_server_exceptions=False)
+    monkeypatch.setattr(service, "scan_info", lambda scan: 1 / 0)
+    response = client.get(f"/api/scans/{next(iter(service.floors))}")
+    assert response.status_code == 500 and response.json()["error"].startswith("internal error (ZeroDivisionError)")
+    assert client.get("/api/scans").status_code == 200
+
+
+def test_serve_listens_on_this_machine_only_unless_told(world, tmp_path, monkeypatch, capsys):
+    import uvicorn
+
+    calls = []
+    monkeypatch.setattr(uvicorn, "run", lambda app, **options: calls.append((app, options)))
+    assert main(["serve", "--data", str(world)]) == 0
+    assert main(["serve", "--data", str(world), "--host", "0.0.0.0", "--port", "8123",
+                 "--collect", str(tmp_path / "c")]) == 0
+    assert [(o["host"], o["port"]) for _, o in calls] == [("127.0.0.1", 8000), ("0.0.0.0", 8123)]
+    assert TestClient(calls[1][0]).get("/api/info").json()["collect"] is True
+    assert "open http://127.0.0.1:8000/" in capsys.readouterr().out

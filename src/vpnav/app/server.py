@@ -24,6 +24,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import json
+import logging
 import socket
 import threading
 import time
@@ -45,6 +46,7 @@ from vpnav.app.service import SETTINGS, NotFoundError, Route, TapService
 from vpnav.data.prompts import PromptImage
 from vpnav.errors import LONG_VALUE, VpnavError, shorten
 
+LOG = logging.getLogger(__name__)
 STATIC_DIR = Path(str(resources.files("vpnav.app") / "static"))
 MAX_ID_LENGTH = 200
 MAX_FLOOR = 1000
@@ -214,13 +216,18 @@ async def http_error(request: Request, e: Exception) -> JSONResponse:
     return error(e.status_code, str(e.detail))
 
 
+async def internal_error(request: Request, e: Exception) -> JSONResponse:
+    LOG.exception("%s %s failed", request.method, request.url.path, exc_info=e)
+    return error(500, f"internal error ({type(e).__name__}); the server keeps running")
+
+
 def create_app(service: TapService) -> FastAPI:
     """The app serving `service` (built once, at start: it holds the loaded data and model)."""
     app = FastAPI(title="vpnav tap-to-navigate", docs_url=None, redoc_url=None, openapi_url=None)
     app.state.service = service
     app.include_router(router)
     for kind, handler in ((NotFoundError, not_found), (VpnavError, bad_request), (RequestValidationError, invalid),
-                          (HTTPException, http_error)):
+                          (HTTPException, http_error), (Exception, internal_error)):
         app.add_exception_handler(kind, handler)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.add_middleware(BodyLimit, limit=service.limits.body_bytes)
