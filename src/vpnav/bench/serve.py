@@ -17,15 +17,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import http.client
 import json
 import os
 import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import cv2
-import httpx
 import numpy as np
 import torch
 
@@ -76,10 +77,11 @@ def _measure(service: TapService, agent: str, args: argparse.Namespace) -> None:
     if not episodes:
         raise VpnavError(f"no episode of {service.data} split {args.split} lies on a served scan")
     bodies = [_route_body(service, e) for e in episodes]
-    with background_server(create_app(service)) as url, httpx.Client(base_url=url, timeout=60) as client:
+    with background_server(create_app(service)) as url, _connection(url) as client:
         maps = [f"/api/scans/{s}/floors/{f}/map.png" for s, floors in service.floors.items() for f in floors]
-        map_times = _timed([lambda p=p: _ok(client.get(p)) for p in maps], args.requests)
-        prompt_times = _timed([lambda b=b: _ok(client.post("/api/prompt", json=b)) for b in bodies], args.requests)
+        map_times = _timed([lambda p=p: _request(client, "GET", p).read() for p in maps], args.requests)
+        prompt_times = _timed([lambda b=b: _request(client, "POST", "/api/prompt", b).read() for b in bodies],
+                              args.requests)
         runs = [_navigation(client, {**body, "agent": agent, "max_steps": args.steps})
                 for body in (bodies * args.navigations)[:args.navigations]]
     firsts, totals, steps = (list(column) for column in zip(*runs, strict=True))
@@ -130,9 +132,26 @@ def _route_body(service: TapService, episode: Episode) -> dict:
     return {"scan": episode.scan, "taps": taps}
 
 
-def _ok(response: httpx.Response) -> None:
-    if response.status_code != 200:
-        raise VpnavError(f"the server answered {response.status_code}: {response.text[:200]}")
+@contextlib.contextmanager
+def _connection(url: str) -> Iterator[http.client.HTTPConnection]:
+    """One keep-alive HTTP connection to the server at `url` (the standard library's client)."""
+    parts = urlsplit(url)
+    connection = http.client.HTTPConnection(parts.hostname or "127.0.0.1", parts.port, timeout=60)
+    try:
+        yield connection
+    finally:
+        connection.close()
+
+
+def _request(connection: http.client.HTTPConnection, method: str, path: str,
+             body: dict | None = None) -> http.client.HTTPResponse:
+    """Send one request; its response (read it before the next request), a VpnavError unless 200."""
+    payload = None if body is None else json.dumps(body).encode()
+    connection.request(method, path, body=payload, headers={"Content-Type": "application/json"} if payload else {})
+    response = connection.getresponse()
+    if response.status != 200:
+        raise VpnavError(f"the server answered {response.status} to {method} {path}: {response.read()[:200]!r}")
+    return response
 
 
 def _timed(requests: list, count: int) -> list[float]:
@@ -147,13 +166,13 @@ def _timed(requests: list, count: int) -> list[float]:
     return times
 
 
-def _navigation(client: httpx.Client, body: dict) -> tuple[float, float, int]:
+def _navigation(connection: http.client.HTTPConnection, body: dict) -> tuple[float, float, int]:
     """(seconds to the first step's event, seconds to the end, steps) of one navigation."""
     start = time.perf_counter()
     first, steps = float("nan"), 0
-    with client.stream("POST", "/api/navigate", json=body) as response:
-        _ok(response)
-        for line in response.iter_lines():
+    response = _request(connection, "POST", "/api/navigate", body)
+    for line in response:
+        if line.strip():
             event = json.loads(line)
             if event["event"] == "error":
                 raise VpnavError(f"navigation failed: {event['error']}")
