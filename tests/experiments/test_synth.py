@@ -147,3 +147,46 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         main(["synth", "build", "--out", str(tmp_path / "w"), "--train-scenes", "0"])
     assert exc.value.code == 2
     assert not (tmp_path / "w" / "manifest.json").exists()
+
+
+def test_continuous_episodes_follow_the_discrete_ones_on_the_occupancy_grid(tiny_world):
+    from vpnav.data.episodes import load_continuous_episodes, load_ground_truth
+    from vpnav.env.episodes_ce import floor_points
+    from vpnav.env.occupancy import load_occupancy
+
+    out, manifest = tiny_world
+    graphs = GraphStore(out / "connectivity")
+    for name in SPLIT_FILES:
+        discrete = {str(e.path_id): e for e in load_episodes(out / f"R2R_{name}.json")}
+        continuous = load_continuous_episodes(out / f"R2R-CE_{name}.json.gz")
+        truth = load_ground_truth(out / f"{name}_gt.json.gz")
+        counts = manifest["counts"]
+        assert counts["continuous_episodes"][name] == len(continuous) == len(truth)
+        assert counts["continuous_episodes"][name] + counts["continuous_dropped"][name] == len(discrete)
+        for episode in continuous:
+            source = discrete[str(episode.trajectory_id)]
+            assert str(episode.episode_id) == str(source.path_id) and episode.scan == source.scan
+            assert episode.start_heading == pytest.approx(source.heading)
+            # The reference points are the viewpoints on the floor (within a cell when snapped onto the grid; on
+            # stairs the grid's surface under a point may be the next step's).
+            floor = floor_points(graphs[episode.scan], source.path)
+            assert np.abs(episode.reference_path[:, :2] - floor[:, :2]).max() <= 0.05
+            assert np.abs(episode.reference_path[:, 2] - floor[:, 2]).max() <= 0.2
+            assert np.allclose(episode.start_position, episode.reference_path[0])
+            assert np.allclose(episode.goal, episode.reference_path[-1]) and episode.goal_radius == 3.0
+            along = np.linalg.norm(np.diff(episode.reference_path, axis=0), axis=1).sum()
+            straight = np.linalg.norm(episode.goal[:2] - episode.start_position[:2])
+            assert straight - 0.05 <= episode.geodesic_distance <= 1.05 * along + 0.1
+            locations = truth[str(episode.episode_id)].locations
+            assert np.allclose(locations[0], episode.start_position) and np.allclose(locations[-1], episode.goal)
+            steps = np.linalg.norm(np.diff(locations[:, :2], axis=0), axis=1)
+            assert steps.max() <= 0.25 + 1e-6
+    occupancy = load_occupancy(out, manifest["scenes"]["val_unseen"][0])
+    assert len(occupancy) > 1000
+
+
+def test_no_continuous_skips_the_grids_and_the_r2r_ce_files(tmp_path):
+    one = dict(TINY, train_scenes=1, test_scenes=0, aug_out_scenes=0, continuous=False)
+    manifest = build_synth(tmp_path / "w", SynthConfig(**one), workers=1)
+    assert "continuous_episodes" not in manifest["counts"]
+    assert not list((tmp_path / "w").glob("R2R-CE_*")) and not (tmp_path / "w" / "occupancy").exists()

@@ -19,19 +19,17 @@ import argparse
 import contextlib
 import http.client
 import json
-import os
 import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import urlsplit
 
-import cv2
 import numpy as np
-import torch
 
 from vpnav.app.server import background_server, create_app
 from vpnav.app.service import FEATURES_FILE, TapService
+from vpnav.bench.cores import one_core
 from vpnav.cli.args import existing_dir, existing_file, positive_int
 from vpnav.data.episodes import Episode, load_episodes
 from vpnav.data.features import FeatureStore
@@ -57,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with _one_core() as cores, tempfile.TemporaryDirectory(prefix="vpnav-bench-serve-") as tmp:
+    with one_core() as cores, tempfile.TemporaryDirectory(prefix="vpnav-bench-serve-") as tmp:
         data = args.data
         if data is None:
             data = Path(tmp) / "world"
@@ -94,27 +92,6 @@ def _measure(service: TapService, agent: str, args: argparse.Namespace) -> None:
     print(f"  first nav. step  median {_ms(firsts, 50)}, p95 {_ms(firsts, 95)}; a whole navigation median "
           f"{_ms(totals, 50)} for {np.median(steps):.0f} steps ({len(runs)} navigations of at most {args.steps} "
           f"steps, {views})")
-
-
-@contextlib.contextmanager
-def _one_core() -> Iterator[str]:
-    """Pin this process to its first allowed core (where the OS lets it) with one torch and one OpenCV thread;
-    yields what it runs on, and restores all three after."""
-    threads, cv2_threads = torch.get_num_threads(), cv2.getNumThreads()
-    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-    try:
-        if allowed is None:
-            yield "not pinned to a core (no sched_setaffinity here)"
-        else:
-            os.sched_setaffinity(0, {min(allowed)})
-            yield f"pinned to core {min(allowed)}"
-    finally:
-        if allowed is not None:
-            os.sched_setaffinity(0, allowed)
-        torch.set_num_threads(threads)
-        cv2.setNumThreads(cv2_threads)
 
 
 def _untrained_small(data: Path, path: Path) -> Path:

@@ -11,6 +11,7 @@ BENCHMARKS = {
     "env": "discrete environment steps per second at batch 64, no model",
     "train": "VPNet training episodes per second (small and paper), peak memory, matmul fraction",
     "infer": "VPNet inference episodes per second (small and paper), peak memory",
+    "ce": "the continuous simulator: agent-steps/s, panoramas/s, geodesic queries/s, occupancy build time",
     "serve": "the tap-to-navigate server: map and prompt latency, time to VPNet's first navigation step",
 }
 

@@ -77,7 +77,9 @@ def convert_episodes(episodes: Sequence[Episode], graph: NavGraph, occupancy: Oc
         if broken:
             out.dropped[pid] = f"no walkable path from viewpoint {broken[0] - 1} to viewpoint {broken[0]}"
             continue
-        dense = np.concatenate([reference[:1]] + [pieces[str(k)][1:] for k in range(1, len(reference))])
+        # Each grid path runs from cell centre to cell centre; the reference points themselves join them.
+        dense = np.concatenate([reference[:1]] + [np.vstack([pieces[str(k)][1:-1], reference[k:k + 1]])
+                                                  for k in range(1, len(reference))])
         locations = resample(dense, FORWARD_STEP)
         converted = ContinuousEpisode(
             episode_id=episode.path_id, trajectory_id=episode.path_id, scan=episode.scan,

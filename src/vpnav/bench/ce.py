@@ -1,0 +1,129 @@
+"""`vpnav bench ce`: the continuous simulator on one core: low-level agent-steps per second without
+observations (batch 64), 12-view RGB-D panoramas per second, geodesic queries per second from a cached field,
+and what building a scene's occupancy grid and one distance field costs.
+
+The scenes are a VPN-Synth folder's (--data: scenes/ and occupancy/), else one generated house. Random
+low-level actions (VLN-CE's random shares, without STOP) move the agents; a finished agent restarts at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from vpnav.bench.cores import one_core
+from vpnav.cli.args import existing_dir, positive_int
+from vpnav.data.episodes import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, ContinuousEpisode
+from vpnav.env.continuous import ContinuousEnv, SceneWorld
+from vpnav.env.occupancy import build_occupancy, load_occupancy
+from vpnav.errors import VpnavError
+from vpnav.world.house import generate_house
+from vpnav.world.meshio import load_scene, save_scene
+
+ACTIONS = np.array([MOVE_FORWARD, TURN_LEFT, TURN_RIGHT])
+SHARES = np.array([0.7, 0.15, 0.15])
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", type=existing_dir, help="a VPN-Synth folder with scenes/ (default: one new house)")
+    parser.add_argument("--scans", type=positive_int, default=4, help="scenes of --data to use (default 4)")
+    parser.add_argument("--batch", type=positive_int, default=64, help="agents stepped together (default 64)")
+    parser.add_argument("--steps", type=positive_int, default=100_000, help="agent-steps to time (default 100000)")
+    parser.add_argument("--panoramas", type=positive_int, default=256, help="panoramas to render (default 256)")
+    parser.add_argument("--view-size", type=positive_int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _start_episodes(world: SceneWorld, scans: list[str], count: int, rng: np.random.Generator
+                    ) -> list[ContinuousEpisode]:
+    episodes = []
+    for k in range(count):
+        scan = scans[k % len(scans)]
+        occupancy = world.occupancy(scan)
+        start = occupancy.node_positions[rng.integers(len(occupancy))]
+        episodes.append(ContinuousEpisode(k, k, scan, start[None], start, start_heading=float(rng.uniform(0, 6.28))))
+    return episodes
+
+
+def measure_steps(world: SceneWorld, scans: list[str], batch: int, steps: int, rng: np.random.Generator) -> float:
+    """Low-level agent-steps per second of a full batch with no observations."""
+    env = ContinuousEnv(world, observe=False, max_steps=200)
+    env.reset(_start_episodes(world, scans, batch, rng))
+    done = 0
+    start = time.perf_counter()
+    with tqdm(total=steps, desc="agent-steps", unit="step", disable=None) as bar:
+        while done < steps:
+            _, dones, _ = env.step(list(rng.choice(ACTIONS, size=batch, p=SHARES)))
+            if any(dones):
+                env.reset(_start_episodes(world, scans, batch, rng))
+            done += batch
+            bar.update(batch)
+    return done / (time.perf_counter() - start)
+
+
+def measure_panoramas(world: SceneWorld, scans: list[str], count: int, view_size: int, rng: np.random.Generator
+                      ) -> float:
+    """12-view RGB + depth panoramas per second, rendered 16 agents of one scene at a time."""
+    env = ContinuousEnv(world, view_size=view_size)
+    done = 0
+    start = time.perf_counter()
+    with tqdm(total=count, desc="panoramas", unit="pano", disable=None) as bar:
+        while done < count:
+            scan = scans[(done // 16) % len(scans)]
+            occupancy = world.occupancy(scan)
+            positions = occupancy.node_positions[rng.integers(len(occupancy), size=16)]
+            env.panoramas(scan, positions, rng.uniform(0, 2 * np.pi, 16))
+            done += 16
+            bar.update(16)
+    return done / (time.perf_counter() - start)
+
+
+def measure_geodesics(world: SceneWorld, scan: str, rng: np.random.Generator) -> tuple[float, float]:
+    """Seconds to compute one distance field, and geodesic queries per second from it (100,000 points)."""
+    occupancy = world.occupancy(scan)
+    goal = occupancy.node_positions[rng.integers(len(occupancy))]
+    start = time.perf_counter()
+    field = occupancy.distance_field(goal)
+    field_seconds = time.perf_counter() - start
+    points = occupancy.node_positions[rng.integers(len(occupancy), size=100_000)]
+    points[:, :2] += rng.uniform(-0.02, 0.02, size=(len(points), 2))
+    start = time.perf_counter()
+    field(points)
+    return field_seconds, len(points) / (time.perf_counter() - start)
+
+
+def run(args: argparse.Namespace) -> int:
+    rng = np.random.default_rng(args.seed)
+    with one_core() as cores, tempfile.TemporaryDirectory(prefix="vpnav-bench-ce-") as tmp:
+        data = Path(args.data) if args.data else Path(tmp)
+        if args.data is None:
+            save_scene(generate_house(args.seed, scan="bench_house"), data / "scenes")
+        scans = sorted(p.stem for p in (data / "scenes").glob("*.ply"))[: args.scans]
+        if not scans:
+            raise VpnavError(f"{data}/scenes holds no scene meshes")
+        scene = load_scene(data / "scenes", scans[0])
+        start = time.perf_counter()
+        grid = build_occupancy(scene)
+        build_seconds = time.perf_counter() - start
+        for scan in scans:
+            load_occupancy(data, scan)
+        world = SceneWorld(data)
+        for scan in scans:
+            _ = world.occupancy(scan).neighbours, world.renderer(scan)
+        steps = measure_steps(world, scans, args.batch, args.steps, rng)
+        panoramas = measure_panoramas(world, scans, args.panoramas, args.view_size, rng)
+        field_seconds, queries = measure_geodesics(world, scans[0], rng)
+    print(f"scenes: {len(scans)} of {data if args.data else 'one generated house'}; {cores}")
+    print(f"occupancy grid of {scans[0]}: {len(grid):,} walkable cells in {build_seconds:.2f} s; "
+          f"one distance field in {field_seconds * 1000:.0f} ms")
+    print("| quantity | measured | target |")
+    print("|---|---:|---:|")
+    print(f"| agent-steps/s, batch {args.batch}, no observations | {steps:,.0f} | 5,000 |")
+    print(f"| panoramas/s (12 views, {args.view_size} x {args.view_size}, RGB + depth) | {panoramas:,.1f} | 100 |")
+    print(f"| geodesic queries/s from a cached field | {queries:,.0f} | 100,000 |")
+    return 0
