@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
             load_occupancy(data, scan)
         world = SceneWorld(data)
         for scan in scans:
-            _ = world.occupancy(scan).neighbours, world.renderer(scan)
+            _ = world.occupancy(scan).graph, world.renderer(scan)  # built once, before the clock starts
         steps = measure_steps(world, scans, args.batch, args.steps, rng)
         panoramas = measure_panoramas(world, scans, args.panoramas, args.view_size, rng)
         field_seconds, queries = measure_geodesics(world, scans[0], rng)
