@@ -45,7 +45,7 @@ def walk(env: ContinuousEnv, action: int, times: int) -> None:
 
 def test_forward_into_a_wall_stops_at_the_body_radius_and_counts_collisions(world):
     env = ContinuousEnv(world, observe=False)
-    env.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (3.0, 2.0, 0.0))])  # facing +x, the wall at x = 2
+    env.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (1.0, 3.5, 0.0))])  # facing +x, the wall at x = 2
     walk(env, MOVE_FORWARD, 8)
     x = env.trajectory(0)[:, 0]
     assert np.all(np.diff(x) >= 0)
@@ -137,7 +137,7 @@ def test_goto_drives_to_a_point_in_the_episode_frame(world):
 
 def test_observations_are_read_only_panoramas_in_the_episode_frame(world):
     env = ContinuousEnv(world, view_size=16, compass=False)
-    obs = env.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (3.0, 2.0, 0.0))])[0]
+    obs = env.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (1.0, 3.5, 0.0))])[0]
     assert obs.rgb.shape == (12, 16, 16, 3) and obs.depth.shape == (12, 16, 16)
     assert obs.view_features.shape == (12, 0) and obs.heading is None
     assert np.allclose(obs.position, 0.0) and obs.frame_heading == 0.0
@@ -150,7 +150,7 @@ def test_observations_are_read_only_panoramas_in_the_episode_frame(world):
     obs = env.step([MOVE_FORWARD])[0][0]
     assert obs.position[1] == pytest.approx(FORWARD_STEP) and abs(obs.position[0]) < 1e-9
     compass = ContinuousEnv(world, view_size=16, compass=True)
-    seen = compass.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (3.0, 2.0, 0.0))])[0]
+    seen = compass.reset([episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (1.0, 3.5, 0.0))])[0]
     assert seen.heading == pytest.approx(np.pi / 2) and seen.frame_heading == pytest.approx(np.pi / 2)
 
 
@@ -161,6 +161,14 @@ def test_a_start_off_the_walkable_area_is_one_clear_error(world):
     with pytest.raises(VpnavError, match="unknown low-level action"):
         env.reset([episode("wallroom", (1.0, 1.0, 0.0), 0.0, (1.0, 3.0, 0.0))])
         env.step([7])
+
+
+def test_a_goal_off_the_floor_or_behind_a_wall_is_one_clear_error(world):
+    env = ContinuousEnv(world, observe=False)
+    with pytest.raises(VpnavError, match="episode 3 .*goal .* cannot be reached from the start"):
+        env.reset([episode("wallroom", (1.0, 1.0, 0.0), 0.0, (3.0, 1.0, 0.0), 3)])  # across the wall
+    with pytest.raises(VpnavError, match="episode 4 .*goal .* is not on the walkable area"):
+        env.reset([episode("wallroom", (1.0, 1.0, 0.0), 0.0, (9.0, 9.0, 0.0), 4)])
 
 
 def test_an_unknown_scene_is_one_clear_error(world):

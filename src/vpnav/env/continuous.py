@@ -160,6 +160,11 @@ class ContinuousEnv:
         if node < 0:
             raise VpnavError(f"episode {episode.episode_id} (scan {episode.scan}): start_position "
                              f"{np.round(start, 2).tolist()} is not on the walkable area")
+        goal = int(occupancy.snap(np.asarray(episode.goal, np.float64)[None])[0])
+        if goal < 0 or occupancy.components[goal] != occupancy.components[node]:
+            where = "is not on the walkable area" if goal < 0 else "cannot be reached from the start"
+            raise VpnavError(f"episode {episode.episode_id} (scan {episode.scan}): goal "
+                             f"{np.round(episode.goal, 2).tolist()} {where}")
         position = occupancy.node_positions[node]
         heading = float(np.mod(episode.start_heading, TWO_PI))
         agent = _Agent(episode, node, position[:2].copy(), heading, position.copy(),

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path, safe_name
@@ -204,6 +204,11 @@ class Occupancy:
         weights = np.linalg.norm(positions[src] - positions[dst], axis=1)
         directed = csr_matrix((weights, (src, dst)), shape=(len(self), len(self)))
         return directed.maximum(directed.T).tocsr()  # an edge found from either end joins both ways
+
+    @cached_property
+    def components(self) -> np.ndarray:
+        """(N,) connected component of each node: two nodes are joined by a walkable path when they share one."""
+        return connected_components(self.graph, directed=False)[1]
 
     def distance_field(self, goal: np.ndarray, limit: float = np.inf) -> DistanceField:
         """Geodesic distance from every node to the walkable node nearest `goal` (x, y, z); a VpnavError when the
