@@ -123,6 +123,7 @@ class _Agent:
     headings: list[float] = field(default_factory=list)
     collisions: list[bool] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
+    observation: ContinuousObservation | None = None  # the latest, None once the agent has acted since
 
 
 class ContinuousEnv:
@@ -247,6 +248,7 @@ class ContinuousEnv:
             self._move_forward(self.world.occupancy(scan), [self._agents[i] for i in members])
         for i in live:
             agent = self._agents[i]
+            agent.observation = None
             agent.steps += 1
             agent.actions.append(int(codes[i]))
             agent.done = bool(codes[i] == STOP or agent.steps >= self.max_steps)
@@ -284,20 +286,22 @@ class ContinuousEnv:
     # --- observations -----------------------------------------------------------------------------------
 
     def observations(self) -> list[ContinuousObservation]:
-        rgb: list[np.ndarray | None] = [None] * len(self._agents)
-        depth: list[np.ndarray | None] = [None] * len(self._agents)
-        features: list[np.ndarray | None] = [None] * len(self._agents)
-        if self.observe:
-            by_scan: dict[str, list[int]] = {}
-            for i, a in enumerate(self._agents):
-                by_scan.setdefault(a.episode.scan, []).append(i)
-            for scan, members in by_scan.items():
-                views = self.panoramas(scan, np.array([self.world_position(i) for i in members]),
-                                       np.array([self._agents[i].heading for i in members]))
-                encoded = self._encode(views[0], views[1])
-                for k, i in enumerate(members):
-                    rgb[i], depth[i], features[i] = views[0][k], views[1][k], encoded[k]
-        return [self._observation(a, rgb[i], depth[i], features[i]) for i, a in enumerate(self._agents)]
+        """Every agent's current observation; an agent that has not acted since its last one (it is done) keeps
+        it, so finished agents cost no rendering."""
+        stale = [i for i, a in enumerate(self._agents) if a.observation is None]
+        by_scan: dict[str, list[int]] = {}
+        for i in stale:
+            by_scan.setdefault(self._agents[i].episode.scan, []).append(i)
+        for scan, members in by_scan.items():
+            views: tuple[np.ndarray | None, ...] = (None, None, None)
+            if self.observe:
+                rgb, depth = self.panoramas(scan, np.array([self.world_position(i) for i in members]),
+                                            np.array([self._agents[i].heading for i in members]))
+                views = (rgb, depth, self._encode(rgb, depth))
+            for k, i in enumerate(members):
+                agent = self._agents[i]
+                agent.observation = self._observation(agent, *(None if v is None else v[k] for v in views))
+        return [a.observation for a in self._agents if a.observation is not None]
 
     def panoramas(self, scan: str, positions: np.ndarray, headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """rgb (P, V, S, S, 3) and depth (P, V, S, S) of agents standing at world `positions` (base on the
