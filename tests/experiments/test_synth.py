@@ -185,8 +185,14 @@ def test_continuous_episodes_follow_the_discrete_ones_on_the_occupancy_grid(tiny
     assert len(occupancy) > 1000
 
 
-def test_no_continuous_skips_the_grids_and_the_r2r_ce_files(tmp_path):
+def test_no_continuous_skips_the_grids_and_the_r2r_ce_files_which_a_later_build_adds(tmp_path):
     one = dict(TINY, train_scenes=1, test_scenes=0, aug_out_scenes=0, continuous=False)
     manifest = build_synth(tmp_path / "w", SynthConfig(**one), workers=1)
     assert "continuous_episodes" not in manifest["counts"]
     assert not list((tmp_path / "w").glob("R2R-CE_*")) and not (tmp_path / "w" / "occupancy").exists()
+    discrete = (tmp_path / "w" / "R2R_val_unseen.json").read_bytes()
+    upgraded = build_synth(tmp_path / "w", SynthConfig(**{**one, "continuous": True}), workers=1)
+    assert upgraded["counts"]["continuous_episodes"]["val_unseen"] == manifest["counts"]["episodes"]["val_unseen"]
+    assert (tmp_path / "w" / "R2R-CE_val_unseen.json.gz").is_file()
+    assert len(list((tmp_path / "w" / "occupancy").glob("*.npz"))) == 2
+    assert (tmp_path / "w" / "R2R_val_unseen.json").read_bytes() == discrete

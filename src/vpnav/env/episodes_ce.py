@@ -53,33 +53,37 @@ def convert_episodes(episodes: Sequence[Episode], graph: NavGraph, occupancy: Oc
         reference = np.where((occupancy.locate(points) >= 0)[:, None], points, occupancy.node_positions[nodes])
         reference[:, 2] = occupancy.node_z[nodes]
         references[str(episode.path_id)] = reference
-    segments: dict[str, dict[str, np.ndarray]] = {}  # path_id -> "k" -> grid path from viewpoint k - 1 to k
-    starts: dict[str, float] = {}
-    searches: dict[str, list[tuple[str, int]]] = {}  # viewpoint -> (path_id, k) of the segments and goals it ends
+    # Consecutive viewpoints of a navigation graph see each other: most segments are straight walkable lines, and
+    # only the others need a search, one per viewpoint that ends one.
+    segments: dict[str, dict[int, np.ndarray]] = {pid: {} for pid in references}
+    searches: dict[str, list[tuple[str, int]]] = {}  # viewpoint -> (path_id, k) of the segments it ends
     by_id = {str(e.path_id): e for e in episodes}
-    for pid in references:
-        for k, viewpoint in enumerate(by_id[pid].path[1:], start=1):
-            searches.setdefault(viewpoint, []).append((pid, k))
+    for pid, reference in references.items():
+        for k in range(1, len(reference)):
+            if occupancy.line_walkable(reference[k - 1], reference[k]):
+                segments[pid][k] = reference[k - 1:k + 1]
+            else:
+                searches.setdefault(by_id[pid].path[k], []).append((pid, k))
     for uses in searches.values():
         pid, k = uses[0]
         field = occupancy.distance_field(references[pid][k], limit=max(_reach(references[p], j) for p, j in uses))
         for pid, k in uses:
-            reference = references[pid]
-            path = field.path_from(reference[k - 1])
-            segments.setdefault(pid, {})[str(k)] = path
-            if k == len(reference) - 1:
-                starts[pid] = float(field(reference[:1])[0])
-                if not np.isfinite(starts[pid]) and len(path):  # a detour beyond the search's reach
-                    starts[pid] = float(occupancy.distance_field(reference[k])(reference[:1])[0])
+            path = field.path_from(references[pid][k - 1])
+            if len(path):
+                segments[pid][k] = path
+    denses: dict[str, np.ndarray] = {}
     for pid, reference in references.items():
-        episode, pieces = by_id[pid], segments.get(pid, {})
-        broken = [k for k in range(1, len(reference)) if len(pieces.get(str(k), ())) == 0]
+        broken = [k for k in range(1, len(reference)) if k not in segments[pid]]
         if broken:
             out.dropped[pid] = f"no walkable path from viewpoint {broken[0] - 1} to viewpoint {broken[0]}"
             continue
-        # Each grid path runs from cell centre to cell centre; the reference points themselves join them.
-        dense = np.concatenate([reference[:1]] + [np.vstack([pieces[str(k)][1:-1], reference[k:k + 1]])
-                                                  for k in range(1, len(reference))])
+        # Grid paths run from cell centre to cell centre; the reference points themselves join them.
+        denses[pid] = np.concatenate([reference[:1]] + [np.vstack([segments[pid][k][1:-1], reference[k:k + 1]])
+                                                        for k in range(1, len(reference))])
+    starts = _start_distances(occupancy, {pid: references[pid] for pid in denses}, denses,
+                              {pid: by_id[pid].path[-1] for pid in denses})
+    for pid, dense in denses.items():
+        episode, reference = by_id[pid], references[pid]
         locations = resample(dense, FORWARD_STEP)
         converted = ContinuousEpisode(
             episode_id=episode.path_id, trajectory_id=episode.path_id, scan=episode.scan,
@@ -93,10 +97,27 @@ def convert_episodes(episodes: Sequence[Episode], graph: NavGraph, occupancy: Oc
 
 
 def _reach(reference: np.ndarray, k: int) -> float:
-    """How far a search from point k of a reference path must reach: around its segment from point k - 1, and
-    back to the start when k is the goal (metres, with room for detours)."""
-    straight = np.linalg.norm(np.diff(reference[: k + 1, :2], axis=0), axis=1)
-    return float(DETOUR * (straight.sum() if k == len(reference) - 1 else straight[-1]) + 2.0)
+    """How far the search for the segment from point k - 1 to point k of a reference path must reach (metres,
+    with room for a detour)."""
+    return float(DETOUR * np.linalg.norm(reference[k, :2] - reference[k - 1, :2]) + 2.0)
+
+
+def _start_distances(occupancy: Occupancy, references: dict[str, np.ndarray], denses: dict[str, np.ndarray],
+                     goals: dict[str, str]) -> dict[str, float]:
+    """Each episode's geodesic distance from its start to its goal, one search per goal viewpoint. The walked
+    reference path bounds it, so the search stops a little beyond that path's length."""
+    by_goal: dict[str, list[str]] = {}
+    for pid, viewpoint in goals.items():
+        by_goal.setdefault(viewpoint, []).append(pid)
+    starts = {}
+    for pids in by_goal.values():
+        reach = max(float(np.linalg.norm(np.diff(denses[p], axis=0), axis=1).sum()) for p in pids)
+        field = occupancy.distance_field(references[pids[0]][-1], limit=1.05 * reach + 0.5)
+        for pid in pids:
+            starts[pid] = float(field(references[pid][:1])[0])
+            if not np.isfinite(starts[pid]):  # the grid's path is longer than the walked one: search everything
+                starts[pid] = float(occupancy.distance_field(references[pid][-1])(references[pid][:1])[0])
+    return starts
 
 
 def resample(polyline: np.ndarray, step: float) -> np.ndarray:

@@ -146,6 +146,19 @@ class Occupancy:
                 nodes[i] = found[hits[0]]
         return nodes
 
+    def line_walkable(self, start: np.ndarray, end: np.ndarray) -> bool:
+        """Whether the agent walks the straight segment from `start` to `end` (x, y, z) from node to neighbouring
+        node, as the simulator moves: every half cell on a walkable node, each joined to the one before."""
+        start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
+        count = 2 + int(np.ceil(np.linalg.norm(end[:2] - start[:2]) / (0.5 * self.resolution)))
+        t = np.linspace(0.0, 1.0, count)[:, None]
+        nodes = self.locate(start + t * (end - start))
+        if np.any(nodes < 0):
+            return False
+        a, b = nodes[:-1], nodes[1:]
+        moved = a != b
+        return bool(np.all((self.neighbours[: len(STEPS), a[moved]] == b[moved]).any(0)))
+
     # --- the graph ---------------------------------------------------------------------------------------
 
     @cached_property

@@ -68,7 +68,8 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
     built = manifest.exists() and read_json(manifest, "manifest").get("complete", False)
     stages.run("build the world", ["synth", "build", "--out", str(world), "--seed", str(cfg.seed),
                                    "--train-scenes", str(cfg.train_scenes),
-                                   "--val-unseen-scenes", str(cfg.val_unseen_scenes)], done=built)
+                                   "--val-unseen-scenes", str(cfg.val_unseen_scenes), "--no-continuous"],
+               done=built)
     scans = read_json(manifest, "manifest")["scenes"]
     scan = scans["val_unseen"][0]
     viewpoint = read_json(connectivity_path(world / "connectivity", scan), "graph")[0]["image_id"]

@@ -122,7 +122,8 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
     cfg_dict = asdict(cfg)
     if manifest_path.exists():
         old = read_json(manifest_path, "manifest")
-        if {**asdict(SynthConfig()), **old.get("config", {})} != cfg_dict:  # a key added since: its default
+        # A key added since takes its default; `continuous` only adds files, so a build may gain them later.
+        if _content({**asdict(SynthConfig()), **old.get("config", {})}) != _content(cfg_dict):
             raise VpnavError(f"{out} holds a build with other parameters (see {manifest_path}); use a new folder")
         for folder in (out, *(out / name for name in BUILD_FOLDERS), *(out / "maps").glob("floor_*")):
             remove_temporaries(folder)  # what an interrupted build was writing
@@ -159,6 +160,11 @@ def build_synth(out: str | os.PathLike, cfg: SynthConfig, workers: int = 1) -> d
     }
     write_json(manifest_path, manifest, indent=1)
     return manifest
+
+
+def _content(config: dict) -> dict:
+    """The parts of a config that decide the discrete world's content."""
+    return {key: value for key, value in config.items() if key != "continuous"}
 
 
 def _check_config(cfg: SynthConfig) -> None:
