@@ -36,6 +36,22 @@ def test_bench_commands_print_their_tables(capsys):
     finally:
         torch.set_num_threads(threads)
     assert "inference episodes/s" in infer and " | fp32 | 2 | 3 | " in infer.splitlines()[-1]
-    assert "fraction of that" in train and "| small | one behaviour-cloning iteration (s) |" in train
+    assert "fraction of that" in train and "Against the official model" not in train  # shown for paper only
     small_row = next(line for line in train.splitlines() if line.startswith("| small | "))
     assert float(small_row.rstrip(" |").rsplit("|", 1)[1]) > 0  # the route-pretraining iteration was timed
+
+
+def test_the_official_reference_is_scaled_by_the_ratio_of_matmul_rates():
+    from vpnav.bench.train import REFERENCE, official_comparison
+
+    training = {"fp32_matmul_gflops_per_s": 2 * 82.9, "precision": "fp32", "bc_iteration_s": 0.25 * REFERENCE[
+        "bc_iteration_s"], "bc_peak_gib": 0.7 * REFERENCE["bc_peak_gib"]}
+    inference = {"encode_s": 1.0, "step_s": 0.2, "episode_s": 0.3 * REFERENCE["episode_s"]}
+    lines = official_comparison(training, inference, 10, 7)
+    assert "scaled here by 82.9 / 165.8 = 0.500" in lines[0]
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in lines[3:]}
+    # A machine twice as fast halves the reference times: 0.3 x the unscaled time is 0.6 x the scaled one.
+    assert "0.60 x (misses the 0.5 x target)" in rows["prompt encoding + 7 steps, no gradients (s)"]
+    assert "0.50 x (meets the 0.6 x target)" in rows["one behaviour-cloning iteration (s)"]
+    assert "0.70 x (misses the 0.6 x target)" in rows["peak memory of a BC iteration (GiB)"]  # memory unscaled
+    assert rows["one navigation step, no gradients (s)"].endswith(" x |")  # no target of its own

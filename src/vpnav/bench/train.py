@@ -12,9 +12,13 @@ autocast and bf16 is fast (GPUs, CPUs with AMX; see vpnav.models.precision.bf16_
 printed too. The iteration's FLOPs are counted with torch.utils.flop_counter (matmuls, convolutions and
 attention, forward and backward).
 
-For each config the issue's reference comparison follows (issue 5, `paper` at batch 10 on a 2-core CPU: 1.38 s
-to encode 10 single-floor prompts, 0.37 s per step, 3.86 s for encoding plus 7 steps without gradients, 13.7 s
-and 7.5 GiB for one behaviour-cloning iteration; the targets are half of each time and 0.7 x the memory).
+For `paper` the comparison with the official model follows. Its reference figures (issue 18) were measured with
+the unmodified official model (random weights, batch 10, 7 steps, 2 threads, fp32) on an AMD EPYC without
+AVX-512 or AMX whose fp32 matmul rate was 82.9 GFLOP/s: 5.84 s to encode 10 single-floor prompts, 1.34 s per
+step, 15.2 s for encoding plus 7 steps without gradients, 50.4 s and 7.50 GiB for one behaviour-cloning
+iteration. Times scale with the machine, so each reference time is scaled by the ratio of that machine's fp32
+matmul rate to this one's, measured in the same run; memory is compared as it is. Targets: inference at most
+0.5 x, a BC iteration at most 0.6 x, its peak memory at most 0.6 x.
 """
 
 from __future__ import annotations
@@ -22,8 +26,8 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from collections.abc import Sequence
-from typing import Literal, TypedDict
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 import torch
@@ -45,8 +49,10 @@ from vpnav.bench.infer import (
 from vpnav.bench.infer import add_arguments as add_inference_arguments
 from vpnav.train.loop import Batch, RolloutLoss, make_optimizer
 
-REFERENCE = {"encode_s": 1.38, "step_s": 0.37, "episode_s": 3.86, "bc_iteration_s": 13.7, "bc_peak_gib": 7.5}
-TARGET_TIME, TARGET_MEMORY = 0.5, 0.7
+REFERENCE = {"encode_s": 5.84, "step_s": 1.34, "episode_s": 15.2, "bc_iteration_s": 50.4, "bc_peak_gib": 7.50}
+REFERENCE_FP32_GFLOPS = 82.9  # the fp32 matmul rate of the machine the reference figures come from
+TARGETS = {"episode_s": 0.5, "bc_iteration_s": 0.6, "bc_peak_gib": 0.6}  # the rest is shown without a target
+SCALED = ("encode_s", "step_s", "episode_s", "bc_iteration_s")  # times; memory does not scale with the machine
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -138,8 +144,30 @@ def _seconds(value: float) -> str:
     return "-" if math.isnan(value) else f"{value:.3f}"
 
 
-def _verdict(value: float, reference: float, share: float) -> str:
+def _verdict(value: float, reference: float, share: float | None) -> str:
+    if share is None:
+        return f"{value / reference:.2f} x"
     return f"{value / reference:.2f} x ({'meets' if value <= share * reference else 'misses'} the {share} x target)"
+
+
+def official_comparison(training: Mapping[str, Any], inference: Mapping[str, Any], batch: int, steps: int
+                        ) -> list[str]:
+    """The table against the official model's figures, its times scaled to this machine's fp32 matmul rate."""
+    scale = REFERENCE_FP32_GFLOPS / training["fp32_matmul_gflops_per_s"]
+    lines = [f"Against the official model (issue 18): its times measured on a machine of {REFERENCE_FP32_GFLOPS} fp32 "
+             f"matmul GFLOP/s, scaled here by {REFERENCE_FP32_GFLOPS} / {training['fp32_matmul_gflops_per_s']:.1f} = "
+             f"{scale:.3f} (this machine's rate, same run); memory unscaled. Batch {batch}, steps {steps}, "
+             f"{training['precision']}:",
+             "| quantity | here | official, scaled | here / official |", "|---|---:|---:|---|"]
+    rows = [(f"encode {batch} single-floor prompts (s)", inference["encode_s"], "encode_s"),
+            ("one navigation step, no gradients (s)", inference["step_s"], "step_s"),
+            (f"prompt encoding + {steps} steps, no gradients (s)", inference["episode_s"], "episode_s"),
+            ("one behaviour-cloning iteration (s)", training["bc_iteration_s"], "bc_iteration_s"),
+            ("peak memory of a BC iteration (GiB)", training["bc_peak_gib"], "bc_peak_gib")]
+    for label, value, key in rows:
+        reference = REFERENCE[key] * (scale if key in SCALED else 1.0)
+        lines.append(f"| {label} | {value:.3f} | {reference:.3f} | {_verdict(value, reference, TARGETS.get(key))} |")
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -160,19 +188,9 @@ def run(args: argparse.Namespace) -> int:
               f"| {t['gflops_per_s']:.1f} | {t['fp32_matmul_gflops_per_s']:.1f} | {t['matmul_gflops_per_s']:.1f} "
               f"| {100 * t['fraction']:.1f} % | {_seconds(t['route_pretrain_iteration_s'])} |", flush=True)
     print()
-    print(f"Reference comparison (issue 5; reference: `paper`, batch 10, 2-core CPU; batch here {args.batch}, "
-          f"steps {args.steps}):")
-    print("| config | quantity | here | reference | here / reference |")
-    print("|---|---|---:|---:|---|")
     for t, i in results:
-        rows = [(f"encode {args.batch} single-floor prompts (s)", i["encode_s"], "encode_s", TARGET_TIME),
-                ("one navigation step, no gradients (s)", i["step_s"], "step_s", TARGET_TIME),
-                (f"prompt encoding + {args.steps} steps, no gradients (s)", i["episode_s"], "episode_s", TARGET_TIME),
-                ("one behaviour-cloning iteration (s)", t["bc_iteration_s"], "bc_iteration_s", TARGET_TIME),
-                ("peak memory of a BC iteration (GiB)", t["bc_peak_gib"], "bc_peak_gib", TARGET_MEMORY)]
-        for label, value, key, share in rows:
-            verdict = _verdict(value, REFERENCE[key], share) if t["config"] == "paper" else "-"
-            print(f"| {t['config']} | {label} | {value:.3f} | {REFERENCE[key]} | {verdict} |")
+        if t["config"] == "paper":
+            print("\n".join(official_comparison(t, i, args.batch, args.steps)))
     print(f"\n(benchmark took {time.perf_counter() - started:.0f} s; {np.__name__} {np.__version__}, "
           f"torch {torch.__version__})")
     return 0
