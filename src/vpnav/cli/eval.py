@@ -18,13 +18,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Run an agent over the episodes of a split in the discrete environment. Writes OUT/preds.json "
                     "(R2R submission format), OUT/metrics_per_episode.json, OUT/metrics.md and "
                     "OUT/trajectories/{path_id}.png, replacing an earlier evaluation's (other files in OUT stay); "
-                    "the last line of output is one JSON object of the averages.")
+                    "the last line of output is one JSON object of the averages. `vpnav eval waypoints --data DIR "
+                    "[--ckpt RUN/best.pt] --out OUT` scores the waypoint predictor and the geometric baseline on "
+                    "sampled positions of a split (default val_unseen) instead: OUT/waypoints.json and "
+                    "OUT/waypoints.md.")
+    parser.add_argument("what", nargs="?", choices=("agent", "waypoints"), default="agent",
+                        help="what to evaluate: an agent (default) or the waypoint predictors")
     parser.add_argument("--setting", choices=("discrete", "ce"), default="discrete",
                         help="discrete (graph moves, R2R_{split}.json) or ce, the continuous setting (low-level "
                              "actions on the meshes, R2R-CE_{split}.json.gz)")
     parser.add_argument("--data", type=existing_dir, help="a dataset folder (VPN-Synth layout)")
     parser.add_argument("--split", help="split name: episodes from DIR/R2R_{split}.json")
-    parser.add_argument("--agent", required=True, help="agent name (random, oracle, follower, ...)")
+    parser.add_argument("--agent", help="agent name (random, oracle, follower, ...); required for agents")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--compass", action=argparse.BooleanOptionalAction, default=None,
                         help="give the agent its absolute heading (default: as a vpnet checkpoint was trained, "
@@ -44,7 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--gt", type=existing_file,
                         help="ce: dense ground-truth file (default DIR/{split}_gt.json.gz)")
     parser.add_argument("--view-size", type=positive_int, default=64, help="ce: pixels per side of the 12 views")
-    parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet)")
+    parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet), or of the waypoint "
+                        "predictor (waypoints)")
+    parser.add_argument("--per-scene", type=positive_int, help="waypoints: samples per scene (default: as the "
+                        "checkpoint validated, else 48)")
     parser.set_defaults(func=run)
 
 
@@ -64,6 +72,14 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vpnav.errors import VpnavError
+
+    if args.what == "waypoints":
+        return run_waypoints(args)
+    if args.agent is None:
+        raise VpnavError("--agent is required (random, oracle, follower, ...)")
+    if args.per_scene is not None:
+        raise VpnavError("--per-scene is an option of `vpnav eval waypoints`")
     if args.setting == "ce":
         return run_continuous(args)
     from vpnav.data.prompts import DEFAULT_SIZE
@@ -115,4 +131,39 @@ def run_continuous(args: argparse.Namespace) -> int:
     averages = evaluate_continuous(cfg)
     print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
     print(json.dumps({key: round(value, 4) for key, value in averages.items()}))
+    return 0
+
+
+def run_waypoints(args: argparse.Namespace) -> int:
+    from vpnav.errors import VpnavError
+    from vpnav.eval.waypoints import WaypointSource, evaluate_predictor, load_samples
+    from vpnav.fileio import atomic_path, check_output_path, write_json
+    from vpnav.models.waypoints import GeometricWaypoints, WaypointConfig
+    from vpnav.train.waypoints import WaypointTrainConfig, load_waypoint_checkpoint, load_waypoint_predictor
+
+    check_output_path(args.out, folder=True, what="output folder")
+    if args.data is None:
+        raise VpnavError("`vpnav eval waypoints` needs --data DIR (its scenes, occupancy grids and graphs)")
+    trained = load_waypoint_checkpoint(args.ckpt)["config"] if args.ckpt else WaypointTrainConfig()
+    split = args.split or "val_unseen"
+    spec = trained.spec(split)
+    spec.per_scene = args.per_scene or spec.per_scene
+    samples = load_samples(args.data, spec, WaypointConfig())
+    predictors: dict[str, WaypointSource] = {"geometric baseline": GeometricWaypoints()}
+    if args.ckpt:
+        predictors = {f"learned ({args.ckpt})": load_waypoint_predictor(args.ckpt), **predictors}
+    rows = {name: evaluate_predictor(p, args.data, samples, spec.render_size) for name, p in predictors.items()}
+    command = shlex.join(["vpnav", "eval", "waypoints", "--data", str(args.data), "--split", split,
+                          *(["--ckpt", str(args.ckpt)] if args.ckpt else []), "--per-scene", str(spec.per_scene),
+                          "--out", str(args.out)])
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / "waypoints.json", {"command": command, "samples": len(samples), "rows": rows}, indent=1)
+    lines = [f"`{command}` ({len(samples)} samples of {split}, {int(samples.at_viewpoint.sum())} at viewpoints)", "",
+             "| predictor | precision | recall | graph coverage | waypoints | targets |", "|---|---|---|---|---|---|"]
+    lines += [f"| {name} | {r['precision']:.1f} | {r['recall']:.1f} | {r['coverage']:.1f} | {r['waypoints']:.2f} | "
+              f"{r['targets']:.2f} |" for name, r in rows.items()]
+    with atomic_path(args.out / "waypoints.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out}/waypoints.json, waypoints.md")
+    print(json.dumps({name: {k: round(v, 2) for k, v in r.items()} for name, r in rows.items()}))
     return 0

@@ -1,4 +1,5 @@
-"""`vpnav train`: train VPNet (BC + DAgger) on a dataset folder into a run folder."""
+"""`vpnav train`: train VPNet (BC + DAgger) on a dataset folder into a run folder; `vpnav train waypoints`: the
+waypoint predictor of the continuous setting."""
 
 from __future__ import annotations
 
@@ -15,7 +16,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Train VPNet on DIR (VPN-Synth layout). Writes RUN/config.json, RUN/log.csv, RUN/curves.png, "
                     "RUN/last.pt (for --resume) and RUN/best.pt (best SPL on val_unseen; use it with "
                     "`vpnav eval --agent vpnet --ckpt RUN/best.pt`). Under torchrun every process trains a shard of "
-                    "each batch.")
+                    "each batch. `vpnav train waypoints ...` trains the waypoint predictor of the continuous setting "
+                    "instead (RUN/best.pt: best recall on val_unseen; config small).")
+    parser.add_argument("model", nargs="?", choices=("vpnet", "waypoints"), default="vpnet",
+                        help="what to train: vpnet (default) or waypoints, the waypoint predictor")
     parser.add_argument("--data", type=existing_dir, required=True, help="dataset folder")
     parser.add_argument("--config", default=None, help="preset: small (default; a 2-core CPU) or paper")
     parser.add_argument("--out", type=Path, required=True, help="run folder")
@@ -25,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. --set lr=3e-4 --set model.hidden=192 (repeatable)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
-    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
+    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available (vpnet)")
+    parser.add_argument("--cache", type=Path, help="waypoints: folder of the sampled panoramas and targets, "
+                        "shared by runs on one world (default RUN/cache)")
     parser.set_defaults(func=run)
 
 
@@ -36,6 +42,10 @@ def run(args: argparse.Namespace) -> int:
     from vpnav.train.loop import resume_config, train
 
     check_output_path(args.out, folder=True, what="run folder")
+    if args.model == "waypoints":
+        return run_waypoints(args)
+    if args.cache is not None:
+        raise VpnavError("--cache is an option of `vpnav train waypoints`")
     if args.resume:
         cfg = resume_config(args.out, args.overrides, args.iters)
         if args.config is not None and args.config != cfg.preset:
@@ -51,4 +61,26 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({"iterations": result.iteration, "best_val_spl": round(best["spl"], 2),
                       "best_val_sr": None if best["sr"] is None else round(best["sr"], 2),
                       "best_iteration": best["iteration"]}))
+    return 0
+
+
+def run_waypoints(args: argparse.Namespace) -> int:
+    from vpnav.errors import VpnavError
+    from vpnav.train.config import apply_overrides
+    from vpnav.train.waypoints import preset, resume_config, train_waypoints
+
+    if args.device == "cuda":
+        raise VpnavError("`vpnav train waypoints` trains on the CPU")
+    if args.resume:
+        cfg = resume_config(args.out, args.overrides, args.iters)
+        if args.config is not None and args.config != cfg.preset:
+            raise VpnavError(f"--resume: the run in {args.out} uses config {cfg.preset}, not {args.config}")
+    else:
+        cfg = preset(args.config or "small")
+        cfg = apply_overrides(cfg, args.overrides + ([] if args.iters is None else [f"iters={args.iters}"]))
+    result = train_waypoints(cfg, args.data, args.out, resume=args.resume, cache=args.cache)
+    best = result.best
+    print(f"wrote {args.out}/last.pt, best.pt, log.csv, config.json")
+    print(json.dumps({"iterations": result.iteration, "best_val_recall": round(best["recall"], 2),
+                      "best_val_precision": round(best["precision"], 2), "best_iteration": best["iteration"]}))
     return 0

@@ -266,12 +266,12 @@ class ContinuousEnv:
         node = np.array([a.node for a in agents])
         collided = np.zeros(len(agents), bool)
         for _ in range(substeps):
-            moved, node_moved = _try_move(occupancy, xy, node, delta)
+            moved, node_moved = try_move(occupancy, xy, node, delta)
             blocked = node_moved < 0
             collided |= blocked
             if blocked.any():
-                slide_x, node_x = _try_move(occupancy, xy, node, delta * [1.0, 0.0])
-                slide_y, node_y = _try_move(occupancy, xy, node, delta * [0.0, 1.0])
+                slide_x, node_x = try_move(occupancy, xy, node, delta * [1.0, 0.0])
+                slide_y, node_y = try_move(occupancy, xy, node, delta * [0.0, 1.0])
                 prefer_x = np.abs(delta[:, 0]) >= np.abs(delta[:, 1])
                 use_x = blocked & (node_x >= 0) & (prefer_x | (node_y < 0))
                 use_y = blocked & ~use_x & (node_y >= 0)
@@ -418,7 +418,7 @@ class ContinuousEnv:
         return MOVE_FORWARD
 
 
-def _try_move(occupancy: Occupancy, xy: np.ndarray, node: np.ndarray, delta: np.ndarray
+def try_move(occupancy: Occupancy, xy: np.ndarray, node: np.ndarray, delta: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
     """Positions after a sub-step of at most one cell and the nodes they stand on (-1 where the move is blocked:
     the next cell has no node the agent can reach from its own)."""

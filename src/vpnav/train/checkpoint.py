@@ -75,21 +75,27 @@ def migrate_config(config: dict[str, Any], version: int) -> dict[str, Any]:
     return config
 
 
-def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
-    """Write ``state`` (the fields of a checkpoint, without the tag) to ``path`` atomically."""
+WAYPOINT_FORMAT = "vpnav-waypoints-checkpoint"  # vpnav.train.waypoints
+FORMAT_NAMES = {FORMAT: "VPNet", WAYPOINT_FORMAT: "waypoint predictor"}
+"""The format tag of every kind of vpnav checkpoint -> how messages name it."""
+
+
+def save_tagged(path: str | os.PathLike, tag: str, version: int, state: dict[str, Any]) -> Path:
+    """Write ``state`` under the format ``tag`` and ``version`` to ``path`` atomically."""
     path = Path(path)
     with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, "version": VERSION, **state}, tmp)
+        torch.save({"format": tag, "version": version, **state}, tmp)
     return path
 
 
-def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by ``save_checkpoint`` (of this or an older format version); a missing,
-    truncated, foreign or incomplete file raises VpnavError naming it. The result's "config" is a TrainConfig."""
+def read_tagged(path: str | os.PathLike, tag: str, version: int, required: tuple[str, ...],
+                device: torch.device | str = "cpu") -> dict[str, Any]:
+    """The dict of a checkpoint of the format ``tag`` (versions 1 to ``version``) holding the keys ``required``;
+    a missing, truncated, foreign, other kind of or incomplete file raises VpnavError naming it."""
     path = Path(path)
     if not path.is_file():
         raise VpnavError(f"checkpoint not found: {path}")
-    not_ours = f"{path} is not a vpnav VPNet checkpoint"
+    not_ours = f"{path} is not a vpnav {FORMAT_NAMES[tag]} checkpoint"
     if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; a truncated one has lost its directory
         raise VpnavError(f"{not_ours} (not a torch file, or a truncated one)")
     try:
@@ -97,16 +103,31 @@ def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
     except Exception:  # torch.load of a damaged or foreign file raises errors of many kinds
         raise VpnavError(f"{not_ours} (a damaged torch file, or one holding more than tensors and plain "
                          f"values)") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
+    found = state.get("format") if isinstance(state, dict) else None
+    if found in FORMAT_NAMES and found != tag:
+        raise VpnavError(f"{not_ours} (it is a {FORMAT_NAMES[found]} checkpoint)")
+    if found != tag:
         raise VpnavError(f"{not_ours} (a torch file without vpnav's format tag)")
-    version = state.get("version")
-    if not (isinstance(version, int) and 1 <= version <= VERSION):
-        raise VpnavError(f"checkpoint {path} has format version {version}; this vpnav reads versions 1 to {VERSION}")
-    missing = [key for key in ("config", "model", "iteration") if key not in state]
+    saved = state.get("version")
+    if not (isinstance(saved, int) and 1 <= saved <= version):
+        raise VpnavError(f"checkpoint {path} has format version {saved}; this vpnav reads versions 1 to {version}")
+    missing = [key for key in required if key not in state]
     if missing:
         raise VpnavError(f"checkpoint {path} lacks {', '.join(missing)}")
+    return state
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
+    """Write ``state`` (the fields of a checkpoint, without the tag) to ``path`` atomically."""
+    return save_tagged(path, FORMAT, VERSION, state)
+
+
+def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu") -> dict[str, Any]:
+    """Read a checkpoint written by ``save_checkpoint`` (of this or an older format version); a missing,
+    truncated, foreign or incomplete file raises VpnavError naming it. The result's "config" is a TrainConfig."""
+    state = read_tagged(path, FORMAT, VERSION, ("config", "model", "iteration"), device)
     try:
-        state["config"] = TrainConfig.from_dict(migrate_config(state["config"], version))
+        state["config"] = TrainConfig.from_dict(migrate_config(state["config"], state["version"]))
     except VpnavError as e:
         raise VpnavError(f"checkpoint {path}: {e}") from None
     return state

@@ -13,7 +13,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field, fields, replace
 from types import NoneType
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from vpnav.checks import check_field_kinds, first_failure, kind_name, type_options
 from vpnav.data.prompts import PromptForm
@@ -21,6 +21,7 @@ from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNetConfig
 
 Schedule = Literal["constant", "cosine", "phases"]
+C = TypeVar("C")  # a training config: a dataclass whose field ``model`` is its model's config dataclass
 
 
 @dataclass
@@ -84,8 +85,8 @@ class TrainConfig:
         if not isinstance(data, dict) or not isinstance(data.get("model"), dict):
             raise VpnavError("not a vpnav training config (no model)")
         values, model_values = {k: v for k, v in data.items() if k != "model"}, data["model"]
-        _check_field_names(cls, values, "", skip="model")
-        _check_field_names(VPNetConfig, model_values, "model.")
+        check_field_names(cls, values, "", skip="model")
+        check_field_names(VPNetConfig, model_values, "model.")
         return cls(model=VPNetConfig(**model_values), **values)
 
     def scaled_to(self, iters: int) -> TrainConfig:
@@ -128,7 +129,7 @@ class TrainConfig:
         return self
 
 
-def _check_field_names(cls: type, values: dict[str, Any], prefix: str, skip: str = "") -> None:
+def check_field_names(cls: type, values: dict[str, Any], prefix: str, skip: str = "") -> None:
     """Raise VpnavError when ``values`` (a saved config) lacks a field of the dataclass ``cls`` or has others."""
     names = {f.name for f in fields(cls)} - {skip}
     problems = [f"{label} {', '.join(prefix + k for k in sorted(keys))}"
@@ -192,12 +193,14 @@ def _field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in fields(cls)}
 
 
-def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """A copy of ``cfg`` with ``key=value`` overrides (``model.KEY`` for the model's fields), typed by the
-    dataclass fields; an unknown key or a value of the wrong type raises VpnavError naming it."""
+def apply_overrides(cfg: C, overrides: list[str]) -> C:
+    """A copy of ``cfg`` (a training config dataclass with its model's config as ``model``) with ``key=value``
+    overrides (``model.KEY`` for the model's fields), typed by the dataclass fields; an unknown key or a value of
+    the wrong type raises VpnavError naming it."""
+    base: Any = cfg
     top: dict[str, Any] = {}
     nested: dict[str, Any] = {}
-    top_types, model_types = _field_types(TrainConfig), _field_types(VPNetConfig)
+    top_types, model_types = _field_types(type(base)), _field_types(type(base.model))
     for item in overrides:
         key, sep, text = item.partition("=")
         key = key.strip()
@@ -213,11 +216,11 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
         else:
             known = ", ".join(k for k in top_types if k != "model")
             raise VpnavError(f"unknown config key {key!r} (keys: {known}, model.KEY)")
-    return replace(cfg, model=replace(cfg.model, **nested), **top)
+    return replace(base, model=replace(base.model, **nested), **top)
 
 
-def config_differences(a: TrainConfig, b: TrainConfig) -> list[str]:
-    """The keys (``model.KEY`` for the model) whose values differ between two configs."""
-    da, db = a.to_dict(), b.to_dict()
+def config_differences(a: Any, b: Any) -> list[str]:
+    """The keys (``model.KEY`` for the model) whose values differ between two training configs of one kind."""
+    da, db = dataclasses.asdict(a), dataclasses.asdict(b)
     keys = [f"model.{k}" for k in da["model"] if da["model"][k] != db["model"][k]]
     return [k for k in da if k != "model" and da[k] != db[k]] + keys

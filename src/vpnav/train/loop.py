@@ -44,6 +44,7 @@ from vpnav.models.policy import IGNORE, ROUTE_READING, NavigationPolicy, build_p
 from vpnav.models.precision import autocast_for
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences
+from vpnav.train.rng import rng_state, seed_of, set_rng_state
 
 POOLS = ("train", "aug_in", "aug_out")
 RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads",
@@ -327,13 +328,13 @@ def auxiliary_accuracy(policy: NavigationPolicy, data: TrainData, episodes: list
     return {task: 100.0 * right / max(total, 1) for task, (right, total) in counts.items()}
 
 
-def write_log(path: Path, rows: list[dict[str, Any]]) -> None:
-    """RUN/log.csv, rewritten atomically with every row so far."""
+def write_log(path: Path, rows: list[dict[str, Any]], columns: Sequence[str] = LOG_COLUMNS) -> None:
+    """RUN/log.csv, rewritten atomically with every row so far (None as an empty cell)."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=LOG_COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=list(columns))
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: "" if row.get(k) is None else row[k] for k in LOG_COLUMNS})
+            writer.writerow({k: "" if row.get(k) is None else row[k] for k in columns})
 
 
 def write_curves(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -400,24 +401,6 @@ def setup_distributed(device: str | None) -> Distributed:
 def _rounded(value: float, digits: int) -> float | None:
     """A logged number; None (an empty CSV cell) for NaN, a quantity the iterations did not measure."""
     return None if math.isnan(value) else round(value, digits)
-
-
-def _seed_of(*key: int) -> int:
-    return int(np.random.SeedSequence(list(key)).generate_state(1, np.uint64)[0] >> 1)
-
-
-def _rng_state(device: torch.device) -> dict[str, Any]:
-    state: dict[str, Any] = {"torch": torch.get_rng_state(), "python": random.getstate()}
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
-    torch.set_rng_state(state["torch"].cpu())
-    random.setstate(state["python"])
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
 
 
 def _gather(obj: Any, world: int) -> list[Any]:
@@ -507,7 +490,7 @@ class RunState:
     def state_dict(self) -> dict[str, Any]:
         """The fields of last.pt besides the config. Every rank calls it: it gathers their random states and
         statistics windows."""
-        rng = _gather(_rng_state(self.ddp.device), self.ddp.world)
+        rng = _gather(rng_state(self.ddp.device), self.ddp.world)
         windows = _gather(self.window, self.ddp.world)
         return {"model": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "iteration": self.iteration,
@@ -525,7 +508,7 @@ class RunState:
         rank, world = self.ddp.rank, self.ddp.world
         windows, ranks = state["window"], state["rng"]
         self.window = list(windows[rank] if len(windows) == world else windows[0])
-        _set_rng_state(ranks[rank] if len(ranks) == world else ranks[0], self.ddp.device)
+        set_rng_state(ranks[rank] if len(ranks) == world else ranks[0], self.ddp.device)
 
 
 @dataclass
@@ -599,8 +582,8 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
     if checkpoint is not None:
         state.load_state_dict(checkpoint, last_path)
     else:
-        torch.manual_seed(_seed_of(cfg.seed, ddp.rank))  # dropout draws from torch's generator
-        random.seed(_seed_of(cfg.seed, ddp.rank, 1))
+        torch.manual_seed(seed_of(cfg.seed, ddp.rank))  # dropout draws from torch's generator
+        random.seed(seed_of(cfg.seed, ddp.rank, 1))
 
     env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size),
                       max_steps=cfg.max_steps, compass=cfg.compass, seed=cfg.seed)
@@ -635,7 +618,7 @@ def run_iteration(session: Session, iteration: int) -> dict[str, float]:
     batch = (draw_batch(state.sampler, cfg, iteration, cfg.route_pretrain_batch, cfg.route_pretrain_rotation)
              if pretraining else draw_batch(state.sampler, cfg, iteration))
     batch = batch.shard(ddp.rank, ddp.world)
-    generator = torch.Generator().manual_seed(_seed_of(cfg.seed, iteration, ddp.rank))  # action sampling
+    generator = torch.Generator().manual_seed(seed_of(cfg.seed, iteration, ddp.rank))  # action sampling
     bc_weight = 1.0 if iteration < cfg.bc_only_iters else cfg.bc_weight
     state.optimizer.zero_grad(set_to_none=True)  # before the forward pass: the old gradients never meet activations
     with autocast_for(ddp.device, cfg.amp):
