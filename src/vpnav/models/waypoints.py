@@ -231,29 +231,29 @@ def panorama_input(cfg: WaypointConfig, rgb: Tensor | None, depth: Tensor) -> Te
 
 
 class BandedLayer(nn.Module):
-    """A pre-norm transformer layer over the V view tokens in which view i attends to view j only when they are
-    at most ``neighbours`` views apart around the circle, with a learned bias per head and relative offset."""
+    """A pre-norm transformer layer over the V view tokens in which view i attends only to the views i - n .. i + n
+    around the circle (n = ``neighbours``: a banded attention mask), with a learned bias per head and offset.
+    The band is computed directly: the keys and values of each offset are the tokens rolled by it."""
 
     def __init__(self, hidden: int, heads: int, neighbours: int):
         super().__init__()
         self.heads = heads
+        self.offsets = list(range(-neighbours, neighbours + 1))
         self.norm1, self.norm2 = nn.LayerNorm(hidden), nn.LayerNorm(hidden)
-        self.attention = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        self.qkv = nn.Linear(hidden, 3 * hidden)
+        self.proj = nn.Linear(hidden, hidden)
         self.mlp = nn.Sequential(nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden))
-        self.offset_bias = nn.Parameter(torch.zeros(heads, 2 * neighbours + 1))
-        views = torch.arange(NUM_VIEWS)
-        offset = (views[None, :] - views[:, None] + NUM_VIEWS // 2) % NUM_VIEWS - NUM_VIEWS // 2  # (V, V) in
-        # [-V/2, V/2): j is offset views to the right of i
-        self.offset: Tensor
-        self.outside: Tensor
-        self.register_buffer("offset", offset.clamp(-neighbours, neighbours) + neighbours, persistent=False)
-        self.register_buffer("outside", offset.abs() > neighbours, persistent=False)
+        self.offset_bias = nn.Parameter(torch.zeros(heads, len(self.offsets)))
 
     def forward(self, x: Tensor) -> Tensor:  # (P, V, H) -> (P, V, H)
-        bias = self.offset_bias[:, self.offset].masked_fill(self.outside, -math.inf)  # (heads, V, V)
-        mask = bias.repeat(x.shape[0], 1, 1)  # (P * heads, V, V)
-        h = self.norm1(x)
-        x = x + self.attention(h, h, h, attn_mask=mask, need_weights=False)[0]
+        p, v, hidden = x.shape
+        q, k, w = self.qkv(self.norm1(x)).reshape(p, v, 3, self.heads, -1).unbind(2)  # each (P, V, heads, d)
+        # Band member j of view i is view i + offsets[j]: roll by -offset brings it to row i.
+        keys = torch.stack([torch.roll(k, -o, dims=1) for o in self.offsets], 3)  # (P, V, heads, n, d)
+        values = torch.stack([torch.roll(w, -o, dims=1) for o in self.offsets], 3)
+        logits = (q[:, :, :, None] * keys).sum(-1) / math.sqrt(q.shape[-1]) + self.offset_bias  # (P, V, heads, n)
+        attended = (logits.softmax(-1)[..., None] * values).sum(3).reshape(p, v, hidden)
+        x = x + self.proj(attended)
         return x + self.mlp(self.norm2(x))
 
 

@@ -62,18 +62,20 @@ class WaypointTrainConfig:
 
     preset: str = "small"
     model: WaypointConfig = field(default_factory=WaypointConfig)
-    iters: int = 2500  # optimiser updates
+    iters: int = 1200  # optimiser updates
     batch_size: int = 32  # samples per update
     lr: float = 1e-3
     weight_decay: float = 0.01  # AdamW, on matrices only
     warmup_iters: int = 100  # linear warm-up, then cosine decay to 0
     grad_clip: float = 1.0  # max gradient norm, 0 = off
+    positive_weight: float = 5.0  # binary cross-entropy weight of a cell: 1 + (positive_weight - 1) * target (the
+    # navigable cells are a few percent of the heatmap)
     train_per_scene: int = 64  # samples of every train scene
     val_per_scene: int = 48  # samples of every val_unseen scene
     viewpoint_share: float = 0.3  # of the samples at graph viewpoints (the others at random walkable nodes)
     render_size: int = 64  # the sampled panoramas' views are rendered at this size (ContinuousEnv's default)
     augment: bool = True  # random rotation by whole views and mirror image of every sample
-    val_every: int = 250
+    val_every: int = 200
     ckpt_every: int = 100
     log_every: int = 10
     seed: int = 0
@@ -100,7 +102,7 @@ class WaypointTrainConfig:
             (self.iters >= 1 and self.batch_size >= 1, "iters and batch_size must be at least 1"),
             (self.lr > 0 and self.weight_decay >= 0 and self.grad_clip >= 0,
              "lr must be positive, weight_decay and grad_clip non-negative"),
-            (self.warmup_iters >= 0, "warmup_iters must be non-negative"),
+            (self.warmup_iters >= 0 and self.positive_weight >= 1, "warmup_iters must be >= 0, positive_weight >= 1"),
             (self.train_per_scene >= 1 and self.val_per_scene >= 1, "train_per_scene and val_per_scene must be >= 1"),
             (0.0 <= self.viewpoint_share <= 1.0, "viewpoint_share must lie in [0, 1]"),
             (self.render_size >= 16, "render_size must be at least 16"),
@@ -326,15 +328,16 @@ def run_iteration(session: WaypointSession, iteration: int) -> float:
         inputs, heatmaps = augment(inputs, heatmaps, rng.integers(0, NUM_VIEWS, len(index)),
                                    rng.random(len(index)) < 0.5)
     run.optimizer.zero_grad(set_to_none=True)
-    loss = F.binary_cross_entropy_with_logits(run.model(inputs), heatmaps)
+    weight = 1.0 + (cfg.positive_weight - 1.0) * heatmaps
+    loss = F.binary_cross_entropy_with_logits(run.model(inputs), heatmaps, weight=weight)
     loss.backward()
     if cfg.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip)
     run.optimizer.step()
     run.scheduler.step()
     run.iteration = iteration + 1
-    run.window.append(float(loss))
-    return float(loss)
+    run.window.append(loss.item())
+    return loss.item()
 
 
 def predict_samples(model: WaypointPredictor, samples: WaypointSamples, batch: int = 128) -> list[np.ndarray]:
