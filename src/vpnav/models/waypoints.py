@@ -123,7 +123,8 @@ def free_space_peaks(free: np.ndarray, max_count: int = MAX_WAYPOINTS) -> np.nda
     """(P, max_count) bins of the open directions of free-distance profiles ``free`` (P, A) metres, -1 padded:
     after smoothing over +-3 degrees, a bin is an open peak when it is at least MIN_OPEN, the farthest within
     +-15 degrees, and PROMINENCE farther than the nearest obstacle within +-60 degrees (a doorway, a corridor, a
-    far corner, not a gap between two chair legs); peaks at least 30 degrees apart, the farthest first (the middle of a plateau)."""
+    far corner, not a gap between two chair legs); peaks at least 30 degrees apart, the farthest first (the
+    middle of a plateau)."""
     smooth = ndimage.uniform_filter1d(np.asarray(free, np.float64), 3, axis=1, mode="wrap")
     local_max = smooth >= ndimage.maximum_filter1d(smooth, 2 * PEAK_HALF_WIDTH + 1, axis=1, mode="wrap") - 1e-9
     prominent = smooth - ndimage.minimum_filter1d(smooth, 2 * PROMINENCE_HALF_WIDTH + 1, axis=1, mode="wrap")
