@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from vpnav.errors import VpnavError
 from vpnav.models.waypoints import (
     ANGLE_BINS,
     BIN_ANGLE,
@@ -84,7 +85,12 @@ def test_the_network_maps_panoramas_to_heatmaps_and_turns_with_them():
     assert BIN_DISTANCES[0] == 0.25 and BIN_DISTANCES[-1] == 3.0 and np.isclose(BIN_ANGLE, np.radians(3.0))
 
 
-def test_an_rgb_model_refuses_panoramas_without_rgb():
+def test_panoramas_of_another_layout_are_refused_in_one_line():
     model = WaypointPredictor(WaypointConfig(hidden=32, heads=2, channels=4, view_size=16, use_rgb=True))
-    with pytest.raises(ValueError, match="reads RGB"):
+    with pytest.raises(VpnavError, match="reads RGB"):
         model.heatmaps(None, np.ones((1, NUM_VIEWS, 16, 16), np.float32))
+    depth_only = WaypointPredictor(WaypointConfig(hidden=32, heads=2, channels=4, view_size=16))
+    with pytest.raises(VpnavError, match="panoramas of 12 views, not 4"):
+        depth_only.predict_waypoints(None, np.ones((1, 4, 16, 16), np.float32))
+    with pytest.raises(VpnavError, match="heatmaps must be"):
+        decode_heatmap(np.zeros((1, 36, 12)))

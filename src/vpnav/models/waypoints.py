@@ -34,6 +34,7 @@ from scipy import ndimage
 from torch import Tensor, nn
 
 from vpnav.checks import check_field_kinds, first_failure
+from vpnav.errors import VpnavError
 
 NUM_VIEWS = 12
 VIEW_FOV = math.radians(90.0)
@@ -99,7 +100,7 @@ def decode_heatmap(heatmaps: np.ndarray, threshold: float = 0.5, max_waypoints: 
     probability-weighted mean of the best bin and its two neighbours."""
     heatmaps = np.asarray(heatmaps, np.float64)
     if heatmaps.ndim != 3 or heatmaps.shape[1:] != (ANGLE_BINS, DISTANCE_BINS):
-        raise ValueError(f"heatmaps must be (P, {ANGLE_BINS}, {DISTANCE_BINS}), not {heatmaps.shape}")
+        raise VpnavError(f"heatmaps must be (P, {ANGLE_BINS}, {DISTANCE_BINS}), not {heatmaps.shape}")
     separation = max(1, int(math.ceil(math.radians(min_separation_deg) / BIN_ANGLE - 1e-9)))
     peaks = angular_nms(heatmaps.max(2), separation, max_waypoints, threshold)
     angles = bin_angles()
@@ -221,7 +222,7 @@ def panorama_input(cfg: WaypointConfig, rgb: Tensor | None, depth: Tensor) -> Te
     planes = [depth[:, :, None]]
     if cfg.use_rgb:
         if rgb is None:
-            raise ValueError("this waypoint predictor reads RGB too (use_rgb): pass the panoramas' rgb")
+            raise VpnavError("this waypoint predictor reads RGB too (use_rgb): pass the panoramas' rgb")
         planes.append(rgb.permute(0, 1, 4, 2, 3).float() / 255.0)
     x = torch.cat(planes, 2)
     p, v = x.shape[:2]
@@ -277,7 +278,7 @@ class WaypointPredictor(nn.Module):
     def forward(self, views: Tensor) -> Tensor:  # (P, V, C, s, s) of ``panorama_input`` -> (P, A, D) logits
         p, v = views.shape[:2]
         if v != NUM_VIEWS:
-            raise ValueError(f"the waypoint predictor reads panoramas of {NUM_VIEWS} views, not {v}")
+            raise VpnavError(f"the waypoint predictor reads panoramas of {NUM_VIEWS} views, not {v}")
         x = self.encoder(views.flatten(0, 1)).reshape(p, v, -1)
         for layer in self.layers:
             x = layer(x)
