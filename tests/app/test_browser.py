@@ -2,11 +2,13 @@
 
 `make test` installs Debian's `chromium` where it is missing (apt-get, as root); Playwright is handed its path
 and never downloads a browser of its own. The test skips, saying why, only where no Chromium is installed.
-It writes docs/tap-to-navigate.png, the README's screenshot.
+It saves a screenshot of the finished navigation; with VPNAV_SCREENSHOT=docs/tap-to-navigate.png it writes the
+README's screenshot there (so a plain `make test` changes no tracked file).
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -17,7 +19,7 @@ from vpnav.app.server import background_server, create_app
 from vpnav.app.service import TapService
 from vpnav.data.episodes import load_episodes
 
-SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "tap-to-navigate.png"
+REPOSITORY = Path(__file__).resolve().parents[2]
 AGENT_RGB = (255, 157, 46)  # the agent's path on the map (app.js, AGENT)
 COUNT_PIXELS = """rgb => {
     const c = document.querySelector('#map');
@@ -54,7 +56,7 @@ def followed_route(service: TapService, world: Path) -> tuple[str, list[str], li
     return chosen
 
 
-def test_tap_three_points_navigate_and_see_the_path(world):
+def test_tap_three_points_navigate_and_see_the_path(world, tmp_path):
     executable = chromium()
     if executable is None:
         pytest.skip("Debian's chromium is not installed (make test installs it with apt-get where it runs as root)")
@@ -106,6 +108,8 @@ def test_tap_three_points_navigate_and_see_the_path(world):
             assert page.text_content("#ne") == f"{expected['NE']:.2f} m"
             assert page.get_attribute("#view", "src").startswith("data:image/jpeg;base64,")
             assert page.evaluate(COUNT_PIXELS, list(AGENT_RGB)) > 50  # the agent's path is drawn over the map
-            page.screenshot(path=str(SCREENSHOT))
+            screenshot = REPOSITORY / os.environ.get("VPNAV_SCREENSHOT", str(tmp_path / "tap-to-navigate.png"))
+            page.screenshot(path=str(screenshot))
+            assert screenshot.stat().st_size > 10_000
         finally:
             browser.close()
