@@ -126,7 +126,7 @@ class Follower:
         self._states = []
         for obs in observations:
             masks = [walkable_mask(image) for image in obs.prompts]
-            state = EpisodeState([_with_a_waypoint(p) for p in parse_prompts(obs.prompts, self.cropped)], masks)
+            state = EpisodeState([with_a_waypoint(p) for p in parse_prompts(obs.prompts, self.cropped)], masks)
             self._observe(state, obs)
             state.stack = [Frame(0, 0, self._start_options(state, obs))]
             self._states.append(state)
@@ -377,13 +377,19 @@ class Follower:
 
     def _to_frame(self, drawn: np.ndarray, fit: Fit) -> np.ndarray:
         """Drawn offsets (n, 2) prompt px -> episode-frame offsets (n, 2) metres under a fit."""
-        east = drawn[:, 0] / fit.scale[0] * self.mpp
-        north = -drawn[:, 1] / fit.scale[1] * self.mpp
-        c, s = np.cos(fit.theta), np.sin(fit.theta)
-        return np.column_stack([c * east - s * north, s * east + c * north])
+        return drawn_to_frame(drawn, fit.theta, fit.scale, self.mpp)
 
 
-def _with_a_waypoint(parsed: ParsedPrompt) -> ParsedPrompt:
+def drawn_to_frame(drawn: np.ndarray, theta: float, scale: np.ndarray, mpp: float) -> np.ndarray:
+    """Drawn offsets (n, 2) prompt px -> episode-frame offsets (n, 2) metres: the model's
+    x - x0 = R(theta) diag(1 / sx, -1 / sy) (p - p0) mpp."""
+    east = drawn[:, 0] / scale[0] * mpp
+    north = -drawn[:, 1] / scale[1] * mpp
+    c, s = np.cos(theta), np.sin(theta)
+    return np.column_stack([c * east - s * north, s * east + c * north])
+
+
+def with_a_waypoint(parsed: ParsedPrompt) -> ParsedPrompt:
     """An image without arrows (drop-first took a run's only arrow) stands for one waypoint at its centre,
     where the crop puts the run."""
     if len(parsed.waypoints):
