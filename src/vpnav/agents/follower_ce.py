@@ -29,7 +29,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from vpnav.agents.arrows import ParsedPrompt, parse_prompts
 from vpnav.agents.follower import DEFAULT_MPP, drawn_to_frame, walkable_mask, with_a_waypoint
@@ -53,9 +56,65 @@ TRYOUT_TURNS = 3  # a try-out turns this many times (45 degrees) ...
 TRYOUT_STEPS = 2  # ... then steps forward this many times
 TARGET_BUDGET = 4.0  # actions per forward step's worth of distance before a waypoint is given up ...
 TARGET_SLACK = 24  # ... plus these
+CELL = 0.1  # metres: the obstacle map's cells
+INFLATE = 2  # cells an obstacle is grown by for planning (the body's radius and slack)
+PLAN_MARGIN = 20  # cells around the agent and its target that the planner searches
+PATH_LEAD = 8  # cells along the planned path to the point the agent steers at
 THETA_GRID = np.radians(np.arange(0.0, 360.0, 5.0))
 FREE_SAMPLES = 8  # points sampled along each depth column's free ray for the registration
 REGISTER_RANGE = 5.0  # metres of free space used by the registration
+
+
+class ObstacleMap:
+    """The obstacle cells seen so far on one level, in the episode frame, and shortest ways around them."""
+
+    def __init__(self) -> None:
+        self.cells = np.zeros((0, 2), np.int64)
+
+    def add(self, points: np.ndarray) -> None:
+        """Mark the cells of episode-frame obstacle points (n, 2)."""
+        if len(points):
+            cells = np.floor(points / CELL).astype(np.int64)
+            self.cells = np.unique(np.vstack([self.cells, cells]), axis=0)
+
+    def way_point(self, here: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        """The point PATH_LEAD cells along the shortest way from `here` towards `target` around the inflated
+        obstacles (to the free cell nearest the target when it lies in one), None when no way leads on."""
+        a, b = np.floor(here / CELL).astype(np.int64), np.floor(target / CELL).astype(np.int64)
+        lo = np.minimum(a, b) - PLAN_MARGIN
+        shape = tuple(int(n) for n in (np.maximum(a, b) + PLAN_MARGIN - lo + 1))
+        blocked = np.zeros(shape, np.uint8)
+        local = self.cells - lo
+        inside = np.all((local >= 0) & (local < shape), axis=1)
+        blocked[local[inside, 0], local[inside, 1]] = 1
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * INFLATE + 1, 2 * INFLATE + 1))
+        free = cv2.dilate(blocked, kernel) == 0
+        start = tuple(a - lo)
+        free[start] = True
+        index = np.full(shape, -1, np.int64)
+        index[free] = np.arange(int(free.sum()))
+        rows, cols, weights = [], [], []
+        for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            src = index[max(-di, 0): shape[0] - max(di, 0), max(-dj, 0): shape[1] - max(dj, 0)]
+            dst = index[max(di, 0): shape[0] + min(di, 0) or None, max(dj, 0): shape[1] + min(dj, 0) or None]
+            ok = (src >= 0) & (dst >= 0)
+            rows.append(src[ok])
+            cols.append(dst[ok])
+            weights.append(np.full(int(ok.sum()), np.hypot(di, dj)))
+        n = int(free.sum())
+        graph = csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+        distance, previous = dijkstra(graph, directed=False, indices=int(index[start]), return_predecessors=True)
+        cells = np.argwhere(free)
+        reached = np.isfinite(distance)
+        gap = np.hypot(*(cells[reached] - (b - lo)).T)
+        goal = int(np.flatnonzero(reached)[int(np.argmin(gap))])
+        path = [goal]
+        while previous[path[-1]] >= 0:
+            path.append(int(previous[path[-1]]))
+        if len(path) < 2:
+            return None
+        lead = path[max(len(path) - 1 - PATH_LEAD, 0)]
+        return (cells[lead] + lo + 0.5) * CELL
 
 
 @dataclass
@@ -72,6 +131,7 @@ class _Route:
     level: float = 0.0  # the height at which the current image began
     stairs: list[np.ndarray] | None = None  # positions along a flight being walked (None: not on one)
     stair_way: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    obstacles: ObstacleMap = field(default_factory=ObstacleMap)  # on the current image's floor
     queue: list[int] = field(default_factory=list)  # actions of a try-out under way
     spent: int = 0  # actions spent on the current target
     last_position: np.ndarray | None = None
@@ -223,6 +283,7 @@ class ContinuousFollower:
         if self.max_steps is not None and obs.step >= self.max_steps - 1:
             return STOP
         scan = DepthScan(obs)
+        route.obstacles.add(scan.obstacles + position[:2])
         if stuck and not route.queue:
             route.queue = self._tryout(obs, scan)
         if route.queue:
@@ -241,7 +302,7 @@ class ContinuousFollower:
             route.stairs = [position]
             route.stair_way = self._stair_way(route)
             return self._walk_stairs(route, obs, position, scan)
-        return self._steer(obs, scan, points[route.target] - here)
+        return self._steer(obs, scan, points[route.target] - here, route.obstacles, here)
 
     def _advance(self, route: _Route, here: np.ndarray, points: np.ndarray, scan: DepthScan) -> None:
         """Move the target on past the waypoints reached, to the farthest one reachable in a straight line,
@@ -260,18 +321,24 @@ class ContinuousFollower:
             if route.spent > budget and route.target < n - 1:
                 route.target, route.spent = route.target + 1, 0
 
-    def _steer(self, obs: ContinuousObservation, scan: DepthScan, offset: np.ndarray) -> int:
-        """Turn towards the offset's bearing (or the nearest open one when its way is blocked), else forward."""
+    def _steer(self, obs: ContinuousObservation, scan: DepthScan, offset: np.ndarray,
+               obstacles: ObstacleMap | None = None, here: np.ndarray | None = None) -> int:
+        """Turn towards the offset's bearing, else step forward. When the depth shows its way blocked within
+        LOOKAHEAD, the agent steers along the shortest way around the obstacles seen (given `obstacles`), or
+        else at the nearest open bearing."""
         wanted = heading_of(offset[0], offset[1])
         length = min(float(np.hypot(*offset)), LOOKAHEAD)
         bearing = wanted
         if scan.open_length(wanted, length) < length:
-            for turn in DETOUR_BEARINGS:
-                options = [wanted + turn, wanted - turn]
-                open_ = [b for b in options if scan.open_length(b, length) >= length]
-                if open_:
-                    bearing = open_[0]
-                    break
+            way = None if obstacles is None or here is None else obstacles.way_point(here, here + offset)
+            if way is not None:
+                bearing = heading_of(*(way - here))
+            else:
+                for turn in DETOUR_BEARINGS:
+                    open_ = [b for b in (wanted + turn, wanted - turn) if scan.open_length(b, length) >= length]
+                    if open_:
+                        bearing = open_[0]
+                        break
         error = float(wrap_angle(bearing - obs.frame_heading))
         if abs(error) > HEADING_SLACK:
             return TURN_RIGHT if error > 0 else TURN_LEFT
@@ -320,6 +387,7 @@ class ContinuousFollower:
         route.anchor = at + self.stair_lead * route.stair_way
         route.level = float(walked[-1, 2])
         route.target, route.spent, route.stairs = 1, 0, None
+        route.obstacles = ObstacleMap()
 
 
 def follower_agent(mpp: float = DEFAULT_MPP, form: str = "e", max_steps: int | None = None
