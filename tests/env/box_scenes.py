@@ -35,10 +35,13 @@ def wall_room() -> Scene:
 RISE, TREAD, STEPS = 0.175, 0.3, 16
 
 
-def two_storeys() -> Scene:
+def two_storeys(ceiling: float | None = None) -> Scene:
     """Floor 0 (z = 0) on x 0..3, y 0..10; a flight of 16 solid steps (rise 0.175, tread 0.3) on x 0..1 climbing
-    towards +y from y = 2; floor 1 (z = 2.8) on x 0..3, y 6.8..10, open (no railing) towards -y."""
+    towards +y from y = 2; floor 1 (z = 2.8) on x 0..3, y 6.8..10, open (no railing) towards -y. `ceiling`: a
+    roof slab over everything at that height (so cameras over floor 1 stay inside the scene's bounds)."""
     boxes = [((0, 0, -0.2), (3, 10, 0), "floor"), ((0, 6.8, 2.6), (3, 10, 2.8), "floor")]
+    if ceiling is not None:
+        boxes.append(((0, 0, ceiling), (3, 10, ceiling + 0.2), "ceiling"))
     for k in range(1, STEPS + 1):
         y0 = 2 + (k - 1) * TREAD
         boxes.append(((0, y0, 0), (1, y0 + TREAD, k * RISE), "stairs"))

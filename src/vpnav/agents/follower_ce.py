@@ -37,7 +37,7 @@ from scipy.sparse.csgraph import dijkstra
 from vpnav.agents.arrows import ParsedPrompt, parse_prompts
 from vpnav.agents.follower import DEFAULT_MPP, drawn_to_frame, walkable_mask, with_a_waypoint
 from vpnav.data.episodes import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from vpnav.env.continuous import CAMERA_HEIGHT, FORWARD_STEP, TURN_ANGLE, ContinuousObservation
+from vpnav.env.continuous import CAMERA_HEIGHT, FORWARD_STEP, ContinuousObservation
 from vpnav.world.geometry import heading_of, wrap_angle
 
 BODY_CLEARANCE = 0.2  # metres either side of the way that must be free of obstacle points (radius 0.1 + slack)
@@ -159,7 +159,13 @@ class DepthScan:
     """What one depth panorama shows on the floor plane, relative to the agent, in the episode frame: obstacle
     points (those at a height the body occupies) and free points (sampled along each ray before what it hit)."""
 
-    def __init__(self, obs: ContinuousObservation):
+    def __init__(self, obstacles: np.ndarray, free: np.ndarray):
+        self.obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
+        self.free = np.asarray(free, dtype=np.float64).reshape(-1, 2)
+
+    @classmethod
+    def from_observation(cls, obs: ContinuousObservation) -> DepthScan:
+        """The points of an observation's depth panorama (every PIXEL_STRIDE-th row and column)."""
         depth = np.asarray(obs.depth, dtype=np.float64)[:, ::PIXEL_STRIDE, ::PIXEL_STRIDE]
         views, rows, cols = depth.shape
         size = obs.depth.shape[-1]
@@ -175,13 +181,13 @@ class DepthScan:
         east, north = np.sin(bearing), np.cos(bearing)
         low, high = OBSTACLE_BAND
         blocks = hit & (height > low) & (height < high) & (height > np.minimum(STAIR_SLOPE * reach, TREAD_TOP))
-        self.obstacles = np.column_stack([(reach * east)[blocks], (reach * north)[blocks]])
+        obstacles = np.column_stack([(reach * east)[blocks], (reach * north)[blocks]])
         # free space: the horizontal rays (rows at the horizon) up to their hit, or REGISTER_RANGE
         horizon = slice(rows // 2 - 1, rows // 2 + 1)
         ray = np.where(hit[:, horizon], reach[:, horizon], REGISTER_RANGE).min(1)  # (V, cols)
         t = np.linspace(0.2, 0.9, FREE_SAMPLES)[None, None, :] * np.minimum(ray, REGISTER_RANGE)[..., None]
         b = bearing[:, 0, :][..., None]
-        self.free = np.column_stack([(t * np.sin(b)).ravel(), (t * np.cos(b)).ravel()])
+        return cls(obstacles, np.column_stack([(t * np.sin(b)).ravel(), (t * np.cos(b)).ravel()]))
 
     def open_length(self, heading: float, length: float) -> float:
         """How far along `heading` (episode frame) the body's corridor is free, up to `length`."""
@@ -234,7 +240,7 @@ class ContinuousFollower:
         route.level = float(obs.position[2])
         if prompts:
             route.theta = 0.0 if obs.heading is not None else self.register(prompts[0], route.walkable[0],
-                                                                             DepthScan(obs))
+                                                                             DepthScan.from_observation(obs))
         return route
 
     def register(self, prompt: ParsedPrompt, walkable: np.ndarray, scan: DepthScan) -> float:
@@ -282,7 +288,7 @@ class ContinuousFollower:
             return STOP
         if self.max_steps is not None and obs.step >= self.max_steps - 1:
             return STOP
-        scan = DepthScan(obs)
+        scan = DepthScan.from_observation(obs)
         route.obstacles.add(scan.obstacles + position[:2])
         if stuck and not route.queue:
             route.queue = self._tryout(obs, scan)
