@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path, safe_name
@@ -146,6 +146,19 @@ class Occupancy:
                 nodes[i] = found[hits[0]]
         return nodes
 
+    def line_walkable(self, start: np.ndarray, end: np.ndarray) -> bool:
+        """Whether the agent walks the straight segment from `start` to `end` (x, y, z) from node to neighbouring
+        node, as the simulator moves: every half cell on a walkable node, each joined to the one before."""
+        start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
+        count = 2 + int(np.ceil(np.linalg.norm(end[:2] - start[:2]) / (0.5 * self.resolution)))
+        t = np.linspace(0.0, 1.0, count)[:, None]
+        nodes = self.locate(start + t * (end - start))
+        if np.any(nodes < 0):
+            return False
+        a, b = nodes[:-1], nodes[1:]
+        moved = a != b
+        return bool(np.all((self.neighbours[: len(STEPS), a[moved]] == b[moved]).any(0)))
+
     # --- the graph ---------------------------------------------------------------------------------------
 
     @cached_property
@@ -204,6 +217,11 @@ class Occupancy:
         weights = np.linalg.norm(positions[src] - positions[dst], axis=1)
         directed = csr_matrix((weights, (src, dst)), shape=(len(self), len(self)))
         return directed.maximum(directed.T).tocsr()  # an edge found from either end joins both ways
+
+    @cached_property
+    def components(self) -> np.ndarray:
+        """(N,) connected component of each node: two nodes are joined by a walkable path when they share one."""
+        return connected_components(self.graph, directed=False)[1]
 
     def distance_field(self, goal: np.ndarray, limit: float = np.inf) -> DistanceField:
         """Geodesic distance from every node to the walkable node nearest `goal` (x, y, z); a VpnavError when the
