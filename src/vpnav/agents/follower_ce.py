@@ -8,15 +8,16 @@ relative to the image's first waypoint p0 and its place x0, by
     p - p0 = diag(sx, -sy) R(theta)^T (x - x0) / mpp
 (the discrete follower's model: sx, sy the prompt px per map px, read off the arrows by vpnav.agents.arrows;
 mpp the map's metres per pixel; theta the map's orientation in the episode frame, 0 with the compass). The
-agent starts on the first image's p0, so x0 is its start. Without the compass, theta is registered at the
-start: the depth panorama's free space, projected to the floor, must fall on the image's walkable (non-black)
-pixels and the first arrow's way must be open; a grid over theta (and a few scales around the arrows' ones)
-keeps the best.
+agent starts on the first image's p0, so x0 is its start; the scales are the arrows' ones (on VPN-Synth they
+put the last waypoint within 1 m of its place). Without the compass, theta is registered at the start: the
+depth panorama's free space, projected to the floor, must fall on the image's walkable (non-black) pixels and
+the way to the first drawn waypoint must be open; the best of a 5 degree grid is kept.
 
 Motion. The agent steers towards the farthest waypoint of the current image that it can reach in a straight
 line (the depth panorama, turned into obstacle points on the floor plane, shows the corridor of its body free),
-at least the next one; when the way to it is blocked it takes the nearest open bearing. A forward step that
-does not move it starts a try-out: turn towards the freer side, two steps, resume. It stops within
+at least the next one. When the way is blocked within LOOKAHEAD it follows the shortest way around the
+obstacles seen so far on this floor (a map of their cells, grown by the body's radius and slack). A forward
+step that does not move it starts a try-out: turn towards the freer side, two steps, resume. It stops within
 `stop_radius` of the last waypoint.
 
 Floors. At the end of an image with another one after it, the agent walks on along the stairs (the last
