@@ -188,14 +188,24 @@ def prompt_scale(maps: MapStore, episodes: Sequence[Episode | ContinuousEpisode]
     return {"mpp": float(values.pop())} if values else {}
 
 
-def write_pictures(directory: Path, data: EvalData, predictions: Sequence[dict], count: int, seed: int) -> list[Path]:
-    """Trajectory pictures of `count` episodes drawn at random (seeded), in episode-file order."""
-    count = min(count, len(data.episodes))
+def picture_sample(episodes: int, count: int, seed: int) -> np.ndarray:
+    """The indices of the `count` episodes (of `episodes`) that get a trajectory picture: drawn at random
+    (seeded), in episode-file order."""
+    count = min(count, episodes)
     if count == 0:
-        return []
-    chosen = np.sort(np.random.default_rng(seed).choice(len(data.episodes), size=count, replace=False))
+        return np.zeros(0, int)
+    return np.sort(np.random.default_rng(seed).choice(episodes, size=count, replace=False))
+
+
+def split_label(split: str | None, episodes: Path | None) -> str:
+    """What an evaluation ran on, for titles: the split, else the episode file's name."""
+    return split or (Path(episodes).name if episodes else "episodes")
+
+
+def write_pictures(directory: Path, data: EvalData, predictions: Sequence[dict], count: int, seed: int) -> list[Path]:
+    """Trajectory pictures of the episodes `picture_sample` picks."""
     paths = []
-    for k in tqdm(chosen, desc="pictures", unit="pic", disable=None):
+    for k in tqdm(picture_sample(len(data.episodes), count, seed), desc="pictures", unit="pic", disable=None):
         episode, prediction = data.episodes[k], predictions[k]
         predicted = [step[0] for step in prediction["trajectory"]]
         path = directory / f"{safe_name(episode.path_id, 'path_id')}.png"
@@ -206,8 +216,7 @@ def write_pictures(directory: Path, data: EvalData, predictions: Sequence[dict],
 
 
 def _title(cfg: EvalConfig) -> str:
-    where = cfg.split or (Path(cfg.episodes).name if cfg.episodes else "episodes")
-    return f"Evaluation: agent {cfg.agent} on {where}"
+    return f"Evaluation: agent {cfg.agent} on {split_label(cfg.split, cfg.episodes)}"
 
 
 def _options(cfg: EvalConfig) -> dict[str, str]:

@@ -40,7 +40,7 @@ from vpnav.eval.metrics_ce import (
     score_ce_predictions,
 )
 from vpnav.eval.report import write_metric_trajectory_picture, write_metrics_markdown
-from vpnav.eval.runner import PICTURES_DIR, NoisyPrompts, options_summary, prompt_scale
+from vpnav.eval.runner import PICTURES_DIR, NoisyPrompts, options_summary, picture_sample, prompt_scale, split_label
 from vpnav.fileio import check_output_path, remove_path, replace_dir, safe_name, staging_dir, write_json
 
 
@@ -158,13 +158,9 @@ def evaluate_continuous(cfg: ContinuousEvalConfig) -> dict[str, float]:
 
 def write_pictures(directory: Path, data: ContinuousEvalData, runs: Sequence[ContinuousPrediction], count: int,
                    seed: int) -> list[Path]:
-    """Trajectory pictures of `count` episodes drawn at random (seeded), in episode-file order."""
-    count = min(count, len(data.episodes))
-    if count == 0:
-        return []
-    chosen = np.sort(np.random.default_rng(seed).choice(len(data.episodes), size=count, replace=False))
+    """Trajectory pictures of the episodes `picture_sample` picks."""
     paths = []
-    for k in tqdm(chosen, desc="pictures", unit="pic", disable=None):
+    for k in tqdm(picture_sample(len(data.episodes), count, seed), desc="pictures", unit="pic", disable=None):
         episode, run = data.episodes[k], runs[k]
         path = directory / f"{safe_name(episode.episode_id, 'episode_id')}.png"
         write_metric_trajectory_picture(path, data.maps[episode.scan], episode.reference_path, run.positions,
@@ -174,8 +170,7 @@ def write_pictures(directory: Path, data: ContinuousEvalData, runs: Sequence[Con
 
 
 def _title(cfg: ContinuousEvalConfig) -> str:
-    where = cfg.split or (Path(cfg.episodes).name if cfg.episodes else "episodes")
-    return f"Continuous evaluation (VPN-CE): agent {cfg.agent} on {where}"
+    return f"Continuous evaluation (VPN-CE): agent {cfg.agent} on {split_label(cfg.split, cfg.episodes)}"
 
 
 def _options(cfg: ContinuousEvalConfig) -> dict[str, str]:

@@ -10,7 +10,9 @@ numbers (checked on construction, ``vpnav.checks``); ``validate`` checks the ran
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from types import NoneType
 from typing import Any, Literal, TypeVar
@@ -224,3 +226,17 @@ def config_differences(a: Any, b: Any) -> list[str]:
     da, db = dataclasses.asdict(a), dataclasses.asdict(b)
     keys = [f"model.{k}" for k in da["model"] if da["model"][k] != db["model"][k]]
     return [k for k in da if k != "model" and da[k] != db[k]] + keys
+
+
+def resumed_config(saved: C, overrides: Sequence[str], iters: int | None, resumable: Sequence[str],
+                   out: str | os.PathLike) -> C:
+    """A run's saved config with `overrides` (and `iters`) applied, which may change only the `resumable` keys
+    (a VpnavError naming the others)."""
+    cfg = apply_overrides(saved, list(overrides))
+    if iters is not None:
+        cfg = replace(cfg, iters=iters)  # type: ignore[type-var]  # every training config has `iters`
+    changed = [k for k in config_differences(saved, cfg) if k not in resumable]
+    if changed:
+        raise VpnavError(f"--resume continues the run in {out} with its config; cannot change {', '.join(changed)} "
+                         f"(only {', '.join(resumable)})")
+    return cfg

@@ -43,7 +43,7 @@ from vpnav.fileio import atomic_path, remove_temporaries, write_json
 from vpnav.models.policy import IGNORE, ROUTE_READING, NavigationPolicy, build_policy, device_of
 from vpnav.models.precision import autocast_for
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
-from vpnav.train.config import TrainConfig, apply_overrides, config_differences
+from vpnav.train.config import TrainConfig, resumed_config
 from vpnav.train.rng import rng_state, seed_of, set_rng_state
 
 POOLS = ("train", "aug_in", "aug_out")
@@ -540,14 +540,7 @@ def resume_config(out: str | os.PathLike, overrides: Sequence[str] = (), iters: 
     """The config of the run in ``out`` (its last.pt) with overrides of the RESUMABLE_KEYS only."""
     path = Path(out) / "last.pt"
     saved = load_checkpoint(path)["config"]
-    cfg = apply_overrides(saved, list(overrides))
-    if iters is not None:
-        cfg = replace(cfg, iters=iters)
-    changed = [k for k in config_differences(saved, cfg) if k not in RESUMABLE_KEYS]
-    if changed:
-        raise VpnavError(f"--resume continues the run in {out} with its config; cannot change {', '.join(changed)} "
-                         f"(only {', '.join(RESUMABLE_KEYS)})")
-    return cfg
+    return resumed_config(saved, overrides, iters, RESUMABLE_KEYS, out)
 
 
 def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,

@@ -44,7 +44,7 @@ from vpnav.models.waypoints import (
     decode_heatmap,
 )
 from vpnav.train.checkpoint import WAYPOINT_FORMAT, read_tagged, save_tagged
-from vpnav.train.config import apply_overrides, check_field_names, config_differences
+from vpnav.train.config import check_field_names, config_differences, resumed_config
 from vpnav.train.loop import write_log
 from vpnav.train.rng import rng_state, seed_of, set_rng_state
 
@@ -258,14 +258,7 @@ def resume_config(out: str | os.PathLike, overrides: Sequence[str] = (), iters: 
                   ) -> WaypointTrainConfig:
     """The config of the run in ``out`` (its last.pt) with overrides of the RESUMABLE_KEYS only."""
     saved = load_waypoint_checkpoint(Path(out) / "last.pt")["config"]
-    cfg = apply_overrides(saved, list(overrides))
-    if iters is not None:
-        cfg = replace(cfg, iters=iters)
-    changed = [k for k in config_differences(saved, cfg) if k not in RESUMABLE_KEYS]
-    if changed:
-        raise VpnavError(f"--resume continues the run in {out} with its config; cannot change {', '.join(changed)} "
-                         f"(only {', '.join(RESUMABLE_KEYS)})")
-    return cfg
+    return resumed_config(saved, overrides, iters, RESUMABLE_KEYS, out)
 
 
 def _lr_factor(cfg: WaypointTrainConfig, step: int) -> float:
