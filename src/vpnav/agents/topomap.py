@@ -26,8 +26,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from vpnav.data.episodes import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
-from vpnav.env.continuous import TURN_ANGLE
-from vpnav.world.geometry import heading_of, wrap_angle
+from vpnav.env.continuous import action_towards
 
 MERGE_RADIUS = 0.5  # metres (ETPNav's)
 REACHED = 0.2  # the controller is at its target this near (metres)
@@ -202,10 +201,5 @@ class PointController:
         if not self.targets:
             self._last_action = None
             return None
-        delta = self.targets[0] - position
-        error = float(wrap_angle(heading_of(delta[0], delta[1]) - heading))
-        if abs(error) > TURN_ANGLE / 2:
-            self._last_action = TURN_RIGHT if error > 0 else TURN_LEFT
-        else:
-            self._last_action = MOVE_FORWARD
+        self._last_action = action_towards(self.targets[0] - position, heading)
         return self._last_action

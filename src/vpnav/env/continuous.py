@@ -152,6 +152,8 @@ class ContinuousEnv:
               ) -> list[ContinuousObservation]:
         rotations = list(prompt_rotations) if prompt_rotations is not None else [0] * len(episodes)
         self._agents = [self._start(e, r) for e, r in zip(episodes, rotations, strict=True)]
+        kept = {_goal_key(e) for e in episodes}  # a field is a few MB: keep only this batch's
+        self._fields = {key: f for key, f in self._fields.items() if key in kept}
         return self.observations()
 
     def _start(self, episode: ContinuousEpisode, rotation: int) -> _Agent:
@@ -226,10 +228,7 @@ class ContinuousEnv:
         delta = target - here
         if np.hypot(*delta) < GOTO_REACHED:
             return -1
-        error = float(wrap_angle(heading_of(delta[0], delta[1]) - (agent.heading - agent.frame_offset)))
-        if abs(error) > TURN_ANGLE / 2:
-            return TURN_RIGHT if error > 0 else TURN_LEFT
-        return MOVE_FORWARD
+        return action_towards(delta, agent.heading - agent.frame_offset)
 
     def _apply(self, codes: np.ndarray) -> None:
         live = [i for i, a in enumerate(self._agents) if not a.done and codes[i] >= 0]
@@ -387,7 +386,7 @@ class ContinuousEnv:
     def goal_field(self, i: int) -> DistanceField:
         """The geodesic distance field to agent i's goal (computed once per scan and goal)."""
         episode = self._agents[i].episode
-        key = (episode.scan, tuple(np.round(np.asarray(episode.goal, np.float64), 3)))
+        key = _goal_key(episode)
         if key not in self._fields:
             self._fields[key] = self.world.occupancy(episode.scan).distance_field(episode.goal)
         return self._fields[key]
@@ -411,11 +410,20 @@ class ContinuousEnv:
         if len(path) < 2:
             return STOP
         target = path[_farthest_in_sight(self.world.occupancy(agent.episode.scan), here, path)]
-        delta = target[:2] - here[:2]
-        error = float(wrap_angle(heading_of(delta[0], delta[1]) - agent.heading))
-        if abs(error) > TURN_ANGLE / 2:
-            return TURN_RIGHT if error > 0 else TURN_LEFT
-        return MOVE_FORWARD
+        return action_towards(target[:2] - here[:2], agent.heading)
+
+
+def _goal_key(episode: ContinuousEpisode) -> tuple[str, tuple[float, ...]]:
+    return episode.scan, tuple(np.round(np.asarray(episode.goal, np.float64), 3))
+
+
+def action_towards(delta: np.ndarray, heading: float) -> int:
+    """The low-level action that brings an agent at `heading` towards the displacement `delta` (x, y): a turn
+    while it faces more than half a turn away from it, else a forward step."""
+    error = float(wrap_angle(heading_of(delta[0], delta[1]) - heading))
+    if abs(error) > TURN_ANGLE / 2:
+        return TURN_RIGHT if error > 0 else TURN_LEFT
+    return MOVE_FORWARD
 
 
 def try_move(occupancy: Occupancy, xy: np.ndarray, node: np.ndarray, delta: np.ndarray
