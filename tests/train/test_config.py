@@ -56,8 +56,10 @@ TINY_MODEL = {"hidden": 32, "n_heads": 2, "image_size": 32, "prompt_layers": 1, 
 
 
 def with_kind(config: dict) -> dict:
-    """A config of main as this version writes it: the policy registry added model.kind (VPNet's)."""
-    return {**config, "model": {**config["model"], "kind": "vpnet"}}
+    """A config of main as this version writes it: the policy registry added model.kind (VPNet's), format
+    version 3 the continuous setting's fields (a run of main is a discrete one)."""
+    return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True,
+            "model": {**config["model"], "kind": "vpnet"}}
 
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
@@ -72,6 +74,7 @@ def test_choices_are_the_literal_annotations():
                for name, kind in typing.get_type_hints(cls).items() if literal_values(kind)}
     assert choices == {("TrainConfig", "schedule"): ("constant", "cosine", "phases"),
                        ("TrainConfig", "prompt_form"): ("a", "b", "c", "d", "e"),
+                       ("TrainConfig", "setting"): ("discrete", "ce"),
                        ("VPNetConfig", "prompt_stem"): ("patch", "conv"),
                        ("VPNetConfig", "grad_checkpoint"): ("none", "prompt", "all")}
     with pytest.raises(VpnavError, match=r"bad training config: schedule must be one of constant, cosine, phases, "
@@ -152,7 +155,7 @@ def _version_1_checkpoint(path, config: dict, model: VPNet | None = None) -> Non
 
 
 def test_checkpoints_of_format_version_1_load(tmp_path):
-    assert VERSION == 2
+    assert VERSION == 3
     written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
     model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
     _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
@@ -165,9 +168,9 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == with_kind(BARE_ON_MAIN)
     assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**with_kind(PAPER_ON_MAIN)["model"],
                                                                    "grad_checkpoint": "none"}
-    # This version writes version 2, whose configs are complete.
+    # This version writes version 3, whose configs are complete.
     save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
-    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 2
+    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 3
     incomplete = {k: v for k, v in TrainConfig().to_dict().items() if k != "lr"}
     save_checkpoint(tmp_path / "incomplete.pt", {"config": incomplete, "model": {}, "iteration": 0})
     with pytest.raises(VpnavError, match=r"incomplete.pt: not a vpnav training config \(missing lr\)"):
@@ -177,6 +180,16 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     save_checkpoint(tmp_path / "extra.pt", {"config": extra, "model": {}, "iteration": 0})
     with pytest.raises(VpnavError, match=r"not a vpnav training config \(unknown model.width\)"):
         load_checkpoint(tmp_path / "extra.pt")
+
+
+def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
+    saved = preset("small").to_dict()
+    for name in ("setting", "waypoints", "teleport"):  # the fields version 3 added
+        del saved[name]
+    torch.save({"format": FORMAT, "version": 2, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v2.pt")
+    cfg = load_checkpoint(tmp_path / "v2.pt")["config"]
+    assert (cfg.setting, cfg.waypoints, cfg.teleport) == ("discrete", "geometric", True)
+    assert cfg.to_dict() == preset("small").to_dict()
 
 
 def test_configs_of_the_retired_learned_query_reader(tmp_path):

@@ -373,3 +373,32 @@ def test_route_pretraining_needs_a_prompt_source():
     loss = RolloutLoss(policy, DiscreteEnv({SCAN: world.graph}, world))  # view features, no prompt source
     with pytest.raises(VpnavError, match="prompt source"):
         loss(Batch(world.episodes(2, 3), [0, 0]), 1.0, torch.Generator(), prompts_only=True)
+
+
+def test_ce_training_runs_on_the_topological_map_and_resumes_exactly(world, tmp_path, capsys):
+    # BC then BC + DAgger over the geometric waypoints' maps, teleporting; validation walks.
+    cfg = tiny_config("setting=ce", "iters=4", "ckpt_every=2", "val_every=2", "bc_only_iters=2", "val_episodes=3",
+                      "model.dropout=0.2", "model.view_feature_dim=152")
+    whole = train(cfg, world, tmp_path / "whole", progress=False)
+    assert whole.history[-1]["val_sr"] is not None and np.isfinite(whole.losses).all()
+    assert whole.history[-1]["loss_dag"] is not None  # DAgger ran (after the two BC iterations)
+    first = train(cfg, world, tmp_path / "parts", stop_after=2, progress=False)
+    second = train(cfg, world, tmp_path / "parts", resume=True, progress=False)
+    assert first.losses + second.losses == whole.losses
+    for a, b in zip(whole.model.parameters(), second.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    # The run evaluates in the continuous setting; a discrete evaluation of it is refused.
+    ckpt = tmp_path / "whole" / "best.pt"
+    assert main(["eval", "--setting", "ce", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet",
+                 "--ckpt", str(ckpt), "--out", str(tmp_path / "eval"), "--pictures", "1"]) == 0
+    metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert metrics["episodes"] == 6 and 0 <= metrics["SR"] <= 100
+    assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet", "--ckpt", str(ckpt),
+                 "--out", str(tmp_path / "eval_discrete")]) == 2
+    assert "trained in the continuous setting" in capsys.readouterr().err
+
+
+def test_ce_training_refuses_a_world_without_continuous_files(tmp_path):
+    (tmp_path / "maps").mkdir()
+    with pytest.raises(VpnavError, match="scenes is missing"):
+        train(tiny_config("setting=ce"), tmp_path, tmp_path / "run", progress=False)

@@ -58,6 +58,7 @@ CE_AGENTS = {
     "random": "vpnav.agents.baselines_ce:random_agent",
     "oracle": "vpnav.agents.baselines_ce:oracle_agent",
     "follower": "vpnav.agents.follower_ce:follower_agent",
+    "vpnet": "vpnav.agents.vpnet_agent:vpnet_ce_agent",
 }
 SETTINGS = {"discrete": AGENTS, "ce": CE_AGENTS}
 

@@ -70,6 +70,7 @@ class TopoMap:
         self.node_features: list[np.ndarray] = []  # (V, D) each
         self.edges: set[tuple[int, int]] = set()  # node pairs, smaller id first
         self.ghosts: dict[int, Ghost] = {}
+        self.replaced: dict[int, int] = {}  # node -> the ghost whose place it took
         self._next_ghost = 0
 
     @property
@@ -92,6 +93,7 @@ class TopoMap:
             self._join(came_from, node)
         replaced = self._nearest_ghost(position[:2])
         if replaced is not None:
+            self.replaced[node] = replaced
             for other in self.ghosts.pop(replaced).nodes:
                 self._join(other, node)
         for point, feature in zip(np.asarray(waypoints, np.float64).reshape(-1, 2), waypoint_features, strict=True):
@@ -116,6 +118,10 @@ class TopoMap:
         if a != b:
             self.edges.add((min(a, b), max(a, b)))
 
+    def nearest_node(self, point: np.ndarray) -> int | None:
+        """The node within the merge radius of an (x, y) point, the nearest one (None: none so near)."""
+        return self._nearest_node(point)
+
     def _nearest_node(self, point: np.ndarray) -> int | None:
         positions = np.array([p[:2] for p in self.node_positions])
         d = np.linalg.norm(positions - point, axis=1)
@@ -130,16 +136,23 @@ class TopoMap:
         best = int(np.argmin(d))
         return ids[best] if d[best] <= self.merge_radius else None
 
+    def _graph(self) -> csr_matrix:
+        """The node edges as a sparse graph of their Euclidean lengths."""
+        n = self.num_nodes
+        pairs = np.array(sorted(self.edges), dtype=np.int64).reshape(-1, 2)
+        positions = np.array(self.node_positions).reshape(-1, 3)
+        lengths = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
+        return csr_matrix((np.maximum(lengths, 1e-6), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+
+    def node_distances(self, start: int) -> np.ndarray:
+        """(n,) lengths of the shortest chains of nodes from `start` to every node (inf: not joined)."""
+        return np.asarray(dijkstra(self._graph(), directed=False, indices=start))
+
     def route(self, start: int, goal: int) -> list[int]:
         """The shortest chain of nodes from `start` to `goal` over the node edges (Euclidean edge lengths)."""
         if start == goal:
             return [start]
-        n = self.num_nodes
-        pairs = np.array(sorted(self.edges), dtype=np.int64).reshape(-1, 2)
-        positions = np.array(self.node_positions)
-        lengths = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
-        graph = csr_matrix((np.maximum(lengths, 1e-6), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-        _, previous = dijkstra(graph, directed=False, indices=goal, return_predecessors=True)
+        _, previous = dijkstra(self._graph(), directed=False, indices=goal, return_predecessors=True)
         if previous[start] < 0:
             return []
         chain = [start]

@@ -1,8 +1,11 @@
 """The VPNet agent: a trained policy (VPNet, or any vpnav.models.policy.NavigationPolicy) acting greedily.
 
 ``vpnet_agent`` is the factory the agent registry names ("vpnet"); it is handed the trained policy (the command
-line reads it from a checkpoint of ``vpnav train``). The policy keeps what it knows of each episode in its
-episode context (VPNet: the known graph, vpnav.models.vpnet_policy), the same code path as in training.
+line reads it from a checkpoint of ``vpnav train``). In the continuous setting (``vpnet_ce_agent``) the same
+agent acts on the places of a topological map (``TopologicalAgent``: the runner steps it in a
+vpnav.agents.topo_env.TopoEnv around the continuous environment, with the agent's waypoint source). The policy
+keeps what it knows of each episode in its episode context (VPNet: the known graph, vpnav.models.vpnet_policy),
+the same code path as in training.
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ import contextlib
 
 import torch
 
+from vpnav.agents.topo_env import MAX_HIGH_LEVEL_STEPS, TopoEnv, WaypointSource
+from vpnav.env.continuous import ContinuousEnv
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 from vpnav.models.policy import EpisodeContext, NavigationPolicy, device_of
@@ -61,3 +66,32 @@ def vpnet_agent(seed: int = 0, policy: NavigationPolicy | None = None) -> VPNetA
     if policy is None:
         raise VpnavError("the vpnet agent needs a checkpoint of a trained policy: pass --ckpt RUN/best.pt")
     return VPNetAgent(policy)
+
+
+class TopologicalAgent:
+    """A discrete-setting agent in the continuous setting: it acts on the places of the topological map its
+    waypoint source builds (``high_level_env`` wraps the continuous environment the runner holds)."""
+
+    def __init__(self, agent: VPNetAgent, waypoints: WaypointSource, max_steps: int = MAX_HIGH_LEVEL_STEPS):
+        self.agent = agent
+        self.waypoints = waypoints
+        self.max_steps = max_steps
+
+    def high_level_env(self, env: ContinuousEnv) -> TopoEnv:
+        """The environment it steps in: ``env`` seen through its topological map, walking every move."""
+        return TopoEnv(env, self.waypoints, max_steps=self.max_steps)
+
+    def reset(self, observations: list[Observation]) -> None:
+        self.agent.reset(observations)
+
+    def act(self, observations: list[Observation]) -> list[Action]:
+        return self.agent.act(observations)
+
+
+def vpnet_ce_agent(seed: int = 0, policy: NavigationPolicy | None = None, waypoints: WaypointSource | None = None,
+                   high_level_steps: int = MAX_HIGH_LEVEL_STEPS) -> TopologicalAgent:
+    """The continuous setting's factory: VPNet-CE (a policy of `vpnav train --setting ce`) on the topological map
+    of ``waypoints`` (the command line builds the source the checkpoint trained with, or the one it is given)."""
+    if waypoints is None:
+        raise VpnavError("the continuous vpnet agent needs a waypoint source (geometric or a waypoint checkpoint)")
+    return TopologicalAgent(vpnet_agent(seed, policy), waypoints, high_level_steps)

@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--view-size", type=positive_int, default=64, help="ce: pixels per side of the 12 views")
     parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet), or of the waypoint "
                         "predictor (waypoints)")
+    parser.add_argument("--waypoints", metavar="SOURCE", help="ce, vpnet: the waypoint source, geometric or a "
+                        "checkpoint of `vpnav train waypoints` (default: the one the checkpoint trained with)")
     parser.add_argument("--per-scene", type=positive_int, help="waypoints: samples per scene (default: as the "
                         "checkpoint validated, else 48)")
     parser.set_defaults(func=run)
@@ -61,8 +63,8 @@ def command_line(args: argparse.Namespace) -> str:
     words = ["vpnav", "eval"]
     if args.setting != "discrete":
         words += ["--setting", args.setting]
-    for name in ("data", "split", "connectivity", "episodes", "gt", "maps", "agent", "ckpt", "noise", "form", "size",
-                 "batch", "seed", "max_steps", "view_size", "pictures", "out"):
+    for name in ("data", "split", "connectivity", "episodes", "gt", "maps", "agent", "ckpt", "waypoints", "noise",
+                 "form", "size", "batch", "seed", "max_steps", "view_size", "pictures", "out"):
         value = getattr(args, name)
         if value is not None:
             words += [f"--{name.replace('_', '-')}", str(value)]
@@ -82,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
         raise VpnavError("--per-scene is an option of `vpnav eval waypoints`")
     if args.setting == "ce":
         return run_continuous(args)
+    if args.waypoints is not None:
+        raise VpnavError("--waypoints is an option of the continuous setting (--setting ce)")
     from vpnav.data.prompts import DEFAULT_SIZE
     from vpnav.eval.runner import EvalConfig, evaluate
     from vpnav.fileio import check_output_path
@@ -92,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
         from vpnav.train.checkpoint import load_for_inference
 
         policy, trained = load_for_inference(args.ckpt)
+        if trained.setting != "discrete":
+            raise VpnavError(f"{args.ckpt} was trained in the continuous setting: evaluate it with --setting ce")
         size, compass, options = trained.model.image_size, trained.compass, {"policy": policy}
     args.size = size if args.size is None else args.size
     args.compass = compass if args.compass is None else args.compass
@@ -115,19 +121,35 @@ def run_continuous(args: argparse.Namespace) -> int:
     from vpnav.fileio import check_output_path
 
     check_output_path(args.out, folder=True, what="output folder")
-    for name in ("connectivity", "maps", "ckpt"):
+    for name in ("connectivity", "maps"):
         if getattr(args, name) is not None:
             raise VpnavError(f"--{name} is not an option of the continuous setting (it reads DIR/scenes and DIR/maps)")
     if args.data is None:
         raise VpnavError("the continuous setting needs --data DIR (its scenes, occupancy grids and maps)")
-    args.size = DEFAULT_SIZE if args.size is None else args.size
-    args.compass = bool(args.compass)
+    if (args.ckpt is not None or args.waypoints is not None) and args.agent != "vpnet":
+        raise VpnavError("--ckpt and --waypoints are options of the vpnet agent")
+    size, compass, options = DEFAULT_SIZE, False, {}
+    if args.agent == "vpnet":
+        from vpnav.train.checkpoint import load_for_inference
+        from vpnav.train.loop import waypoint_source
+
+        if args.ckpt is None:
+            raise VpnavError("the vpnet agent needs a checkpoint of `vpnav train --setting ce` (--ckpt RUN/best.pt)")
+        policy, trained = load_for_inference(args.ckpt)
+        if trained.setting != "ce":
+            raise VpnavError(f"{args.ckpt} was trained in the discrete setting: evaluate it without --setting ce")
+        args.waypoints = trained.waypoints if args.waypoints is None else args.waypoints
+        size, compass = trained.model.image_size, trained.compass
+        options = {"policy": policy, "waypoints": waypoint_source(args.waypoints),
+                   "high_level_steps": trained.max_steps}
+    args.size = size if args.size is None else args.size
+    args.compass = compass if args.compass is None else args.compass
     args.max_steps = DEFAULT_MAX_STEPS if args.max_steps is None else args.max_steps
     cfg = ContinuousEvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
                                episodes=args.episodes, gt=args.gt, compass=args.compass, noise=args.noise,
                                form=args.form, size=args.size, batch=args.batch, seed=args.seed,
                                pictures=args.pictures, max_steps=args.max_steps, view_size=args.view_size,
-                               command=command_line(args))
+                               agent_options=options, command=command_line(args))
     averages = evaluate_continuous(cfg)
     print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
     print(json.dumps({key: round(value, 4) for key, value in averages.items()}))

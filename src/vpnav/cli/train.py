@@ -28,6 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                              "phases scale with it unless set with --set")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. --set lr=3e-4 --set model.hidden=192 (repeatable)")
+    parser.add_argument("--setting", choices=("discrete", "ce"), default=None,
+                        help="vpnet: discrete (default; graph moves) or ce, VPNet-CE in the continuous setting on "
+                             "ETPNav's topological map (R2R-CE episodes, DIR/scenes)")
+    parser.add_argument("--waypoints", default=None, metavar="SOURCE",
+                        help="ce: the waypoint source, geometric (default) or a checkpoint of `vpnav train waypoints`")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available (vpnet)")
     parser.add_argument("--cache", type=Path, help="waypoints: folder of the sampled panoramas and targets, "
@@ -43,16 +48,27 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_path(args.out, folder=True, what="run folder")
     if args.model == "waypoints":
+        if args.setting is not None or args.waypoints is not None:
+            raise VpnavError("--setting and --waypoints are options of `vpnav train` (VPNet), not of waypoints")
         return run_waypoints(args)
     if args.cache is not None:
         raise VpnavError("--cache is an option of `vpnav train waypoints`")
+    chosen = [f"setting={args.setting}"] if args.setting else []
+    if args.waypoints is not None:
+        if args.waypoints != "geometric" and not Path(args.waypoints).is_file():
+            raise VpnavError(f"--waypoints: no such checkpoint {args.waypoints} (or say geometric)")
+        chosen.append(f"waypoints={args.waypoints}")
     if args.resume:
-        cfg = resume_config(args.out, args.overrides, args.iters)
+        cfg = resume_config(args.out, chosen + args.overrides, args.iters)
         if args.config is not None and args.config != cfg.preset:
             raise VpnavError(f"--resume: the run in {args.out} uses config {cfg.preset}, not {args.config}")
     else:
         cfg = preset(args.config or "small")
-        cfg = apply_overrides(cfg if args.iters is None else cfg.scaled_to(args.iters), args.overrides)
+        cfg = apply_overrides(cfg if args.iters is None else cfg.scaled_to(args.iters), chosen + args.overrides)
+    if cfg.setting == "ce" and cfg.waypoints != "geometric":
+        from vpnav.train.waypoints import load_waypoint_checkpoint
+
+        load_waypoint_checkpoint(cfg.waypoints)  # a wrong file fails before any data is read
     result = train(cfg, args.data, args.out, resume=args.resume, device=args.device)
     if result.rank != 0:
         return 0

@@ -40,7 +40,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpnav.errors import VpnavError
-from vpnav.fileio import atomic_path
+from vpnav.fileio import atomic_path, read_json
 from vpnav.render.raycast import Renderer
 from vpnav.world.geometry import NUM_VIEWS
 from vpnav.world.scene import Scene
@@ -337,6 +337,14 @@ def get_encoder(name: str, weights: str | None = None, device: str = "cpu") -> E
 
 
 # --- panoramas to features --------------------------------------------------------------------------
+
+
+def world_encoder(data_dir: str | os.PathLike, device: str = "cpu") -> Encoder:
+    """The view encoder a world's features were made with (its manifest.json's encoder; pixstats without one), for
+    features computed on the fly (the continuous setting's views)."""
+    manifest = Path(data_dir) / "manifest.json"
+    settings = read_json(manifest, "world manifest").get("config", {}) if manifest.is_file() else {}
+    return get_encoder(settings.get("encoder", "pixstats"), settings.get("encoder_weights"), device)
 
 
 def _chunks(n: int, size: int) -> Iterator[slice]:

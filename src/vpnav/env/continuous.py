@@ -196,6 +196,40 @@ class ContinuousEnv:
         self._apply(codes)
         return self.observations(), self.dones(), [self.info(i) for i in range(len(self._agents))]
 
+    def move(self, actions: Sequence[int | None]) -> list[bool]:
+        """One low-level action per agent, as `step`, without rendering: the observations are made when next
+        asked for (`observations`). For controllers that walk many actions between two looks; returns the dones."""
+        if len(actions) != len(self._agents):
+            raise VpnavError(f"move got {len(actions)} actions for {len(self._agents)} agents")
+        codes = np.array([-1 if a is None else int(a) for a in actions])
+        if np.any((codes < -1) | (codes > TURN_RIGHT)):
+            raise VpnavError(f"unknown low-level action in {list(actions)}; the actions are 0..3 {ACTIONS}")
+        self._apply(codes)
+        return self.dones()
+
+    def pose(self, i: int) -> tuple[np.ndarray, float]:
+        """Agent i's position (3,) and heading in its episode frame: what its next observation carries, its
+        odometry, read without rendering."""
+        agent = self._agents[i]
+        return self._to_frame(agent, agent.positions[-1]), float(np.mod(agent.heading - agent.frame_offset, TWO_PI))
+
+    def teleport(self, i: int, frame_xy: np.ndarray, radius: float = 0.5) -> bool:
+        """Set agent i down on the walkable cell nearest the episode-frame point `frame_xy`, within `radius` and
+        reachable from where it stands (training's shortcut past the low-level actions: no action, no step, the
+        position enters the trajectory); False, and no move, when there is no such cell."""
+        agent = self._agents[i]
+        occupancy = self.world.occupancy(agent.episode.scan)
+        here = agent.positions[-1]
+        target = np.append(self.to_world(i, frame_xy)[0], here[2])
+        node = int(occupancy.snap(target[None], radius=radius, tolerance=np.inf)[0])
+        if node < 0 or occupancy.components[node] != occupancy.components[agent.node]:
+            return False
+        agent.node, agent.xy = node, occupancy.node_xy[node].copy()
+        agent.observation = None
+        agent.positions.append(occupancy.node_positions[node].copy())
+        agent.headings.append(agent.heading)
+        return True
+
     def goto(self, targets: np.ndarray, max_actions: int = 40, active: Sequence[bool] | None = None
              ) -> tuple[list[ContinuousObservation], list[bool], list[dict]]:
         """Drive each active agent towards its target (x, y in the episode frame) with low-level actions: turn

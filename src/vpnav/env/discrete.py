@@ -455,6 +455,13 @@ class DiscreteEnv:
         graph = agent.tables.graph
         return graph.ids[graph.shortest_path(agent.current, agent.goal)[1]]
 
+    def reference_next(self, i: int) -> str | None:
+        """The next viewpoint of agent i's reference path after the moves it made (behaviour cloning's action,
+        for a rollout that follows the path); None at its end (stop)."""
+        agent = self._agents[i]
+        path = agent.episode.path
+        return path[agent.steps + 1] if agent.steps + 1 < len(path) else None
+
     def pseudo_label(self, i: int) -> str | None:
         """DAgger's pseudo label: the seen viewpoint n minimising d(current, n) + d(n, goal); None at the goal.
 

@@ -12,12 +12,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from vpnav.agents.base import ContinuousAgent, agent_factory, make_continuous_agent
+from vpnav.agents.vpnet_agent import TopologicalAgent
 from vpnav.data.episodes import STOP, ContinuousEpisode, GroundTruth, load_continuous_episodes, load_ground_truth
+from vpnav.data.features import world_encoder
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import (
     DEFAULT_FORM,
@@ -106,17 +109,20 @@ def load_continuous_eval_data(cfg: ContinuousEvalConfig) -> ContinuousEvalData:
     return ContinuousEvalData(SceneWorld(data), episodes, ground_truth, maps, prompts)
 
 
-def run_continuous_agent(env: ContinuousEnv, agent: ContinuousAgent, episodes: Sequence[ContinuousEpisode],
-                         batch: int = 16, desc: str = "episodes") -> list[ContinuousPrediction]:
-    """Run `agent` over `episodes`, `batch` at a time, to the end of each; one prediction per episode."""
+def run_continuous_agent(env: ContinuousEnv, agent: ContinuousAgent | TopologicalAgent,
+                         episodes: Sequence[ContinuousEpisode], batch: int = 16,
+                         desc: str = "episodes") -> list[ContinuousPrediction]:
+    """Run `agent` over `episodes`, `batch` at a time, to the end of each; one prediction per episode. A
+    topological agent steps in its high-level environment around `env`, which records the low-level run."""
     runs: list[ContinuousPrediction] = []
+    stepped: Any = agent.high_level_env(env) if isinstance(agent, TopologicalAgent) else env
     with tqdm(total=len(episodes), desc=desc, unit="ep", disable=None) as bar:
         for start in range(0, len(episodes), batch):
             chunk = episodes[start:start + batch]
-            observations = env.reset(chunk)
+            observations = stepped.reset(chunk)
             agent.reset(observations)
             while not all(obs.done for obs in observations):
-                observations, _, _ = env.step(agent.act(observations))
+                observations, _, _ = stepped.step(agent.act(observations))
             runs.extend(prediction_of(env, i) for i in range(len(chunk)))
             bar.update(len(chunk))
     return runs
@@ -140,6 +146,8 @@ def evaluate_continuous(cfg: ContinuousEvalConfig) -> dict[str, float]:
                                   teacher=env.teacher_action, **prompt_scale(data.maps, data.episodes),
                                   **cfg.agent_options)
     env.observe = getattr(agent, "observes", True)  # the baselines look at nothing: no panoramas to render
+    if isinstance(agent, TopologicalAgent):  # VPNet-CE reads the views' features, made as the world's were
+        env.encoder = world_encoder(cfg.data)
     runs = run_continuous_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}")
     predictions = ContinuousPredictions(runs, {}, [run.episode_id for run in runs])
     scores = score_ce_predictions(data.episodes, data.ground_truth, predictions, occupancy_geodesics(cfg.data))

@@ -184,11 +184,15 @@ class GraphMemory:
         return len(self.ids)
 
     def _add(self, viewpoint: str, position: np.ndarray) -> int:
+        """The row of ``viewpoint``, added when new; a known one takes its latest position (a place of the
+        continuous setting's topological map moves as its sightings are averaged; a graph viewpoint never does)."""
         row = self.rows.get(viewpoint)
         if row is None:
             row = self.rows[viewpoint] = len(self.ids)
             self.ids.append(viewpoint)
             self.xyz = np.vstack([self.xyz, position[None]])
+        else:
+            self.xyz[row] = position
         return row
 
     def observe(self, obs: Observation) -> np.ndarray:

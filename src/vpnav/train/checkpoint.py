@@ -7,7 +7,8 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 2 stores every field of the config. 1 could leave fields out, which then took the defaults
+Format versions: 3 adds the continuous setting's fields (``setting``, ``waypoints``, ``teleport``). 2 stores
+every field of the config of its time. 1 could leave fields out, which then took the defaults
 of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset then), and may hold
 ``model.route_layers`` of the retired learned-query route reader.
 """
@@ -31,7 +32,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 2
+VERSION = 3
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -64,7 +65,16 @@ def _config_from_version_1(config: dict[str, Any]) -> dict[str, Any]:
     return {**V1_DEFAULTS, **config, "model": model}
 
 
-CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1}
+def _config_from_version_2(config: dict[str, Any]) -> dict[str, Any]:
+    """A version-2 config as version 3: the continuous setting's fields (setting, waypoints, teleport) came in
+    version 3; every older run is a discrete one."""
+    if not isinstance(config, dict):
+        return config
+    return {"setting": "discrete", "waypoints": "geometric", "teleport": True, **config}
+
+
+CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
+                                                                           2: _config_from_version_2}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 

@@ -23,6 +23,7 @@ from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNetConfig
 
 Schedule = Literal["constant", "cosine", "phases"]
+Setting = Literal["discrete", "ce"]
 C = TypeVar("C")  # a training config: a dataclass whose field ``model`` is its model's config dataclass
 
 
@@ -73,6 +74,12 @@ class TrainConfig:
     threads: int = 2  # torch CPU threads per process (0 = torch default)
     amp: bool = False  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.models.precision.bf16_is_fast)
     prompt_weights: str | None = None  # local Hugging Face ViT folder the prompt encoder starts from (paper: ViT-B/16)
+    setting: Setting = "discrete"  # discrete (graph moves) or ce: the continuous setting through the topological
+    # map (vpnav.agents.topo_env), R2R-CE episodes
+    waypoints: str = "geometric"  # ce: the waypoint source, "geometric" (free-space peaks of the depth panorama)
+    # or a checkpoint of `vpnav train waypoints`
+    teleport: bool = True  # ce: training rollouts set the agent down at the chosen place (ETPNav's option);
+    # validation always walks with the low-level actions
 
     def __post_init__(self) -> None:
         check_field_kinds(self, "training config")

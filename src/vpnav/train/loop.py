@@ -30,15 +30,27 @@ import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from vpnav.agents.vpnet_agent import VPNetAgent
-from vpnav.data.episodes import Episode, load_episodes, validate_episodes
-from vpnav.data.features import FeatureStore
+from vpnav.agents.topo_env import TopoEnv, WaypointSource
+from vpnav.agents.vpnet_agent import TopologicalAgent, VPNetAgent
+from vpnav.data.episodes import (
+    ContinuousEpisode,
+    Episode,
+    GroundTruth,
+    load_continuous_episodes,
+    load_episodes,
+    load_ground_truth,
+    validate_episodes,
+)
+from vpnav.data.features import Encoder, FeatureStore, world_encoder
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import ROTATIONS, DrawnPrompts
+from vpnav.env.continuous import ContinuousEnv, SceneWorld
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
+from vpnav.eval.metrics_ce import ContinuousPredictions, occupancy_geodesics, score_ce_predictions
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
+from vpnav.eval.runner_ce import run_continuous_agent
 from vpnav.fileio import atomic_path, remove_temporaries, write_json
 from vpnav.models.policy import IGNORE, ROUTE_READING, NavigationPolicy, build_policy, device_of
 from vpnav.models.precision import autocast_for
@@ -63,16 +75,23 @@ LOG_COLUMNS = ("iteration", *STATS, "lr", "val_sr", "val_spl", "val_ne", "val_ro
 
 @dataclass
 class TrainData:
-    """What training reads from a dataset folder (VPN-Synth layout)."""
+    """What training reads from a dataset folder (VPN-Synth layout): the discrete setting's graphs and features,
+    or the continuous setting's scenes and image encoder; the maps and episode pools of both."""
 
     graphs: Any  # GraphStore
     features: FeatureStore | None
     maps: MapStore
-    pools: dict[str, list[Episode]]  # "train", "aug_in", "aug_out"
-    val: list[Episode]  # the val_unseen episodes validation scores
+    pools: dict[str, list[Any]]  # "train", "aug_in", "aug_out": Episodes, or ContinuousEpisodes (ce)
+    val: list[Any]  # the val_unseen episodes validation scores
+    root: Path = Path(".")
+    world: SceneWorld | None = None  # ce: the scenes, their renderers and occupancy grids
+    encoder: Encoder | None = None  # ce: the view encoder of the world's features (its manifest's)
+    ground_truth: dict[str, GroundTruth] = field(default_factory=dict)  # ce: val_unseen's, for its metrics
 
     @property
     def feature_dim(self) -> int:
+        if self.encoder is not None:
+            return int(self.encoder.dim)
         return 0 if self.features is None else self.features.dim
 
 
@@ -81,36 +100,83 @@ def _usable(episodes: list[Episode]) -> list[Episode]:
     return [e for e in episodes if len(e.path) >= 2 and len(set(e.path)) == len(e.path)]
 
 
-def load_train_data(data_dir: str | os.PathLike, cfg: TrainConfig) -> TrainData:
-    """Graphs, features, maps and episode pools of a dataset folder; a VpnavError naming what is missing."""
-    from vpnav.world.graph import GraphStore
-
-    root = Path(data_dir)
+def _check_dataset(root: Path, needed: Sequence[str]) -> None:
     if not root.is_dir():
         raise VpnavError(f"data folder not found: {root}")
-    for needed in ("connectivity", "maps", "R2R_train.json", "R2R_val_unseen.json"):
-        if not (root / needed).exists():
-            raise VpnavError(f"{root} is not a VPN dataset folder: {needed} is missing")
-    graphs = GraphStore(root / "connectivity")
-    pools: dict[str, list[Episode]] = {}
+    for name in needed:
+        if not (root / name).exists():
+            raise VpnavError(f"{root} is not a VPN dataset folder: {name} is missing")
+
+
+def _read_pools(cfg: TrainConfig, path_of: Callable[[str], Path], read: Callable[[Path], list]) -> dict[str, list]:
+    """The episode pools the config's ratios ask for (empty when a ratio is 0)."""
+    pools: dict[str, list] = {}
     ratios = {"train": 1.0, "aug_in": cfg.aug_in_ratio, "aug_out": cfg.aug_out_ratio}
     for name in POOLS:
         if ratios[name] <= 0:
             pools[name] = []
             continue
-        path = root / f"R2R_{name}.json"
+        path = path_of(name)
         if not path.is_file():
             raise VpnavError(f"{name}_ratio is {ratios[name]} but {path} is missing")
-        pools[name] = _usable(load_episodes(path))
+        pools[name] = read(path)
         if not pools[name]:
             raise VpnavError(f"{path} holds no usable episode")
+    return pools
+
+
+def load_train_data(data_dir: str | os.PathLike, cfg: TrainConfig) -> TrainData:
+    """Graphs, features, maps and episode pools of a dataset folder (scenes and R2R-CE episodes in the
+    continuous setting); a VpnavError naming what is missing."""
+    from vpnav.world.graph import GraphStore
+
+    root = Path(data_dir)
+    if cfg.setting == "ce":
+        return _load_continuous_train_data(root, cfg)
+    _check_dataset(root, ("connectivity", "maps", "R2R_train.json", "R2R_val_unseen.json"))
+    graphs = GraphStore(root / "connectivity")
+    pools = _read_pools(cfg, lambda name: root / f"R2R_{name}.json", lambda path: _usable(load_episodes(path)))
     val = load_episodes(root / "R2R_val_unseen.json")
     for name, episodes in [*pools.items(), ("val_unseen", val)]:
         problems = validate_episodes(episodes, graphs)
         if problems:
             raise VpnavError(f"invalid {name} episodes in {root}: {'; '.join(problems[:3])}")
     features = FeatureStore(root / FEATURES_FILE) if (root / FEATURES_FILE).is_file() else None
-    return TrainData(graphs, features, MapStore(root / "maps"), pools, val)
+    return TrainData(graphs, features, MapStore(root / "maps"), pools, val, root)
+
+
+def _load_continuous_train_data(root: Path, cfg: TrainConfig) -> TrainData:
+    """The continuous setting's data: scenes, maps, R2R-CE pools, val_unseen with its ground truth, and the
+    world's view encoder (manifest.json's, so that the features are those the world was built with)."""
+    _check_dataset(root, ("scenes", "maps", "R2R-CE_train.json.gz", "R2R-CE_val_unseen.json.gz",
+                          "val_unseen_gt.json.gz"))
+    pools = _read_pools(cfg, lambda name: root / f"R2R-CE_{name}.json.gz", load_continuous_episodes)
+    val = load_continuous_episodes(root / "R2R-CE_val_unseen.json.gz")
+    return TrainData(None, None, MapStore(root / "maps"), pools, val, root, SceneWorld(root), world_encoder(root),
+                     load_ground_truth(root / "val_unseen_gt.json.gz"))
+
+
+def waypoint_source(spec: str) -> WaypointSource:
+    """The waypoint source a config names: "geometric", or the predictor of a `vpnav train waypoints` checkpoint."""
+    from vpnav.models.waypoints import GeometricWaypoints
+    from vpnav.train.waypoints import load_waypoint_predictor
+
+    if spec == "geometric":
+        return GeometricWaypoints()
+    return load_waypoint_predictor(spec)
+
+
+def make_env(data: TrainData, cfg: TrainConfig, validation: bool = False,
+             waypoints: WaypointSource | None = None) -> DiscreteEnv | TopoEnv:
+    """The environment of training rollouts (or, with ``validation``, of validation: no teleport, unrotated)."""
+    prompts = DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size)
+    if cfg.setting == "discrete":
+        return DiscreteEnv(data.graphs, data.features, prompts, max_steps=cfg.max_steps, compass=cfg.compass,
+                           seed=cfg.seed)
+    assert data.world is not None, "the continuous setting's data has its world"
+    env = ContinuousEnv(data.world, prompts, encoder=data.encoder, compass=cfg.compass)
+    return TopoEnv(env, waypoints or waypoint_source(cfg.waypoints), max_steps=cfg.max_steps,
+                   teleport=cfg.teleport and not validation)
 
 
 class EpisodeSampler:
@@ -168,8 +234,14 @@ def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: 
     rotations = rng.choice(ROTATIONS, size=len(episodes)) if rotate else np.zeros(len(episodes), int)
     if cfg.random_heading:
         headings = rng.uniform(0.0, 2.0 * np.pi, size=len(episodes))
-        episodes = [replace(e, heading=float(h)) for e, h in zip(episodes, headings, strict=True)]
+        episodes = [_with_heading(e, float(h)) for e, h in zip(episodes, headings, strict=True)]
     return Batch(episodes, [int(r) for r in rotations])
+
+
+def _with_heading(episode: Episode | ContinuousEpisode, heading: float) -> Episode | ContinuousEpisode:
+    if isinstance(episode, ContinuousEpisode):
+        return replace(episode, start_heading=heading)
+    return replace(episode, heading=heading)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -184,7 +256,7 @@ class RolloutLoss(nn.Module):
     iteration, however many steps the rollouts take.
     """
 
-    def __init__(self, policy: NavigationPolicy, env: DiscreteEnv, branch_loss_weight: float = 0.0,
+    def __init__(self, policy: NavigationPolicy, env: DiscreteEnv | TopoEnv, branch_loss_weight: float = 0.0,
                  route_loss_weight: float = 0.0, route_jitter: float = 0.0):
         super().__init__()
         self.policy = policy
@@ -230,7 +302,7 @@ class RolloutLoss(nn.Module):
         active = list(range(B * copies))
         while active:
             scores = self.policy.step(context, observations, active)
-            labels = [self._label(i, observations[i].step, teacher[i]) for i in active]
+            labels = [self._label(i, teacher[i]) for i in active]
             indices = [context.logit_index(i, label) for i, label in zip(active, labels, strict=True)]
             targets = torch.tensor([IGNORE if k is None else k for k in indices], device=device)
             known = targets != IGNORE
@@ -270,12 +342,10 @@ class RolloutLoss(nn.Module):
         """loss_<task> of every auxiliary task the config weighs (absent when not computed)."""
         return {f"loss_{task}": auxiliary.get(task, absent).detach() for task in self.auxiliary_weights}
 
-    def _label(self, i: int, step: int, teacher: bool) -> str | None:
-        """The supervised action of slot i at its step: the next reference viewpoint (BC) or the pseudo label."""
-        if not teacher:
-            return self.env.pseudo_label(i)
-        path = self.env.episode(i).path
-        return path[step + 1] if step + 1 < len(path) else None
+    def _label(self, i: int, teacher: bool) -> str | None:
+        """The supervised action of slot i now: the environment's reference action (BC: the next viewpoint of the
+        path; in the continuous setting its teacher's place) or its pseudo label (DAgger)."""
+        return self.env.reference_next(i) if teacher else self.env.pseudo_label(i)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -291,19 +361,26 @@ def validation_episodes(episodes: list[Episode], count: int, seed: int) -> list[
     return [episodes[k] for k in chosen]
 
 
-def validate(policy: NavigationPolicy, data: TrainData, episodes: list[Episode], cfg: TrainConfig,
-             device: torch.device, batch: int = 32) -> dict[str, float]:
-    """The greedy policy on ``episodes`` (their own headings, unrotated prompts): the averaged R2R metrics."""
-    prompts = DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size)
-    env = DiscreteEnv(data.graphs, data.features, prompts, max_steps=cfg.max_steps, compass=cfg.compass,
-                      seed=cfg.seed)
+def validate(policy: NavigationPolicy, data: TrainData, episodes: list, cfg: TrainConfig,
+             device: torch.device, batch: int = 32, waypoints: WaypointSource | None = None) -> dict[str, float]:
+    """The greedy policy on ``episodes`` (their own headings, unrotated prompts): the averaged R2R metrics, or
+    VLN-CE's in the continuous setting (walking with the low-level actions)."""
+    env = make_env(data, cfg, validation=True, waypoints=waypoints)
     was_training = policy.training
     agent = VPNetAgent(policy)
     try:
         with autocast_for(device, cfg.amp):
-            predictions = run_agent(env, agent, episodes, batch, desc="validation")
+            if isinstance(env, TopoEnv):
+                runs = run_continuous_agent(env.env, TopologicalAgent(agent, env.waypoints, cfg.max_steps),
+                                            episodes, batch, desc="validation")
+            else:
+                predictions = run_agent(env, agent, episodes, batch, desc="validation")
     finally:
         policy.train(was_training)
+    if isinstance(env, TopoEnv):
+        predictions_ce = ContinuousPredictions(runs, {}, [run.episode_id for run in runs])
+        geodesics = occupancy_geodesics(data.root)
+        return score_ce_predictions(episodes, data.ground_truth, predictions_ce, geodesics).averages
     return score(episodes, predictions, data.graphs).averages
 
 
@@ -578,8 +655,7 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
         torch.manual_seed(seed_of(cfg.seed, ddp.rank))  # dropout draws from torch's generator
         random.seed(seed_of(cfg.seed, ddp.rank, 1))
 
-    env = DiscreteEnv(data.graphs, data.features, DrawnPrompts(data.maps, cfg.prompt_form, cfg.model.image_size),
-                      max_steps=cfg.max_steps, compass=cfg.compass, seed=cfg.seed)
+    env = make_env(data, cfg)
     loss: nn.Module = RolloutLoss(policy, env, cfg.branch_loss_weight, cfg.route_loss_weight, cfg.route_jitter)
     if ddp.world > 1:
         # Iterations that leave parameters without a gradient: route pretraining (no navigation layers), and

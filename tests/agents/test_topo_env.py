@@ -1,0 +1,95 @@
+"""The high-level environment of the continuous setting: places keep their keys, moves walk (or teleport) to
+them, the pseudo label heads for the goal, and the observations are the discrete setting's, read-only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.env.box_scenes import l_corridor
+from vpnav.agents.topo_env import TopoEnv
+from vpnav.data.episodes import STOP, ContinuousEpisode
+from vpnav.env.continuous import ContinuousEnv, SceneWorld
+from vpnav.env.discrete import Action
+from vpnav.env.occupancy import load_occupancy
+from vpnav.errors import VpnavError
+from vpnav.world.meshio import save_scene
+
+
+class AheadAndBehind:
+    """A scripted waypoint source: one waypoint 2 m ahead and one 2 m behind, whatever it sees."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def predict_waypoints(self, rgb: np.ndarray | None, depth: np.ndarray) -> list[np.ndarray]:
+        self.calls += 1
+        return [np.array([[0.0, 2.0], [np.pi, 2.0]]) for _ in depth]
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory):
+    root = tmp_path_factory.mktemp("corridor")
+    scene = l_corridor()
+    save_scene(scene, root / "scenes")
+    load_occupancy(root, scene.scan)
+    return SceneWorld(root)
+
+
+def episode(goal=(5.5, 0.5)) -> ContinuousEpisode:
+    start = np.array([0.5, 0.5, 0.0])  # the corridor along +x, facing it
+    goal_a = np.array([*goal, 0.0])
+    return ContinuousEpisode(0, 0, "corridor", np.stack([start, goal_a]), goal_a, start_position=start,
+                             start_heading=np.pi / 2)
+
+
+def topo_env(corridor, **options) -> TopoEnv:
+    return TopoEnv(ContinuousEnv(corridor, view_size=16), AheadAndBehind(), **options)
+
+
+def test_a_move_walks_to_the_ghost_which_becomes_a_node_with_its_key(corridor):
+    env = topo_env(corridor)
+    obs = env.reset([episode()])[0]
+    assert obs.viewpoint == "n0" and obs.candidate_ids == ("g0", "g1") and obs.step == 0 and not obs.done
+    assert np.allclose(obs.candidate_positions[:, :2], [[0.0, 2.0], [0.0, -2.0]])  # the episode frame: +y ahead
+    assert list(obs.candidate_views) == [0, 6] and np.allclose(obs.candidate_headings, [0.0, np.pi])
+    obs = env.step([Action.move("g0")])[0][0]
+    assert obs.viewpoint == "g0" and obs.step == 1  # the ghost's place is a node now, under the same key
+    assert np.linalg.norm(env.env.world_position(0)[:2] - [2.5, 0.5]) < 0.25
+    assert len(env.env.actions(0)) >= 8  # walked there: at least 2 m of 0.25 m steps
+    assert obs.candidate_ids == ("n0", "g2")  # back to the start along the edge; a new ghost ahead
+    assert not obs.candidate_positions.flags.writeable and not obs.view_features.flags.writeable
+
+
+def test_training_teleports_to_the_chosen_place(corridor):
+    env = topo_env(corridor, teleport=True)
+    env.reset([episode()])
+    obs = env.step([Action.move("g0")])[0][0]
+    assert obs.viewpoint == "g0" and env.env.actions(0) == []
+    assert np.linalg.norm(env.env.world_position(0)[:2] - [2.5, 0.5]) < 0.06
+    # A ghost off the walkable area (behind the start, outside the scene) cannot be set down on: it walks.
+    assert not env.env.teleport(0, np.array([0.0, -4.0]))
+
+
+def test_the_pseudo_label_heads_for_the_goal_and_stops_near_it(corridor):
+    env = topo_env(corridor, teleport=True)
+    env.reset([episode()])
+    assert env.pseudo_label(0) == "g0"  # ahead, towards the goal; behind is off the walkable area
+    env.step([Action.move("g0")])
+    assert env.pseudo_label(0) == "g2"
+    env.step([Action.move("g2")])
+    assert env.distance_to_goal(0) == pytest.approx(1.0, abs=0.1)
+    assert env.pseudo_label(0) is None  # within a metre of the goal: stop
+    assert env.reference_next(0) is None
+
+
+def test_stop_and_the_step_limit_end_the_episode(corridor):
+    env = topo_env(corridor, max_steps=2)
+    env.reset([episode(), episode()])
+    observations, dones, _ = env.step([Action.stop(), Action.move("g0")])
+    assert dones == [True, False] and observations[0].done and env.env.actions(0) == [STOP]
+    observations, dones, _ = env.step([None, Action.move("g2")])
+    assert dones == [True, True] and env.env.actions(1)[-1] == STOP  # the second move was its last
+    with pytest.raises(VpnavError, match="not a place of its map"):
+        env.reset([episode()])
+        env.step([Action.move("g9")])
