@@ -1,15 +1,17 @@
 """ETPNav's high-level environment: the continuous simulator seen through a topological map, so that a policy of
 the discrete setting (VPNet, its trainer and agent) navigates the continuous one unchanged.
 
-Each high-level step, a waypoint source (the learned predictor, the geometric baseline, or the truth by name)
-reads the agent's depth panorama, and the map (vpnav.agents.topomap.TopoMap) gains a node where the agent stands
-and ghosts for the places it sees. The observation is the discrete setting's (vpnav.env.discrete.Observation) at
-the current node: its panorama's views with their features, and as candidates the places joined to it (nodes
-along its edges, ghosts seen from it), named by keys that stay when a ghost becomes a node ("g<ghost>"; the
-start and nodes that took no ghost's place are "n<node>"). Acting on a place travels the known graph to the node
-nearest it and walks there with the PointController's low-level actions, rendering nothing on the way; with
-``teleport`` (ETPNav's training shortcut) the agent is set down there instead. Stop is VLN-CE's STOP. After
-``max_steps`` high-level steps the agent stops.
+Each high-level step, a waypoint source (the learned predictor or the geometric baseline) reads the agent's depth
+panorama, and the map (vpnav.agents.topomap.TopoMap) gains a node where the agent stands and ghosts for the
+places it sees. (A source with ``true_waypoints``, vpnav.eval.waypoints.TrueWaypoints, reads the grid at the
+agent's true pose instead: the truth, for the evaluation that splits the loss between predictor and policy.)
+The observation is the discrete setting's (vpnav.env.discrete.Observation) at the current node: its panorama's
+views with their features, and as candidates the places joined to it (nodes along its edges, ghosts seen from
+it), named by keys that stay when a ghost becomes a node ("g<ghost>"; the start and nodes that took no ghost's
+place are "n<node>"). Acting on a place travels the known graph to the node nearest it and walks there with the
+PointController's low-level actions, rendering nothing on the way; with ``teleport`` (ETPNav's training
+shortcut) the agent is set down there instead. Stop is VLN-CE's STOP. After ``max_steps`` high-level steps the
+agent stops.
 
 The truth stays in the continuous environment: ``pseudo_label``, ``reference_next`` and ``distance_to_goal``
 (the trainer's teachers, success) read its geodesic distance field; the observations carry none of it.
@@ -178,9 +180,13 @@ class TopoEnv:
         gains a node where it stands, with its panorama's waypoints."""
         if not agents:
             return
-        depth = np.stack([observations[i].depth for i in agents])
-        rgb = np.stack([observations[i].rgb for i in agents])
-        predicted = self.waypoints.predict_waypoints(rgb, depth)
+        truth = getattr(self.waypoints, "true_waypoints", None)  # the truth's waypoints (evaluation), by name
+        if truth is not None:
+            predicted = truth(self.env, agents)
+        else:
+            depth = np.stack([observations[i].depth for i in agents])
+            rgb = np.stack([observations[i].rgb for i in agents])
+            predicted = self.waypoints.predict_waypoints(rgb, depth)
         for i, waypoints, origin in zip(agents, predicted, came_from, strict=True):
             obs, episode = observations[i], self._episodes[i]
             known = episode.topomap.nearest_node(obs.position[:2]) if episode.topomap.num_nodes else None

@@ -1,9 +1,12 @@
 """`vpnav bench ce`: the continuous simulator on one core: low-level agent-steps per second without
 observations (batch 64), 12-view RGB-D panoramas per second, geodesic queries per second from a cached field,
-and what building a scene's occupancy grid and one distance field costs.
+what building a scene's occupancy grid and one distance field costs, and VPNet-CE's high-level steps per second.
 
 The scenes are a VPN-Synth folder's (--data: scenes/ and occupancy/), else one generated house. Random
 low-level actions (VLN-CE's random shares, without STOP) move the agents; a finished agent restarts at once.
+A high-level step is everything one VPNet-CE decision costs (vpnav.agents.topo_env): the panorama, its
+features, the waypoint source, the map, the network's step and the low-level walk to the chosen place; the
+policy is `small` with fresh weights (or --ckpt's), 16 agents together, blank prompts, the compass on.
 """
 
 from __future__ import annotations
@@ -11,17 +14,23 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from vpnav.agents.topo_env import TopoEnv
+from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.bench.cores import one_core
 from vpnav.cli.args import existing_dir, positive_int
 from vpnav.data.episodes import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, ContinuousEpisode
+from vpnav.data.features import PixStatsEncoder
+from vpnav.data.prompts import PromptImage
 from vpnav.env.continuous import ContinuousEnv, SceneWorld
 from vpnav.env.occupancy import build_occupancy, load_occupancy
 from vpnav.errors import VpnavError
+from vpnav.models.policy import NavigationPolicy
 from vpnav.world.house import generate_house
 from vpnav.world.meshio import load_scene, save_scene
 
@@ -36,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=positive_int, default=100_000, help="agent-steps to time (default 100000)")
     parser.add_argument("--panoramas", type=positive_int, default=256, help="panoramas to render (default 256)")
     parser.add_argument("--view-size", type=positive_int, default=64)
+    parser.add_argument("--high-level-steps", type=positive_int, default=200,
+                        help="VPNet-CE high-level steps to time (default 200)")
+    parser.add_argument("--ckpt", type=Path, help="a VPNet-CE checkpoint to time (default: `small`, fresh weights)")
+    parser.add_argument("--waypoints", default="geometric", help="waypoint source: geometric (default) or a "
+                        "checkpoint of `vpnav train waypoints`")
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -97,6 +111,52 @@ def measure_geodesics(world: SceneWorld, scan: str, rng: np.random.Generator) ->
     return field_seconds, len(points) / (time.perf_counter() - start)
 
 
+class BlankPrompts:
+    """One blank prompt image per episode: the policy's work does not depend on what the prompt shows."""
+
+    def __init__(self, size: int):
+        self.size = size
+
+    def get(self, episode: ContinuousEpisode, rotation: int = 0) -> list[PromptImage]:
+        return [PromptImage(np.zeros((self.size, self.size, 3), np.uint8), 0)]
+
+
+def measure_high_level(world: SceneWorld, scans: list[str], count: int, view_size: int, policy: NavigationPolicy,
+                       waypoints: str, rng: np.random.Generator) -> float:
+    """VPNet-CE's high-level steps per second (module docstring), 16 agents at a time."""
+    from vpnav.train.loop import waypoint_source
+
+    env = ContinuousEnv(world, BlankPrompts(policy.cfg.image_size), encoder=PixStatsEncoder(), compass=True,
+                        view_size=view_size)
+    topo = TopoEnv(env, waypoint_source(waypoints))
+    agent = VPNetAgent(policy)
+    done = 0
+    start = time.perf_counter()
+    with tqdm(total=count, desc="high-level steps", unit="step", disable=None) as bar:
+        while done < count:
+            observations = topo.reset(_start_episodes(world, scans, 16, rng))
+            agent.reset(observations)
+            while not all(obs.done for obs in observations) and done < count:
+                acting = sum(not obs.done for obs in observations)
+                observations, _, _ = topo.step(agent.act(observations))
+                done += acting
+                bar.update(acting)
+    return done / (time.perf_counter() - start)
+
+
+def _policy(ckpt: Path | None) -> NavigationPolicy:
+    from vpnav.models.vpnet_policy import VPNetPolicy
+    from vpnav.train.checkpoint import load_for_inference
+    from vpnav.train.config import preset
+
+    if ckpt is None:
+        return VPNetPolicy(replace(preset("small").model, view_feature_dim=PixStatsEncoder.dim))
+    policy, trained = load_for_inference(ckpt)
+    if trained.setting != "ce":
+        raise VpnavError(f"{ckpt} was trained in the discrete setting, not the continuous one")
+    return policy
+
+
 def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     with one_core() as cores, tempfile.TemporaryDirectory(prefix="vpnav-bench-ce-") as tmp:
@@ -118,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
         steps = measure_steps(world, scans, args.batch, args.steps, rng)
         panoramas = measure_panoramas(world, scans, args.panoramas, args.view_size, rng)
         field_seconds, queries = measure_geodesics(world, scans[0], rng)
+        high_level = measure_high_level(world, scans, args.high_level_steps, args.view_size, _policy(args.ckpt),
+                                        args.waypoints, rng)
     print(f"scenes: {len(scans)} of {data if args.data else 'one generated house'}; {cores}")
     print(f"occupancy grid of {scans[0]}: {len(grid):,} walkable cells in {build_seconds:.2f} s; "
           f"one distance field in {field_seconds * 1000:.0f} ms")
@@ -126,4 +188,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"| agent-steps/s, batch {args.batch}, no observations | {steps:,.0f} | 5,000 |")
     print(f"| panoramas/s (12 views, {args.view_size} x {args.view_size}, RGB + depth) | {panoramas:,.1f} | 100 |")
     print(f"| geodesic queries/s from a cached field | {queries:,.0f} | 100,000 |")
+    policy = args.ckpt or "small, fresh weights"
+    print(f"| VPNet-CE high-level steps/s ({policy}; {args.waypoints} waypoints; 16 agents) | {high_level:,.1f} | 20 |")
     return 0

@@ -55,8 +55,8 @@ def run(args: argparse.Namespace) -> int:
         raise VpnavError("--cache is an option of `vpnav train waypoints`")
     chosen = [f"setting={args.setting}"] if args.setting else []
     if args.waypoints is not None:
-        if args.waypoints != "geometric" and not Path(args.waypoints).is_file():
-            raise VpnavError(f"--waypoints: no such checkpoint {args.waypoints} (or say geometric)")
+        if args.waypoints not in ("geometric", "truth") and not Path(args.waypoints).is_file():
+            raise VpnavError(f"--waypoints: no such checkpoint {args.waypoints} (or say geometric or truth)")
         chosen.append(f"waypoints={args.waypoints}")
     if args.resume:
         cfg = resume_config(args.out, chosen + args.overrides, args.iters)
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         cfg = preset(args.config or "small")
         cfg = apply_overrides(cfg if args.iters is None else cfg.scaled_to(args.iters), chosen + args.overrides)
-    if cfg.setting == "ce" and cfg.waypoints != "geometric":
+    if cfg.setting == "ce" and cfg.waypoints not in ("geometric", "truth"):
         from vpnav.train.waypoints import load_waypoint_checkpoint
 
         load_waypoint_checkpoint(cfg.waypoints)  # a wrong file fails before any data is read

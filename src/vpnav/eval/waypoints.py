@@ -30,11 +30,11 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
 
+from vpnav.agents.topo_env import WaypointSource
 from vpnav.env.continuous import ContinuousEnv, SceneWorld, try_move
 from vpnav.env.occupancy import Occupancy
 from vpnav.errors import VpnavError
@@ -311,10 +311,23 @@ def score_waypoints(predictions: Sequence[np.ndarray], samples: WaypointSamples)
             "targets": targets / max(len(predictions), 1)}
 
 
-class WaypointSource(Protocol):
-    """A waypoint predictor as the topological map uses it (models.waypoints: the network, the baseline)."""
+class TrueWaypoints:
+    """The truth in place of a waypoint predictor, for the topological map (vpnav.agents.topo_env): at the agent's
+    true pose, the targets a predictor learns away from the graph's viewpoints (the open peaks of the free
+    distance marched on the occupancy grid). What perfect waypoints leave of the policy's loss; "truth" names it."""
 
-    def predict_waypoints(self, rgb: np.ndarray | None, depth: np.ndarray) -> list[np.ndarray]: ...
+    def predict_waypoints(self, rgb: np.ndarray | None, depth: np.ndarray) -> list[np.ndarray]:
+        raise VpnavError("the true waypoints come from the environment's grid, not from the views")
+
+    def true_waypoints(self, env: ContinuousEnv, agents: Sequence[int]) -> list[np.ndarray]:
+        """(K, 2) waypoints (angle relative to the heading, distance) of each of ``agents`` where it stands."""
+        out = []
+        for i in agents:
+            occupancy = env.world.occupancy(env.episode(i).scan)
+            position, heading = env.world_position(i), env.world_heading(i)
+            free = grid_free_distance(occupancy, position[None], np.array([heading]))[0]
+            out.append(choose_targets(np.zeros((0, 2)), free))
+        return out
 
 
 def evaluate_predictor(predictor: WaypointSource, data_dir: str | os.PathLike, samples: WaypointSamples,

@@ -157,12 +157,16 @@ def _load_continuous_train_data(root: Path, cfg: TrainConfig) -> TrainData:
 
 
 def waypoint_source(spec: str) -> WaypointSource:
-    """The waypoint source a config names: "geometric", or the predictor of a `vpnav train waypoints` checkpoint."""
+    """The waypoint source a config names: "geometric", "truth" (the grid's navigable points at the true pose, for
+    evaluation), or the predictor of a `vpnav train waypoints` checkpoint."""
+    from vpnav.eval.waypoints import TrueWaypoints
     from vpnav.models.waypoints import GeometricWaypoints
     from vpnav.train.waypoints import load_waypoint_predictor
 
     if spec == "geometric":
         return GeometricWaypoints()
+    if spec == "truth":
+        return TrueWaypoints()
     return load_waypoint_predictor(spec)
 
 
