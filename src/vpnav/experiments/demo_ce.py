@@ -1,0 +1,135 @@
+"""The continuous demo (VPN-CE): VPN-Synth from a world folder to DIR/report_ce.md, every stage a vpnav command.
+
+Stages: the world (the discrete demo's, which gains the continuous files, or a new one), the waypoint predictor
+(a short run of `vpnav train waypoints`, scored beside the geometric baseline), VPNet-CE `small` trained on the
+topological maps of the better-scoring of the two, and val_unseen evaluations of the random walker, the oracle,
+VPNet-CE with its waypoints and VPNet-CE with the true ones (what the policy loses without the predictor's
+errors). Finished stages are skipped when the demo runs again on the same folder.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from vpnav.errors import VpnavError
+from vpnav.eval.metrics import average_metrics
+from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS
+from vpnav.experiments.demo import Command, Stages
+from vpnav.fileio import atomic_path, read_json
+
+SPLIT = "val_unseen"
+
+
+@dataclass(frozen=True)
+class ContinuousDemoConfig:
+    """The continuous demo's options: the world's size and seed (as the discrete demo's), the waypoint
+    predictor's iterations, and VPNet-CE's recipe (iterations, route pretraining, behaviour cloning only)."""
+
+    train_scenes: int = 60
+    val_unseen_scenes: int = 10
+    waypoint_iters: int = 300
+    iters: int = 700
+    route_pretrain_iters: int = 400
+    bc_only_iters: int = 600
+    seed: int = 0
+    train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
+    waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
+    # (None: the predictor's config's)
+
+
+def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
+                        ) -> tuple[Path, dict[str, dict]]:
+    """Run every stage into `out` (skipping the finished ones); the report's path and every row's averages."""
+    world, ce = out / "world", out / "ce"
+    stages = Stages(command)
+    start = time.perf_counter()
+    manifest = world / "manifest.json"
+    built = (manifest.exists() and read_json(manifest, "manifest").get("complete", False)
+             and (world / f"R2R-CE_{SPLIT}.json.gz").exists())
+    stages.run("build the world (continuous files)", ["synth", "build", "--out", str(world), "--seed", str(cfg.seed),
+                                                      "--train-scenes", str(cfg.train_scenes),
+                                                      "--val-unseen-scenes", str(cfg.val_unseen_scenes)],
+               done=built)
+
+    waypoint_run, waypoint_eval = ce / "waypoints", ce / "eval" / "waypoints"
+    samples = [] if cfg.waypoint_samples is None else [str(cfg.waypoint_samples)]
+    per_scene = [f"{key}={n}" for n in samples for key in ("train_per_scene", "val_per_scene")]
+    stages.run("train the waypoint predictor", ["train", "waypoints", "--data", str(world), "--out",
+                                                str(waypoint_run), "--iters", str(cfg.waypoint_iters),
+                                                "--cache", str(ce / "waypoint_samples"),
+                                                *(word for item in per_scene for word in ("--set", item))],
+               done=(waypoint_run / "best.pt").exists())
+    stages.run("score the waypoint predictors", ["eval", "waypoints", "--data", str(world), "--ckpt",
+                                                 str(waypoint_run / "best.pt"), "--out", str(waypoint_eval),
+                                                 *(word for n in samples for word in ("--per-scene", n))],
+               done=(waypoint_eval / "waypoints.json").exists())
+    scored = read_json(waypoint_eval / "waypoints.json", "waypoint scores")["rows"]
+    learned = next(name for name in scored if name.startswith("learned"))
+    geometric = next(name for name in scored if name.startswith("geometric"))
+    source = str(waypoint_run / "best.pt") if _f1(scored[learned]) >= _f1(scored[geometric]) else "geometric"
+
+    run_dir = ce / "vpnet"
+    stages.run("train VPNet-CE small", ["train", "--setting", "ce", "--data", str(world), "--out", str(run_dir),
+                                        "--waypoints", source, "--iters", str(cfg.iters),
+                                        "--set", f"route_pretrain_iters={cfg.route_pretrain_iters}",
+                                        "--set", f"bc_only_iters={cfg.bc_only_iters}",
+                                        *(word for item in cfg.train_overrides for word in ("--set", item))],
+               done=(run_dir / "best.pt").exists())
+    compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
+    rows: dict[str, dict] = {}
+    runs = [("random", "-", []), ("oracle", "-", []),
+            ("vpnet", "predicted" if source != "geometric" else "geometric", ["--ckpt", str(run_dir / "best.pt")]),
+            ("vpnet", "truth", ["--ckpt", str(run_dir / "best.pt"), "--waypoints", "truth"])]
+    for name, waypoints, extra in runs:
+        label = name if waypoints == "-" else f"{name}_{waypoints}"
+        target = ce / "eval" / label
+        stages.run(f"evaluate {label} on {SPLIT}", ["eval", "--setting", "ce", "--data", str(world), "--split",
+                                                    SPLIT, "--agent", name, "--out", str(target), *extra,
+                                                    "--compass" if compass else "--no-compass"])
+        rows[label] = average_metrics(read_json(target / "metrics_per_episode.json", "per-episode metrics"),
+                                      CE_METRICS + (COLLISIONS,))
+    report = write_continuous_report(out, stages, rows, scored, run_dir, time.perf_counter() - start)
+    return report, rows
+
+
+def _f1(row: dict) -> float:
+    precision, recall = row["precision"], row["recall"]
+    return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+def write_continuous_report(out: Path, stages: Stages, rows: dict[str, dict], waypoints: dict[str, dict],
+                            run_dir: Path, seconds: float) -> Path:
+    """DIR/report_ce.md: the waypoint and navigation tables, the learning curves, trajectories and commands."""
+    if not rows:
+        raise VpnavError("the continuous demo has no evaluation to report")
+    keys = CE_METRICS + (COLLISIONS,)
+    lines = ["# vpnav continuous demo report (VPN-CE)", "",
+             f"VPN-CE on VPN-Synth in {seconds / 60:.1f} minutes (stages skipped when already done).", "",
+             "## Waypoints", "", "| predictor | precision | recall | graph coverage | waypoints per position |",
+             "|---|---:|---:|---:|---:|"]
+    for name, row in waypoints.items():
+        lines.append(f"| {name} | {row['precision']:.1f} | {row['recall']:.1f} | {row['coverage']:.1f} | "
+                     f"{row['waypoints']:.2f} |")
+    lines += ["", f"## Navigation, {SPLIT}", "", "| agent | " + " | ".join(keys) + " | episodes |",
+              "|---|" + "---:|" * (len(keys) + 1)]
+    for label, avg in rows.items():
+        lines.append(f"| {label} | " + " | ".join(f"{avg[k]:.2f}" for k in keys) + f" | {int(avg['episodes'])} |")
+    lines += ["", "SR, OSR, SPL, nDTW, SDTW in percent, TL and NE in metres (NE geodesic on the occupancy grid), "
+              "success within 3 m; collisions per episode. vpnet_truth: the same policy on the true waypoints.", ""]
+    if (run_dir / "curves.png").exists():
+        shutil.copyfile(run_dir / "curves.png", out / "curves_ce.png")
+        lines += ["## VPNet-CE learning curves", "", "![curves](curves_ce.png)", ""]
+    lines += ["## Trajectories", "", f"Reference and metric paths on the floor maps, {SPLIT}:", ""]
+    for label in rows:
+        for picture in sorted((out / "ce" / "eval" / label / "trajectories").glob("*.png"))[:2]:
+            lines.append(f"![{label} {picture.stem}]({picture.relative_to(out).as_posix()})")
+    lines += ["", "## Commands", "", "| stage | seconds | command |", "|---|---|---|"]
+    for name, command, took in stages.log:
+        lines.append(f"| {name} | {took:.0f} | `{command}` |")
+    path = out / "report_ce.md"
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,26 @@
+"""The continuous demo runs every stage on a tiny world and reports the waypoint and navigation tables."""
+
+from __future__ import annotations
+
+from vpnav.cli import main
+from vpnav.experiments.demo_ce import ContinuousDemoConfig, run_continuous_demo
+from vpnav.experiments.synth import SynthConfig, build_synth
+
+WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
+             episodes_per_scene={"train": 3, "val_seen": 1, "val_unseen": 4, "aug_in": 2})
+TINY = ("model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prompt_layers=1", "model.pano_layers=1",
+        "model.graph_layers=1", "model.local_layers=1", "batch_size=2", "val_episodes=2", "route_pretrain_batch=4")
+
+
+def test_the_continuous_demo_writes_its_report(tmp_path):
+    build_synth(tmp_path / "world", SynthConfig(**WORLD), workers=1)  # the discrete demo's world, reused
+    cfg = ContinuousDemoConfig(waypoint_iters=2, iters=3, route_pretrain_iters=1, bc_only_iters=2,
+                               train_overrides=TINY + ("aug_in_ratio=0",), waypoint_samples=8)
+    report, rows = run_continuous_demo(tmp_path, cfg, command=main)
+    text = report.read_text()
+    assert set(rows) == {"random", "oracle", "vpnet_geometric", "vpnet_truth"} or \
+        set(rows) == {"random", "oracle", "vpnet_predicted", "vpnet_truth"}
+    assert rows["oracle"]["SR"] == 100.0 and all(row["episodes"] == 4 for row in rows.values())
+    assert "## Waypoints" in text and "geometric baseline" in text and "vpnet_truth" in text
+    assert "vpnav train --setting ce" in text and (tmp_path / "curves_ce.png").exists()
+    assert "| build the world (continuous files) | 0 |" in text  # the world was there: reused
