@@ -378,3 +378,16 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients():
     assert grads_plain.keys() == grads_ckpt.keys() and len(grads_plain) > 10
     for name, grad in grads_plain.items():
         assert torch.allclose(grad, grads_ckpt[name], atol=1e-6), name
+
+
+def test_without_the_local_branch_the_global_scores_act_alone():
+    # VPNet-CE (paper): no local encoder, no fusion; the global branch's scores are the policy's.
+    full, alone = tiny(seed=4), tiny(seed=4, local_branch=False)
+    assert not any(name.startswith(("local_encoder.", "local_head.", "fuse_head.", "stop_view"))
+                   for name, _ in alone.named_parameters())
+    assert alone.num_parameters() < full.num_parameters()
+    images, floor_mask, step, _ = batch(alone)
+    out = run(alone, images, floor_mask, step)
+    assert torch.equal(out.fused_logits, out.global_logits) and torch.all(out.sigma == 1)
+    assert torch.isneginf(out.view_logits).all()
+    assert torch.isfinite(out.fused_logits[:, 0]).all()  # stop stays choosable

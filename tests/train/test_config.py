@@ -59,7 +59,7 @@ def with_kind(config: dict) -> dict:
     """A config of main as this version writes it: the policy registry added model.kind (VPNet's), format
     version 3 the continuous setting's fields (a run of main is a discrete one)."""
     return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True,
-            "model": {**config["model"], "kind": "vpnet"}}
+            "model": {**config["model"], "kind": "vpnet", "local_branch": True}}
 
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
@@ -186,6 +186,7 @@ def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
     saved = preset("small").to_dict()
     for name in ("setting", "waypoints", "teleport"):  # the fields version 3 added
         del saved[name]
+    del saved["model"]["local_branch"]
     torch.save({"format": FORMAT, "version": 2, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v2.pt")
     cfg = load_checkpoint(tmp_path / "v2.pt")["config"]
     assert (cfg.setting, cfg.waypoints, cfg.teleport) == ("discrete", "geometric", True)

@@ -378,7 +378,7 @@ def test_route_pretraining_needs_a_prompt_source():
 def test_ce_training_runs_on_the_topological_map_and_resumes_exactly(world, tmp_path, capsys):
     # BC then BC + DAgger over the geometric waypoints' maps, teleporting; validation walks.
     cfg = tiny_config("setting=ce", "iters=4", "ckpt_every=2", "val_every=2", "bc_only_iters=2", "val_episodes=3",
-                      "model.dropout=0.2", "model.view_feature_dim=152")
+                      "model.dropout=0.2", "model.view_feature_dim=152", "model.local_branch=false")
     whole = train(cfg, world, tmp_path / "whole", progress=False)
     assert whole.history[-1]["val_sr"] is not None and np.isfinite(whole.losses).all()
     assert whole.history[-1]["loss_dag"] is not None  # DAgger ran (after the two BC iterations)

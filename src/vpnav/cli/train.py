@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="override a config field, e.g. --set lr=3e-4 --set model.hidden=192 (repeatable)")
     parser.add_argument("--setting", choices=("discrete", "ce"), default=None,
                         help="vpnet: discrete (default; graph moves) or ce, VPNet-CE in the continuous setting on "
-                             "ETPNav's topological map (R2R-CE episodes, DIR/scenes)")
+                             "ETPNav's topological map (R2R-CE episodes, DIR/scenes; no local branch unless "
+                             "--set model.local_branch=true)")
     parser.add_argument("--waypoints", default=None, metavar="SOURCE",
                         help="ce: the waypoint source, geometric (default) or a checkpoint of `vpnav train waypoints`")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
@@ -54,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
     if args.cache is not None:
         raise VpnavError("--cache is an option of `vpnav train waypoints`")
     chosen = [f"setting={args.setting}"] if args.setting else []
+    if args.setting == "ce" and not args.resume:
+        chosen.append("model.local_branch=false")  # VPNet-CE: the global branch alone, as the paper's
     if args.waypoints is not None:
         if args.waypoints not in ("geometric", "truth") and not Path(args.waypoints).is_file():
             raise VpnavError(f"--waypoints: no such checkpoint {args.waypoints} (or say geometric or truth)")

@@ -61,6 +61,7 @@ class VPNetConfig:
     pano_layers: int = 2  # panoramic view encoder
     graph_layers: int = 4  # graph-aware cross-modal encoder
     local_layers: int = 4  # local cross-modal encoder
+    local_branch: bool = True  # the local branch and the dynamic fusion (Eq. 11-12); VPNet-CE has none (paper)
     view_feature_dim: int = 768  # per-view visual feature size (0: no visual features, geometry only)
     max_floors: int | None = None  # keep only the last k floor images (the paper's code keeps 2); None = all
     max_floor_positions: int = 8  # size of the order embedding table b_k
@@ -291,12 +292,17 @@ class VPNet(nn.Module):
         self.graph_encoder = CrossModalEncoder(H, cfg.graph_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
                                                checkpointed)
         self.global_head = ScoreHead(H)
-        # Local branch and dynamic fusion (Eq. 11-12).
-        self.stop_view = nn.Parameter(torch.zeros(H))
-        self.local_encoder = CrossModalEncoder(H, cfg.local_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
-                                               checkpointed)
-        self.local_head = ScoreHead(H)
-        self.fuse_head = ScoreHead(H, in_dim=2 * H)
+        # Local branch and dynamic fusion (Eq. 11-12), unless the global branch acts alone (VPNet-CE).
+        self.stop_view: nn.Parameter | None = None
+        self.local_encoder: CrossModalEncoder | None = None
+        self.local_head: ScoreHead | None = None
+        self.fuse_head: ScoreHead | None = None
+        if cfg.local_branch:
+            self.stop_view = nn.Parameter(torch.zeros(H))
+            self.local_encoder = CrossModalEncoder(H, cfg.local_layers, cfg.n_heads, cfg.mlp_ratio, cfg.dropout,
+                                                   checkpointed)
+            self.local_head = ScoreHead(H)
+            self.fuse_head = ScoreHead(H, in_dim=2 * H)
         pos_scale = torch.tensor([1.0] * ANGLE_DIM + [1.0 / cfg.distance_scale] * (POS_DIM - ANGLE_DIM))
         self.register_buffer("pos_scale", pos_scale, persistent=False)
         self.init_weights(seed)
@@ -345,8 +351,8 @@ class VPNet(nn.Module):
         if route is not None:
             tokens = torch.cat([tokens, route.tokens.to(tokens.dtype)], dim=1)  # (B, K*T + R, H)
             mask = F.pad(mask, (0, self.cfg.route_tokens), value=True)
-        return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens),
-                            self.local_encoder.project_prompt(tokens), route, taught)
+        local_kv = () if self.local_encoder is None else self.local_encoder.project_prompt(tokens)
+        return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens), local_kv, route, taught)
 
     def read_route(self, images: Tensor, floor_mask: Tensor, route_queries: RouteQueries) -> RouteReading:
         """Only the route reader, teacher-forced at ``route_queries`` (route pretraining): no decoding, no
@@ -429,6 +435,14 @@ class VPNet(nn.Module):
         nodes = self.graph_encoder(x, prompt.graph_kv, prompt_mask, graph_bias)  # (B, N, H)
         global_scores = self.global_head(nodes)  # (B, N)
 
+        blocked = (~step.node_mask | step.visited_mask) & ~is_stop[None, :]  # (B, N): stop is always allowed
+        global_logits = global_scores.masked_fill(blocked, -math.inf)
+        if self.local_encoder is None or self.local_head is None or self.fuse_head is None or self.stop_view is None:
+            # the global branch alone
+            no_views = global_scores.new_full((B, 1 + step.view_embeds.shape[1]), -math.inf)
+            return VPNetOutput(global_logits=global_logits, local_logits=global_logits, fused_logits=global_logits,
+                               sigma=global_scores.new_ones(B, 1), view_logits=no_views, node_embeds=nodes)
+
         # Local branch: the current node's views (stop token first) against the prompt.
         views = torch.cat([self.stop_view.to(step.view_embeds.dtype).expand(B, 1, H), step.view_embeds], 1)
         views = views + route_now
@@ -441,10 +455,8 @@ class VPNet(nn.Module):
         # Dynamic fusion (Eq. 12) from the global and local stop tokens.
         sigma = torch.sigmoid(self.fuse_head(torch.cat([nodes[:, 0], views[:, 0]], dim=-1)))[:, None]  # (B, 1)
         fused_scores = sigma * global_scores + (1.0 - sigma) * local_scores
-
-        blocked = (~step.node_mask | step.visited_mask) & ~is_stop[None, :]  # (B, N): stop is always allowed
         return VPNetOutput(
-            global_logits=global_scores.masked_fill(blocked, -math.inf),
+            global_logits=global_logits,
             local_logits=local_scores.masked_fill(blocked, -math.inf),
             fused_logits=fused_scores.masked_fill(blocked, -math.inf),
             sigma=sigma,

@@ -7,7 +7,8 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 3 adds the continuous setting's fields (``setting``, ``waypoints``, ``teleport``). 2 stores
+Format versions: 3 adds the continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
+``model.local_branch``). 2 stores
 every field of the config of its time. 1 could leave fields out, which then took the defaults
 of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset then), and may hold
 ``model.route_layers`` of the retired learned-query route reader.
@@ -66,11 +67,12 @@ def _config_from_version_1(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _config_from_version_2(config: dict[str, Any]) -> dict[str, Any]:
-    """A version-2 config as version 3: the continuous setting's fields (setting, waypoints, teleport) came in
-    version 3; every older run is a discrete one."""
-    if not isinstance(config, dict):
+    """A version-2 config as version 3: the continuous setting's fields (setting, waypoints, teleport and
+    model.local_branch) came in version 3; every older run is a discrete one, with VPNet's local branch."""
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
         return config
-    return {"setting": "discrete", "waypoints": "geometric", "teleport": True, **config}
+    return {"setting": "discrete", "waypoints": "geometric", "teleport": True, **config,
+            "model": {"local_branch": True, **config["model"]}}
 
 
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,

@@ -187,7 +187,7 @@ class EpisodeSampler:
     """Batches from the episode pools: each element's pool drawn by the ratios, then the pool's next episode in
     an order that is a fresh permutation every epoch. The state is how many episodes each pool has handed out."""
 
-    def __init__(self, pools: dict[str, list[Episode]], ratios: dict[str, float], seed: int):
+    def __init__(self, pools: dict[str, list[Any]], ratios: dict[str, float], seed: int):
         self.names = [name for name in POOLS if ratios.get(name, 0) > 0 and pools.get(name)]
         weights = np.array([ratios[name] for name in self.names])
         self.probs = weights / weights.sum()
@@ -195,7 +195,7 @@ class EpisodeSampler:
         self.taken = {name: 0 for name in self.names}
         self._orders: dict[tuple[str, int], np.ndarray] = {}
 
-    def _next(self, name: str) -> Episode:
+    def _next(self, name: str) -> Any:
         pool = self.pools[name]
         epoch, position = divmod(self.taken[name], len(pool))
         key = (name, epoch)
@@ -205,7 +205,7 @@ class EpisodeSampler:
         self.taken[name] += 1
         return pool[self._orders[key][position]]
 
-    def draw(self, size: int, rng: np.random.Generator) -> list[Episode]:
+    def draw(self, size: int, rng: np.random.Generator) -> list[Any]:
         choice = rng.choice(len(self.names), size=size, p=self.probs)
         return [self._next(self.names[k]) for k in choice]
 
@@ -220,7 +220,7 @@ class EpisodeSampler:
 class Batch:
     """One iteration's episodes with their view-level augmentation (headings set on the episodes)."""
 
-    episodes: list[Episode]
+    episodes: list[Any]  # Episodes, or ContinuousEpisodes in the continuous setting
     rotations: list[int]
 
     def shard(self, rank: int, world: int) -> Batch:
