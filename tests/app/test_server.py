@@ -49,10 +49,12 @@ def test_the_page_and_its_files_are_served(client):
         assert response.status_code == 404 and "error" in response.json()
 
 
-def test_info_lists_the_discrete_setting_only_and_the_agents(client):
+def test_info_lists_the_settings_and_each_one_s_agents(client):
     info = client.get("/api/info").json()
-    assert info["settings"] == ["discrete"] and "continuous" in info["pending"]
-    assert info["agents"] == ["follower"] and info["prompt_size"] == 224 and info["collect"] is False
+    assert info["settings"] == info["known"] == ["discrete", "continuous"] and info["pending"] == {}
+    assert info["agents"] == {"discrete": ["follower"], "continuous": ["follower"]}
+    assert info["prompt_size"] == {"discrete": 224, "continuous": 224} and info["collect"] is False
+    assert info["limits"]["actions"] == 500 and info["limits"]["steps"] == 30
 
 
 def test_scans_floors_and_floor_maps_come_from_the_dataset(client, world):
@@ -63,6 +65,7 @@ def test_scans_floors_and_floor_maps_come_from_the_dataset(client, world):
         scan = entry["scan"]
         info = client.get(f"/api/scans/{scan}").json()
         assert [f["floor"] for f in info["floors"]] == entry["floors"] and info["views"] is True
+        assert info["settings"] == ["discrete", "continuous"]
         for floor in info["floors"]:
             response = client.get(f"/api/scans/{scan}/floors/{floor['floor']}/map.png")
             assert response.headers["content-type"] == "image/png"
@@ -145,7 +148,7 @@ class PromptRecorder:
 def test_the_agent_gets_exactly_the_prompt_pixels_the_page_shows_and_nothing_of_the_route(
         service, client, episode, route_taps, monkeypatch):
     recorder = PromptRecorder()
-    monkeypatch.setattr(service, "make_agent", lambda name, scan, steps: (recorder, True))
+    monkeypatch.setattr(service, "make_agent", lambda *request: (recorder, True))
     shown = client.post("/api/prompt", json={"scan": episode.scan, "taps": route_taps}).json()["prompts"]
     stream = events(client, {"scan": episode.scan, "taps": route_taps})
     assert stream[-1]["reason"] == "stop" and stream[-1]["steps"] == 0
@@ -191,7 +194,7 @@ class BlockedAgent(PromptRecorder):
 
 def test_a_slow_navigation_does_not_block_map_and_prompt_requests(service, world, episode, route_taps, monkeypatch):
     agent = BlockedAgent()
-    monkeypatch.setattr(service, "make_agent", lambda name, scan, steps: (agent, True))
+    monkeypatch.setattr(service, "make_agent", lambda *request: (agent, True))
     body = {"scan": episode.scan, "taps": route_taps}
     with background_server(create_app(service)) as url:
         results = {}
@@ -213,7 +216,8 @@ def test_a_slow_navigation_does_not_block_map_and_prompt_requests(service, world
 def test_vpnet_runs_with_the_checkpoint_loaded_at_start(world, ckpt, episode, route_taps):
     client = TestClient(create_app(TapService(world, ckpt=ckpt)))
     info = client.get("/api/info").json()
-    assert info["agents"] == ["follower", "vpnet"] and info["prompt_size"] == 32
+    assert info["agents"] == {"discrete": ["follower", "vpnet"], "continuous": ["follower"]}
+    assert info["prompt_size"] == {"discrete": 32, "continuous": 224}  # the checkpoint's size is VPNet's own
     route = client.post("/api/prompt", json={"scan": episode.scan, "taps": route_taps}).json()
     assert decode(route["prompts"][0]["image"]).shape == (32, 32, 3)  # drawn at the size VPNet reads
     stream = events(client, {"scan": episode.scan, "taps": route_taps, "agent": "vpnet", "max_steps": 5})
@@ -245,7 +249,8 @@ def test_a_checkpoint_that_does_not_fit_the_dataset_is_refused_at_start(world, t
     ({"scan": "SCAN", "taps": [{"floor": 0, "u": 1}]}, 422, "taps.0.v: Field required"),
     ({"scan": "SCAN", "taps": [{"floor": -1, "u": 1, "v": 1}]}, 422, "taps.0.floor"),
     ({"scan": "SCAN", "taps": [], "path": ["a", "b"]}, 422, "path: Extra inputs are not permitted"),
-    ({"scan": "SCAN", "taps": [], "setting": "continuous"}, 400, "setting 'continuous' is not offered"),
+    ({"scan": "SCAN", "taps": [], "setting": "flying"}, 400, "unknown setting 'flying': the page knows the discrete "
+                                                             "and continuous settings"),
     ({"scan": "SCAN", "taps": [{"floor": 0, "u": 1, "v": 1}] * 65}, 400, "at most 64 taps, got 65"),
     ({"scan": "x" * 500, "taps": []}, 422, "scan: String should have at most 200 characters"),
     ({"taps": []}, 422, "scan: Field required"),

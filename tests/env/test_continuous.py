@@ -175,3 +175,11 @@ def test_an_unknown_scene_is_one_clear_error(world):
     env = ContinuousEnv(world, observe=False)
     with pytest.raises(VpnavError, match="no mesh"):
         env.reset([episode("nowhere", (1.0, 1.0, 0.0), 0.0, (1.0, 3.0, 0.0))])
+
+
+def test_views_alone_load_no_occupancy_grid(tmp_path):
+    save_scene(wall_room(), tmp_path / "scenes")
+    world = SceneWorld(tmp_path)
+    assert world.renderer("wallroom") is world.renderer("wallroom")
+    assert not (tmp_path / "occupancy").exists()  # the page's discrete views must not build a grid
+    assert len(world.occupancy("wallroom")) > 0 and (tmp_path / "occupancy" / "wallroom.npz").is_file()

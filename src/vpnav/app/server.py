@@ -5,13 +5,17 @@ Endpoints (JSON unless said otherwise; every error is a 4xx or 5xx JSON object {
 | method, path | what |
 |---|---|
 | GET `/` | the page (static/index.html; static/app.js and static/style.css under `/static/`) |
-| GET `/api/info` | settings offered, agents, prompt size, limits |
+| GET `/api/info` | settings offered (and why one is not), agents and prompt size per setting, limits |
 | GET `/api/scans` | the scans and their floors |
-| GET `/api/scans/{scan}` | each floor's map size and the viewpoints taps snap to |
+| GET `/api/scans/{scan}` | the settings it offers, each floor's map size and the viewpoints discrete taps snap to |
 | GET `/api/scans/{scan}/floors/{floor}/map.png` | the floor map (PNG) |
-| POST `/api/prompt` | {scan, taps: [{floor, u, v}]} -> the snapped viewpoints and the prompt images (PNG data URLs) |
-| POST `/api/navigate` | {scan, taps, agent, max_steps} -> the navigation's events, one JSON object a line (NDJSON) |
-| POST `/api/export` | {scan, taps} -> the route saved as an episode of the collect folder |
+| POST `/api/prompt` | {scan, setting, taps: [{floor, u, v}]} -> the snapped taps, the prompt images (PNG data URLs) |
+| POST `/api/navigate` | {scan, setting, taps, agent, max_steps} -> the navigation's events, a JSON object a line |
+| POST `/api/export` | {scan, setting, taps} -> the route saved as an episode of the collect folder |
+
+`setting` is "discrete" (the default: taps snap to viewpoints) or "continuous" (taps stay free points on the
+walkable area; see vpnav.app.service). `max_steps` bounds the moves (discrete, default 15) or the low-level
+actions (continuous, default `Limits.actions`).
 
 Handlers are plain functions, so FastAPI runs them in its thread pool, and a navigation's events come from a
 generator that the response reads in that pool too: a slow agent never blocks the event loop, so map and prompt
@@ -34,6 +38,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import cv2
+import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
@@ -42,7 +47,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from vpnav.app.service import SETTINGS, NotFoundError, Route, TapService
+from vpnav.app.continuous import ContinuousRoute
+from vpnav.app.service import DISCRETE, SETTINGS, AnyRoute, NotFoundError, TapService
 from vpnav.data.prompts import PromptImage
 from vpnav.errors import LONG_VALUE, VpnavError, shorten
 
@@ -65,12 +71,12 @@ class RouteRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     scan: Annotated[str, Field(min_length=1, max_length=MAX_ID_LENGTH)]
     taps: list[Tap]
-    setting: Annotated[str, Field(max_length=MAX_ID_LENGTH)] = SETTINGS[0]
+    setting: Annotated[str, Field(max_length=MAX_ID_LENGTH)] = DISCRETE
 
 
 class NavigateRequest(RouteRequest):
     agent: Annotated[str, Field(max_length=MAX_ID_LENGTH)] = "follower"
-    max_steps: Annotated[int, Field(ge=1)] = 15
+    max_steps: Annotated[int | None, Field(ge=1)] = None
 
 
 def error(status: int, message: str) -> JSONResponse:
@@ -123,11 +129,20 @@ def png_data_url(prompt: PromptImage) -> str:
     return "data:image/png;base64," + base64.b64encode(png.tobytes()).decode()
 
 
-def route_json(service: TapService, route: Route) -> dict:
-    """A route as the page draws it: snapped viewpoints with their map positions, the prompt images."""
-    snapped = [{"viewpoint": vp, "floor": p[0], "u": p[1], "v": p[2]}
-               for vp in route.snapped if (p := service.pixel(route.scan, vp)) is not None]
-    return {"scan": route.scan, "snapped": snapped, "path": list(route.path),
+def route_json(service: TapService, route: AnyRoute) -> dict:
+    """A route as the page draws it: the waypoints the taps snapped to with their map positions (viewpoints, or
+    points on the walkable area with the tap each comes from and how far it moved onto it), the prompt images."""
+    if isinstance(route, ContinuousRoute):
+        snapped = [{"floor": f, "u": round(u, 2), "v": round(v, 2), "position": np.round(point, 3).tolist(), "tap": tap,
+                    "moved": round(moved, 3)}
+                   for (f, (u, v)), point, tap, moved in zip(route.waypoints, route.points, route.sources, route.moved,
+                                                             strict=True)]
+        path: list = []
+    else:
+        snapped = [{"viewpoint": vp, "floor": p[0], "u": p[1], "v": p[2]}
+                   for vp in route.snapped if (p := service.pixel(route.scan, vp)) is not None]
+        path = list(route.path)
+    return {"scan": route.scan, "setting": route.setting, "snapped": snapped, "path": path,
             "prompts": [{"floor": p.floor, "image": png_data_url(p)} for p in route.prompts],
             "complete": route.complete}
 
@@ -142,11 +157,8 @@ def service_of(request: Request) -> TapService:
 Service = Annotated[TapService, Depends(service_of)]
 
 
-def route_of(service: TapService, request: RouteRequest) -> Route:
-    if request.setting not in SETTINGS:
-        raise VpnavError(f"setting {shorten(request.setting)!r} is not offered: this server offers the "
-                         f"{' and '.join(SETTINGS)} setting (the continuous one comes with its simulator)")
-    return service.route(request.scan, [(t.floor, (t.u, t.v)) for t in request.taps])
+def route_of(service: TapService, request: RouteRequest) -> AnyRoute:
+    return service.route(request.scan, [(t.floor, (t.u, t.v)) for t in request.taps], request.setting)
 
 
 @router.get("/", include_in_schema=False)
@@ -157,10 +169,12 @@ def index() -> FileResponse:
 @router.get("/api/info")
 def info(service: Service) -> dict:
     limits = service.limits
-    return {"settings": list(SETTINGS), "setting": SETTINGS[0],
-            "pending": {"continuous": "the continuous setting comes with the continuous simulator"},
-            "agents": service.agents(), "prompt_size": service.prompt_size, "collect": service.collection is not None,
-            "limits": {"taps": limits.taps, "steps": limits.steps, "seconds": limits.seconds}}
+    return {"settings": list(service.settings), "known": list(SETTINGS), "setting": DISCRETE,
+            "pending": service.pending, "agents": {s: service.agents(s) for s in service.settings},
+            "prompt_size": {s: service.prompt_sizes[s] for s in service.settings},
+            "collect": service.collection is not None,
+            "limits": {"taps": limits.taps, "steps": limits.steps, "actions": limits.actions,
+                       "seconds": limits.seconds}}
 
 
 @router.get("/api/scans")

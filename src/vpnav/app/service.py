@@ -1,17 +1,19 @@
 """What the tap-to-navigate page serves, without the web layer: a dataset folder's scans and floor maps, routes
-made of taps (snapped to viewpoints; their prompt drawn by the project's tapped-prompt function,
-vpnav.data.prompts.route_prompt_from_taps), the agents that follow a route's prompt, and navigations step by
-step.
-
-The setting is discrete (MP3D-schema navigation graphs): taps snap to viewpoints and the agent moves between
-them. The continuous setting (free taps, continuous motion) joins once its simulator exists: `SETTINGS` lists
-what is offered, and a route keeps its raw taps beside what they snapped to, so a continuous route is the same
-request with another setting.
+made of taps (their prompt drawn by the project's tapped-prompt function, vpnav.data.prompts.route_prompt_from_taps),
+the agents that follow a route's prompt, and navigations step by step, in two settings:
+- discrete (MP3D-schema navigation graphs): taps snap to viewpoints and the agent moves between them in a
+  `DiscreteEnv`;
+- continuous (VPN-CE, offered where the data folder has the scene meshes and map frames): taps stay free points
+  on the walkable area of their floor (vpnav.env.occupancy; a tap just off it moves to the nearest walkable
+  cell within SNAP_RADIUS), consecutive taps must be joined by a walkable path, and a continuous agent
+  (agents.base.CE_AGENTS) walks the meshes with low-level actions in a `ContinuousEnv`.
+`TapService.settings` lists what a data folder offers (`SETTINGS` what the page knows), `pending` why a setting
+is not offered.
 
 Shared by every request and thread, read-only once built: the dataset's readers, the floor maps (pixels and PNG
-bytes), the renderers of the scan meshes and the loaded policy. Every navigation builds its own environment and
-agent, so concurrent requests share no agent state; the agent gets only the prompt's pixels (the environment's
-observations), never the route it was drawn from.
+bytes), the scan meshes with their renderers and occupancy grids (a `SceneWorld`) and the loaded policy. Every
+navigation builds its own environment and agent, so concurrent requests share no agent state; the agent gets only
+the prompt's pixels and its own observations (the environment's), never the route it was drawn from.
 """
 
 from __future__ import annotations
@@ -22,17 +24,25 @@ import logging
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
 from PIL import Image
 
-from vpnav.agents.base import Agent, make_agent
-from vpnav.app.collect import Collection
-from vpnav.data.episodes import Episode
+from vpnav.agents.base import Agent, ContinuousAgent, make_agent, make_continuous_agent
+from vpnav.app.collect import CONTINUOUS, Collection
+from vpnav.app.continuous import (
+    ContinuousRoute,
+    WalkableFloor,
+    place_taps,
+    route_episode,
+    route_truth,
+    route_waypoints,
+)
+from vpnav.data.episodes import STOP, ContinuousEpisode, Episode, continuous_episode_record
 from vpnav.data.features import FeatureStore
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import (
@@ -45,38 +55,52 @@ from vpnav.data.prompts import (
     route_prompt_from_taps,
     snap_taps,
 )
+from vpnav.env.continuous import CAMERA_HEIGHT, ContinuousEnv, SceneWorld
 from vpnav.env.discrete import DiscreteEnv
+from vpnav.env.occupancy import Occupancy
 from vpnav.errors import LONG_VALUE, VpnavError, shorten
 from vpnav.eval.metrics import episode_metrics
+from vpnav.eval.metrics_ce import COLLISIONS, continuous_episode_metrics
 from vpnav.fileio import safe_name
 from vpnav.models.policy import NavigationPolicy
 from vpnav.render.raycast import Renderer
 from vpnav.world.geometry import heading_of
 from vpnav.world.graph import GraphStore
-from vpnav.world.meshio import load_scene
 
 LOG = logging.getLogger(__name__)
-SETTINGS = ("discrete",)
-"""The settings the page offers; "continuous" joins once the continuous simulator exists."""
-SERVED_AGENTS = ("follower", "vpnet")
+DISCRETE = "discrete"
+SETTINGS = (DISCRETE, CONTINUOUS)
+"""The settings the page knows; a data folder offers those it has what they need for (`TapService.settings`)."""
+SERVED_AGENTS = {DISCRETE: ("follower", "vpnet"), CONTINUOUS: ("follower",)}
+"""The agents a navigation may name in each setting (agents.base.AGENTS and CE_AGENTS names); vpnet only with a
+checkpoint. A continuous VPNet joins with its checkpoint as vpnet does (`TapService.make_agent`)."""
+DEFAULT_MOVES = 15
 FEATURES_FILE = "features.h5"
 VIEW_VFOV_DEG = 60.0
 VIEW_JPEG_QUALITY = 85
 RENDERERS_KEPT = 8
 FLOOR_MAPS_KEPT = 64
+ACTIONS_PER_EVENT = 4
+"""Low-level actions a continuous navigation's step event carries (every position, one view at the last)."""
 
 
 @dataclass(frozen=True)
 class Limits:
-    """What one request may ask for: taps in a route, agent moves, seconds of agent run time, request body
-    bytes, navigations running at once, and the first-person view's size (width, height)."""
+    """What one request may ask for: taps in a route, agent moves (discrete) and low-level actions (continuous),
+    seconds of agent run time, request body bytes, navigations running at once, and the first-person view's
+    size (width, height)."""
 
     taps: int = 64
     steps: int = 30
+    actions: int = 500
     seconds: float = 30.0
     body_bytes: int = 64 * 1024
     navigations: int = 4
     view_size: tuple[int, int] = (320, 240)
+
+    def most(self, setting: str) -> int:
+        """The step limit of a navigation in `setting`: moves or low-level actions."""
+        return self.actions if setting == CONTINUOUS else self.steps
 
 
 class NotFoundError(VpnavError):
@@ -88,8 +112,9 @@ class Route:
     """Taps on one scan's floor maps in the order they were made, the viewpoints they snapped to (repeats in a
     row collapsed), the route joining those viewpoints by shortest paths (the reference path of the episode;
     empty with fewer than two) and the prompt drawn from the taps (one image per floor run; none with fewer
-    than two viewpoints)."""
+    than two viewpoints). The discrete setting's route; vpnav.app.continuous.ContinuousRoute the other."""
 
+    setting: ClassVar[str] = DISCRETE
     scan: str
     taps: tuple[Waypoint, ...]
     snapped: tuple[str, ...]
@@ -102,20 +127,23 @@ class Route:
         return len(self.snapped) >= 2
 
 
+AnyRoute = Route | ContinuousRoute
+
+
 class FixedPrompts:
     """The prompt provider of one navigation: the route's images, whatever the episode."""
 
     def __init__(self, prompts: Sequence[PromptImage]):
         self.prompts = list(prompts)
 
-    def get(self, episode: Episode, rotation: int = 0) -> list:
+    def get(self, episode: Episode | ContinuousEpisode, rotation: int = 0) -> list:
         return rotate_prompts(self.prompts, rotation)
 
 
 class TapService:
-    """A dataset folder DIR (connectivity/, maps/, optionally features.h5 and scenes/), optionally a trained
-    VPNet checkpoint, loaded once (one that does not fit the dataset is refused here), and optionally the folder
-    routes are exported into (vpnav.app.collect)."""
+    """A dataset folder DIR (connectivity/, maps/, optionally features.h5, scenes/ and occupancy/), optionally a
+    trained VPNet checkpoint, loaded once (one that does not fit the dataset is refused here), and optionally
+    the folder routes are exported into (vpnav.app.collect)."""
 
     def __init__(self, data: str | Path, ckpt: str | Path | None = None, collect: str | Path | None = None,
                  limits: Limits | None = None):
@@ -127,22 +155,26 @@ class TapService:
         self.graphs = GraphStore(self.data / "connectivity")
         self.features = FeatureStore(self.data / FEATURES_FILE) if (self.data / FEATURES_FILE).is_file() else None
         self.scenes = self.data / "scenes" if (self.data / "scenes").is_dir() else None
+        self.world = SceneWorld(self.data, RENDERERS_KEPT) if self.scenes is not None else None
         graphs = set(self.graphs.scans())
         self.floors = {scan: floors for scan in self.maps.scans() if scan in graphs
                        and (floors := self._floors_with_maps(scan))}
         if not self.floors:
             raise VpnavError(f"data folder {self.data} holds no scan with both a navigation graph and floor maps")
+        self.continuous_scans = {scan for scan in self.floors if self._walkable(scan)}
+        self.pending = {} if self.continuous_scans else {CONTINUOUS: self._why_not_continuous()}
+        self.settings = tuple(s for s in SETTINGS if s not in self.pending)
         self.policy: NavigationPolicy | None = None
-        self.prompt_size = DEFAULT_SIZE
+        self.prompt_sizes = {DISCRETE: DEFAULT_SIZE, CONTINUOUS: DEFAULT_SIZE}
         self.vpnet_compass = False
         if ckpt is not None:
             self._load_policy(Path(ckpt))
-        self.collection = Collection(collect, self.data, self.prompt_size) if collect is not None else None
+        self.collection = Collection(collect, self.data, self.prompt_sizes) if collect is not None else None
         self._lock = threading.Lock()
         self._floor_images: collections.OrderedDict[tuple[str, int], np.ndarray] = collections.OrderedDict()
         self._map_pngs: collections.OrderedDict[tuple[str, int], bytes] = collections.OrderedDict()
         self._node2pix: dict[str, dict[str, list]] = {}
-        self._renderers: collections.OrderedDict[str, Renderer | None] = collections.OrderedDict()
+        self._walkable_floors: collections.OrderedDict[tuple[str, int], WalkableFloor] = collections.OrderedDict()
         self._running = 0
 
     # --- loading ----------------------------------------------------------------------------------------
@@ -151,6 +183,23 @@ class TapService:
         scan_maps = self.maps[scan]
         return tuple(sorted(int(f["index"]) for f in scan_maps.floors
                             if scan_maps.floor_image_path(int(f["index"])).is_file()))
+
+    def _has_mesh(self, scan: str) -> bool:
+        return self.scenes is not None and (self.scenes / f"{safe_name(scan, 'scan')}.ply").is_file()
+
+    def _walkable(self, scan: str) -> bool:
+        """Whether the continuous setting can walk a scan: its mesh, and a map frame with floor heights that
+        place metric points on its maps."""
+        scan_maps = self.maps[scan]
+        return (self._has_mesh(scan) and scan_maps.frame is not None
+                and all("z_floor" in f for f in scan_maps.floors))
+
+    def _why_not_continuous(self) -> str:
+        if self.scenes is None:
+            return (f"data folder {self.data} has no scenes/ folder: the continuous setting walks the scene meshes "
+                    "(vpnav synth build writes them)")
+        return (f"no scan of data folder {self.data} has both a scene mesh (scenes/SCAN.ply) and a map frame with "
+                "floor heights (maps/meta.json), which the continuous setting needs")
 
     def _load_policy(self, ckpt: Path) -> None:
         from vpnav.train.checkpoint import load_for_inference
@@ -162,7 +211,13 @@ class TapService:
             source = f"{FEATURES_FILE} holds {given}-D ones" if self.features is not None else "it has no features"
             raise VpnavError(f"checkpoint {ckpt} expects {expected}-D view features but data folder {self.data}: "
                              f"{source} (serve the dataset it was trained on)")
-        self.policy, self.prompt_size, self.vpnet_compass = policy, trained.model.image_size, trained.compass
+        self.policy, self.vpnet_compass = policy, trained.compass
+        self.prompt_sizes[DISCRETE] = trained.model.image_size
+
+    @property
+    def prompt_size(self) -> int:
+        """The discrete setting's prompt size (the loaded checkpoint's, else DEFAULT_SIZE)."""
+        return self.prompt_sizes[DISCRETE]
 
     # --- ids --------------------------------------------------------------------------------------------
 
@@ -179,9 +234,26 @@ class TapService:
             raise NotFoundError(f"scan {scan} has no floor {floor} (its floors: {floors})")
         return floor
 
-    def agents(self) -> list[str]:
-        """The agents a navigation may name: the follower, and VPNet when a checkpoint is loaded."""
-        return [name for name in SERVED_AGENTS if name != "vpnet" or self.policy is not None]
+    def scan_settings(self, scan: str) -> list[str]:
+        """The settings a checked scan offers."""
+        self.check_scan(scan)
+        return [s for s in self.settings if s == DISCRETE or scan in self.continuous_scans]
+
+    def check_setting(self, setting: str, scan: str | None = None) -> str:
+        """The setting if it is offered (on `scan` too, when given); a VpnavError naming why not."""
+        if setting not in SETTINGS:
+            raise VpnavError(f"unknown setting {shorten(setting)!r}: the page knows the {' and '.join(SETTINGS)} "
+                             "settings")
+        if setting in self.pending:
+            raise VpnavError(f"setting {setting!r} is not offered: {self.pending[setting]}")
+        if scan is not None and setting not in self.scan_settings(scan):
+            raise VpnavError(f"scan {scan} offers only the {DISCRETE} setting: it has no scene mesh or no map frame "
+                             "with floor heights for the continuous one")
+        return setting
+
+    def agents(self, setting: str = DISCRETE) -> list[str]:
+        """The agents a navigation may name in `setting`: the follower, and VPNet when a checkpoint is loaded."""
+        return [name for name in SERVED_AGENTS[setting] if name != "vpnet" or self.policy is not None]
 
     # --- maps -------------------------------------------------------------------------------------------
 
@@ -234,7 +306,8 @@ class TapService:
         return table
 
     def scan_info(self, scan: str) -> dict:
-        """The page's view of a scan: each floor's map size and the viewpoints taps snap to."""
+        """The page's view of a scan: the settings it offers, each floor's map size and the viewpoints taps snap
+        to (the discrete setting)."""
         node2pix = self.node2pix(scan)
         floors = []
         for floor in self.floors[scan]:
@@ -242,32 +315,62 @@ class TapService:
                 width, height = image.size
             viewpoints = [[vp, u, v] for vp, ((u, v), _, f) in node2pix.items() if f == floor]
             floors.append({"floor": floor, "width": width, "height": height, "viewpoints": viewpoints})
-        return {"scan": scan, "floors": floors, "views": self.scenes is not None
-                and (self.scenes / f"{safe_name(scan, 'scan')}.ply").is_file()}
+        return {"scan": scan, "settings": self.scan_settings(scan), "floors": floors, "views": self._has_mesh(scan)}
 
     # --- routes -----------------------------------------------------------------------------------------
 
-    def route(self, scan: str, taps: Sequence[Waypoint]) -> Route:
-        """The route of taps (floor, (u, v)) on a scan's floor maps; a VpnavError naming a bad tap."""
+    def route(self, scan: str, taps: Sequence[Waypoint], setting: str = DISCRETE) -> AnyRoute:
+        """The route of taps (floor, (u, v)) on a scan's floor maps in `setting`; a VpnavError naming a bad tap."""
         self.check_scan(scan)
         if len(taps) > self.limits.taps:
             raise VpnavError(f"a route has at most {self.limits.taps} taps, got {len(taps)}")
+        self.check_setting(setting, scan)
         floor_images = {f: self.floor_image(scan, f) for f in dict.fromkeys(f for f, _ in taps)}
         check_taps(floor_images, taps)
+        if setting == CONTINUOUS:
+            return self._continuous_route(scan, taps, floor_images)
         node2pix = self.node2pix(scan)
         snapped = snap_taps(taps, node2pix) if taps else []
         if len(snapped) < 2:
             return Route(scan, tuple(taps), tuple(snapped), (), ())
-        prompts, snapped = route_prompt_from_taps(floor_images, taps, node2pix, "discrete", DEFAULT_FORM,
-                                                  self.prompt_size)
+        prompts, snapped = route_prompt_from_taps(floor_images, taps, node2pix, DISCRETE, DEFAULT_FORM,
+                                                  self.prompt_sizes[DISCRETE])
         graph = self.graphs[scan]
         path = [snapped[0]]
         for a, b in zip(snapped[:-1], snapped[1:], strict=True):
             path += [graph.ids[i] for i in graph.shortest_path(graph.idx(a), graph.idx(b))[1:]]
         return Route(scan, tuple(taps), tuple(snapped), tuple(path), tuple(prompts))
 
+    def _continuous_route(self, scan: str, taps: Sequence[Waypoint], floor_images: dict[int, np.ndarray]
+                          ) -> ContinuousRoute:
+        scan_maps = self.maps[scan]
+        assert scan_maps.frame is not None  # check_setting saw it
+        occupancy = self.occupancy(scan)
+        floors = {f: self.walkable_floor(scan, f) for f in floor_images}
+        points, sources, moved = place_taps(taps, scan_maps.frame, occupancy, floors)
+        waypoints = route_waypoints(points, scan_maps.frame, scan_maps.floors)
+        prompts: list[PromptImage] = []
+        if len(points) >= 2:
+            images = {f: self.floor_image(scan, f) for f in dict.fromkeys(f for f, _ in waypoints)}
+            prompts, _ = route_prompt_from_taps(images, waypoints, None, CONTINUOUS, DEFAULT_FORM,
+                                                self.prompt_sizes[CONTINUOUS])
+        return ContinuousRoute(scan, tuple(taps), points, tuple(sources), tuple(moved), tuple(waypoints),
+                               tuple(prompts))
+
+    def occupancy(self, scan: str) -> Occupancy:
+        """A continuous scan's occupancy grid (built from its mesh and cached in DIR/occupancy on first use)."""
+        self.check_setting(CONTINUOUS, scan)
+        assert self.world is not None
+        return self.world.occupancy(scan)
+
+    def walkable_floor(self, scan: str, floor: int) -> WalkableFloor:
+        """The walkable nodes of a continuous scan's floor, which its taps snap to."""
+        self.check_floor(scan, floor)
+        return self._cached(self._walkable_floors, (scan, floor),
+                            lambda: WalkableFloor(self.occupancy(scan), self.maps[scan].floors, floor), FLOOR_MAPS_KEPT)
+
     def episode(self, route: Route, path_id: str) -> Episode:
-        """The route as an episode: its reference path, starting faced towards the first move."""
+        """A discrete route as an episode: its reference path, starting faced towards the first move."""
         graph = self.graphs[route.scan]
         start, second = (graph.positions[graph.idx(v)] for v in route.path[:2])
         heading = float(np.mod(heading_of(second[0] - start[0], second[1] - start[1]), 2 * np.pi))
@@ -278,73 +381,95 @@ class TapService:
         entry = self.node2pix(scan).get(viewpoint)
         return None if entry is None else [entry[2], entry[0][0], entry[0][1]]
 
+    def map_points(self, scan: str, positions: np.ndarray) -> list[list[float]]:
+        """[floor, u, v] of (n, 3) metric floor-level positions of a continuous scan on its maps."""
+        scan_maps = self.maps[scan]
+        assert scan_maps.frame is not None
+        return [[f, round(u, 2), round(v, 2)] for f, (u, v) in route_waypoints(positions, scan_maps.frame,
+                                                                               scan_maps.floors)]
+
     # --- views ------------------------------------------------------------------------------------------
 
     def renderer(self, scan: str) -> Renderer | None:
         """The ray caster of a scan's mesh (scenes/{scan}.ply), None when the dataset has none."""
         self.check_scan(scan)
-        if self.scenes is None:
+        if self.world is None or not self._has_mesh(scan):
             return None
-
-        def make() -> Renderer | None:
-            assert self.scenes is not None
-            if not (self.scenes / f"{safe_name(scan, 'scan')}.ply").is_file():
-                return None
-            return Renderer(load_scene(self.scenes, scan))
-
-        return self._cached(self._renderers, scan, make, RENDERERS_KEPT)
+        return self.world.renderer(scan)
 
     def view(self, scan: str, viewpoint: str, heading: float) -> str | None:
         """The first-person view at a viewpoint's camera centre, facing `heading`: a JPEG data URL (None
         without a mesh)."""
+        graph = self.graphs[self.check_scan(scan)]
+        return self.view_at(scan, graph.positions[graph.idx(viewpoint)], heading)
+
+    def view_at(self, scan: str, camera: np.ndarray, heading: float) -> str | None:
+        """The first-person view from a camera position (x, y, z), facing `heading`: a JPEG data URL (None
+        without a mesh)."""
         renderer = self.renderer(scan)
         if renderer is None:
             return None
-        graph = self.graphs[scan]
         width, height = self.limits.view_size
-        rgb = renderer.render(graph.positions[graph.idx(viewpoint)], heading, 0.0, VIEW_VFOV_DEG, width, height).rgb
+        rgb = renderer.render(np.asarray(camera, np.float64), heading, 0.0, VIEW_VFOV_DEG, width, height).rgb
         ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                                 [cv2.IMWRITE_JPEG_QUALITY, VIEW_JPEG_QUALITY])
         if not ok:
-            raise VpnavError(f"cannot encode the view at {viewpoint}")
+            raise VpnavError(f"cannot encode the view at {np.round(camera, 2).tolist()}")
         return "data:image/jpeg;base64," + base64.b64encode(jpeg.tobytes()).decode()
 
     # --- navigation -------------------------------------------------------------------------------------
 
-    def make_agent(self, name: str, scan: str, max_steps: int) -> tuple[Agent, bool]:
-        """A fresh agent of a served kind and whether it navigates with the compass (the follower does; VPNet
-        as its checkpoint trained)."""
-        if name not in self.agents():
-            if name == "vpnet":
+    def make_agent(self, name: str, scan: str, max_steps: int, setting: str = DISCRETE
+                   ) -> tuple[Agent | ContinuousAgent, bool]:
+        """A fresh agent of a served kind in `setting` and whether it navigates with the compass (the followers
+        do; VPNet as its checkpoint trained). A continuous agent comes from agents.base.CE_AGENTS through
+        make_continuous_agent with the same offered options, so a continuous VPNet loaded at start would join
+        here as vpnet does."""
+        if name not in self.agents(setting):
+            if name == "vpnet" and "vpnet" in SERVED_AGENTS[setting]:
                 raise VpnavError("no VPNet checkpoint is loaded: start `vpnav serve` with --ckpt RUN/best.pt")
-            raise VpnavError(f"unknown agent {shorten(name)!r} (available: {', '.join(self.agents())})")
+            where = "" if setting == DISCRETE else f" in the {setting} setting"
+            raise VpnavError(f"unknown agent {shorten(name)!r}{where} (available: {', '.join(self.agents(setting))})")
         if name == "vpnet":
             return make_agent("vpnet", policy=self.policy), self.vpnet_compass
         mpp = self.maps.meta.get(scan, {}).get("mpp")
-        options = {"mpp": float(mpp)} if mpp else {}
-        return make_agent(name, seed=0, max_steps=max_steps, form=DEFAULT_FORM, **options), True
+        options: dict[str, Any] = {"seed": 0, "max_steps": max_steps, "form": DEFAULT_FORM,
+                                   **({"mpp": float(mpp)} if mpp else {})}
+        if setting == CONTINUOUS:
+            return make_continuous_agent(name, **options), True
+        return make_agent(name, **options), True
 
     def running(self) -> int:
         """Navigations running now."""
         with self._lock:
             return self._running
 
-    def navigate(self, route: Route, agent_name: str, max_steps: int) -> Iterator[dict]:
+    def navigate(self, route: AnyRoute, agent_name: str, max_steps: int | None = None) -> Iterator[dict]:
         """Check the request, then return the navigation's events (a generator: the agent runs as it is read).
+        `max_steps` bounds the moves (discrete; default DEFAULT_MOVES) or the low-level actions (continuous;
+        default Limits.actions).
 
-        Events: {"event": "start", "viewpoint", "point": [floor, u, v], "view"}, then one {"event": "step",
-        "step", "points" (the map positions traversed), "viewpoint", "view"} per move, then {"event": "end",
-        "reason" ("stop", "max_steps" or "time"), "steps", "goal", "NE", "SR", "path_length", "SPL", "nDTW"}
-        (the goal is the last tap's viewpoint). A navigation that cannot start ends with {"event": "error"}.
+        Events: {"event": "start", "point": [floor, u, v], "view", ...}, then {"event": "step", "step",
+        "points" (the map positions traversed), "view" (at the last), ...} per move (discrete; with "viewpoint")
+        or per ACTIONS_PER_EVENT low-level actions (continuous; with "position" [x, y, z] and "collisions" so
+        far), then {"event": "end", "reason" ("stop", "max_steps" or "time"), "steps", "goal", "NE", "SR",
+        "path_length", "SPL", "nDTW"} (the goal is the last tap: its viewpoint, or its [floor, u, v] with
+        "collisions" in the continuous setting). A navigation that cannot go on ends with {"event": "error"}.
         """
+        most = self.limits.most(route.setting)
+        if max_steps is None:
+            max_steps = most if route.setting == CONTINUOUS else min(DEFAULT_MOVES, most)
         if not route.complete:
-            raise VpnavError("a route needs taps on at least two different viewpoints")
-        if not 1 <= max_steps <= self.limits.steps:
-            raise VpnavError(f"max_steps must lie in 1..{self.limits.steps}, got {max_steps}")
-        agent, compass = self.make_agent(agent_name, route.scan, max_steps)
-        return self._navigation(route, agent, compass, max_steps)
+            raise VpnavError("a route needs taps on at least two different viewpoints" if route.setting == DISCRETE
+                             else "a route needs taps on at least two places of the walkable area")
+        if not 1 <= max_steps <= most:
+            raise VpnavError(f"max_steps must lie in 1..{most}, got {max_steps}")
+        agent, compass = self.make_agent(agent_name, route.scan, max_steps, route.setting)
+        if isinstance(route, ContinuousRoute):
+            return self._navigation(route.scan, self._actions(route, agent, compass, max_steps))
+        return self._navigation(route.scan, self._steps(route, agent, compass, max_steps))
 
-    def _navigation(self, route: Route, agent: Agent, compass: bool, max_steps: int) -> Iterator[dict]:
+    def _navigation(self, scan: str, events: Iterator[dict]) -> Iterator[dict]:
         with self._lock:
             if self._running >= self.limits.navigations:
                 yield {"event": "error", "error": f"{self._running} navigations are running, the most this server "
@@ -352,16 +477,16 @@ class TapService:
                 return
             self._running += 1
         try:
-            yield from self._steps(route, agent, compass, max_steps)
+            yield from events
         except Exception as e:  # the stream has begun: end it with the error rather than cut it off
             if not isinstance(e, VpnavError):
-                LOG.exception("navigation on scan %s failed", route.scan)
+                LOG.exception("navigation on scan %s failed", scan)
             yield {"event": "error", "error": shorten(e, LONG_VALUE)}
         finally:
             with self._lock:
                 self._running -= 1
 
-    def _steps(self, route: Route, agent: Agent, compass: bool, max_steps: int) -> Iterator[dict]:
+    def _steps(self, route: Route, agent: Any, compass: bool, max_steps: int) -> Iterator[dict]:
         deadline = time.monotonic() + self.limits.seconds
         env = DiscreteEnv(self.graphs, self.features, FixedPrompts(route.prompts), max_steps=max_steps,
                           compass=compass)
@@ -389,14 +514,70 @@ class TapService:
                "NE": scores["NE"], "SR": scores["SR"], "path_length": scores["TL"], "SPL": scores["SPL"],
                "nDTW": scores["nDTW"]}
 
+    def _actions(self, route: ContinuousRoute, agent: Any, compass: bool, max_actions: int) -> Iterator[dict]:
+        """The continuous navigation's events: the agent from the first point facing the second, with the
+        route's prompt and its own observations only; scored against the last point as VLN-CE scores."""
+        deadline = time.monotonic() + self.limits.seconds
+        assert self.world is not None
+        occupancy = self.occupancy(route.scan)
+        episode = route_episode(route, "tap")
+        env = ContinuousEnv(self.world, FixedPrompts(route.prompts), compass=compass, max_steps=max_actions)
+        env.observe = getattr(agent, "observes", True)
+        observations = env.reset([episode])
+        agent.reset(observations)
+        yield {"event": "start", **self._pose(route.scan, env)}
+        shown, reason = 1, None
+        while not observations[0].done:
+            if time.monotonic() > deadline:
+                reason = "time"
+                break
+            observations, _, _ = env.step(agent.act(observations))
+            if len(env.trajectory(0)) - shown >= ACTIONS_PER_EVENT or observations[0].done:
+                yield self._actions_event(route.scan, env, shown)
+                shown = len(env.trajectory(0))
+        if len(env.trajectory(0)) > shown:
+            yield self._actions_event(route.scan, env, shown)
+        actions = env.actions(0)
+        stopped = bool(actions) and actions[-1] == STOP
+        reason = reason or ("stop" if stopped else "max_steps")
+        distance, truth = route_truth(episode, occupancy, env.goal_field(0))
+        scores = continuous_episode_metrics(env.trajectory(0), stopped, truth.locations, env.goal_field(0), distance,
+                                            env.collisions(0))
+        floor, (u, v) = route.waypoints[-1]
+        yield {"event": "end", "reason": reason, "steps": len(actions), "goal": [floor, round(u, 2), round(v, 2)],
+               "NE": scores["NE"],
+               "SR": scores["SR"], "path_length": scores["TL"], "SPL": scores["SPL"], "nDTW": scores["nDTW"],
+               "collisions": int(scores[COLLISIONS])}
+
+    def _pose(self, scan: str, env: ContinuousEnv) -> dict:
+        """The agent's place (its map point, world position, heading) and its first-person view there."""
+        position, heading = env.world_position(0), env.world_heading(0)
+        return {"point": self.map_points(scan, position[None])[0], "position": np.round(position, 3).tolist(),
+                "heading": round(heading, 4), "view": self.view_at(scan, position + [0.0, 0.0, CAMERA_HEIGHT],
+                                                                  heading)}
+
+    def _actions_event(self, scan: str, env: ContinuousEnv, shown: int) -> dict:
+        """A step event of the low-level actions after the first `shown` positions."""
+        trajectory = env.trajectory(0)
+        return {"event": "step", "step": len(trajectory) - 1, "points": self.map_points(scan, trajectory[shown:]),
+                "collisions": int(env.collisions(0).sum()), **self._pose(scan, env)}
+
     # --- export -----------------------------------------------------------------------------------------
 
-    def export(self, route: Route) -> dict:
+    def export(self, route: AnyRoute) -> dict:
         """Save the route as an episode of the collect folder (vpnav.app.collect); returns what was written."""
         if self.collection is None:
             raise VpnavError("the server was started without --collect DIR: there is no folder to export into")
+        taps = [[floor, u, v] for floor, (u, v) in route.taps]
+        if isinstance(route, ContinuousRoute):
+            episode = route_episode(route, "tap")
+            distance, truth = route_truth(episode, self.occupancy(route.scan))
+            measured = replace(episode, geodesic_distance=round(distance, 3))
+            return self.collection.export(
+                CONTINUOUS, lambda path_id: {**continuous_episode_record(replace(measured, episode_id=path_id,
+                                                                                 trajectory_id=path_id)),
+                                             "taps": taps}, list(route.prompts), truth)
         if not route.complete:
             raise VpnavError("a route needs taps on at least two different viewpoints")
-        taps = [[floor, u, v] for floor, (u, v) in route.taps]
-        return self.collection.export(lambda path_id: {**self.episode(route, path_id).to_r2r(), "taps": taps},
+        return self.collection.export(DISCRETE, lambda path_id: {**self.episode(route, path_id).to_r2r(), "taps": taps},
                                       list(route.prompts))

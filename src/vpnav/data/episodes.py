@@ -225,14 +225,14 @@ def save_continuous_episodes(path: str | os.PathLike, episodes: Iterable[Continu
     """Write an R2R-CE episode file `{"episodes": [...]}` (gzip when the name ends in .gz), atomically; the
     positions go to Habitat's frame and the start headings to yaw quaternions. load_continuous_episodes reads it
     back as it was written."""
-    _write_json_any(path, {"episodes": [continuous_episode_record(e, scene_path_template) for e in episodes]})
+    write_json_any(path, {"episodes": [continuous_episode_record(e, scene_path_template) for e in episodes]})
 
 
 def load_continuous_episodes(path: str | os.PathLike) -> list[ContinuousEpisode]:
     """Read an R2R-CE (VLN-CE) episode file, converting positions to the MP3D z-up frame and start rotations to
     vpnav headings. A malformed record is a one-line VpnavError naming the file, the episode and the field; ids
     are checked as load_episodes checks them."""
-    data = _read_json_any(path, "R2R-CE episode file")
+    data = read_json_any(path, "R2R-CE episode file")
     if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
         raise VpnavError(f"R2R-CE episode file {path}: expected an object with an 'episodes' list")
     out = []
@@ -248,7 +248,7 @@ def load_continuous_episodes(path: str | os.PathLike) -> list[ContinuousEpisode]
 def save_ground_truth(path: str | os.PathLike, ground_truth: Mapping[int | str, GroundTruth]) -> None:
     """Write an R2R-CE `{split}_gt.json.gz` file `{episode_id: {locations (Habitat frame), forward_steps,
     actions}}` (gzip when the name ends in .gz), atomically."""
-    _write_json_any(path, {str(key): {"locations": mp3d_to_habitat(gt.locations).tolist(),
+    write_json_any(path, {str(key): {"locations": mp3d_to_habitat(gt.locations).tolist(),
                                       "forward_steps": gt.forward_steps, "actions": [int(a) for a in gt.actions]}
                            for key, gt in ground_truth.items()})
 
@@ -256,7 +256,7 @@ def save_ground_truth(path: str | os.PathLike, ground_truth: Mapping[int | str, 
 def load_ground_truth(path: str | os.PathLike) -> dict[str, GroundTruth]:
     """Read an R2R-CE ground-truth file, keyed by episode id (as text), locations in the MP3D frame. A malformed
     entry is a one-line VpnavError naming the file, the episode and the field."""
-    data = _read_json_any(path, "R2R-CE ground-truth file")
+    data = read_json_any(path, "R2R-CE ground-truth file")
     if not isinstance(data, dict):
         raise VpnavError(f"R2R-CE ground-truth file {path}: expected an object {{episode_id: {{locations, ...}}}}")
     return {str(key): _parse_ground_truth(value, f"R2R-CE ground-truth file {path} (episode {shorten(key)})")
@@ -280,7 +280,7 @@ def _parse_ground_truth(entry: object, where: str) -> GroundTruth:
         raise VpnavError(f"{where}: {e}") from None
 
 
-def _write_json_any(path: str | os.PathLike, obj: Any) -> None:
+def write_json_any(path: str | os.PathLike, obj: Any) -> None:
     """Write JSON atomically, gzip-compressed (with no name or time in the header) when `path` ends in .gz."""
     path = Path(path)
     if path.suffix != ".gz":
@@ -339,7 +339,7 @@ def load_episodes(path: str | os.PathLike) -> list[Episode]:
 
     A malformed record, an id or scan that cannot name a file (see vpnav.fileio.safe_name) and a path_id used
     twice are one-line VpnavErrors naming the record."""
-    records = _read_json_any(path, "episode file")
+    records = read_json_any(path, "episode file")
     if isinstance(records, dict) and "episodes" in records:
         records = records["episodes"]
     if not isinstance(records, list):
@@ -354,7 +354,9 @@ def save_episodes(path: str | os.PathLike, episodes: list[Episode]) -> None:
     write_json(path, [e.to_r2r() for e in episodes])
 
 
-def _read_json_any(path: str | os.PathLike, what: str) -> Any:
+def read_json_any(path: str | os.PathLike, what: str) -> Any:
+    """Read JSON, gzip-compressed when `path` ends in .gz; a missing or unreadable file is a one-line VpnavError
+    naming `what`."""
     path = Path(path)
     if not path.is_file():
         raise VpnavError(f"{what} not found: {path}")

@@ -65,26 +65,32 @@ class ContinuousPromptProvider(Protocol):
 
 class SceneWorld:
     """The scenes of a dataset folder (DIR/scenes/{scan}.ply) with their renderers and occupancy grids, loaded
-    once and kept for the most recent scans."""
+    once and kept for the most recent scans. A scan's mesh and renderer and its grid load apart, so views alone
+    (the tap-to-navigate page's discrete setting) never build a grid."""
 
     def __init__(self, data_dir: str | Path, cache_size: int = 16):
         self.data_dir = Path(data_dir)
         if not (self.data_dir / "scenes").is_dir():
             raise VpnavError(f"{self.data_dir} has no scenes/ folder: the continuous setting needs the scene meshes")
-        self._load = lru_cache(maxsize=cache_size)(self._load_uncached)
+        self._load_scene = lru_cache(maxsize=cache_size)(self._scene_and_renderer)
+        self._load_occupancy = lru_cache(maxsize=cache_size)(self._occupancy)
 
-    def _load_uncached(self, scan: str) -> tuple[Scene, Renderer, Occupancy]:
+    def _scene_and_renderer(self, scan: str) -> tuple[Scene, Renderer]:
         scene = load_scene(self.data_dir / "scenes", scan)
-        return scene, Renderer(scene), load_occupancy(self.data_dir, scan)
+        return scene, Renderer(scene)
+
+    def _occupancy(self, scan: str) -> Occupancy:
+        return load_occupancy(self.data_dir, scan)
 
     def scene(self, scan: str) -> Scene:
-        return self._load(scan)[0]
+        return self._load_scene(scan)[0]
 
     def renderer(self, scan: str) -> Renderer:
-        return self._load(scan)[1]
+        return self._load_scene(scan)[1]
 
     def occupancy(self, scan: str) -> Occupancy:
-        return self._load(scan)[2]
+        """The scan's grid (built from its mesh and cached in DIR/occupancy when missing: vpnav.env.occupancy)."""
+        return self._load_occupancy(scan)
 
 
 @dataclass

@@ -3,14 +3,23 @@ truth, all measured on the scene's occupancy grid (as VLN-CE converted R2R on Ha
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from vpnav.data.episodes import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, ContinuousEpisode, Episode
+from vpnav.data.episodes import (
+    MOVE_FORWARD,
+    STOP,
+    TURN_LEFT,
+    TURN_RIGHT,
+    ContinuousEpisode,
+    Episode,
+    GroundTruth,
+)
 from vpnav.env.continuous import FORWARD_STEP, TURN_ANGLE
 from vpnav.env.occupancy import Occupancy
+from vpnav.errors import VpnavError
 from vpnav.world.geometry import heading_of, wrap_angle
 from vpnav.world.graph import NavGraph
 
@@ -77,23 +86,54 @@ def convert_episodes(episodes: Sequence[Episode], graph: NavGraph, occupancy: Oc
         if broken:
             out.dropped[pid] = f"no walkable path from viewpoint {broken[0] - 1} to viewpoint {broken[0]}"
             continue
-        # Grid paths run from cell centre to cell centre; the reference points themselves join them.
-        denses[pid] = np.concatenate([reference[:1]] + [np.vstack([segments[pid][k][1:-1], reference[k:k + 1]])
-                                                        for k in range(1, len(reference))])
+        denses[pid] = joined(reference, segments[pid])
     starts = _start_distances(occupancy, {pid: references[pid] for pid in denses}, denses,
                               {pid: by_id[pid].path[-1] for pid in denses})
     for pid, dense in denses.items():
         episode, reference = by_id[pid], references[pid]
-        locations = resample(dense, FORWARD_STEP)
+        truth = dense_ground_truth(dense, float(episode.heading))
         converted = ContinuousEpisode(
             episode_id=episode.path_id, trajectory_id=episode.path_id, scan=episode.scan,
             reference_path=reference, goal=reference[-1].copy(), goal_radius=GOAL_RADIUS,
             instruction=" ".join(episode.instructions[:1]), start_position=reference[0].copy(),
             start_heading=float(episode.heading), geodesic_distance=starts[pid])
         out.episodes.append(converted)
-        out.locations[pid] = locations
-        out.actions[pid] = follower_actions(locations, float(episode.heading))
+        out.locations[pid] = truth.locations
+        out.actions[pid] = truth.actions
     return out
+
+
+def joined(reference: np.ndarray, segments: Mapping[int, np.ndarray]) -> np.ndarray:
+    """The dense path through (K, 3) reference points: segment k (k = 1..K-1, a grid path from the node of point
+    k - 1 to the node of point k) between them. Grid paths run from cell centre to cell centre; the reference
+    points themselves join them."""
+    return np.concatenate([reference[:1]] + [np.vstack([segments[k][1:-1], reference[k:k + 1]])
+                                             for k in range(1, len(reference))])
+
+
+def walkable_path(occupancy: Occupancy, reference: np.ndarray) -> np.ndarray:
+    """The dense path through (K >= 1, 3) points on the walkable area, each segment the straight line where the
+    agent walks it and the grid's shortest path where it does not (as convert_episodes joins an episode's
+    viewpoints); a VpnavError naming the first segment without a walkable path."""
+    reference = np.asarray(reference, np.float64).reshape(-1, 3)
+    segments = {}
+    for k in range(1, len(reference)):
+        if occupancy.line_walkable(reference[k - 1], reference[k]):
+            segments[k] = reference[k - 1:k + 1]
+            continue
+        path = occupancy.distance_field(reference[k], limit=_reach(reference, k)).path_from(reference[k - 1])
+        if not len(path):  # the way round is longer than the search reached: search everything
+            path = occupancy.distance_field(reference[k]).path_from(reference[k - 1])
+        if not len(path):
+            raise VpnavError(f"no walkable path from point {k - 1} to point {k}")
+        segments[k] = path
+    return joined(reference, segments)
+
+
+def dense_ground_truth(dense: np.ndarray, start_heading: float) -> GroundTruth:
+    """The dense ground truth of a walked path: its positions every FORWARD_STEP and the actions that walk them."""
+    locations = resample(dense, FORWARD_STEP)
+    return GroundTruth(locations, follower_actions(locations, start_heading))
 
 
 def _reach(reference: np.ndarray, k: int) -> float:

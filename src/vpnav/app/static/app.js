@@ -1,15 +1,17 @@
 // The tap-to-navigate page: plain JavaScript, no build step, nothing fetched from outside the server.
-// Taps live in map pixels of their floor; the server snaps them, draws the prompt and runs the agent.
+// Taps live in map pixels of their floor; the server snaps them (to viewpoints in the discrete setting, onto the
+// walkable area in the continuous one), draws the prompt and runs the agent.
 "use strict";
 
-const STEP_MS = 250;        // animation pace of the agent's path
+const STEP_MS = 250;        // animation pace of the agent's path: per move (discrete) ...
+const ACTION_MS = 30;       // ... and per low-level action (continuous)
 const TAP_SLOP = 6;         // screen px a pointer may move and still tap
 const ARROW = "#3ccf6e";
 const AGENT = "#ff9d2e";
 
 const $ = (id) => document.getElementById(id);
 const state = {
-  info: null, scans: [], scan: null, floor: 0, scanInfo: null, images: {},
+  info: null, scans: [], scan: null, floor: 0, scanInfo: null, images: {}, setting: "discrete",
   taps: [], route: null, promptSeq: 0,
   agentPath: [], navigating: false,
   scale: 1, ox: 0, oy: 0, pointers: new Map(), gesture: null,
@@ -37,8 +39,10 @@ function say(text, isError = false) {
 }
 
 function routeBody() {
-  return {scan: state.scan, setting: $("setting").value, taps: state.taps};
+  return {scan: state.scan, setting: state.setting, taps: state.taps};
 }
+
+const continuous = () => state.setting === "continuous";
 
 // --- scans and floors -------------------------------------------------------------------------------------
 
@@ -47,13 +51,35 @@ async function start() {
     state.info = await (await api("/api/info")).json();
     state.scans = await (await api("/api/scans")).json();
   } catch (e) { say(e.message, true); return; }
-  $("prompt-size").textContent = `(${state.info.prompt_size} px, what the agent reads)`;
-  for (const name of state.info.agents) $("agent").add(new Option(name, name));
+  for (const name of state.info.known) {
+    const pending = state.info.pending[name];
+    const option = new Option(pending ? `${name} (not offered)` : name, name);
+    option.disabled = Boolean(pending);
+    if (pending) option.title = pending;
+    $("setting").add(option);
+  }
   for (const s of state.scans) $("scan").add(new Option(s.scan, s.scan));
   $("export").disabled = !state.info.collect;
   if (!state.info.collect) $("export").title = "start the server with --collect DIR to export routes";
+  chooseSetting(state.info.setting, false);
   await chooseScan(state.scans[0].scan);
   document.body.dataset.state = "ready";
+}
+
+const NOTES = {
+  discrete: "Discrete setting: each tap snaps to the nearest viewpoint of its floor; the agent moves between them.",
+  continuous: "Continuous setting: taps stay free points on the walkable area (a tap just beside it moves onto it); " +
+    "the agent walks the meshes with 0.25 m steps and 15° turns.",
+};
+
+function chooseSetting(setting, reroute = true) {
+  state.setting = setting;
+  $("setting").value = setting;
+  const pending = Object.entries(state.info.pending).map(([name, why]) => ` The ${name} setting is not offered: ${why}`);
+  $("setting-note").textContent = NOTES[setting] + pending.join("");
+  $("agent").replaceChildren(...state.info.agents[setting].map((name) => new Option(name, name)));
+  $("prompt-size").textContent = `(${state.info.prompt_size[setting]} px, what the agent reads)`;
+  if (reroute) { state.taps = []; updateRoute(); }
 }
 
 async function chooseScan(scan) {
@@ -65,6 +91,9 @@ async function chooseScan(scan) {
   $("floor").replaceChildren(...state.scanInfo.floors.map((f) => new Option(`floor ${f.floor}`, f.floor)));
   await chooseFloor(state.scanInfo.floors[0].floor, true);
   showRoute(null);
+  if (!state.scanInfo.settings.includes(state.setting)) {
+    say(`Scene ${scan} offers only the ${state.scanInfo.settings.join(" and ")} setting.`, true);
+  }
 }
 
 function floorInfo(floor) {
@@ -179,11 +208,14 @@ function addTap(x, y) {
   const f = floorInfo(state.floor);
   if (u < 0 || v < 0 || u > f.width - 1 || v > f.height - 1) { say("That tap is off the map."); return; }
   if (state.taps.length >= state.info.limits.taps) { say(`A route has at most ${state.info.limits.taps} taps.`, true); return; }
-  state.taps.push({floor: state.floor, u, v});
-  updateRoute();
+  const tap = {floor: state.floor, u, v};
+  state.taps.push(tap);
+  updateRoute(tap);
 }
 
-async function updateRoute() {
+// Ask the server for the route of the taps; a tap it refuses (off the walkable area, not reachable from the one
+// before) is taken back, and the refusal shown.
+async function updateRoute(added = null) {
   clearRun();
   const seq = ++state.promptSeq;
   if (state.taps.length === 0) { showRoute(null); return; }
@@ -191,7 +223,12 @@ async function updateRoute() {
     const route = await (await api("/api/prompt", routeBody())).json();
     if (seq === state.promptSeq) showRoute(route);
   } catch (e) {
-    if (seq === state.promptSeq) say(e.message, true);
+    const k = added ? state.taps.indexOf(added) : -1;
+    if (k >= 0) {
+      state.taps.splice(k, 1);
+      await updateRoute();
+    }
+    if (k >= 0 || seq === state.promptSeq) say(e.message + (k >= 0 ? " (the tap was taken back)" : ""), true);
   }
 }
 
@@ -200,8 +237,9 @@ function showRoute(route) {
   const box = $("prompts");
   if (!route || route.prompts.length === 0) {
     box.replaceChildren(Object.assign(document.createElement("p"), {
-      className: "empty", textContent: route ? "Tap a second place: a prompt joins two viewpoints or more." :
-        "Tap two or more places on the map."}));
+      className: "empty", textContent: !route ? "Tap two or more places on the map." : continuous() ?
+        "Tap a second place: a prompt joins two places or more." :
+        "Tap a second place: a prompt joins two viewpoints or more."}));
   } else {
     box.replaceChildren(...route.prompts.map((p, k) => {
       const figure = document.createElement("figure");
@@ -212,7 +250,10 @@ function showRoute(route) {
     }));
   }
   const n = route ? route.snapped.length : 0;
-  say(n ? `${n} waypoint${n > 1 ? "s" : ""} (${state.taps.length} tap${state.taps.length > 1 ? "s" : ""}).` : "");
+  const moved = route ? route.snapped.filter((p) => p.moved > 0)
+    .map((p) => ` Tap ${p.tap + 1} moved ${p.moved.toFixed(2)} m onto the walkable area.`) : [];
+  say(n ? `${n} waypoint${n > 1 ? "s" : ""} (${state.taps.length} tap${state.taps.length > 1 ? "s" : ""}).` +
+    moved.join("") : "");
   updateButtons();
   draw();
 }
@@ -223,13 +264,14 @@ function updateButtons() {
   $("export").disabled = !ready || !state.info.collect;
   $("undo").disabled = state.navigating || state.taps.length === 0;
   $("clear").disabled = state.navigating || state.taps.length === 0;
+  $("setting").disabled = state.navigating;
 }
 
 // --- navigation -----------------------------------------------------------------------------------------
 
 function clearRun() {
   state.agentPath = [];
-  for (const id of ["steps", "path-count", "ne", "sr", "tl"]) $(id).textContent = "–";
+  for (const id of ["steps", "path-count", "ne", "sr", "tl", "collisions"]) $(id).textContent = "–";
   $("view").removeAttribute("src");
 }
 
@@ -242,8 +284,9 @@ async function navigate() {
   updateButtons();
   say("The agent is reading the prompt…");
   try {
-    const response = await api("/api/navigate", {...routeBody(), agent: $("agent").value,
-                                                  max_steps: 15});
+    const body = {...routeBody(), agent: $("agent").value};
+    if (!continuous()) body.max_steps = 15;  // the continuous setting's limit is the server's (low-level actions)
+    const response = await api("/api/navigate", body);
     const reader = response.body.getReader();
     const decoder = new TextDecoder();
     let buffer = "";
@@ -271,20 +314,25 @@ async function show(event) {
   if (event.event === "error") { say(event.error, true); return; }
   if (event.event === "start" || event.event === "step") {
     const points = event.event === "start" ? [event.point] : event.points;
-    for (const p of points) if (p) state.agentPath.push(p);
-    const here = state.agentPath[state.agentPath.length - 1];
-    if (here && here[0] !== state.floor) await chooseFloor(here[0]);
     if (event.view) $("view").src = event.view;
     $("steps").textContent = event.event === "start" ? "0" : String(event.step);
-    $("path-count").textContent = `${state.agentPath.length} viewpoints`;
-    say(event.event === "start" ? "Navigating…" : `Step ${event.step} at ${event.viewpoint}`);
-    draw();
-    await sleep(STEP_MS);
+    if (event.collisions !== undefined) $("collisions").textContent = String(event.collisions);
+    say(event.event === "start" ? "Navigating…" : event.viewpoint ? `Step ${event.step} at ${event.viewpoint}` :
+      `Action ${event.step} at (${event.position[0].toFixed(2)}, ${event.position[1].toFixed(2)}) m`);
+    for (const p of points) {
+      if (!p) continue;
+      state.agentPath.push(p);
+      if (p[0] !== state.floor) await chooseFloor(p[0]);
+      $("path-count").textContent = `${state.agentPath.length} ${continuous() ? "positions" : "viewpoints"}`;
+      if (continuous()) { draw(); await sleep(ACTION_MS); }
+    }
+    if (!continuous()) { draw(); await sleep(STEP_MS); }
   } else if (event.event === "end") {
     $("steps").textContent = String(event.steps);
     $("ne").textContent = `${event.NE.toFixed(2)} m`;
     $("sr").textContent = event.SR >= 50 ? "success (within 3 m)" : "failure";
     $("tl").textContent = `${event.path_length.toFixed(2)} m`;
+    if (event.collisions !== undefined) $("collisions").textContent = String(event.collisions);
     const why = {stop: "the agent stopped", max_steps: "the step limit was reached", time: "the time limit was reached"};
     say(`Done: ${why[event.reason] || event.reason} after ${event.steps} step${event.steps === 1 ? "" : "s"}.`);
   }
@@ -293,7 +341,7 @@ async function show(event) {
 async function exportRoute() {
   try {
     const saved = await (await api("/api/export", routeBody())).json();
-    say(`Saved as episode ${saved.path_id} of split ${saved.split} (${saved.episodes_file}).`);
+    say(`Saved as ${saved.setting} episode ${saved.path_id} of split ${saved.split} (${saved.episodes_file}).`);
   } catch (e) { say(e.message, true); }
 }
 
@@ -328,7 +376,9 @@ function draw() {
   ctx.imageSmoothingEnabled = state.scale < 2;
   ctx.drawImage(state.image, 0, 0);
   ctx.setTransform(ratio, 0, 0, ratio, 0, 0);  // markers in screen px from here on
-  for (const [, u, v] of floorInfo(state.floor).viewpoints) dot(...toScreen(u, v), 2, "rgba(255,255,255,0.35)");
+  if (!continuous()) {
+    for (const [, u, v] of floorInfo(state.floor).viewpoints) dot(...toScreen(u, v), 2, "rgba(255,255,255,0.35)");
+  }
   ctx.lineWidth = 1.5;
   for (const t of state.taps) if (t.floor === state.floor) dot(...toScreen(t.u, t.v), 4, null, "rgba(255,255,255,0.8)");
   const snapped = state.route ? state.route.snapped : [];
@@ -371,6 +421,7 @@ function drawAgent() {
 
 // --- wiring -------------------------------------------------------------------------------------------------
 
+$("setting").addEventListener("change", (e) => chooseSetting(e.target.value));
 $("scan").addEventListener("change", (e) => chooseScan(e.target.value).catch((err) => say(err.message, true)));
 $("floor").addEventListener("change", (e) => chooseFloor(Number(e.target.value), true).catch((err) => say(err.message, true)));
 $("undo").addEventListener("click", () => { state.taps.pop(); updateRoute(); });
@@ -387,6 +438,7 @@ window.tapToNavigate = {
     return [r.left + x, r.top + y];
   },
   get floor() { return state.floor; },
+  get setting() { return state.setting; },
 };
 
 resize();
