@@ -334,7 +334,8 @@ async function show(event) {
     $("tl").textContent = `${event.path_length.toFixed(2)} m`;
     if (event.collisions !== undefined) $("collisions").textContent = String(event.collisions);
     const why = {stop: "the agent stopped", max_steps: "the step limit was reached", time: "the time limit was reached"};
-    say(`Done: ${why[event.reason] || event.reason} after ${event.steps} step${event.steps === 1 ? "" : "s"}.`);
+    const unit = continuous() ? "low-level action" : "step";
+    say(`Done: ${why[event.reason] || event.reason} after ${event.steps} ${unit}${event.steps === 1 ? "" : "s"}.`);
   }
 }
 
