@@ -6,7 +6,11 @@ OpenCV thread); a keep-alive HTTP client asks it for
 - prompt renders (POST /api/prompt with three taps: the start, a middle viewpoint and the goal of an episode
   of the split, each a little beside its viewpoint so it snaps),
 - navigations of VPNet (POST /api/navigate, --steps moves at most): the time until the first step's event has
-  arrived (the model read the prompt, chose its first move, the view there was rendered) and until the end.
+  arrived (the model read the prompt, chose its first move, the view there was rendered) and until the end;
+- where the data offers the continuous setting, the same for the continuous follower (the taps free points
+  on the walkable area, --actions low-level actions at most): prompt renders, and navigations until the first
+  step's event (the environment's first panoramas, the follower's first vpnav.app.service.ACTIONS_PER_EVENT
+  actions, the view at the last) and until the end.
 
 The data is --data DIR (its --split) or, by default, a small VPN-Synth world built into a temporary folder;
 the checkpoint is --ckpt or, by default, an untrained VPNet `small` over the data's view features (its cost is
@@ -28,7 +32,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from vpnav.app.server import background_server, create_app
-from vpnav.app.service import FEATURES_FILE, TapService
+from vpnav.app.service import ACTIONS_PER_EVENT, CONTINUOUS, DISCRETE, FEATURES_FILE, TapService
 from vpnav.bench.cores import one_core
 from vpnav.cli.args import existing_dir, existing_file, positive_int
 from vpnav.data.episodes import Episode, load_episodes
@@ -52,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--requests", type=positive_int, default=100, help="map and prompt requests (default 100)")
     parser.add_argument("--navigations", type=positive_int, default=10, help="navigations (default 10)")
     parser.add_argument("--steps", type=positive_int, default=15, help="moves per navigation at most (default 15)")
+    parser.add_argument("--actions", type=positive_int, default=500, help="low-level actions per continuous "
+                        "navigation at most (default 500)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,34 +70,45 @@ def run(args: argparse.Namespace) -> int:
         where = f"{data if args.data else 'a small VPN-Synth world'}, split {args.split}"
         model = f"VPNet {'from ' + str(args.ckpt) if args.ckpt else 'small (untrained)'}"
         print(f"vpnav bench serve: {where}, {model}, {cores}, HTTP on 127.0.0.1")
-        for service, agent in ((TapService(data), "follower"), (TapService(data, ckpt=ckpt), "vpnet")):
-            _measure(service, agent, args)
+        plain = TapService(data)
+        for service, agent in ((plain, "follower"), (TapService(data, ckpt=ckpt), "vpnet")):
+            _measure(service, agent, DISCRETE, args)
+        if CONTINUOUS in plain.settings:
+            _measure(plain, "follower", CONTINUOUS, args)
+        else:
+            print(f"continuous setting: not offered ({plain.pending[CONTINUOUS]})")
     return 0
 
 
-def _measure(service: TapService, agent: str, args: argparse.Namespace) -> None:
-    """Time map, prompt and navigation requests to a server of `service`, navigating with `agent`; print them."""
-    episodes = [e for e in load_episodes(service.data / f"R2R_{args.split}.json") if e.scan in service.floors]
+def _measure(service: TapService, agent: str, setting: str, args: argparse.Namespace) -> None:
+    """Time map, prompt and navigation requests to a server of `service`, navigating with `agent` in `setting`;
+    print them."""
+    scans = service.continuous_scans if setting == CONTINUOUS else service.floors
+    episodes = [e for e in load_episodes(service.data / f"R2R_{args.split}.json") if e.scan in scans]
     if not episodes:
-        raise VpnavError(f"no episode of {service.data} split {args.split} lies on a served scan")
-    bodies = [_route_body(service, e) for e in episodes]
+        raise VpnavError(f"no episode of {service.data} split {args.split} lies on a scan served in the {setting} "
+                         "setting")
+    bodies = [{**_route_body(service, e), "setting": setting} for e in episodes]
+    most = args.actions if setting == CONTINUOUS else args.steps
     with background_server(create_app(service)) as url, _connection(url) as client:
         maps = [f"/api/scans/{s}/floors/{f}/map.png" for s, floors in service.floors.items() for f in floors]
         map_times = _timed([lambda p=p: _request(client, "GET", p).read() for p in maps], args.requests)
         prompt_times = _timed([lambda b=b: _request(client, "POST", "/api/prompt", b).read() for b in bodies],
                               args.requests)
-        runs = [_navigation(client, {**body, "agent": agent, "max_steps": args.steps})
+        runs = [_navigation(client, {**body, "agent": agent, "max_steps": most})
                 for body in (bodies * args.navigations)[:args.navigations]]
     firsts, totals, steps = (list(column) for column in zip(*runs, strict=True))
-    print(f"{agent} (prompts at {service.prompt_size} px):")
+    print(f"{agent}, {setting} setting (prompts at {service.prompt_sizes[setting]} px):")
     print(f"  map request      median {_ms(map_times, 50)}, p95 {_ms(map_times, 95)}  ({len(map_times)} requests, "
           f"{len(maps)} floor maps)")
     print(f"  prompt render    median {_ms(prompt_times, 50)}, p95 {_ms(prompt_times, 95)}  ({len(prompt_times)} "
           f"requests, 3 taps)")
     views = "first-person views rendered" if service.scenes is not None else "no scene meshes, so no views"
+    unit = "low-level actions" if setting == CONTINUOUS else "steps"
+    events = f", a step event every {ACTIONS_PER_EVENT} actions" if setting == CONTINUOUS else ""
     print(f"  first nav. step  median {_ms(firsts, 50)}, p95 {_ms(firsts, 95)}; a whole navigation median "
-          f"{_ms(totals, 50)} for {np.median(steps):.0f} steps ({len(runs)} navigations of at most {args.steps} "
-          f"steps, {views})")
+          f"{_ms(totals, 50)} for {np.median(steps):.0f} {unit} ({len(runs)} navigations of at most {most} "
+          f"{unit}{events}, {views})")
 
 
 def _untrained_small(data: Path, path: Path) -> Path:
@@ -144,7 +161,8 @@ def _timed(requests: list, count: int) -> list[float]:
 
 
 def _navigation(connection: http.client.HTTPConnection, body: dict) -> tuple[float, float, int]:
-    """(seconds to the first step's event, seconds to the end, steps) of one navigation."""
+    """(seconds to the first step's event, seconds to the end, steps: moves or low-level actions) of one
+    navigation."""
     start = time.perf_counter()
     first, steps = float("nan"), 0
     response = _request(connection, "POST", "/api/navigate", body)
@@ -153,10 +171,10 @@ def _navigation(connection: http.client.HTTPConnection, body: dict) -> tuple[flo
             event = json.loads(line)
             if event["event"] == "error":
                 raise VpnavError(f"navigation failed: {event['error']}")
-            if event["event"] == "step" and steps == 0:
+            if event["event"] == "step" and not np.isfinite(first):
                 first = time.perf_counter() - start
-            if event["event"] == "step":
-                steps += 1
+            if event["event"] == "end":
+                steps = int(event["steps"])
     return first, time.perf_counter() - start, steps
 
 

@@ -22,16 +22,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "serve", help="the tap-to-navigate web page: draw a route on a floor map, watch an agent follow it",
         description="Serve the tap-to-navigate page for a dataset folder: choose a scene and floor, tap waypoints "
-                    "(they snap to viewpoints; the discrete setting), see the prompt the agent will read, and run "
-                    "the follower or a trained VPNet along it. Binds to 127.0.0.1 unless --host says otherwise.")
+                    "(in the discrete setting they snap to viewpoints; in the continuous one, offered where the "
+                    "data has scene meshes, they stay free points on the walkable area), see the prompt the agent "
+                    "will read, and run the follower or a trained VPNet (discrete) or the continuous follower "
+                    "along it. Binds to 127.0.0.1 unless --host says otherwise.")
     parser.add_argument("--data", type=existing_dir, required=True,
-                        help="dataset folder (connectivity/, maps/; features.h5 and scenes/ when present)")
+                        help="dataset folder (connectivity/, maps/; features.h5, scenes/ and occupancy/ when "
+                             "present; occupancy grids missing there are built into it on first use)")
     parser.add_argument("--ckpt", type=existing_file, help="a VPNet checkpoint (RUN/best.pt) to offer as an agent")
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine "
                         "only; 0.0.0.0 opens the page to the network)")
     parser.add_argument("--port", type=port_number, default=8000, help="TCP port (default 8000)")
     parser.add_argument("--collect", type=Path, help="folder that Export saves routes into, as the split "
-                        "`collected` of a dataset folder that `vpnav eval --data COLLECT` reads")
+                        "`collected` of a dataset folder that `vpnav eval [--setting ce] --data COLLECT` reads")
     parser.set_defaults(func=run)
 
 
@@ -42,8 +45,9 @@ def run(args: argparse.Namespace) -> int:
     from vpnav.app.service import TapService
 
     service = TapService(args.data, ckpt=args.ckpt, collect=args.collect)
-    agents = ", ".join(service.agents())
-    print(f"vpnav serve: {len(service.floors)} scans of {args.data}, agents {agents}, prompts at "
-          f"{service.prompt_size} px; open http://{args.host}:{args.port}/")
+    settings = "; ".join(f"{s}: {', '.join(service.agents(s))}, prompts at {service.prompt_sizes[s]} px"
+                         for s in service.settings)
+    print(f"vpnav serve: {len(service.floors)} scans of {args.data} ({settings}); open "
+          f"http://{args.host}:{args.port}/")
     uvicorn.run(create_app(service), host=args.host, port=args.port, log_level="warning")
     return 0
