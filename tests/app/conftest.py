@@ -4,6 +4,7 @@ tests of the tap-to-navigate page."""
 from __future__ import annotations
 
 import base64
+import json
 
 import cv2
 import numpy as np
@@ -52,6 +53,14 @@ def route_taps(world, episode) -> list[dict]:
     """Three taps along the episode's path: its start, a middle viewpoint and its goal."""
     path = episode.path
     return taps_on(world, episode.scan, [path[0], path[len(path) // 2], path[-1]])
+
+
+def events(client, body: dict) -> list[dict]:
+    """The events of a navigation request (POST /api/navigate, answered 200 with JSON lines)."""
+    response = client.post("/api/navigate", json=body)
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"].startswith("application/x-ndjson")
+    return [json.loads(line) for line in response.text.splitlines()]
 
 
 def decode(data_url: str) -> np.ndarray:

@@ -8,7 +8,7 @@ import threading
 import httpx
 import numpy as np
 import pytest
-from conftest import decode, taps_on
+from conftest import decode, events, taps_on
 from fastapi.testclient import TestClient
 
 from vpnav.app.server import background_server, create_app
@@ -29,13 +29,6 @@ def service(world):
 @pytest.fixture(scope="module")
 def client(service):
     return TestClient(create_app(service))
-
-
-def events(client: TestClient, body: dict) -> list[dict]:
-    response = client.post("/api/navigate", json=body)
-    assert response.status_code == 200, response.text
-    assert response.headers["content-type"].startswith("application/x-ndjson")
-    return [json.loads(line) for line in response.text.splitlines()]
 
 
 def test_the_page_and_its_files_are_served(client):

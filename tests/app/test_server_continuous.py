@@ -3,11 +3,9 @@ prompt, a continuous navigation's stream and scores, and the bad requests."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
-from conftest import decode
+from conftest import decode, events
 from fastapi.testclient import TestClient
 
 from vpnav.app.continuous import MIN_SEPARATION, SNAP_RADIUS
@@ -45,12 +43,6 @@ def maps(world, episode):
 
 def body(episode, taps, **extra) -> dict:
     return {"scan": episode.scan, "setting": CE, "taps": taps, **extra}
-
-
-def events(client: TestClient, request: dict) -> list[dict]:
-    response = client.post("/api/navigate", json=request)
-    assert response.status_code == 200, response.text
-    return [json.loads(line) for line in response.text.splitlines()]
 
 
 def node_tap(grid, maps, node: int) -> dict:
@@ -173,7 +165,8 @@ def test_the_continuous_step_limit_and_time_limit_end_a_navigation(world, client
 
 @pytest.mark.parametrize(("extra", "message"), [
     ({"max_steps": 501}, "max_steps must lie in 1..500, got 501"),
-    ({"agent": "vpnet"}, "unknown agent 'vpnet' in the continuous setting (available: follower)"),
+    ({"agent": "vpnet"}, "no VPNet checkpoint is loaded: start `vpnav serve` with --ckpt RUN/best.pt (of `vpnav train "
+                        "--setting ce`)"),
     ({"agent": "oracle"}, "unknown agent 'oracle' in the continuous setting (available: follower)"),
 ])
 def test_bad_continuous_navigations_are_refused_before_anything_runs(client, episode, route_taps, extra, message):

@@ -6,7 +6,9 @@ the agents that follow a route's prompt, and navigations step by step, in two se
 - continuous (VPN-CE, offered where the data folder has the scene meshes and map frames): taps stay free points
   on the walkable area of their floor (vpnav.env.occupancy; a tap just off it moves to the nearest walkable
   cell within SNAP_RADIUS), consecutive taps must be joined by a walkable path, and a continuous agent
-  (agents.base.CE_AGENTS) walks the meshes with low-level actions in a `ContinuousEnv`.
+  (agents.base.CE_AGENTS) walks the meshes with low-level actions in a `ContinuousEnv` (VPNet-CE through its
+  topological map, a `TopoEnv` around that environment).
+A VPNet checkpoint loaded at start offers vpnet in the setting it was trained in.
 `TapService.settings` lists what a data folder offers (`SETTINGS` what the page knows), `pending` why a setting
 is not offered.
 
@@ -33,6 +35,8 @@ import numpy as np
 from PIL import Image
 
 from vpnav.agents.base import Agent, ContinuousAgent, make_agent, make_continuous_agent
+from vpnav.agents.topo_env import TopoEnv
+from vpnav.agents.vpnet_agent import TopologicalAgent
 from vpnav.app.collect import CONTINUOUS, Collection
 from vpnav.app.continuous import (
     ContinuousRoute,
@@ -43,7 +47,7 @@ from vpnav.app.continuous import (
     route_waypoints,
 )
 from vpnav.data.episodes import STOP, ContinuousEpisode, Episode, continuous_episode_record
-from vpnav.data.features import FeatureStore
+from vpnav.data.features import Encoder, FeatureStore, world_encoder
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import (
     DEFAULT_FORM,
@@ -71,9 +75,11 @@ LOG = logging.getLogger(__name__)
 DISCRETE = "discrete"
 SETTINGS = (DISCRETE, CONTINUOUS)
 """The settings the page knows; a data folder offers those it has what they need for (`TapService.settings`)."""
-SERVED_AGENTS = {DISCRETE: ("follower", "vpnet"), CONTINUOUS: ("follower",)}
-"""The agents a navigation may name in each setting (agents.base.AGENTS and CE_AGENTS names); vpnet only with a
-checkpoint. A continuous VPNet joins with its checkpoint as vpnet does (`TapService.make_agent`)."""
+SERVED_AGENTS = {DISCRETE: ("follower", "vpnet"), CONTINUOUS: ("follower", "vpnet")}
+"""The agents a navigation may name in each setting (agents.base.AGENTS and CE_AGENTS names); vpnet only in the
+setting of the checkpoint loaded at start (`vpnav train`: discrete, `vpnav train --setting ce`: continuous)."""
+CHECKPOINT_SETTINGS = {"discrete": DISCRETE, "ce": CONTINUOUS}
+"""The page's setting of each training setting (TrainConfig.setting)."""
 DEFAULT_MOVES = 15
 FEATURES_FILE = "features.h5"
 VIEW_VFOV_DEG = 60.0
@@ -165,8 +171,11 @@ class TapService:
         self.pending = {} if self.continuous_scans else {CONTINUOUS: self._why_not_continuous()}
         self.settings = tuple(s for s in SETTINGS if s not in self.pending)
         self.policy: NavigationPolicy | None = None
-        self.prompt_sizes = {DISCRETE: DEFAULT_SIZE, CONTINUOUS: DEFAULT_SIZE}
+        self.vpnet_setting: str | None = None  # the setting the loaded checkpoint trained in
+        self.vpnet_options: dict[str, Any] = {}  # its agent's options (a continuous one: waypoint source, moves)
         self.vpnet_compass = False
+        self.encoder: Encoder | None = None  # the world's view encoder, whose features a continuous VPNet reads
+        self.prompt_sizes = {DISCRETE: DEFAULT_SIZE, CONTINUOUS: DEFAULT_SIZE}
         if ckpt is not None:
             self._load_policy(Path(ckpt))
         self.collection = Collection(collect, self.data, self.prompt_sizes) if collect is not None else None
@@ -202,17 +211,34 @@ class TapService:
                 "floor heights (maps/meta.json), which the continuous setting needs")
 
     def _load_policy(self, ckpt: Path) -> None:
+        """Load a VPNet checkpoint of either setting, refusing one that does not fit the data folder: its setting
+        not offered, or view features of another size than the folder's (features.h5 for a discrete checkpoint,
+        the world's view encoder, run on the views as they are rendered, for a continuous one)."""
         from vpnav.train.checkpoint import load_for_inference
 
         policy, trained = load_for_inference(ckpt)
+        setting = CHECKPOINT_SETTINGS[trained.setting]
+        if setting in self.pending:
+            raise VpnavError(f"checkpoint {ckpt} was trained in the {setting} setting, which data folder "
+                             f"{self.data} does not offer: {self.pending[setting]}")
         expected = trained.model.view_feature_dim
-        given = self.features.dim if self.features is not None else 0
-        if expected != given:
+        if setting == CONTINUOUS:
+            encoder = world_encoder(self.data)
+            given, source = encoder.dim, f"its view encoder makes {encoder.dim}-D ones"
+        else:
+            encoder, given = None, self.features.dim if self.features is not None else 0
             source = f"{FEATURES_FILE} holds {given}-D ones" if self.features is not None else "it has no features"
+        if expected != given:
             raise VpnavError(f"checkpoint {ckpt} expects {expected}-D view features but data folder {self.data}: "
                              f"{source} (serve the dataset it was trained on)")
-        self.policy, self.vpnet_compass = policy, trained.compass
-        self.prompt_sizes[DISCRETE] = trained.model.image_size
+        options: dict[str, Any] = {"policy": policy}
+        if setting == CONTINUOUS:
+            from vpnav.train.loop import waypoint_source
+
+            options |= {"waypoints": waypoint_source(trained.waypoints), "high_level_steps": trained.max_steps}
+        self.policy, self.vpnet_setting, self.vpnet_options = policy, setting, options
+        self.vpnet_compass, self.encoder = trained.compass, encoder
+        self.prompt_sizes[setting] = trained.model.image_size
 
     @property
     def prompt_size(self) -> int:
@@ -252,8 +278,9 @@ class TapService:
         return setting
 
     def agents(self, setting: str = DISCRETE) -> list[str]:
-        """The agents a navigation may name in `setting`: the follower, and VPNet when a checkpoint is loaded."""
-        return [name for name in SERVED_AGENTS[setting] if name != "vpnet" or self.policy is not None]
+        """The agents a navigation may name in `setting`: the follower, and VPNet when a checkpoint of that
+        setting is loaded."""
+        return [name for name in SERVED_AGENTS[setting] if name != "vpnet" or self.vpnet_setting == setting]
 
     # --- maps -------------------------------------------------------------------------------------------
 
@@ -420,18 +447,23 @@ class TapService:
     # --- navigation -------------------------------------------------------------------------------------
 
     def make_agent(self, name: str, scan: str, max_steps: int, setting: str = DISCRETE
-                   ) -> tuple[Agent | ContinuousAgent, bool]:
+                   ) -> tuple[Agent | ContinuousAgent | TopologicalAgent, bool]:
         """A fresh agent of a served kind in `setting` and whether it navigates with the compass (the followers
         do; VPNet as its checkpoint trained). A continuous agent comes from agents.base.CE_AGENTS through
-        make_continuous_agent with the same offered options, so a continuous VPNet loaded at start would join
-        here as vpnet does."""
+        make_continuous_agent: VPNet-CE is a `TopologicalAgent` on the checkpoint's waypoint source."""
         if name not in self.agents(setting):
-            if name == "vpnet" and "vpnet" in SERVED_AGENTS[setting]:
-                raise VpnavError("no VPNet checkpoint is loaded: start `vpnav serve` with --ckpt RUN/best.pt")
+            if name == "vpnet" and self.vpnet_setting is not None:
+                raise VpnavError(f"the loaded VPNet checkpoint was trained in the {self.vpnet_setting} setting: it "
+                                 f"navigates in that setting only")
+            if name == "vpnet":
+                trained = "`vpnav train --setting ce`" if setting == CONTINUOUS else "`vpnav train`"
+                raise VpnavError(f"no VPNet checkpoint is loaded: start `vpnav serve` with --ckpt RUN/best.pt (of "
+                                 f"{trained})")
             where = "" if setting == DISCRETE else f" in the {setting} setting"
             raise VpnavError(f"unknown agent {shorten(name)!r}{where} (available: {', '.join(self.agents(setting))})")
         if name == "vpnet":
-            return make_agent("vpnet", policy=self.policy), self.vpnet_compass
+            build = make_continuous_agent if setting == CONTINUOUS else make_agent
+            return build("vpnet", **self.vpnet_options), self.vpnet_compass
         mpp = self.maps.meta.get(scan, {}).get("mpp")
         options: dict[str, Any] = {"seed": 0, "max_steps": max_steps, "form": DEFAULT_FORM,
                                    **({"mpp": float(mpp)} if mpp else {})}
@@ -452,9 +484,11 @@ class TapService:
         Events: {"event": "start", "point": [floor, u, v], "view", ...}, then {"event": "step", "step",
         "points" (the map positions traversed), "view" (at the last), ...} per move (discrete; with "viewpoint")
         or per ACTIONS_PER_EVENT low-level actions (continuous; with "position" [x, y, z] and "collisions" so
-        far), then {"event": "end", "reason" ("stop", "max_steps" or "time"), "steps", "goal", "NE", "SR",
-        "path_length", "SPL", "nDTW"} (the goal is the last tap: its viewpoint, or its [floor, u, v] with
-        "collisions" in the continuous setting). A navigation that cannot go on ends with {"event": "error"}.
+        far; VPNet-CE's also with "move", the high-level step they walk), then {"event": "end", "reason"
+        ("stop", "max_steps", "time", or "moves": VPNet-CE was stopped at its high-level step limit),
+        "steps", "goal", "NE", "SR", "path_length", "SPL", "nDTW"} (the goal is the last tap: its viewpoint,
+        or its [floor, u, v] with "collisions" in the continuous setting, and VPNet-CE's "moves"). A
+        navigation that cannot go on ends with {"event": "error"}.
         """
         most = self.limits.most(route.setting)
         if max_steps is None:
@@ -516,51 +550,67 @@ class TapService:
 
     def _actions(self, route: ContinuousRoute, agent: Any, compass: bool, max_actions: int) -> Iterator[dict]:
         """The continuous navigation's events: the agent from the first point facing the second, with the
-        route's prompt and its own observations only; scored against the last point as VLN-CE scores."""
+        route's prompt and its own observations only; scored against the last point as VLN-CE scores. A
+        topological agent (VPNet-CE) steps in its high-level environment (a TopoEnv) around the navigation's
+        ContinuousEnv, which renders its views with the world's encoder: each of its moves walks many low-level
+        actions, streamed ACTIONS_PER_EVENT at a time as the follower's are (the last event of a move may carry
+        fewer), each event naming its move."""
         deadline = time.monotonic() + self.limits.seconds
         assert self.world is not None
         occupancy = self.occupancy(route.scan)
         episode = route_episode(route, "tap")
         env = ContinuousEnv(self.world, FixedPrompts(route.prompts), compass=compass, max_steps=max_actions)
         env.observe = getattr(agent, "observes", True)
-        observations = env.reset([episode])
+        topological = isinstance(agent, TopologicalAgent)
+        if topological:
+            env.encoder = self.encoder
+        stepped: ContinuousEnv | TopoEnv = agent.high_level_env(env) if topological else env
+        observations = stepped.reset([episode])
         agent.reset(observations)
-        yield {"event": "start", **self._pose(route.scan, env)}
-        shown, reason = 1, None
+        yield {"event": "start", **self._pose(route.scan, env, 0)}
+        shown, reason, chose_stop = 1, None, False
         while not observations[0].done:
             if time.monotonic() > deadline:
                 reason = "time"
                 break
-            observations, _, _ = env.step(agent.act(observations))
-            if len(env.trajectory(0)) - shown >= ACTIONS_PER_EVENT or observations[0].done:
-                yield self._actions_event(route.scan, env, shown)
-                shown = len(env.trajectory(0))
+            chosen = agent.act(observations)
+            chose_stop = topological and chosen[0].is_stop
+            observations, _, _ = stepped.step(chosen)
+            move = {"move": observations[0].step} if topological else {}
+            walked, flush = len(env.trajectory(0)), topological or observations[0].done
+            while walked - shown >= ACTIONS_PER_EVENT or (flush and walked > shown):
+                end = min(shown + ACTIONS_PER_EVENT, walked)
+                yield self._actions_event(route.scan, env, shown, end, move)
+                shown = end
         if len(env.trajectory(0)) > shown:
-            yield self._actions_event(route.scan, env, shown)
+            yield self._actions_event(route.scan, env, shown, len(env.trajectory(0)), {})
         actions = env.actions(0)
         stopped = bool(actions) and actions[-1] == STOP
-        reason = reason or ("stop" if stopped else "max_steps")
+        if reason is None:  # a topological agent that did not choose to stop was stopped at its last move
+            reason = "max_steps" if not stopped else "stop" if chose_stop or not topological else "moves"
         distance, truth = route_truth(episode, occupancy, env.goal_field(0))
         scores = continuous_episode_metrics(env.trajectory(0), stopped, truth.locations, env.goal_field(0), distance,
                                             env.collisions(0))
         floor, (u, v) = route.waypoints[-1]
         yield {"event": "end", "reason": reason, "steps": len(actions), "goal": [floor, round(u, 2), round(v, 2)],
-               "NE": scores["NE"],
-               "SR": scores["SR"], "path_length": scores["TL"], "SPL": scores["SPL"], "nDTW": scores["nDTW"],
-               "collisions": int(scores[COLLISIONS])}
+               "NE": scores["NE"], "SR": scores["SR"], "path_length": scores["TL"], "SPL": scores["SPL"],
+               "nDTW": scores["nDTW"], "collisions": int(scores[COLLISIONS]),
+               **({"moves": observations[0].step} if topological else {})}
 
-    def _pose(self, scan: str, env: ContinuousEnv) -> dict:
-        """The agent's place (its map point, world position, heading) and its first-person view there."""
-        position, heading = env.world_position(0), env.world_heading(0)
+    def _pose(self, scan: str, env: ContinuousEnv, k: int) -> dict:
+        """The agent's place after its first k actions (its map point, world position, heading) and its
+        first-person view there."""
+        position, heading = env.trajectory(0)[k], float(env.headings(0)[k])
         return {"point": self.map_points(scan, position[None])[0], "position": np.round(position, 3).tolist(),
                 "heading": round(heading, 4), "view": self.view_at(scan, position + [0.0, 0.0, CAMERA_HEIGHT],
                                                                   heading)}
 
-    def _actions_event(self, scan: str, env: ContinuousEnv, shown: int) -> dict:
-        """A step event of the low-level actions after the first `shown` positions."""
-        trajectory = env.trajectory(0)
-        return {"event": "step", "step": len(trajectory) - 1, "points": self.map_points(scan, trajectory[shown:]),
-                "collisions": int(env.collisions(0).sum()), **self._pose(scan, env)}
+    def _actions_event(self, scan: str, env: ContinuousEnv, shown: int, end: int, extra: dict) -> dict:
+        """A step event of the low-level actions that took the agent from position `shown` - 1 to `end` - 1 of
+        its trajectory: their positions, the collisions so far, the pose and view at the last (and `extra`)."""
+        positions = env.trajectory(0)[shown:end]
+        return {"event": "step", "step": end - 1, "points": self.map_points(scan, positions),
+                "collisions": int(env.collisions(0)[:end - 1].sum()), **extra, **self._pose(scan, env, end - 1)}
 
     # --- export -----------------------------------------------------------------------------------------
 

@@ -317,8 +317,9 @@ async function show(event) {
     if (event.view) $("view").src = event.view;
     $("steps").textContent = event.event === "start" ? "0" : String(event.step);
     if (event.collisions !== undefined) $("collisions").textContent = String(event.collisions);
+    const action = event.move !== undefined ? `Move ${event.move}, action` : "Action";  // VPNet-CE: its move
     say(event.event === "start" ? "Navigating…" : event.viewpoint ? `Step ${event.step} at ${event.viewpoint}` :
-      `Action ${event.step} at (${event.position[0].toFixed(2)}, ${event.position[1].toFixed(2)}) m`);
+      `${action} ${event.step} at (${event.position[0].toFixed(2)}, ${event.position[1].toFixed(2)}) m`);
     for (const p of points) {
       if (!p) continue;
       state.agentPath.push(p);
@@ -333,9 +334,12 @@ async function show(event) {
     $("sr").textContent = event.SR >= 50 ? "success (within 3 m)" : "failure";
     $("tl").textContent = `${event.path_length.toFixed(2)} m`;
     if (event.collisions !== undefined) $("collisions").textContent = String(event.collisions);
-    const why = {stop: "the agent stopped", max_steps: "the step limit was reached", time: "the time limit was reached"};
+    const why = {stop: "the agent stopped", max_steps: "the step limit was reached", time: "the time limit was reached",
+      moves: "the move limit was reached"};
     const unit = continuous() ? "low-level action" : "step";
-    say(`Done: ${why[event.reason] || event.reason} after ${event.steps} ${unit}${event.steps === 1 ? "" : "s"}.`);
+    const moves = event.moves !== undefined ? ` in ${event.moves} move${event.moves === 1 ? "" : "s"}` : "";
+    say(`Done: ${why[event.reason] || event.reason} after ${event.steps} ${unit}${event.steps === 1 ? "" : "s"}` +
+      `${moves}.`);
   }
 }
 
