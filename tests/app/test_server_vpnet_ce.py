@@ -148,11 +148,16 @@ def test_the_action_and_time_limits_bound_a_vpnet_navigation(world, ce_ckpt, ser
     assert len(stream) == 2 and stream[-1]["reason"] == "time" and stream[-1]["steps"] == 0
 
 
+def ce_checkpoint(path, view_feature_dim: int, **config) -> str:
+    """An untrained tiny VPNet-CE checkpoint over `view_feature_dim`-D view features."""
+    model = VPNetConfig.preset("small", hidden=32, n_heads=2, image_size=32, prompt_layers=1, pano_layers=1,
+                               graph_layers=1, local_layers=1, local_branch=False, view_feature_dim=view_feature_dim)
+    return save_checkpoint(path, {"config": TrainConfig(model=model, setting="ce", **config).to_dict(),
+                                  "model": VPNet(model).state_dict(), "iteration": 0})
+
+
 def test_a_ce_checkpoint_that_does_not_fit_the_data_folder_is_refused_at_start(world, ce_ckpt, tmp_path, capsys):
-    other = VPNetConfig.preset("small", hidden=32, n_heads=2, image_size=32, prompt_layers=1, pano_layers=1,
-                               graph_layers=1, local_layers=1, local_branch=False, view_feature_dim=16)
-    misfit = save_checkpoint(tmp_path / "best.pt", {"config": TrainConfig(model=other, setting="ce").to_dict(),
-                                                    "model": VPNet(other).state_dict(), "iteration": 0})
+    misfit = ce_checkpoint(tmp_path / "best.pt", 16)
     assert main(["serve", "--data", str(world), "--ckpt", str(misfit)]) == 2
     err = capsys.readouterr().err.strip()
     assert err == (f"vpnav serve: error: checkpoint {misfit} expects 16-D view features but data folder {world}: its "
@@ -164,3 +169,8 @@ def test_a_ce_checkpoint_that_does_not_fit_the_data_folder_is_refused_at_start(w
     with pytest.raises(VpnavError, match=f"checkpoint {ce_ckpt} was trained in the continuous setting, which data "
                                          f"folder {flat} does not offer: data folder {flat} has no scenes/ folder"):
         TapService(flat, ckpt=ce_ckpt)
+    gone = tmp_path / "waypoints" / "best.pt"
+    lost = ce_checkpoint(tmp_path / "lost.pt", 152, waypoints=str(gone))  # its waypoint predictor is not there
+    with pytest.raises(VpnavError, match=f"checkpoint {lost} navigates on the waypoints of {gone}: checkpoint not "
+                                         f"found: {gone}"):
+        TapService(world, ckpt=lost)

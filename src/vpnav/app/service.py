@@ -235,7 +235,11 @@ class TapService:
         if setting == CONTINUOUS:
             from vpnav.train.loop import waypoint_source
 
-            options |= {"waypoints": waypoint_source(trained.waypoints), "high_level_steps": trained.max_steps}
+            try:
+                waypoints = waypoint_source(trained.waypoints)
+            except VpnavError as e:
+                raise VpnavError(f"checkpoint {ckpt} navigates on the waypoints of {trained.waypoints}: {e}") from None
+            options |= {"waypoints": waypoints, "high_level_steps": trained.max_steps}
         self.policy, self.vpnet_setting, self.vpnet_options = policy, setting, options
         self.vpnet_compass, self.encoder = trained.compass, encoder
         self.prompt_sizes[setting] = trained.model.image_size

@@ -7,14 +7,16 @@ OpenCV thread); a keep-alive HTTP client asks it for
   of the split, each a little beside its viewpoint so it snaps),
 - navigations of VPNet (POST /api/navigate, --steps moves at most): the time until the first step's event has
   arrived (the model read the prompt, chose its first move, the view there was rendered) and until the end;
-- where the data offers the continuous setting, the same for the continuous follower (the taps free points
-  on the walkable area, --actions low-level actions at most): prompt renders, and navigations until the first
-  step's event (the environment's first panoramas, the follower's first vpnav.app.service.ACTIONS_PER_EVENT
-  actions, the view at the last) and until the end.
+- where the data offers the continuous setting, the same for the continuous follower and VPNet-CE (the taps
+  free points on the walkable area, --actions low-level actions at most): prompt renders, and navigations
+  until the first step's event (the environment's first panoramas; the follower's first
+  vpnav.app.service.ACTIONS_PER_EVENT actions, or VPNet-CE's first move: its waypoints, its choice and the
+  walk's first ACTIONS_PER_EVENT actions; the view at the last) and until the end.
 
 The data is --data DIR (its --split) or, by default, a small VPN-Synth world built into a temporary folder;
-the checkpoint is --ckpt or, by default, an untrained VPNet `small` over the data's view features (its cost is
-a trained one's). Each figure is the median and the 95th percentile over the requests.
+VPNet is --ckpt (measured in the setting it was trained in) or, by default, an untrained VPNet `small` of
+each setting over the data's view features (`vpnav train`'s and `vpnav train --setting ce`'s; its cost is a
+trained one's). Each figure is the median and the 95th percentile over the requests.
 """
 
 from __future__ import annotations
@@ -32,11 +34,11 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from vpnav.app.server import background_server, create_app
-from vpnav.app.service import ACTIONS_PER_EVENT, CONTINUOUS, DISCRETE, FEATURES_FILE, TapService
+from vpnav.app.service import ACTIONS_PER_EVENT, CHECKPOINT_SETTINGS, CONTINUOUS, FEATURES_FILE, SETTINGS, TapService
 from vpnav.bench.cores import one_core
 from vpnav.cli.args import existing_dir, existing_file, positive_int
 from vpnav.data.episodes import Episode, load_episodes
-from vpnav.data.features import FeatureStore
+from vpnav.data.features import FeatureStore, world_encoder
 from vpnav.errors import VpnavError
 from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.vpnet import VPNet
@@ -52,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=existing_dir, help="dataset folder (default: a small VPN-Synth world, built "
                         "into a temporary folder)")
     parser.add_argument("--split", default="val_unseen", help="split whose episodes are tapped (default val_unseen)")
-    parser.add_argument("--ckpt", type=existing_file, help="VPNet checkpoint (default: an untrained VPNet small)")
+    parser.add_argument("--ckpt", type=existing_file, help="VPNet checkpoint of either setting (default: an "
+                        "untrained VPNet small of each)")
     parser.add_argument("--requests", type=positive_int, default=100, help="map and prompt requests (default 100)")
     parser.add_argument("--navigations", type=positive_int, default=10, help="navigations (default 10)")
     parser.add_argument("--steps", type=positive_int, default=15, help="moves per navigation at most (default 15)")
@@ -66,17 +69,21 @@ def run(args: argparse.Namespace) -> int:
         if data is None:
             data = Path(tmp) / "world"
             build_synth(data, WORLD, workers=1)
-        ckpt = args.ckpt or _untrained_small(data, Path(tmp) / "small.pt")
+        plain = TapService(data)
         where = f"{data if args.data else 'a small VPN-Synth world'}, split {args.split}"
         model = f"VPNet {'from ' + str(args.ckpt) if args.ckpt else 'small (untrained)'}"
         print(f"vpnav bench serve: {where}, {model}, {cores}, HTTP on 127.0.0.1")
-        plain = TapService(data)
-        for service, agent in ((plain, "follower"), (TapService(data, ckpt=ckpt), "vpnet")):
-            _measure(service, agent, DISCRETE, args)
-        if CONTINUOUS in plain.settings:
-            _measure(plain, "follower", CONTINUOUS, args)
-        else:
-            print(f"continuous setting: not offered ({plain.pending[CONTINUOUS]})")
+        trainable = [trained for trained, setting in CHECKPOINT_SETTINGS.items() if setting in plain.settings]
+        ckpts = [args.ckpt] if args.ckpt else [_untrained_small(data, Path(tmp) / f"small_{trained}.pt", trained)
+                                               for trained in trainable]
+        vpnets = {service.vpnet_setting: service for service in (TapService(data, ckpt=c) for c in ckpts)}
+        for setting in SETTINGS:
+            if setting not in plain.settings:
+                print(f"{setting} setting: not offered ({plain.pending[setting]})")
+                continue
+            _measure(plain, "follower", setting, args)
+            if setting in vpnets:
+                _measure(vpnets[setting], "vpnet", setting, args)
     return 0
 
 
@@ -111,10 +118,14 @@ def _measure(service: TapService, agent: str, setting: str, args: argparse.Names
           f"{unit}{events}, {views})")
 
 
-def _untrained_small(data: Path, path: Path) -> Path:
-    features = Path(data) / FEATURES_FILE
-    dim = FeatureStore(features).dim if features.is_file() else 0
-    cfg = apply_overrides(preset("small"), [f"model.view_feature_dim={dim}"])
+def _untrained_small(data: Path, path: Path, setting: str) -> Path:
+    """An untrained VPNet `small` of a training setting (CHECKPOINT_SETTINGS) over the data's view features."""
+    if setting == "ce":  # as `vpnav train --setting ce` makes it: the world encoder's features, no local branch
+        overrides = ["setting=ce", "model.local_branch=false", f"model.view_feature_dim={world_encoder(data).dim}"]
+    else:
+        features = Path(data) / FEATURES_FILE
+        overrides = [f"model.view_feature_dim={FeatureStore(features).dim if features.is_file() else 0}"]
+    cfg = apply_overrides(preset("small"), overrides)
     return save_checkpoint(path, {"config": cfg.to_dict(), "model": VPNet(cfg.model).state_dict(), "iteration": 0})
 
 

@@ -24,12 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Serve the tap-to-navigate page for a dataset folder: choose a scene and floor, tap waypoints "
                     "(in the discrete setting they snap to viewpoints; in the continuous one, offered where the "
                     "data has scene meshes, they stay free points on the walkable area), see the prompt the agent "
-                    "will read, and run the follower or a trained VPNet (discrete) or the continuous follower "
-                    "along it. Binds to 127.0.0.1 unless --host says otherwise.")
+                    "will read, and run the follower or a trained VPNet along it (a VPNet checkpoint in the "
+                    "setting it was trained in). Binds to 127.0.0.1 unless --host says otherwise.")
     parser.add_argument("--data", type=existing_dir, required=True,
                         help="dataset folder (connectivity/, maps/; features.h5, scenes/ and occupancy/ when "
                              "present; occupancy grids missing there are built into it on first use)")
-    parser.add_argument("--ckpt", type=existing_file, help="a VPNet checkpoint (RUN/best.pt) to offer as an agent")
+    parser.add_argument("--ckpt", type=existing_file, help="a VPNet checkpoint (RUN/best.pt) to offer as an agent: "
+                        "of `vpnav train` in the discrete setting, of `vpnav train --setting ce` in the continuous one")
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine "
                         "only; 0.0.0.0 opens the page to the network)")
     parser.add_argument("--port", type=port_number, default=8000, help="TCP port (default 8000)")
