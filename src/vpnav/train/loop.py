@@ -152,7 +152,9 @@ def _load_continuous_train_data(root: Path, cfg: TrainConfig) -> TrainData:
                           "val_unseen_gt.json.gz"))
     pools = _read_pools(cfg, lambda name: root / f"R2R-CE_{name}.json.gz", load_continuous_episodes)
     val = load_continuous_episodes(root / "R2R-CE_val_unseen.json.gz")
-    return TrainData(None, None, MapStore(root / "maps"), pools, val, root, SceneWorld(root), world_encoder(root),
+    scans = {e.scan for episodes in (*pools.values(), val) for e in episodes}
+    world = SceneWorld(root, cache_size=len(scans))  # every batch mixes scenes: each loads once per run
+    return TrainData(None, None, MapStore(root / "maps"), pools, val, root, world, world_encoder(root),
                      load_ground_truth(root / "val_unseen_gt.json.gz"))
 
 
