@@ -93,3 +93,40 @@ def test_stop_and_the_step_limit_end_the_episode(corridor):
     with pytest.raises(VpnavError, match="not a place of its map"):
         env.reset([episode()])
         env.step([Action.move("g9")])
+
+
+class ScriptedPolicy:
+    """Stands in for a VPNetAgent: scores given per call (logit 0 is stop), actions from a fixed key list."""
+
+    def __init__(self, rows: list[list[float]], keys: list[str | None]):
+        self.rows, self.keys, self.context = rows, keys, self
+
+    def reset(self, observations) -> None:
+        pass
+
+    def scores(self, observations):
+        import torch
+
+        active = [i for i, obs in enumerate(observations) if not obs.done]
+        return active, torch.tensor([self.rows.pop(0)] * len(active))
+
+    def action(self, i: int, index: int) -> Action:
+        key = self.keys[index]
+        return Action.stop() if key is None else Action.move(key)
+
+
+def test_the_vpnet_agent_stops_at_the_node_where_stopping_scored_highest(corridor):
+    from vpnav.agents.vpnet_agent import TopologicalAgent
+
+    # At n0 stop scores 0.48 but moving to g0 wins; at g0 stopping wins with 0.36 only: back to n0, then stop.
+    policy = ScriptedPolicy([[2.0, 2.1, -9.0], [1.0, 0.9, 0.9], [0.0, 9.0, 0.0]], [None, "g0", "g1"])
+    agent = TopologicalAgent(policy, AheadAndBehind())  # type: ignore[arg-type]
+    env = agent.high_level_env(ContinuousEnv(corridor, view_size=16))
+    observations = env.reset([episode()])
+    agent.reset(observations)
+    assert agent.act(observations) == [Action.move("g0")]
+    observations, _, _ = env.step([Action.move("g0")])
+    assert agent.act(observations) == [Action.move("n0")]
+    observations, _, _ = env.step([Action.move("n0")])
+    assert observations[0].viewpoint == "n0"
+    assert agent.act(observations) == [Action.stop()]  # whatever the policy would do next

@@ -19,6 +19,7 @@ from vpnav.env.continuous import ContinuousEnv
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 from vpnav.models.policy import EpisodeContext, NavigationPolicy, device_of
+from vpnav.models.vpnet_policy import STOP
 
 
 class VPNetAgent:
@@ -44,15 +45,23 @@ class VPNetAgent:
         with self.inference_context():
             self.context = self.policy.start(observations)
 
-    def act(self, observations: list[Observation]) -> list[Action]:
+    def scores(self, observations: list[Observation]) -> tuple[list[int], torch.Tensor | None]:
+        """The running episodes (indices) and the policy's scores of their actions, one row each (None when
+        every episode is done)."""
         if self.context is None:
             raise RuntimeError("VPNetAgent.act before reset")
-        actions = [Action.stop()] * len(observations)
         active = [i for i, obs in enumerate(observations) if not obs.done]
-        if active:
-            with self.inference_context():
-                choices = self.policy.step(self.context, observations, active).logits.argmax(-1).tolist()
-            for i, choice in zip(active, choices, strict=True):
+        if not active:
+            return active, None
+        with self.inference_context():
+            return active, self.policy.step(self.context, observations, active).logits.float()
+
+    def act(self, observations: list[Observation]) -> list[Action]:
+        actions = [Action.stop()] * len(observations)
+        active, logits = self.scores(observations)
+        if logits is not None:
+            assert self.context is not None, "scores checked it"
+            for i, choice in zip(active, logits.argmax(-1).tolist(), strict=True):
                 actions[i] = self.context.action(i, choice)
         return actions
 
@@ -69,13 +78,16 @@ def vpnet_agent(seed: int = 0, policy: NavigationPolicy | None = None) -> VPNetA
 
 
 class TopologicalAgent:
-    """A discrete-setting agent in the continuous setting: it acts on the places of the topological map its
-    waypoint source builds (``high_level_env`` wraps the continuous environment the runner holds)."""
+    """VPNet in the continuous setting: it acts on the places of the topological map its waypoint source builds
+    (``high_level_env`` wraps the continuous environment the runner holds). As ETPNav, stopping goes back to the
+    visited node where stopping scored highest (the policy's stop probability at each visit), then stops."""
 
     def __init__(self, agent: VPNetAgent, waypoints: WaypointSource, max_steps: int = MAX_HIGH_LEVEL_STEPS):
         self.agent = agent
         self.waypoints = waypoints
         self.max_steps = max_steps
+        self._best_stop: list[tuple[float, str]] = []  # per episode: (highest stop probability, at which node)
+        self._returning: list[bool] = []
 
     def high_level_env(self, env: ContinuousEnv) -> TopoEnv:
         """The environment it steps in: ``env`` seen through its topological map, walking every move."""
@@ -83,9 +95,30 @@ class TopologicalAgent:
 
     def reset(self, observations: list[Observation]) -> None:
         self.agent.reset(observations)
+        self._best_stop = [(-1.0, obs.viewpoint) for obs in observations]
+        self._returning = [False] * len(observations)
 
     def act(self, observations: list[Observation]) -> list[Action]:
-        return self.agent.act(observations)
+        actions = [Action.stop()] * len(observations)
+        active, logits = self.agent.scores(observations)
+        if logits is None:
+            return actions
+        context = self.agent.context
+        assert context is not None, "scores checked it"
+        probabilities = logits.softmax(-1)[:, STOP].tolist()
+        for i, row, p_stop in zip(active, logits, probabilities, strict=True):
+            if self._returning[i]:  # back at the best place to stop
+                continue
+            here = observations[i].viewpoint
+            if p_stop > self._best_stop[i][0]:
+                self._best_stop[i] = (p_stop, here)
+            action = context.action(i, int(row.argmax()))
+            best = self._best_stop[i][1]
+            if action.is_stop and best != here:
+                action = Action.move(best)
+                self._returning[i] = True
+            actions[i] = action
+        return actions
 
 
 def vpnet_ce_agent(seed: int = 0, policy: NavigationPolicy | None = None, waypoints: WaypointSource | None = None,
