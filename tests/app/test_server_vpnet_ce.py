@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from conftest import decode, events
 from fastapi.testclient import TestClient
 
@@ -94,22 +95,30 @@ def test_vpnet_navigates_in_the_continuous_setting_as_the_evaluation_runs_it(ser
 
 
 class Walker:
-    """A discrete-setting agent that moves to the last place it is offered (a ghost it sees) every step and keeps
-    the observations it is handed."""
+    """Stands in for the VPNetAgent of a TopologicalAgent: it scores moving to the last place it is offered (a
+    ghost it sees) above stopping every step (stop when none is offered), and keeps the observations it is
+    handed. It is its own episode context (`action`)."""
 
     def __init__(self):
         self.seen: list[Observation] = []
+        self.context = self
 
     def reset(self, observations):
         self.seen += observations
 
-    def act(self, observations):
+    def scores(self, observations):
         self.seen += observations
-        return [Action.move(o.candidate_ids[-1]) if o.candidate_ids else Action.stop() for o in observations]
+        active = [i for i, o in enumerate(observations) if not o.done]
+        return active, torch.tensor([[0.0, 1.0 if observations[i].candidate_ids else -1.0] for i in active])
+
+    def action(self, i: int, index: int) -> Action:
+        offered = self.seen[-1].candidate_ids
+        return Action.move(offered[-1]) if index == 1 else Action.stop()
 
 
 def walking(service, monkeypatch, moves: int) -> Walker:
-    """Make the service's continuous vpnet a Walker on the checkpoint's waypoint source, `moves` moves at most."""
+    """Make the service's continuous vpnet a TopologicalAgent of a Walker on the checkpoint's waypoint source,
+    `moves` moves at most."""
     walker = Walker()
     agent = TopologicalAgent(walker, service.vpnet_options["waypoints"], moves)  # type: ignore[arg-type]
     monkeypatch.setattr(service, "make_agent", lambda *request: (agent, True))
