@@ -64,8 +64,12 @@ def test_bad_input_is_one_line_and_exit_2(world, tmp_path, capsys):
         return lines[0]
 
     assert "unknown split 'nope'" in fails("--data", str(world), "--split", "nope", "--agent", "oracle")
-    assert "unknown agent 'vpnet' in the ce setting" in fails("--data", str(world), "--split", "val_unseen",
-                                                             "--agent", "vpnet")
+    assert "unknown agent 'nope' in the ce setting" in fails("--data", str(world), "--split", "val_unseen",
+                                                            "--agent", "nope")
+    assert "needs a checkpoint of `vpnav train --setting ce`" in fails("--data", str(world), "--split", "val_unseen",
+                                                                       "--agent", "vpnet")
+    assert "--ckpt and --waypoints are options of the vpnet agent" in fails(
+        "--data", str(world), "--split", "val_unseen", "--agent", "oracle", "--waypoints", "truth")
     assert "--connectivity is not an option" in fails("--data", str(world), "--split", "val_unseen", "--agent",
                                                       "oracle", "--connectivity", str(world))
     with gzip.open(world / "R2R-CE_val_unseen.json.gz", "rt") as f:
