@@ -1,0 +1,128 @@
+"""The renderer's RGB and depth, bit for bit, against a ray-by-ray float32 reference of its documented shading.
+
+VPNet's training inputs and the discrete demo's results depend on these bits, so any faster path must give
+exactly what this reference gives. The reference follows the module docstring one ray at a time with float32
+scalars, in the documented order of operations: t = (c - n . o) / (n . d) with n . x = (n0 x0 + n1 x1) + n2 x2,
+and colour x (ambient + (1 - ambient) |n . d| / |d|) / (1 + (t |d| / d0)^2) truncated to uint8.
+The scene is the box room turned off the axes, so that no face normal has a zero component and the order of
+every product and sum shows in the result.
+"""
+
+import zlib
+
+import numpy as np
+import pytest
+
+from tests.render.test_raycast import CAMERA, box_room
+from vpnav.render import raycast
+from vpnav.render.raycast import Renderer, camera_frames, camera_rays, panorama_poses
+from vpnav.render.topview import render_floor_maps
+from vpnav.world.scene import Scene
+
+f32 = np.float32
+
+
+def turn(points: np.ndarray) -> np.ndarray:
+    """Points rotated 0.4 rad about z and 0.15 rad about x, around the box room's camera."""
+    cz, sz, cx, sx = np.cos(0.4), np.sin(0.4), np.cos(0.15), np.sin(0.15)
+    about_z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    about_x = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    return (points - CAMERA) @ (about_x @ about_z).T + CAMERA
+
+
+@pytest.fixture(scope="module")
+def tilted() -> tuple[Scene, Renderer]:
+    room = box_room()
+    scene = Scene("tilted", turn(room.vertices), room.faces, room.face_colors, room.face_category,
+                  room.face_room, room.floors)
+    return scene, Renderer(scene)
+
+
+def face_planes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Per face: the float32 unit normal n and float32 offset c of its plane n . x = c (computed in float64)."""
+    tri = np.asarray(scene.vertices, np.float32)[scene.faces].astype(np.float64)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    offsets = [(n[0] * v[0] + n[1] * v[1]) + n[2] * v[2] for n, v in zip(normals, tri[:, 0], strict=True)]
+    return normals.astype(np.float32), np.array(offsets).astype(np.float32)
+
+
+def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise float32 dot products of (..., 3) arrays, summed left to right."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    return (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]) + a[..., 2] * b[..., 2]
+
+
+def reference_hits(scene: Scene, face: np.ndarray, origins: np.ndarray, directions: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """n . d and the ray parameter t >= 0 of rays (..., 3) that hit `face` (...,): both 0 for a miss (-1)."""
+    normals, offsets = face_planes(scene)
+    hit = face >= 0
+    n = np.where(hit[..., None], normals[face], f32(0.0))
+    c = np.where(hit, offsets[face], f32(0.0))
+    n_dot_d = dot(n, directions)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (c - dot(n, origins)) / n_dot_d
+    return n_dot_d, np.fmax(t, f32(0.0))
+
+
+def reference_render(scene: Scene, renderer: Renderer, positions, headings, elevations, vfov_deg, width, height):
+    """rgb (N, H, W, 3) uint8 and depth (N, H, W) float32 from the documented camera and shading."""
+    cam = camera_rays(vfov_deg, width, height)
+    frames = camera_frames(np.asarray(headings, np.float64), np.asarray(elevations, np.float64)).astype(np.float32)
+    directions = np.matmul(cam[None], frames)  # (N, H * W, 3)
+    origins = np.broadcast_to(np.asarray(positions, np.float32)[:, None], directions.shape)
+    face = renderer.raw_first_hit(np.ascontiguousarray(origins).reshape(-1, 3), directions.reshape(-1, 3))
+    face = face.reshape(directions.shape[:2])
+    n_dot_d, t = reference_hits(scene, face, origins, directions)
+    length = np.sqrt(dot(cam, cam))
+    distance = (t * length) * f32(1.0 / raycast.ATTENUATION_DISTANCE)
+    distance = distance * distance + f32(1.0)
+    gain = (np.abs(n_dot_d) * (f32(1.0 - raycast.AMBIENT) / length) + f32(raycast.AMBIENT)) / distance
+    colors = np.where((face >= 0)[..., None], np.asarray(scene.face_colors, np.float32)[face], f32(0.0))
+    rgb = (colors * gain[..., None]).astype(np.uint8)
+    return rgb.reshape(-1, height, width, 3), t.reshape(-1, height, width)
+
+
+@pytest.mark.parametrize("chunk_rays", [None, 2000])
+def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, chunk_rays):
+    scene, renderer = tilted
+    if chunk_rays is not None and hasattr(raycast, "CHUNK_RAYS"):
+        monkeypatch.setattr(raycast, "CHUNK_RAYS", chunk_rays)  # two views a chunk, the last one alone
+    rng = np.random.default_rng(1)
+    positions = turn(rng.uniform([-1.5, -3.0, 0.4], [2.5, 4.0, 2.1], size=(41, 3)))
+    headings, elevations = rng.uniform(0, 2 * np.pi, 41), rng.uniform(-1.2, 1.2, 41)
+    view = renderer.render_many(positions, headings, elevations, 75.0, 33, 25)
+    rgb, depth = reference_render(scene, renderer, positions, headings, elevations, 75.0, 33, 25)
+    assert (rgb > 0).any(axis=-1).mean() > 0.9  # the test sees shaded walls, not the black background
+    np.testing.assert_array_equal(view.depth, depth)
+    np.testing.assert_array_equal(view.rgb, rgb)
+
+
+def test_panoramas_are_bit_identical_to_the_reference(tilted):
+    scene, renderer = tilted
+    positions = turn(np.array([[0.0, 0.0, 1.5], [1.0, 2.0, 1.2]]))
+    rgb, depth = renderer.panoramas(positions, np.array([0.0, 1.0]), size=(64, 48))
+    poses = panorama_poses(positions, np.array([0.0, 1.0]))
+    want_rgb, want_depth = reference_render(scene, renderer, *poses, 60.0, 64, 48)
+    np.testing.assert_array_equal(depth.reshape(want_depth.shape), want_depth)
+    np.testing.assert_array_equal(rgb.reshape(want_rgb.shape), want_rgb)
+
+
+def test_cast_is_bit_identical_to_the_reference(tilted):
+    scene, renderer = tilted
+    rng = np.random.default_rng(2)
+    origins = turn(rng.uniform([-1.5, -3.0, 0.4], [2.5, 4.0, 2.1], size=(100_000, 3))).astype(np.float32)
+    directions = rng.normal(size=(100_000, 3)).astype(np.float32)
+    face, t, n_dot_d = renderer.cast(origins, directions)
+    want_n_dot_d, want_t = reference_hits(scene, face, origins, directions)
+    np.testing.assert_array_equal(n_dot_d, want_n_dot_d)
+    np.testing.assert_array_equal(t, want_t)
+
+
+def test_floor_maps_keep_their_bits(tilted):
+    """The top view shades from cast's outputs; its checksum was taken before the renderer was made faster."""
+    scene, renderer = tilted
+    _, maps = render_floor_maps(scene, mpp=0.1, renderer=renderer)
+    assert [m.shape for m in maps] == [(129, 111, 3)]
+    assert zlib.crc32(maps[0].tobytes()) == 3655773219
