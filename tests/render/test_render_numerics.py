@@ -4,8 +4,8 @@ VPNet's training inputs and the discrete demo's results depend on these bits, so
 exactly what this reference gives. The reference follows the module docstring one ray at a time with float32
 scalars, in the documented order of operations: t = (c - n . o) / (n . d) with n . x = (n0 x0 + n1 x1) + n2 x2,
 and colour x (ambient + (1 - ambient) |n . d| / |d|) / (1 + (t |d| / d0)^2) truncated to uint8.
-The scene is the box room turned off the axes, so that no face normal has a zero component and the order of
-every product and sum shows in the result.
+The scene is the box room turned off the axes, so that the walls' normals have no zero component and the order
+of every product and sum shows in the result.
 """
 
 import zlib
@@ -32,9 +32,11 @@ def turn(points: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def tilted() -> tuple[Scene, Renderer]:
+    """The box room turned, each face a bright colour of its own, so that every channel shows the shading."""
     room = box_room()
-    scene = Scene("tilted", turn(room.vertices), room.faces, room.face_colors, room.face_category,
-                  room.face_room, room.floors)
+    colors = np.random.default_rng(0).integers(100, 256, size=(len(room.faces), 3)).astype(np.uint8)
+    scene = Scene("tilted", turn(room.vertices), room.faces, colors, room.face_category, room.face_room,
+                  room.floors)
     return scene, Renderer(scene)
 
 
@@ -66,31 +68,44 @@ def reference_hits(scene: Scene, face: np.ndarray, origins: np.ndarray, directio
     return n_dot_d, np.fmax(t, f32(0.0))
 
 
-def reference_render(scene: Scene, renderer: Renderer, positions, headings, elevations, vfov_deg, width, height):
-    """rgb (N, H, W, 3) uint8 and depth (N, H, W) float32 from the documented camera and shading."""
-    cam = camera_rays(vfov_deg, width, height)
-    frames = camera_frames(np.asarray(headings, np.float64), np.asarray(elevations, np.float64)).astype(np.float32)
-    directions = np.matmul(cam[None], frames)  # (N, H * W, 3)
-    origins = np.broadcast_to(np.asarray(positions, np.float32)[:, None], directions.shape)
-    face = renderer.raw_first_hit(np.ascontiguousarray(origins).reshape(-1, 3), directions.reshape(-1, 3))
-    face = face.reshape(directions.shape[:2])
-    n_dot_d, t = reference_hits(scene, face, origins, directions)
-    length = np.sqrt(dot(cam, cam))
+def reference_shading(scene: Scene, face: np.ndarray, t: np.ndarray, n_dot_d: np.ndarray, camera: np.ndarray
+                      ) -> np.ndarray:
+    """Colour x shading factor, (N, H * W, 3) float32 before the cast to uint8, of N views' hits (N, H * W)."""
+    length = np.sqrt(dot(camera, camera))
     distance = (t * length) * f32(1.0 / raycast.ATTENUATION_DISTANCE)
     distance = distance * distance + f32(1.0)
     gain = (np.abs(n_dot_d) * (f32(1.0 - raycast.AMBIENT) / length) + f32(raycast.AMBIENT)) / distance
     colors = np.where((face >= 0)[..., None], np.asarray(scene.face_colors, np.float32)[face], f32(0.0))
-    rgb = (colors * gain[..., None]).astype(np.uint8)
+    return colors * gain[..., None]
+
+
+def reference_rays(renderer: Renderer, positions, headings, elevations, vfov_deg, width, height):
+    """Camera rays (H * W, 3), origins and directions (N, H * W, 3) and hit faces (N, H * W) of N views."""
+    camera = camera_rays(vfov_deg, width, height)
+    frames = camera_frames(np.asarray(headings, np.float64), np.asarray(elevations, np.float64)).astype(np.float32)
+    directions = np.matmul(camera[None], frames)
+    origins = np.broadcast_to(np.asarray(positions, np.float32)[:, None], directions.shape)
+    face = renderer.raw_first_hit(np.ascontiguousarray(origins).reshape(-1, 3), directions.reshape(-1, 3))
+    return camera, origins, directions, face.reshape(directions.shape[:2])
+
+
+def reference_render(scene: Scene, renderer: Renderer, positions, headings, elevations, vfov_deg, width, height):
+    """rgb (N, H, W, 3) uint8 and depth (N, H, W) float32 from the documented camera and shading."""
+    camera, origins, directions, face = reference_rays(renderer, positions, headings, elevations, vfov_deg,
+                                                       width, height)
+    n_dot_d, t = reference_hits(scene, face, origins, directions)
+    rgb = reference_shading(scene, face, t, n_dot_d, camera).astype(np.uint8)
     return rgb.reshape(-1, height, width, 3), t.reshape(-1, height, width)
 
 
 @pytest.mark.parametrize("chunk_rays", [None, 2000])
 def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, chunk_rays):
     scene, renderer = tilted
-    if chunk_rays is not None and hasattr(raycast, "CHUNK_RAYS"):
-        monkeypatch.setattr(raycast, "CHUNK_RAYS", chunk_rays)  # two views a chunk, the last one alone
+    if chunk_rays is not None:
+        monkeypatch.setattr(raycast, "CHUNK_RAYS", chunk_rays)  # chunks of at most two views
     rng = np.random.default_rng(1)
-    positions = turn(rng.uniform([-1.5, -3.0, 0.4], [2.5, 4.0, 2.1], size=(41, 3)))
+    runs = [1, 4, 7, 2, 12, 1, 9, 5]  # views in a row at one position, as panoramas and agents render them
+    positions = np.repeat(turn(rng.uniform([-1.5, -3.0, 0.4], [2.5, 4.0, 2.1], size=(len(runs), 3))), runs, axis=0)
     headings, elevations = rng.uniform(0, 2 * np.pi, 41), rng.uniform(-1.2, 1.2, 41)
     view = renderer.render_many(positions, headings, elevations, 75.0, 33, 25)
     rgb, depth = reference_render(scene, renderer, positions, headings, elevations, 75.0, 33, 25)
@@ -99,11 +114,22 @@ def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, chun
     np.testing.assert_array_equal(view.rgb, rgb)
 
 
+def test_view_chunks_cut_runs_of_one_position_evenly():
+    positions = np.repeat(np.arange(4.0)[:, None] * [1.0, 0.0, 0.0], [36, 1, 5, 3], axis=0)
+    chunks = list(raycast.view_chunks(positions, 4))
+    assert [c.stop - c.start for c in chunks] == [4] * 9 + [1, 3, 2, 3]
+    assert chunks[0].start == 0 and chunks[-1].stop == len(positions)
+    assert all(a.stop == b.start for a, b in zip(chunks, chunks[1:], strict=False))
+    assert all((positions[c] == positions[c.start]).all() for c in chunks)
+    assert [c.stop - c.start for c in raycast.view_chunks(positions, 32)] == [18, 18, 1, 5, 3]
+
+
 def test_panoramas_are_bit_identical_to_the_reference(tilted):
     scene, renderer = tilted
-    positions = turn(np.array([[0.0, 0.0, 1.5], [1.0, 2.0, 1.2]]))
-    rgb, depth = renderer.panoramas(positions, np.array([0.0, 1.0]), size=(64, 48))
-    poses = panorama_poses(positions, np.array([0.0, 1.0]))
+    positions = turn(np.array([[0.0, 0.0, 1.5], [1.0, 2.0, 1.2], [-1.0, -2.5, 0.8], [2.0, 3.5, 2.0]]))
+    base_headings = np.array([0.0, 1.0, 2.5, 4.0])
+    rgb, depth = renderer.panoramas(positions, base_headings, size=(64, 48))  # 442,368 rays
+    poses = panorama_poses(positions, base_headings)
     want_rgb, want_depth = reference_render(scene, renderer, *poses, 60.0, 64, 48)
     np.testing.assert_array_equal(depth.reshape(want_depth.shape), want_depth)
     np.testing.assert_array_equal(rgb.reshape(want_rgb.shape), want_rgb)
@@ -120,9 +146,23 @@ def test_cast_is_bit_identical_to_the_reference(tilted):
     np.testing.assert_array_equal(t, want_t)
 
 
+def test_shading_factors_are_bit_identical_before_the_cast(tilted):
+    """The uint8 cast hides most one-ulp changes of the shading; with a float32 image the renderer's shading step
+    keeps its products, which must equal the reference's to the bit."""
+    scene, renderer = tilted
+    positions = turn(np.array([[0.0, 0.0, 1.5], [1.0, 2.0, 1.2]]))
+    poses = panorama_poses(positions, np.array([0.5, 2.0]))
+    camera, origins, directions, face = reference_rays(renderer, *poses, 60.0, 40, 30)
+    n_dot_d, t = reference_hits(scene, face, origins, directions)
+    shaded = np.zeros((*face.shape, 3), np.float32)
+    _, length, side_gain = raycast.pixel_tables(60.0, 40, 30)
+    renderer._shade(renderer._face_rows(face), t, n_dot_d.copy(), length, side_gain, shaded)
+    np.testing.assert_array_equal(shaded, reference_shading(scene, face, t, n_dot_d, camera))
+
+
 def test_floor_maps_keep_their_bits(tilted):
     """The top view shades from cast's outputs; its checksum was taken before the renderer was made faster."""
     scene, renderer = tilted
     _, maps = render_floor_maps(scene, mpp=0.1, renderer=renderer)
     assert [m.shape for m in maps] == [(129, 111, 3)]
-    assert zlib.crc32(maps[0].tobytes()) == 3655773219
+    assert zlib.crc32(maps[0].tobytes()) == 805013564

@@ -3,7 +3,8 @@
 On one generated house, the panoramas of its first viewpoints (reused in turn when it has fewer) are rendered
 in one batch; the bare Embree first-hit call is then timed on exactly the rays the renderer cast. Runs
 alternate between the two, and the best of --repeats is reported for each, which damps the noise of a
-shared machine. A last row adds the default view encoder (pixstats), as a data set build runs it.
+shared machine. A last row adds the default view encoder (pixstats), as a data set build runs it. The
+process runs pinned to one core with one torch and one OpenCV thread (vpnav.bench.cores.one_core).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import time
 
 import numpy as np
 
+from vpnav.bench.cores import one_core
 from vpnav.cli.args import positive_int
 from vpnav.data.features import get_encoder
 from vpnav.render.raycast import Renderer, panorama_poses
@@ -26,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=positive_int, default=64, help="side of each square view in px (default 64)")
     parser.add_argument("--panoramas", type=positive_int, default=20, help="panoramas per batch (default 20)")
     parser.add_argument("--repeats", type=positive_int, default=5, help="timed runs of each, best kept (default 5)")
+
+
+TARGET = 0.8  # the renderer's RGB + depth at this fraction of the raw Embree ray rate at least (issue 18)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,19 +53,23 @@ def run(args: argparse.Namespace) -> int:
         "renderer (rgb + depth)": lambda: renderer.panoramas(positions, 0.0, (size, size)),
         "renderer + pixstats": render_and_encode,
     }
-    renderer.panoramas(positions[:1], 0.0, (size, size))  # warm up
     timings: dict[str, list[float]] = {name: [] for name in runs}
-    for _ in range(args.repeats):
-        for name, fn in runs.items():
-            start = time.perf_counter()
-            fn()
-            timings[name].append(time.perf_counter() - start)
+    with one_core() as cores:
+        renderer.panoramas(positions[:1], 0.0, (size, size))  # warm up
+        for _ in range(args.repeats):
+            for name, fn in runs.items():
+                start = time.perf_counter()
+                fn()
+                timings[name].append(time.perf_counter() - start)
     best = {name: min(t) for name, t in timings.items()}
     raw = best["raw Embree first hit"]
     print(f"scene {scene.scan}: {len(scene.faces)} faces, {len(scene.graph)} viewpoints; "
-          f"{args.panoramas} panoramas of {NUM_VIEWS} views {size} x {size} = {rays} rays per batch")
+          f"{args.panoramas} panoramas of {NUM_VIEWS} views {size} x {size} = {rays} rays per batch; {cores}")
     print(f"{'':24s} {'seconds':>8s} {'pano/s':>8s} {'Mrays/s':>8s} {'vs raw':>7s}")
     for name, seconds in best.items():
         print(f"{name:24s} {seconds:8.3f} {args.panoramas / seconds:8.1f} {rays / seconds / 1e6:8.2f} "
               f"{raw / seconds:7.2f}")
+    ratio = raw / best["renderer (rgb + depth)"]
+    verdict = "meets" if ratio >= TARGET else "misses"
+    print(f"rgb + depth at {ratio:.2f} of the raw Embree ray rate ({verdict} the {TARGET} target)")
     return 0

@@ -11,11 +11,19 @@ in metres; 0 where a ray hits nothing. Rays leave the camera with direction forw
 Shading is deterministic and cheap: face colour x (ambient + (1 - ambient) |cos|) / (1 + (r / d0)^2),
 where cos is the angle between the face normal and the ray (a head light at the camera) and r the
 distance along the ray. The factor is at most 1, so the product is truncated to uint8 without clipping.
-The background is black. Everything is cast in one Embree call per batch.
+The background is black. All of it is float32, a dot product summed left to right: (n0 x0 + n1 x1) + n2 x2.
+
+Speed: a batch of views is cast and shaded a chunk at a time, consecutive views at one position and at most
+CHUNK_RAYS rays (whole views, at least one), so that a chunk's arrays stay in the core's cache from its
+Embree call to its last shading step, and its ray origins are one position broadcast, never copied.
+Everything a hit needs of its face (plane and colour) is one 32-byte row of a table, so a chunk gathers
+its faces with one `np.take`. The outputs are those of the whole batch shaded at once, bit for bit.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +37,9 @@ from vpnav.world.scene import Scene
 MAX_IMAGE_SIZE = 4096
 AMBIENT = 0.3
 ATTENUATION_DISTANCE = 6.0  # d0: brightness halves at this distance along the ray
+CHUNK_RAYS = 8192  # at most this many rays are cast and shaded together (whole views, at least one)
+# Columns of the per-face table: the plane n . x = c, the colour (RGB 0..255) and a pad to 32 bytes.
+NORMAL, OFFSET, COLOR, FACE_TABLE_WIDTH = (0, 1, 2), 3, (4, 5, 6), 8
 
 
 @dataclass
@@ -68,6 +79,45 @@ def camera_rays(vfov_deg: float, width: int, height: int) -> np.ndarray:
     return np.stack([xx, yy, np.ones_like(xx)], -1).reshape(-1, 3).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=32)
+def pixel_tables(vfov_deg: float, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read-only per-pixel tables of a camera: its (H * W, 3) camera_rays, their float32 lengths and the
+    shading's (1 - AMBIENT) / length; computed once per (field of view, size)."""
+    rays = camera_rays(vfov_deg, width, height)
+    length = np.linalg.norm(rays, axis=1)
+    side_gain = (1.0 - AMBIENT) / length
+    for table in (rays, length, side_gain):
+        table.setflags(write=False)
+    return rays, length, side_gain
+
+
+def dot(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> np.ndarray:
+    """(a0 b0 + a1 b1) + a2 b2 of components that broadcast together: the order numpy's einsum sums in."""
+    out = np.multiply(a[0], b[0])
+    term = np.multiply(a[1], b[1])
+    out += term
+    np.multiply(a[2], b[2], out=term)
+    out += term
+    return out
+
+
+def view_directions(camera: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """(N * H * W, 3) float32 ray directions of N views: camera rays (H * W, 3) turned by frames (N, 3, 3).
+    One matrix product per view, so a view's directions are the same whichever batch it is in."""
+    return np.matmul(camera[None], frames).reshape(-1, 3)
+
+
+def view_chunks(positions: np.ndarray, most: int) -> Iterator[slice]:
+    """Slices of consecutive views covering positions (N, 3) in order: each run of equal positions is cut into
+    the fewest chunks of at most `most` views, as even as they can be."""
+    moves = np.flatnonzero((positions[1:] != positions[:-1]).any(axis=1)) + 1
+    for start, stop in zip([0, *moves.tolist()], [*moves.tolist(), len(positions)], strict=True):
+        chunks = -(-(stop - start) // most)
+        size = -(-(stop - start) // chunks)
+        for chunk_start in range(start, stop, size):
+            yield slice(chunk_start, min(chunk_start + size, stop))
+
+
 def camera_frames(headings: np.ndarray, elevations: np.ndarray) -> np.ndarray:
     """(N, 3, 3) rows right, up, forward of cameras at the given headings and elevations."""
     forward = direction(headings, elevations)
@@ -102,14 +152,14 @@ class Renderer:
         tri = vertices[faces].astype(np.float64)
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        # Face planes n . x = c as rows (n, c). The last row (index F, also reached as -1) is the "no hit"
-        # entry: zero plane, black colour.
+        # One row per face (columns NORMAL, OFFSET, COLOR). The last row (index F, also reached as -1) is the
+        # "no hit" entry: zero plane, black colour.
         num_faces = len(faces)
-        self._planes = np.zeros((num_faces + 1, 4), np.float32)
-        self._planes[:num_faces, :3] = normals
-        self._planes[:num_faces, 3] = np.einsum("ij,ij->i", normals, tri[:, 0])
-        self.face_colors = np.zeros((num_faces + 1, 3), np.float32)  # RGB 0..255, last row black
-        self.face_colors[:num_faces] = scene.face_colors
+        self._face_table = np.zeros((num_faces + 1, FACE_TABLE_WIDTH), np.float32)
+        self._face_table[:num_faces, NORMAL] = normals
+        self._face_table[:num_faces, OFFSET] = np.einsum("ij,ij->i", normals, tri[:, 0])
+        self._face_table[:num_faces, COLOR] = scene.face_colors
+        self.face_colors = np.ascontiguousarray(self._face_table[:, COLOR])  # (F + 1, 3), last row black
         self.num_faces = num_faces
 
     # --- ray casting ----------------------------------------------------------------------------
@@ -125,14 +175,26 @@ class Renderer:
         plane, which is cheaper than asking Embree for its own distance output.
         """
         face = self.raw_first_hit(origins, directions)
-        planes = np.take(self._planes, face, axis=0)  # face -1 takes the zero "no hit" row
-        normals = planes[:, :3]
-        n_dot_d = np.einsum("ij,ij->i", normals, directions)
-        t = planes[:, 3] - np.einsum("ij,ij->i", normals, origins)
+        t = np.empty(len(face), np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
-            t /= n_dot_d
-        np.fmax(t, 0.0, out=t)  # misses are 0 / 0 = nan, which fmax turns into 0
+            n_dot_d = self._plane_hits(self._face_rows(face), tuple(origins.T), tuple(directions.T), t)
         return face, t, n_dot_d
+
+    def _face_rows(self, face: np.ndarray) -> np.ndarray:
+        """The face table's rows (..., FACE_TABLE_WIDTH) at face indices (...); -1 takes the "no hit" row."""
+        return np.take(self._face_table, face, axis=0, mode="wrap")  # "wrap" skips the default bounds check
+
+    @staticmethod
+    def _plane_hits(rows: np.ndarray, origin: tuple, direction: tuple, t: np.ndarray) -> np.ndarray:
+        """n . d of rays whose hit faces have table rows (..., 8); writes their ray parameter into t (...,), 0 for
+        a miss. origin and direction: the rays' components, three float32 arrays or scalars each, broadcasting
+        against the rows' first axes. Call it inside np.errstate(divide="ignore", invalid="ignore")."""
+        normal = tuple(rows[..., column] for column in NORMAL)
+        n_dot_d = dot(normal, direction)
+        np.subtract(rows[..., OFFSET], dot(normal, origin), out=t)
+        t /= n_dot_d
+        np.fmax(t, 0.0, out=t)  # misses are 0 / 0 = nan, which fmax turns into 0
+        return n_dot_d
 
     # --- views ----------------------------------------------------------------------------------
 
@@ -153,47 +215,68 @@ class Renderer:
             )
         return positions
 
-    def view_rays(self, positions: np.ndarray, headings: np.ndarray, elevations: np.ndarray,
-                  vfov_deg: float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-        """The rays of N views, checked: origins and directions (N * H * W, 3) float32, view-major, row-major.
-
-        A direction's component along its view's optical axis is 1, so the ray parameter at a hit is z-depth.
-        """
+    def view_frames(self, positions: np.ndarray, headings: np.ndarray, elevations: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Checked positions (N, 3) and camera frames (N, 3, 3) of N views, both float32."""
         positions = self.check_positions(positions)
         n = len(positions)
         headings, elevations = np.broadcast_to(headings, n), np.broadcast_to(elevations, n)
         if not (np.isfinite(headings).all() and np.isfinite(elevations).all()):
             raise VpnavError("camera headings and elevations must be finite")
-        cam = camera_rays(vfov_deg, width, height)
         frames = camera_frames(headings.astype(np.float64), elevations.astype(np.float64)).astype(np.float32)
-        directions = np.matmul(cam[None], frames).reshape(-1, 3)
-        origins = np.repeat(positions.astype(np.float32), len(cam), axis=0)
-        return origins, directions
+        return positions.astype(np.float32), frames
+
+    def view_rays(self, positions: np.ndarray, headings: np.ndarray, elevations: np.ndarray,
+                  vfov_deg: float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """The rays of N views, checked: origins and directions (N * H * W, 3) float32, view-major, row-major.
+
+        A direction's component along its view's optical axis is 1, so the ray parameter at a hit is z-depth.
+        These are the rays render_many casts (it makes them a chunk at a time).
+        """
+        positions, frames = self.view_frames(positions, headings, elevations)
+        camera = pixel_tables(vfov_deg, width, height)[0]
+        return np.repeat(positions, len(camera), axis=0), view_directions(camera, frames)
 
     def render_many(self, positions: np.ndarray, headings: np.ndarray, elevations: np.ndarray,
                     vfov_deg: float, width: int, height: int) -> View:
-        """N views in one Embree call: positions (N, 3), headings and elevations (N,) radians (or scalars).
+        """N views: positions (N, 3), headings and elevations (N,) radians (or scalars).
 
         Returns a View with rgb (N, H, W, 3) uint8 and depth (N, H, W) float32.
         """
-        origins, directions = self.view_rays(positions, headings, elevations, vfov_deg, width, height)
-        pixels = width * height
-        n = len(origins) // pixels
-        face, depth, n_dot_d = self.cast(origins, directions)
-        # Shading per pixel, with the per-pixel ray length broadcast over the views.
-        ray_length = np.linalg.norm(camera_rays(vfov_deg, width, height), axis=1)
-        distance = depth.reshape(n, pixels) * ray_length
+        positions, frames = self.view_frames(positions, headings, elevations)
+        camera, length, side_gain = pixel_tables(vfov_deg, width, height)
+        n, pixels = len(positions), len(camera)
+        rgb = np.empty((n, pixels, 3), np.uint8)
+        depth = np.empty((n, pixels), np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for views in view_chunks(positions, max(1, CHUNK_RAYS // pixels)):
+                origin = positions[views.start]  # the chunk's views share it
+                directions = view_directions(camera, frames[views])
+                rows = self._face_rows(self.raw_first_hit(np.broadcast_to(origin, directions.shape), directions))
+                rows = rows.reshape(-1, pixels, FACE_TABLE_WIDTH)
+                directions = directions.reshape(-1, pixels, 3)
+                n_dot_d = self._plane_hits(rows, tuple(origin), tuple(directions[..., axis] for axis in range(3)),
+                                           depth[views])
+                self._shade(rows, depth[views], n_dot_d, length, side_gain, rgb[views])
+        return View(rgb.reshape(n, height, width, 3), depth.reshape(n, height, width))
+
+    @staticmethod
+    def _shade(rows: np.ndarray, depth: np.ndarray, n_dot_d: np.ndarray, length: np.ndarray,
+               side_gain: np.ndarray, rgb: np.ndarray) -> None:
+        """Writes the module docstring's shading of views (V, H * W) into rgb (V, H * W, 3) uint8, from their
+        hit faces' table rows, z-depths and n . d (overwritten) and pixel_tables' lengths and side gains."""
+        distance = np.multiply(depth, length)
         distance *= 1.0 / ATTENUATION_DISTANCE
         np.square(distance, out=distance)
         distance += 1.0
-        gain = np.abs(n_dot_d).reshape(n, pixels)
-        gain *= (1.0 - AMBIENT) / ray_length
+        gain = np.abs(n_dot_d, out=n_dot_d)
+        gain *= side_gain
         gain += AMBIENT
         gain /= distance
-        rgb = np.take(self.face_colors, face, axis=0)
-        rgb *= gain.reshape(-1, 1)
-        rgb = rgb.astype(np.uint8)
-        return View(rgb.reshape(n, height, width, 3), depth.reshape(n, height, width))
+        shaded = distance  # reused for each channel
+        for channel, column in enumerate(COLOR):
+            np.multiply(rows[..., column], gain, out=shaded)
+            rgb[..., channel] = shaded  # truncates to uint8 like astype
 
     def render(self, position: np.ndarray, heading: float, elevation: float, vfov_deg: float,
                width: int, height: int) -> View:
