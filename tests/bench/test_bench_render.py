@@ -15,5 +15,6 @@ def test_bench_render_reports_the_three_rates_and_the_ratio(capsys):
     assert list(rows) == ["raw Embree first hit", "renderer (rgb + depth)", "renderer + pixstats"]
     assert all(float(value) > 0 for values in rows.values() for value in values)
     assert rows["raw Embree first hit"][-1] == "1.00"
-    ratio = re.search(r"rgb \+ depth at (\d\.\d\d) of the raw Embree ray rate \((meets|misses) the 0.8 target\)", out)
+    ratio = re.search(r"rgb \+ depth at (\d\.\d\d) of the raw Embree ray rate \((meets|misses) the 0.8 target\); "
+                      r"CPU seconds, best of 1 rounds", out)
     assert ratio is not None and ratio.group(1) == rows["renderer (rgb + depth)"][-1]

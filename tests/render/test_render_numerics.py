@@ -98,30 +98,46 @@ def reference_render(scene: Scene, renderer: Renderer, positions, headings, elev
     return rgb.reshape(-1, height, width, 3), t.reshape(-1, height, width)
 
 
+@pytest.mark.parametrize("size", [(33, 25), (3, 3)])
 @pytest.mark.parametrize("chunk_rays", [None, 2000])
-def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, chunk_rays):
+def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, chunk_rays, size):
+    """Runs of views at one position, as panoramas and agents render them, in chunks of two views (33 x 25) or
+    all at once; at 3 x 3 the single-view runs have fewer rays (9) than the room has faces (12), so they take
+    n . o per ray while the others take it from their own table."""
     scene, renderer = tilted
     if chunk_rays is not None:
-        monkeypatch.setattr(raycast, "CHUNK_RAYS", chunk_rays)  # chunks of at most two views
+        monkeypatch.setattr(raycast, "CHUNK_RAYS", chunk_rays)
     rng = np.random.default_rng(1)
-    runs = [1, 4, 7, 2, 12, 1, 9, 5]  # views in a row at one position, as panoramas and agents render them
+    runs = [1, 4, 7, 2, 12, 1, 9, 5]
     positions = np.repeat(turn(rng.uniform([-1.5, -3.0, 0.4], [2.5, 4.0, 2.1], size=(len(runs), 3))), runs, axis=0)
     headings, elevations = rng.uniform(0, 2 * np.pi, 41), rng.uniform(-1.2, 1.2, 41)
-    view = renderer.render_many(positions, headings, elevations, 75.0, 33, 25)
-    rgb, depth = reference_render(scene, renderer, positions, headings, elevations, 75.0, 33, 25)
+    view = renderer.render_many(positions, headings, elevations, 75.0, *size)
+    rgb, depth = reference_render(scene, renderer, positions, headings, elevations, 75.0, *size)
     assert (rgb > 0).any(axis=-1).mean() > 0.9  # the test sees shaded walls, not the black background
     np.testing.assert_array_equal(view.depth, depth)
     np.testing.assert_array_equal(view.rgb, rgb)
 
 
-def test_view_chunks_cut_runs_of_one_position_evenly():
+def test_views_with_fewer_rays_than_faces_are_bit_identical_too(tilted):
+    """One 3 x 3 view at each of 300 positions: every run has fewer rays than the room has faces."""
+    scene, renderer = tilted
+    rng = np.random.default_rng(3)
+    positions = turn(rng.uniform([-1.5, -3.0, 0.4], [2.5, 4.0, 2.1], size=(300, 3)))
+    headings, elevations = rng.uniform(0, 2 * np.pi, 300), rng.uniform(-1.2, 1.2, 300)
+    view = renderer.render_many(positions, headings, elevations, 90.0, 3, 3)
+    rgb, depth = reference_render(scene, renderer, positions, headings, elevations, 90.0, 3, 3)
+    np.testing.assert_array_equal(view.depth, depth)
+    np.testing.assert_array_equal(view.rgb, rgb)
+
+
+def test_views_are_chunked_by_position_and_evenly():
     positions = np.repeat(np.arange(4.0)[:, None] * [1.0, 0.0, 0.0], [36, 1, 5, 3], axis=0)
-    chunks = list(raycast.view_chunks(positions, 4))
+    runs = list(raycast.position_runs(positions))
+    assert [(run.start, run.stop) for run in runs] == [(0, 36), (36, 37), (37, 42), (42, 45)]
+    chunks = [chunk for run in runs for chunk in raycast.even_chunks(run, 4)]
     assert [c.stop - c.start for c in chunks] == [4] * 9 + [1, 3, 2, 3]
-    assert chunks[0].start == 0 and chunks[-1].stop == len(positions)
     assert all(a.stop == b.start for a, b in zip(chunks, chunks[1:], strict=False))
-    assert all((positions[c] == positions[c.start]).all() for c in chunks)
-    assert [c.stop - c.start for c in raycast.view_chunks(positions, 32)] == [18, 18, 1, 5, 3]
+    assert [c.stop - c.start for c in raycast.even_chunks(slice(0, 36), 32)] == [18, 18]
 
 
 def test_panoramas_are_bit_identical_to_the_reference(tilted):
@@ -156,7 +172,7 @@ def test_shading_factors_are_bit_identical_before_the_cast(tilted):
     n_dot_d, t = reference_hits(scene, face, origins, directions)
     shaded = np.zeros((*face.shape, 3), np.float32)
     _, length, side_gain = raycast.pixel_tables(60.0, 40, 30)
-    renderer._shade(renderer._face_rows(face), t, n_dot_d.copy(), length, side_gain, shaded)
+    renderer._shade(renderer._face_rows(renderer._face_table, face), t, n_dot_d.copy(), length, side_gain, shaded)
     np.testing.assert_array_equal(shaded, reference_shading(scene, face, t, n_dot_d, camera))
 
 

@@ -1,10 +1,13 @@
 """`vpnav bench render`: panoramas and rays per second of the renderer against the raw Embree ray rate.
 
 On one generated house, the panoramas of its first viewpoints (reused in turn when it has fewer) are rendered
-in one batch; the bare Embree first-hit call is then timed on exactly the rays the renderer cast. Runs
-alternate between the two, and the best of --repeats is reported for each, which damps the noise of a
-shared machine. A last row adds the default view encoder (pixstats), as a data set build runs it. The
-process runs pinned to one core with one torch and one OpenCV thread (vpnav.bench.cores.one_core).
+in one batch; the bare Embree first-hit call is then timed on exactly the rays the renderer cast. A last row
+adds the default view encoder (pixstats), as a data set build runs it. The process runs pinned to one core
+with one torch and one OpenCV thread (vpnav.bench.cores.one_core), and each run is timed in CPU seconds of
+the process (time.process_time), so that another job's turns on the same core do not count; wall seconds are
+shown beside them. Runs alternate between the three, --repeats rounds of them; the times and rates are the
+best of the rounds, and "vs raw" is the median over the rounds of each round's raw time over its own time,
+which damps the rest of the noise of a shared machine (the speed of the raw call alone varies by 20 % there).
 """
 
 from __future__ import annotations
@@ -53,23 +56,27 @@ def run(args: argparse.Namespace) -> int:
         "renderer (rgb + depth)": lambda: renderer.panoramas(positions, 0.0, (size, size)),
         "renderer + pixstats": render_and_encode,
     }
-    timings: dict[str, list[float]] = {name: [] for name in runs}
+    cpu: dict[str, list[float]] = {name: [] for name in runs}
+    wall: dict[str, list[float]] = {name: [] for name in runs}
     with one_core() as cores:
         renderer.panoramas(positions[:1], 0.0, (size, size))  # warm up
         for _ in range(args.repeats):
             for name, fn in runs.items():
-                start = time.perf_counter()
+                start_cpu, start_wall = time.process_time(), time.perf_counter()
                 fn()
-                timings[name].append(time.perf_counter() - start)
-    best = {name: min(t) for name, t in timings.items()}
-    raw = best["raw Embree first hit"]
+                cpu[name].append(time.process_time() - start_cpu)
+                wall[name].append(time.perf_counter() - start_wall)
+    raw = np.array(cpu["raw Embree first hit"])
     print(f"scene {scene.scan}: {len(scene.faces)} faces, {len(scene.graph)} viewpoints; "
           f"{args.panoramas} panoramas of {NUM_VIEWS} views {size} x {size} = {rays} rays per batch; {cores}")
-    print(f"{'':24s} {'seconds':>8s} {'pano/s':>8s} {'Mrays/s':>8s} {'vs raw':>7s}")
-    for name, seconds in best.items():
-        print(f"{name:24s} {seconds:8.3f} {args.panoramas / seconds:8.1f} {rays / seconds / 1e6:8.2f} "
-              f"{raw / seconds:7.2f}")
-    ratio = raw / best["renderer (rgb + depth)"]
+    print(f"{'':24s} {'cpu s':>8s} {'wall s':>8s} {'pano/s':>8s} {'Mrays/s':>8s} {'vs raw':>7s}")
+    ratios = {name: float(np.median(raw / np.array(seconds))) for name, seconds in cpu.items()}
+    for name, seconds in cpu.items():
+        best = int(np.argmin(seconds))
+        print(f"{name:24s} {seconds[best]:8.3f} {wall[name][best]:8.3f} {args.panoramas / seconds[best]:8.1f} "
+              f"{rays / seconds[best] / 1e6:8.2f} {ratios[name]:7.2f}")
+    ratio = ratios["renderer (rgb + depth)"]
     verdict = "meets" if ratio >= TARGET else "misses"
-    print(f"rgb + depth at {ratio:.2f} of the raw Embree ray rate ({verdict} the {TARGET} target)")
+    print(f"rgb + depth at {ratio:.2f} of the raw Embree ray rate ({verdict} the {TARGET} target); CPU seconds, "
+          f"best of {args.repeats} rounds; vs raw: the median of the rounds' ratios")
     return 0

@@ -17,7 +17,9 @@ Speed: a batch of views is cast and shaded a chunk at a time, consecutive views 
 CHUNK_RAYS rays (whole views, at least one), so that a chunk's arrays stay in the core's cache from its
 Embree call to its last shading step, and its ray origins are one position broadcast, never copied.
 Everything a hit needs of its face (plane and colour) is one 32-byte row of a table, so a chunk gathers
-its faces with one `np.take`. The outputs are those of the whole batch shaded at once, bit for bit.
+its faces with one `np.take`; a run of views at one position with more rays than the scene has faces first
+computes every face's c - n . o into a copy of that table, once, instead of n . o for each ray. The outputs
+are those of the whole batch shaded at once, bit for bit.
 """
 
 from __future__ import annotations
@@ -107,15 +109,19 @@ def view_directions(camera: np.ndarray, frames: np.ndarray) -> np.ndarray:
     return np.matmul(camera[None], frames).reshape(-1, 3)
 
 
-def view_chunks(positions: np.ndarray, most: int) -> Iterator[slice]:
-    """Slices of consecutive views covering positions (N, 3) in order: each run of equal positions is cut into
-    the fewest chunks of at most `most` views, as even as they can be."""
+def position_runs(positions: np.ndarray) -> Iterator[slice]:
+    """Slices of the runs of consecutive equal rows of positions (N, 3), in order."""
     moves = np.flatnonzero((positions[1:] != positions[:-1]).any(axis=1)) + 1
     for start, stop in zip([0, *moves.tolist()], [*moves.tolist(), len(positions)], strict=True):
-        chunks = -(-(stop - start) // most)
-        size = -(-(stop - start) // chunks)
-        for chunk_start in range(start, stop, size):
-            yield slice(chunk_start, min(chunk_start + size, stop))
+        yield slice(start, stop)
+
+
+def even_chunks(run: slice, most: int) -> Iterator[slice]:
+    """A slice cut into the fewest chunks of at most `most` items, as even as they can be, in order."""
+    chunks = -(-(run.stop - run.start) // most)
+    size = -(-(run.stop - run.start) // chunks)
+    for start in range(run.start, run.stop, size):
+        yield slice(start, min(start + size, run.stop))
 
 
 def camera_frames(headings: np.ndarray, elevations: np.ndarray) -> np.ndarray:
@@ -177,22 +183,36 @@ class Renderer:
         face = self.raw_first_hit(origins, directions)
         t = np.empty(len(face), np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
-            n_dot_d = self._plane_hits(self._face_rows(face), tuple(origins.T), tuple(directions.T), t)
+            n_dot_d = self._plane_hits(self._face_rows(self._face_table, face), tuple(directions.T), t,
+                                       tuple(origins.T))
         return face, t, n_dot_d
 
-    def _face_rows(self, face: np.ndarray) -> np.ndarray:
-        """The face table's rows (..., FACE_TABLE_WIDTH) at face indices (...); -1 takes the "no hit" row."""
-        return np.take(self._face_table, face, axis=0, mode="wrap")  # "wrap" skips the default bounds check
+    def _seen_from(self, origin: np.ndarray) -> np.ndarray:
+        """The face table with c - n . o in its OFFSET column: the planes as rays from one origin (3,) float32
+        need them, for one n . o per face instead of one per ray."""
+        table = self._face_table.copy()
+        n_dot_o = dot(tuple(table[:, column] for column in NORMAL), tuple(origin))
+        np.subtract(table[:, OFFSET], n_dot_o, out=table[:, OFFSET])
+        return table
 
     @staticmethod
-    def _plane_hits(rows: np.ndarray, origin: tuple, direction: tuple, t: np.ndarray) -> np.ndarray:
-        """n . d of rays whose hit faces have table rows (..., 8); writes their ray parameter into t (...,), 0 for
-        a miss. origin and direction: the rays' components, three float32 arrays or scalars each, broadcasting
-        against the rows' first axes. Call it inside np.errstate(divide="ignore", invalid="ignore")."""
+    def _face_rows(table: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """Rows (..., FACE_TABLE_WIDTH) of a face table at face indices (...); -1 takes the "no hit" row."""
+        return np.take(table, face, axis=0, mode="wrap")  # "wrap" skips the default mode's bounds check
+
+    @staticmethod
+    def _plane_hits(rows: np.ndarray, direction: tuple, t: np.ndarray, origin: tuple | None = None) -> np.ndarray:
+        """n . d of rays whose hit faces have table rows (..., 8); writes their ray parameter into t (...), 0 for a
+        miss. direction and origin: the rays' components, three float32 arrays or scalars each, broadcasting
+        against the rows' first axes; no origin when the rows come from _seen_from the rays' origin.
+        Call it inside np.errstate(divide="ignore", invalid="ignore")."""
         normal = tuple(rows[..., column] for column in NORMAL)
         n_dot_d = dot(normal, direction)
-        np.subtract(rows[..., OFFSET], dot(normal, origin), out=t)
-        t /= n_dot_d
+        if origin is None:
+            np.divide(rows[..., OFFSET], n_dot_d, out=t)
+        else:
+            np.subtract(rows[..., OFFSET], dot(normal, origin), out=t)
+            t /= n_dot_d
         np.fmax(t, 0.0, out=t)  # misses are 0 / 0 = nan, which fmax turns into 0
         return n_dot_d
 
@@ -248,16 +268,21 @@ class Renderer:
         n, pixels = len(positions), len(camera)
         rgb = np.empty((n, pixels, 3), np.uint8)
         depth = np.empty((n, pixels), np.float32)
+        views_per_chunk = max(1, CHUNK_RAYS // pixels)
         with np.errstate(divide="ignore", invalid="ignore"):
-            for views in view_chunks(positions, max(1, CHUNK_RAYS // pixels)):
-                origin = positions[views.start]  # the chunk's views share it
-                directions = view_directions(camera, frames[views])
-                rows = self._face_rows(self.raw_first_hit(np.broadcast_to(origin, directions.shape), directions))
-                rows = rows.reshape(-1, pixels, FACE_TABLE_WIDTH)
-                directions = directions.reshape(-1, pixels, 3)
-                n_dot_d = self._plane_hits(rows, tuple(origin), tuple(directions[..., axis] for axis in range(3)),
-                                           depth[views])
-                self._shade(rows, depth[views], n_dot_d, length, side_gain, rgb[views])
+            for run in position_runs(positions):
+                origin = positions[run.start]
+                # A run with more rays than the scene has faces takes c - n . o from a table of its own.
+                table, ray_origin = ((self._seen_from(origin), None) if (run.stop - run.start) * pixels > self.num_faces
+                                     else (self._face_table, tuple(origin)))
+                for views in even_chunks(run, views_per_chunk):
+                    directions = view_directions(camera, frames[views])
+                    face = self.raw_first_hit(np.broadcast_to(origin, directions.shape), directions)
+                    rows = self._face_rows(table, face).reshape(-1, pixels, FACE_TABLE_WIDTH)
+                    directions = directions.reshape(-1, pixels, 3)
+                    n_dot_d = self._plane_hits(rows, tuple(directions[..., axis] for axis in range(3)), depth[views],
+                                               ray_origin)
+                    self._shade(rows, depth[views], n_dot_d, length, side_gain, rgb[views])
         return View(rgb.reshape(n, height, width, 3), depth.reshape(n, height, width))
 
     @staticmethod
