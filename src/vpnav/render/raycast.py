@@ -271,13 +271,14 @@ class Renderer:
         views_per_chunk = max(1, CHUNK_RAYS // pixels)
         with np.errstate(divide="ignore", invalid="ignore"):
             for run in position_runs(positions):
-                origin = positions[run.start]
+                origin, run_views = positions[run.start], run.stop - run.start
                 # A run with more rays than the scene has faces takes c - n . o from a table of its own.
-                table, ray_origin = ((self._seen_from(origin), None) if (run.stop - run.start) * pixels > self.num_faces
+                table, ray_origin = ((self._seen_from(origin), None) if run_views * pixels > self.num_faces
                                      else (self._face_table, tuple(origin)))
+                origins = np.broadcast_to(origin, (min(run_views, views_per_chunk) * pixels, 3))  # no copies
                 for views in even_chunks(run, views_per_chunk):
                     directions = view_directions(camera, frames[views])
-                    face = self.raw_first_hit(np.broadcast_to(origin, directions.shape), directions)
+                    face = self.raw_first_hit(origins[:len(directions)], directions)
                     rows = self._face_rows(table, face).reshape(-1, pixels, FACE_TABLE_WIDTH)
                     directions = directions.reshape(-1, pixels, 3)
                     n_dot_d = self._plane_hits(rows, tuple(directions[..., axis] for axis in range(3)), depth[views],
