@@ -11,7 +11,10 @@ in metres; 0 where a ray hits nothing. Rays leave the camera with direction forw
 Shading is deterministic and cheap: face colour x (ambient + (1 - ambient) |cos|) / (1 + (r / d0)^2),
 where cos is the angle between the face normal and the ray (a head light at the camera) and r the
 distance along the ray. The factor is at most 1, so the product is truncated to uint8 without clipping.
-The background is black. All of it is float32, a dot product summed left to right: (n0 x0 + n1 x1) + n2 x2.
+The background is black. All of it is float32, in this order (VPNet's inputs depend on the bits), with a ray
+from o along d hitting the face plane n . x = c, and n . x summed as (n0 x0 + n1 x1) + n2 x2:
+t = fmax((c - n . o) / (n . d), 0) (z-depth), distance = ((t |d|) (1 / d0))^2 + 1,
+factor = (|n . d| ((1 - ambient) / |d|) + ambient) / distance, rgb = uint8(colour x factor).
 
 Speed: a batch of views is cast and shaded a chunk at a time, consecutive views at one position and at most
 CHUNK_RAYS rays (whole views, at least one), so that a chunk's arrays stay in the core's cache from its
