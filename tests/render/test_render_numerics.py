@@ -182,3 +182,17 @@ def test_floor_maps_keep_their_bits(tilted):
     _, maps = render_floor_maps(scene, mpp=0.1, renderer=renderer)
     assert [m.shape for m in maps] == [(129, 111, 3)]
     assert zlib.crc32(maps[0].tobytes()) == 805013564
+
+
+def test_no_views_give_empty_images(tilted):
+    _, renderer = tilted
+    view = renderer.render_many(np.zeros((0, 3)), np.zeros(0), np.zeros(0), 60.0, 5, 4)
+    assert view.rgb.shape == (0, 4, 5, 3) and view.depth.shape == (0, 4, 5)
+    assert view.rgb.dtype == np.uint8 and view.depth.dtype == np.float32
+
+
+def test_runs_split_where_a_coordinate_changes_sign_of_zero():
+    """+0 and -0 compare equal but are different origins to the bits of n . o."""
+    positions = np.array([[0.0, 1.0, 1.0], [-0.0, 1.0, 1.0], [-0.0, 1.0, 1.0]], np.float32)
+    assert [(run.start, run.stop) for run in raycast.position_runs(positions)] == [(0, 1), (1, 3)]
+    assert list(raycast.position_runs(positions[:0])) == []

@@ -113,9 +113,13 @@ def view_directions(camera: np.ndarray, frames: np.ndarray) -> np.ndarray:
 
 
 def position_runs(positions: np.ndarray) -> Iterator[slice]:
-    """Slices of the runs of consecutive equal rows of positions (N, 3), in order."""
-    moves = np.flatnonzero((positions[1:] != positions[:-1]).any(axis=1)) + 1
-    for start, stop in zip([0, *moves.tolist()], [*moves.tolist(), len(positions)], strict=True):
+    """Slices of the runs of consecutive rows of float32 positions (N, 3) equal to the bit (-0 is not +0), in
+    order; none for N = 0."""
+    if len(positions) == 0:
+        return
+    bits = np.ascontiguousarray(positions, np.float32).view(np.uint32)
+    moves = (np.flatnonzero((bits[1:] != bits[:-1]).any(axis=1)) + 1).tolist()
+    for start, stop in zip([0, *moves], [*moves, len(positions)], strict=True):
         yield slice(start, stop)
 
 
