@@ -356,7 +356,7 @@ def encode_scene_panoramas(scene: Scene, encoder: Encoder, size: int = 64, out_p
                            panoramas_per_batch: int = 8, renderer: Renderer | None = None) -> dict[str, np.ndarray]:
     """Render the 36-view panorama (view 12 at heading 0) of every viewpoint of scene.graph and encode it.
 
-    Panoramas are rendered `panoramas_per_batch` at a time in one Embree call each, as size x size views.
+    Panoramas are rendered `panoramas_per_batch` at a time in one renderer call each, as size x size views.
     Returns {viewpoint: (36, D) float32}; with `out_path` also writes them there (DUET layout, atomically).
     """
     if scene.graph is None:

@@ -17,7 +17,7 @@ the environment has an image encoder. The episode's truth (reference path, goal,
 prompts' waypoints) stays here, for metrics and teachers.
 
 Agents step together: the motion is numpy over all agents of a scene at once, and the panoramas of every
-agent of a scene are rendered in one Embree call.
+agent of a scene are rendered in one renderer call (vpnav.render.raycast: cast and shaded in cache-sized chunks).
 """
 
 from __future__ import annotations

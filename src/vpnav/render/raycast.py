@@ -322,7 +322,7 @@ class Renderer:
 
     def panoramas(self, positions: np.ndarray, base_headings: np.ndarray | float = 0.0,
                   size: tuple[int, int] = (64, 64)) -> tuple[np.ndarray, np.ndarray]:
-        """36-view panoramas at P positions in one Embree call: rgb (P, 36, H, W, 3), depth (P, 36, H, W).
+        """36-view panoramas at P positions in one renderer call: rgb (P, 36, H, W, 3), depth (P, 36, H, W).
 
         View i of a panorama has heading base + (i % 12) * 30 deg and elevation (-30, 0, +30)[i // 12] deg,
         with a 60 deg vertical field of view; `size` is (width, height).
