@@ -194,19 +194,14 @@ class ContinuousEnv:
 
     def step(self, actions: Sequence[int | None]) -> tuple[list[ContinuousObservation], list[bool], list[dict]]:
         """One low-level action per agent (None or any action for a finished agent is ignored)."""
-        if len(actions) != len(self._agents):
-            raise VpnavError(f"step got {len(actions)} actions for {len(self._agents)} agents")
-        codes = np.array([-1 if a is None else int(a) for a in actions])
-        if np.any((codes < -1) | (codes > TURN_RIGHT)):
-            raise VpnavError(f"unknown low-level action in {list(actions)}; the actions are 0..3 {ACTIONS}")
-        self._apply(codes)
+        self.move(actions)
         return self.observations(), self.dones(), [self.info(i) for i in range(len(self._agents))]
 
     def move(self, actions: Sequence[int | None]) -> list[bool]:
         """One low-level action per agent, as `step`, without rendering: the observations are made when next
         asked for (`observations`). For controllers that walk many actions between two looks; returns the dones."""
         if len(actions) != len(self._agents):
-            raise VpnavError(f"move got {len(actions)} actions for {len(self._agents)} agents")
+            raise VpnavError(f"got {len(actions)} actions for {len(self._agents)} agents")
         codes = np.array([-1 if a is None else int(a) for a in actions])
         if np.any((codes < -1) | (codes > TURN_RIGHT)):
             raise VpnavError(f"unknown low-level action in {list(actions)}; the actions are 0..3 {ACTIONS}")

@@ -138,10 +138,17 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
         pictures = sorted((out / "eval" / f"{name}_val_unseen" / "trajectories").glob("*.png"))[:2]
         for picture in pictures:
             lines.append(f"![{name} {picture.stem}]({picture.relative_to(out).as_posix()})")
-    lines += ["", "## Commands", "", "| stage | seconds | command |", "|---|---|---|"]
-    for name, command, took in stages.log:
-        lines.append(f"| {name} | {took:.0f} | `{command}` |")
-    path = out / "report.md"
+    return write_markdown(out / "report.md", lines + ["", *commands_table(stages)])
+
+
+def commands_table(stages: Stages) -> list[str]:
+    """A report's "Commands" section: every stage, its seconds and its command."""
+    lines = ["## Commands", "", "| stage | seconds | command |", "|---|---|---|"]
+    return lines + [f"| {name} | {took:.0f} | `{command}` |" for name, command, took in stages.log]
+
+
+def write_markdown(path: Path, lines: list[str]) -> Path:
+    """Write a report's lines to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     return path

@@ -17,8 +17,8 @@ from pathlib import Path
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import average_metrics
 from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS
-from vpnav.experiments.demo import Command, Stages
-from vpnav.fileio import atomic_path, read_json
+from vpnav.experiments.demo import Command, Stages, commands_table, write_markdown
+from vpnav.fileio import read_json
 
 SPLIT = "val_unseen"
 
@@ -126,10 +126,4 @@ def write_continuous_report(out: Path, stages: Stages, rows: dict[str, dict], wa
     for label in rows:
         for picture in sorted((out / "ce" / "eval" / label / "trajectories").glob("*.png"))[:2]:
             lines.append(f"![{label} {picture.stem}]({picture.relative_to(out).as_posix()})")
-    lines += ["", "## Commands", "", "| stage | seconds | command |", "|---|---|---|"]
-    for name, command, took in stages.log:
-        lines.append(f"| {name} | {took:.0f} | `{command}` |")
-    path = out / "report_ce.md"
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
-    return path
+    return write_markdown(out / "report_ce.md", lines + ["", *commands_table(stages)])
