@@ -74,3 +74,17 @@ def test_two_ranks_stay_in_sync_and_match_one_process(world, tmp_path):
     for k in (1, 2):
         assert rows[0][k]["loss"] == pytest.approx(rows[1][k]["loss"], rel=1e-2)
     assert rows[0][1]["loss_bc"] is not None and rows[0][0]["loss_bc"] is None
+
+
+def test_two_ranks_train_vpnet_ce_in_sync(world, tmp_path):
+    # The continuous setting through the same loop: each rank rolls out its shard on its own topological maps.
+    cfg = apply_overrides(preset("small"), [*CONFIG, "setting=ce", "iters=2", "val_every=2", "ckpt_every=2",
+                                            "model.view_feature_dim=152", "model.local_branch=false"])
+    out = tmp_path / "ddp_ce"
+    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(out)), nprocs=2, join=True)
+    ranks = [torch.load(out / f"rank{r}.pt") for r in range(2)]
+    for name, value in ranks[0].items():
+        assert torch.equal(value, ranks[1][name]), name
+    state = load_checkpoint(out / "last.pt")
+    assert state["iteration"] == 2 and state["config"].setting == "ce"
+    assert state["history"][-1]["val_sr"] is not None  # rank 0 validated by walking
