@@ -31,9 +31,9 @@ class ContinuousDemoConfig:
     train_scenes: int = 60
     val_unseen_scenes: int = 10
     waypoint_iters: int = 300
-    iters: int = 700
-    route_pretrain_iters: int = 400
-    bc_only_iters: int = 600
+    iters: int = 1300  # the `small` preset's recipe, as the discrete demo's
+    route_pretrain_iters: int = 900
+    bc_only_iters: int = 1200
     seed: int = 0
     train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
