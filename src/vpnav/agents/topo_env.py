@@ -134,17 +134,13 @@ class TopoEnv:
             controllers[i] = PointController()
             controllers[i].go(points)
         self._walk(controllers)
-        forced = [i for i in movers if self._episodes[i].steps >= self.max_steps]
-        self.env.move([STOP if i in stops or i in forced else None for i in range(len(self._episodes))])
-        for i in stops:
-            self._episodes[i].done = True
-        arrived = [i for i in movers if not self.env.dones()[i]]
+        ending = set(stops) | {i for i in movers if self._episodes[i].steps >= self.max_steps}
+        dones = self.env.move([STOP if i in ending else None for i in range(len(self._episodes))])
+        arrived = [i for i in movers if not dones[i]]
         observations = self.env.observations()
         self._arrive(arrived, observations, [movers[i] for i in arrived])
-        for i in movers:
-            episode = self._episodes[i]
-            if self.env.dones()[i] or i in forced:
-                episode.done = True
+        for i in [*stops, *movers]:
+            self._episodes[i].done = dones[i]
         for i in [*stops, *movers]:
             self._episodes[i].observation = self._observe(i, observations[i])
         return self.observations(), self.dones(), [self.info(i) for i in range(len(self._episodes))]
@@ -162,17 +158,18 @@ class TopoEnv:
 
     def _walk(self, controllers: dict[int, PointController]) -> None:
         """Drive the agents with controllers until each has arrived, given up, or spent its actions."""
+        dones = self.env.dones()
         for _ in range(self.actions_per_move):
             codes: list[int | None] = [None] * len(self._episodes)
             for i, controller in list(controllers.items()):
                 position, heading = self.env.pose(i)
-                code = None if self.env.dones()[i] else controller.next_action(position, heading)
+                code = None if dones[i] else controller.next_action(position, heading)
                 if code is None:
                     del controllers[i]
                 codes[i] = code
             if not controllers:
                 return
-            self.env.move(codes)
+            dones = self.env.move(codes)
 
     def _arrive(self, agents: list[int], observations: list[ContinuousObservation],
                 came_from: list[int | None]) -> None:

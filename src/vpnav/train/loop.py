@@ -158,6 +158,7 @@ def _load_continuous_train_data(root: Path, cfg: TrainConfig) -> TrainData:
                      load_ground_truth(root / "val_unseen_gt.json.gz"))
 
 
+@functools.lru_cache(maxsize=4)  # training validates with the source it trains with: read its checkpoint once
 def waypoint_source(spec: str) -> WaypointSource:
     """The waypoint source a config names: "geometric", "truth" (the grid's navigable points at the true pose, for
     evaluation), or the predictor of a `vpnav train waypoints` checkpoint."""
