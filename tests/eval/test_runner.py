@@ -13,6 +13,8 @@ from vpnav.cli import main
 from vpnav.data.episodes import Episode, load_episodes, save_episodes
 from vpnav.data.features import write_features
 from vpnav.data.maps import write_all_entries
+from vpnav.errors import VpnavError
+from vpnav.eval.runner import ShuffledPrompts
 from vpnav.world.graph import GraphStore, NavGraph, save_graph
 from vpnav.world.mapframe import MapFrame, write_floor_image
 
@@ -204,3 +206,33 @@ def test_bad_episode_ids_are_refused_before_anything_is_written(dataset, tmp_pat
     code, _, err = run_cli(capsys, *argv, "--out", str(out))
     assert code == 2 and message in err and len(err.splitlines()) == 1 and len(err) < 300
     assert tree(tmp_path) == {"episodes.json"}
+
+
+def test_shuffled_prompts_are_another_episodes_of_the_same_scan(dataset, tmp_path, capsys):
+    episodes = load_episodes(dataset / "R2R_val_unseen.json")
+    shuffled = ShuffledPrompts(IdentityPrompts(), episodes, seed=1)
+    given = [shuffled.get(e) for e in episodes]
+    assert all(g is not e and g.scan == e.scan for g, e in zip(given, episodes, strict=True))
+    assert len({g.path_id for g in given}) == len(episodes)  # a permutation: every prompt is used once
+    lone = [*episodes[:3], Episode(7, "elsewhere", episodes[0].path, 0.0)]
+    assert ShuffledPrompts(IdentityPrompts(), lone).get(lone[3]).scan == "flat"  # its scan has no other episode
+    with pytest.raises(VpnavError, match="at least two episodes"):
+        ShuffledPrompts(IdentityPrompts(), episodes[:1])
+    # The follower reads the route: with another episode's prompt it ends elsewhere.
+    results = {}
+    for flags in ((), ("--shuffle-prompts",)):
+        code, lines, _ = run_cli(capsys, "eval", "--data", str(dataset), "--split", "val_unseen", "--agent",
+                                 "follower", "--compass", "--out", str(tmp_path / str(len(flags))), "--pictures", "0",
+                                 *flags)
+        assert code == 0
+        results[flags] = json.loads(lines[-1])["SR"]
+    assert results[()] >= 90 and results[("--shuffle-prompts",)] <= 40
+    report = (tmp_path / "1" / "metrics.md").read_text()
+    assert "shuffled (another episode's)" in report and "--shuffle-prompts" in report
+
+
+class IdentityPrompts:
+    """A prompt source whose prompt of an episode is the episode itself."""
+
+    def get(self, episode: Episode, rotation: int = 0) -> Episode:
+        return episode

@@ -6,7 +6,7 @@ import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 
 from vpnav.errors import VpnavError
 from vpnav.models.route_reader import MOVE_ARROW, MOVE_END, RouteQueries
-from vpnav.models.vit import explicit_attention
+from vpnav.models.vit import explicit_attention, save_hf_vit
 from vpnav.models.vpnet import StepInputs, VPNet, VPNetConfig, angle_features, build_vpnet, load_pretrained_vit
 from vpnav.models.vpnet_policy import EpisodeGraph, NodeFeatureBank, collate_steps
 
@@ -270,6 +270,13 @@ def test_load_pretrained_vit_from_a_local_folder(tmp_path):
         load_pretrained_vit(model, tmp_path / "missing")
     with pytest.raises(VpnavError, match="does not fit"):
         load_pretrained_vit(tiny(image_size=48), tmp_path / "vit")
+    save_hf_vit(model.vit, tmp_path / "again")  # and back: the same weights in the installed transformers' layout
+    again = transformers.ViTModel.from_pretrained(str(tmp_path / "again"), add_pooling_layer=False).state_dict()
+    assert again.keys() == hf.state_dict().keys()
+    assert all(torch.equal(value, hf.state_dict()[key]) for key, value in again.items())
+    with pytest.raises(ValueError, match="plain patch embedding"):
+        save_hf_vit(tiny(prompt_stem="conv").vit, tmp_path / "conv")
+    assert not (tmp_path / "conv").exists()
 
 
 def test_prompt_memory_select():
@@ -321,8 +328,22 @@ def test_route_reader_teacher_forcing_stands_at_the_given_waypoints():
     arrows = route.moves[:, 0, 0] == MOVE_ARROW
     landed = xy[:, 0][arrows] + route.moves[:, 0, 1:][arrows]
     assert torch.all(torch.isclose(landed[:, None], model.route_reader.cell_xy[None]).all(-1).any(-1))
-    with pytest.raises(VpnavError, match="prompt_stem=conv"):
-        tiny(route_tokens=2)
+    with pytest.raises(VpnavError, match="max_floors=None"):
+        tiny(route_tokens=2, max_floors=1)
+
+
+def test_route_reader_on_the_plain_patch_embedding_looks_at_the_patch_tokens():
+    model = tiny(route_tokens=2)  # the stem of the paper's ViT (`vpnav pretrain prompt`)
+    images, floor_mask, _, _ = batch(model)
+    tokens, fine, _ = model._floor_tokens(images, floor_mask)
+    G = model.cfg.image_size // model.cfg.patch_size
+    assert fine.shape == (*tokens.shape[:2], model.cfg.hidden, G, G)
+    assert torch.equal(fine[:, :, :, 1, 0], tokens[:, :, 1 + G])  # channels first, patch (x 0, y 1) row-major
+    queries = RouteQueries(torch.zeros(3, 2, dtype=torch.long), torch.full((3, 2, 2), 9.0),
+                           torch.ones(3, 2, dtype=torch.bool))
+    reading = model.read_route(images, floor_mask, queries)
+    reading.move_logits.sum().backward()
+    assert model.vit.patch.weight.grad is not None and model.vit.patch.weight.grad.abs().sum() > 0
 
 
 def test_route_reader_refines_the_start_from_the_start_heads_guess():

@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "vpnav.cli.demo",
     "vpnav.cli.metrics",
     "vpnav.cli.eval",
+    "vpnav.cli.pretrain",
     "vpnav.cli.prompts",
     "vpnav.cli.render",
     "vpnav.cli.serve",

@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="give the agent its absolute heading (default: as a vpnet checkpoint was trained, "
                              "else off)")
     parser.add_argument("--noise", help="prompt noise: salt-pepper:P, drop-first or jitter:SIGMA (comma-separated)")
+    parser.add_argument("--shuffle-prompts", action="store_true",
+                        help="the control of prompt reading: give every episode another episode's prompt (of the "
+                             "same scan where it has another); discrete setting")
     parser.add_argument("--form", choices=FORM_CHOICES, default="e", help="prompt form (default e: lines only)")
     parser.add_argument("--size", type=positive_int, help="prompt image side in pixels (default: the size a vpnet "
                         "checkpoint was trained at, else 224)")
@@ -70,6 +73,8 @@ def command_line(args: argparse.Namespace) -> str:
             words += [f"--{name.replace('_', '-')}", str(value)]
     if args.compass:
         words.append("--compass")
+    if args.shuffle_prompts:
+        words.append("--shuffle-prompts")
     return shlex.join(words)
 
 
@@ -83,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
     if args.per_scene is not None:
         raise VpnavError("--per-scene is an option of `vpnav eval waypoints`")
     if args.setting == "ce":
+        if args.shuffle_prompts:
+            raise VpnavError("--shuffle-prompts is an option of the discrete setting")
         return run_continuous(args)
     if args.waypoints is not None:
         raise VpnavError("--waypoints is an option of the continuous setting (--setting ce)")
@@ -106,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
                      connectivity=args.connectivity, episodes=args.episodes, maps=args.maps, compass=args.compass,
                      noise=args.noise, form=args.form, size=args.size, batch=args.batch, seed=args.seed,
                      pictures=args.pictures, max_steps=args.max_steps, agent_options=options,
-                     command=command_line(args))
+                     command=command_line(args), shuffle_prompts=args.shuffle_prompts)
     averages = evaluate(cfg)
     print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
     print(json.dumps({key: round(value, 4) for key, value in averages.items()}))

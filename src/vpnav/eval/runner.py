@@ -66,6 +66,7 @@ class EvalConfig:
     max_steps: int = 15
     agent_options: dict = field(default_factory=dict)
     command: str = ""
+    shuffle_prompts: bool = False  # the control of prompt reading: every episode gets another episode's prompt
 
 
 @dataclass
@@ -86,6 +87,35 @@ class NoisyPrompts:
     def get(self, episode: Episode | ContinuousEpisode, rotation: int = 0) -> list:
         rng = np.random.default_rng([self.seed, zlib.crc32(episode_key(episode).encode())])
         return self.source.get(episode, rotation, self.noise, rng)
+
+
+class ShuffledPrompts:
+    """The control of prompt reading: every episode gets the prompt of another episode, of the same scan where
+    the scan has another (a seeded derangement), so an agent that reads the route loses what it read and one that
+    ignores it loses nothing."""
+
+    def __init__(self, source: PromptProvider, episodes: Sequence[Episode], seed: int = 0):
+        rng = np.random.default_rng(seed)
+        by_scan: dict[str, list[Episode]] = {}
+        for episode in episodes:
+            by_scan.setdefault(episode.scan, []).append(episode)
+        groups = [group for group in by_scan.values() if len(group) > 1]
+        alone = [group[0] for group in by_scan.values() if len(group) == 1]
+        if len(alone) > 1:
+            groups.append(alone)  # the scans with one episode swap prompts among themselves
+        self.source = source
+        self.other: dict[str, Episode] = {}
+        for group in groups:
+            order = rng.permutation(len(group))
+            self.other.update((episode_key(group[i]), group[j]) for i, j in zip(order, np.roll(order, -1),
+                                                                                  strict=True))
+        if len(alone) == 1:
+            if not groups:
+                raise VpnavError("shuffled prompts need at least two episodes")
+            self.other[episode_key(alone[0])] = groups[0][0]  # the one scan with one episode borrows a prompt
+
+    def get(self, episode: Episode | ContinuousEpisode, rotation: int = 0) -> list:
+        return self.source.get(self.other[episode_key(episode)], rotation)
 
 
 def _resolve(explicit: Path | None, data: Path | None, relative: str, what: str) -> Path:
@@ -124,6 +154,8 @@ def load_eval_data(cfg: EvalConfig) -> EvalData:
         if built.is_dir():
             source = PrecomputedPrompts(built)
     prompts: PromptProvider = NoisyPrompts(source, noise, cfg.seed) if noise != Noise() else source
+    if cfg.shuffle_prompts:
+        prompts = ShuffledPrompts(prompts, episodes, cfg.seed)
     features = None
     if cfg.data is not None and (Path(cfg.data) / FEATURES_FILE).is_file():
         from vpnav.data.features import FeatureStore
@@ -220,7 +252,8 @@ def _title(cfg: EvalConfig) -> str:
 
 
 def _options(cfg: EvalConfig) -> dict[str, str]:
-    return options_summary(cfg.compass, cfg.noise, cfg.form, cfg.size, cfg.max_steps, cfg.seed, cfg.data)
+    options = options_summary(cfg.compass, cfg.noise, cfg.form, cfg.size, cfg.max_steps, cfg.seed, cfg.data)
+    return {**options, "prompts": "shuffled (another episode's)"} if cfg.shuffle_prompts else options
 
 
 def options_summary(compass: bool, noise: str | None, form: str, size: int, max_steps: int, seed: int,

@@ -62,7 +62,8 @@ class RouteReader(nn.Module):
     waypoint r (pixel p on image k) and scores every patch j of image k with MLP(W_t token_j + W_o fourier(c_j -
     p) + query_r) -> its cells as waypoint r + 1, plus "next floor image" and "the route ends" from the
     max-pooled pair features; query_r = step embedding + a linear look at the convolutional stem's stride-8 map on
-    a 3 x 3 grid around p (the ViT's tokens are too coarse to tell where a 2 px stroke leaves p). Training
+    a 3 x 3 grid around p (the ViT's tokens are too coarse to tell where a 2 px stroke leaves p); with the plain
+    patch embedding (``vpnav pretrain prompt``) the look samples the patch tokens themselves. Training
     teacher-forces p with the drawn waypoints (RouteQueries); inference decodes greedily from the start head's
     argmax. With ``route_refine_start`` one more pointer step (its own query) stands at the start head's argmax
     and points at the start cell: a patch token places a stroke's end only roughly, the pointer with its glimpse

@@ -11,6 +11,7 @@ The ViT keeps the parameter layout of ``transformers.ViTModel`` closely enough t
 from __future__ import annotations
 
 import math
+import os
 import typing
 from dataclasses import dataclass
 from typing import Literal
@@ -19,6 +20,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
+
+from vpnav.fileio import replace_dir, staging_dir
 
 LN_EPS = 1e-6
 
@@ -226,36 +229,84 @@ _SAME_SHAPE_MODULES = (("proj", "attn.proj"), ("ln_attn", "ln_attn"), ("ln_mlp",
                        ("fc2", "mlp.fc2"))
 
 
+def _hf_key_pairs(vit: ViT, names: dict[str, str]) -> list[tuple[str, tuple[str, ...]]]:
+    """Each parameter of ``vit`` beside the ``transformers.ViTModel`` parameters it holds, in the layout
+    ``names`` (one of _HF_LAYER_LAYOUTS); ``attn.kv`` holds the key and the value projections, concatenated."""
+    pairs: list[tuple[str, tuple[str, ...]]] = [
+        ("patch.weight", ("embeddings.patch_embeddings.projection.weight",)),
+        ("patch.bias", ("embeddings.patch_embeddings.projection.bias",)),
+        ("cls_token", ("embeddings.cls_token",)),
+        ("pos_embed", ("embeddings.position_embeddings",)),
+        ("encoder.ln_out.weight", ("layernorm.weight",)),
+        ("encoder.ln_out.bias", ("layernorm.bias",)),
+    ]
+    for i in range(vit.cfg.n_layers):
+        hf, ours = names["layer"].format(i=i), f"encoder.blocks.{i}."
+        for part in ("weight", "bias"):
+            pairs.append((ours + f"attn.q.{part}", (hf + names["q"] + f".{part}",)))
+            pairs.append((ours + f"attn.kv.{part}", (hf + names["k"] + f".{part}", hf + names["v"] + f".{part}")))
+            pairs += [(ours + f"{module}.{part}", (hf + names[role] + f".{part}",))
+                      for role, module in _SAME_SHAPE_MODULES]
+    return pairs
+
+
+def _hf_layout(keys: typing.Collection[str]) -> dict[str, str] | None:
+    """The layout (of _HF_LAYER_LAYOUTS) of a ViTModel state dict's keys, None when it has no encoder layers."""
+    return next((n for n in _HF_LAYER_LAYOUTS if n["layer"].format(i=0) + n["q"] + ".weight" in keys), None)
+
+
+def _check_plain_stem(vit: ViT) -> None:
+    if vit.cfg.stem != "patch":
+        raise ValueError(f"Hugging Face ViT weights need the plain patch embedding, not the {vit.cfg.stem!r} stem")
+
+
 def load_hf_vit_state(vit: ViT, hf_state: dict[str, Tensor]) -> None:
     """Copy a ``transformers.ViTModel`` state dict (4.x or 5.x parameter names, optional ``vit.`` prefix) into
     ``vit``. Raises KeyError for a missing key and ValueError for another depth, image or patch size."""
-    if vit.cfg.stem != "patch":
-        raise ValueError(f"Hugging Face ViT weights need the plain patch embedding, not the {vit.cfg.stem!r} stem")
+    _check_plain_stem(vit)
     src = {k.removeprefix("vit."): v for k, v in hf_state.items()}
-    names = next((n for n in _HF_LAYER_LAYOUTS if n["layer"].format(i=0) + n["q"] + ".weight" in src), None)
+    names = _hf_layout(src)
     if names is None:
         raise KeyError("no ViT encoder layers in the checkpoint")
     extra = names["layer"].format(i=vit.cfg.n_layers) + names["q"] + ".weight"
     if extra in src:
         raise ValueError(f"the checkpoint has more than the model's {vit.cfg.n_layers} layers")
-    mapping: dict[str, Tensor] = {
-        "patch.weight": src["embeddings.patch_embeddings.projection.weight"],
-        "patch.bias": src["embeddings.patch_embeddings.projection.bias"],
-        "cls_token": src["embeddings.cls_token"],
-        "pos_embed": src["embeddings.position_embeddings"],
-        "encoder.ln_out.weight": src["layernorm.weight"],
-        "encoder.ln_out.bias": src["layernorm.bias"],
-    }
-    for i in range(vit.cfg.n_layers):
-        hf, ours = names["layer"].format(i=i), f"encoder.blocks.{i}."
-        for part in ("weight", "bias"):
-            mapping[ours + f"attn.q.{part}"] = src[hf + names["q"] + f".{part}"]
-            mapping[ours + f"attn.kv.{part}"] = torch.cat([src[hf + names["k"] + f".{part}"],
-                                                           src[hf + names["v"] + f".{part}"]], 0)
-            for role, module in _SAME_SHAPE_MODULES:
-                mapping[ours + f"{module}.{part}"] = src[hf + names[role] + f".{part}"]
+    mapping = {ours: torch.cat([src[key] for key in theirs], 0) for ours, theirs in _hf_key_pairs(vit, names)}
     own = vit.state_dict()
     for key, value in mapping.items():
         if own[key].shape != value.shape:
             raise ValueError(f"{key}: checkpoint shape {tuple(value.shape)} != model shape {tuple(own[key].shape)}")
     vit.load_state_dict(mapping)
+
+
+def save_hf_vit(vit: ViT, folder: str | os.PathLike) -> None:
+    """Write ``vit`` as a ``transformers.ViTModel`` folder (``save_pretrained``: config.json and the weights, in
+    the installed transformers' layout), which ``load_hf_vit_state`` and ``ViTModel.from_pretrained`` read back.
+    The folder appears whole or not at all. Raises ValueError for the convolutional stem."""
+    from transformers import ViTConfig as HFViTConfig  # imported here: only this path needs transformers
+    from transformers import ViTModel
+    from transformers.utils import logging as hf_logging
+
+    _check_plain_stem(vit)
+    cfg = vit.cfg
+    hf = ViTModel(HFViTConfig(hidden_size=cfg.dim, num_hidden_layers=cfg.n_layers, num_attention_heads=cfg.n_heads,
+                              intermediate_size=int(cfg.dim * cfg.mlp_ratio), image_size=cfg.image_size,
+                              patch_size=cfg.patch_size, hidden_act="gelu", layer_norm_eps=LN_EPS, qkv_bias=True,
+                              hidden_dropout_prob=cfg.dropout, attention_probs_dropout_prob=cfg.dropout),
+                  add_pooling_layer=False)
+    names = _hf_layout(hf.state_dict())
+    assert names is not None, "a ViTModel has encoder layers"
+    own = vit.state_dict()
+    state: dict[str, Tensor] = {}
+    for ours, theirs in _hf_key_pairs(vit, names):
+        state.update(zip(theirs, own[ours].detach().cpu().chunk(len(theirs), 0), strict=True))
+    hf.load_state_dict({key: value.contiguous() for key, value in state.items()})
+    bars = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()  # one small file: no bar of its own in the middle of vpnav's
+    try:
+        with staging_dir(folder) as staging:
+            hf.save_pretrained(str(staging))
+            replace_dir(staging, folder)
+    finally:
+        if bars:
+            hf_logging.enable_progress_bar()

@@ -106,9 +106,8 @@ class VPNetConfig:
              "max_floor_positions, max_steps and route_cells must be at least 1"),
             (self.distance_scale > 0, "distance_scale must be positive"),
         ])
-        if self.route_tokens > 0 and (self.prompt_stem != "conv" or self.max_floors is not None):
-            raise VpnavError("the route reader (route_tokens > 0) needs prompt_stem=conv (it looks at the stem's "
-                             "stride-8 map) and max_floors=None (it reads every floor image)")
+        if self.route_tokens > 0 and self.max_floors is not None:
+            raise VpnavError("the route reader (route_tokens > 0) needs max_floors=None (it reads every floor image)")
 
     def vit_config(self) -> ViTConfig:
         return ViTConfig(self.image_size, self.patch_size, self.hidden, self.prompt_layers, self.n_heads,
@@ -364,7 +363,8 @@ class VPNet(nn.Module):
 
     def _floor_tokens(self, images: Tensor, floor_mask: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
         """The ViT tokens of every kept floor image with its order embedding (Eq. 1), (B, K, T, H); the stem's
-        stride-8 maps (B, K, H, S/8, S/8) when the route reader needs them, else None; the kept floor mask."""
+        stride-8 maps (B, K, H, S/8, S/8) when the route reader needs them (its patch tokens (B, K, H, S/p, S/p)
+        with the plain patch embedding), else None; the kept floor mask."""
         if images.dim() != 5 or images.shape[:2] != floor_mask.shape:
             raise ValueError(f"images {tuple(images.shape)} and floor mask {tuple(floor_mask.shape)} do not match")
         B, K = floor_mask.shape
@@ -391,11 +391,13 @@ class VPNet(nn.Module):
         order = self.floor_order.weight[:K].to(real.dtype)  # (K, H): b_k
         tokens = tokens.view(B, K, T, H) + order[None, :, None, :] * floor_mask[:, :, None, None]  # Eq. 1
         fine = None
-        if self.route_reader is not None:
-            assert real_fine is not None, "the route reader's conv stem gives the fine map (VPNetConfig checks it)"
+        if self.route_reader is not None and real_fine is not None:
             fine = real_fine.new_zeros(B * K, *real_fine.shape[1:])
             fine[flat_mask] = real_fine
             fine = fine.view(B, K, *fine.shape[1:])
+        elif self.route_reader is not None:  # the plain patch embedding: the reader looks at the patch tokens
+            G = self.cfg.image_size // self.cfg.patch_size
+            fine = tokens[:, :, 1:].transpose(2, 3).reshape(B, K, H, G, G)
         return tokens, fine, floor_mask
 
     # --- stage 2: panoramas (once per visit) ------------------------------------------------------------------

@@ -124,8 +124,8 @@ class TrainConfig:
              "route_loss_weight needs a route reader: set model.route_tokens above 0"),
             (self.route_pretrain_iters == 0 or self.model.route_tokens > 0,
              "route_pretrain_iters needs a route reader: set model.route_tokens above 0"),
-            (0 <= self.route_pretrain_iters < self.iters,
-             f"route_pretrain_iters ({self.route_pretrain_iters}) must lie in [0, iters = {self.iters}): lower it "
+            (0 <= self.route_pretrain_iters <= self.iters,
+             f"route_pretrain_iters ({self.route_pretrain_iters}) must lie in [0, iters = {self.iters}]: lower it "
              f"with --set route_pretrain_iters=N"),
             (self.route_pretrain_batch >= 1, "route_pretrain_batch must be at least 1"),
             (self.max_steps >= 1, "max_steps must be at least 1"),

@@ -736,8 +736,8 @@ def validate_row(session: Session, row: dict[str, Any]) -> None:
     if ddp.main and state.policy.auxiliary_tasks:
         accuracy = auxiliary_accuracy(state.policy, session.data, session.val_episodes, cfg, ddp.device)
         row.update({f"val_{task}": round(value, 2) for task, value in accuracy.items()})
-    if done <= cfg.route_pretrain_iters and done != cfg.iters:
-        return
+    if done <= cfg.route_pretrain_iters and (done != cfg.iters or cfg.route_pretrain_iters == cfg.iters):
+        return  # no navigation yet, or a run of route pretraining alone (`vpnav pretrain prompt`)
     if ddp.main:
         metrics = validate(state.policy, session.data, session.val_episodes, cfg, ddp.device)
         row.update(val_sr=round(metrics["SR"], 2), val_spl=round(metrics["SPL"], 2), val_ne=round(metrics["NE"], 3))
