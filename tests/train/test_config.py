@@ -57,8 +57,10 @@ TINY_MODEL = {"hidden": 32, "n_heads": 2, "image_size": 32, "prompt_layers": 1, 
 
 def with_kind(config: dict) -> dict:
     """A config of main as this version writes it: the policy registry added model.kind (VPNet's), format
-    version 3 the continuous setting's fields (a run of main is a discrete one)."""
-    return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True,
+    version 3 the continuous setting's fields (a run of main is a discrete one), version 4 the prompt-noise
+    augmentation (off)."""
+    return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True, "noise_ratio": 0.0,
+            "train_noises": "salt-pepper:0.2;drop-first;jitter:2",
             "model": {**config["model"], "kind": "vpnet", "local_branch": True}}
 
 
@@ -155,7 +157,7 @@ def _version_1_checkpoint(path, config: dict, model: VPNet | None = None) -> Non
 
 
 def test_checkpoints_of_format_version_1_load(tmp_path):
-    assert VERSION == 3
+    assert VERSION == 4
     written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
     model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
     _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
@@ -168,9 +170,9 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == with_kind(BARE_ON_MAIN)
     assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**with_kind(PAPER_ON_MAIN)["model"],
                                                                    "grad_checkpoint": "none"}
-    # This version writes version 3, whose configs are complete.
+    # This version writes version 4, whose configs are complete.
     save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
-    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 3
+    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 4
     incomplete = {k: v for k, v in TrainConfig().to_dict().items() if k != "lr"}
     save_checkpoint(tmp_path / "incomplete.pt", {"config": incomplete, "model": {}, "iteration": 0})
     with pytest.raises(VpnavError, match=r"incomplete.pt: not a vpnav training config \(missing lr\)"):
@@ -184,13 +186,20 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
 
 def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
     saved = preset("small").to_dict()
-    for name in ("setting", "waypoints", "teleport"):  # the fields version 3 added
+    for name in ("setting", "waypoints", "teleport", "noise_ratio", "train_noises"):  # what versions 3, 4 added
         del saved[name]
     del saved["model"]["local_branch"]
     torch.save({"format": FORMAT, "version": 2, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v2.pt")
     cfg = load_checkpoint(tmp_path / "v2.pt")["config"]
     assert (cfg.setting, cfg.waypoints, cfg.teleport) == ("discrete", "geometric", True)
     assert cfg.to_dict() == preset("small").to_dict()
+
+
+def test_checkpoints_of_format_version_3_trained_on_clean_prompts(tmp_path):
+    saved = preset("small").to_dict()
+    del saved["noise_ratio"], saved["train_noises"]
+    torch.save({"format": FORMAT, "version": 3, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v3.pt")
+    assert load_checkpoint(tmp_path / "v3.pt")["config"] == preset("small")
 
 
 def test_configs_of_the_retired_learned_query_reader(tmp_path):

@@ -37,6 +37,7 @@ from vpnav.train.loop import (
     auxiliary_accuracy,
     draw_batch,
     load_train_data,
+    make_env,
     make_optimizer,
     resume_config,
     train,
@@ -101,7 +102,7 @@ def test_overfits_a_handful_of_episodes(four_episodes, tmp_path):
 def test_resume_continues_exactly(world, tmp_path):
     # Dropout, both view augmentations and a second pool exercise every random state a checkpoint keeps.
     cfg = tiny_config("iters=6", "ckpt_every=3", "val_every=3", "aug_in_ratio=0.5", "model.dropout=0.2",
-                      "model.route_tokens=2", "model.prompt_stem=conv", "route_loss_weight=0.5")
+                      "model.route_tokens=2", "model.prompt_stem=conv", "route_loss_weight=0.5", "noise_ratio=0.5")
     whole = train(cfg, world, tmp_path / "whole", progress=False)
     first = train(cfg, world, tmp_path / "parts", stop_after=3, progress=False)
     assert first.iteration == 3 and len(first.losses) == 3
@@ -171,6 +172,32 @@ def test_batches_mix_pools_and_augment(world):
     halves = [batch.shard(r, 2) for r in range(2)]
     assert isinstance(halves[0], Batch) and len(halves[0].episodes) == 20
     assert not {id(e) for e in halves[0].episodes} & {id(e) for e in halves[1].episodes}
+
+
+def test_noise_augmentation_draws_a_share_of_each_batch_with_the_eval_noises(world):
+    cfg = tiny_config("noise_ratio=0.5", "batch_size=60")
+    data = load_train_data(world, cfg)
+    batch = draw_batch(EpisodeSampler(data.pools, {"train": 1.0}, 0), cfg, 4)
+    noised = [n for n in batch.noises if n is not None]
+    assert 15 <= len(noised) <= 45 and {n.noise for n in noised} == set(cfg.noise_choices())
+    again = draw_batch(EpisodeSampler(data.pools, {"train": 1.0}, 0), cfg, 4)
+    assert again.noises == batch.noises  # the iteration decides
+    clean = draw_batch(EpisodeSampler(data.pools, {"train": 1.0}, 0), replace(cfg, noise_ratio=0.0), 4)
+    assert clean.episodes == batch.episodes and clean.rotations == batch.rotations and not any(clean.noises)
+    env = make_env(data, cfg)
+    env.reset(batch.episodes, batch.rotations, batch.noises)
+    shown = [env.drawn_prompts(i) for i in range(len(batch.episodes))]
+    env.reset(batch.episodes, batch.rotations)
+    for i, noise in enumerate(batch.noises):
+        plain = env.drawn_prompts(i)
+        same = all(np.array_equal(a.image, b.image) for a, b in zip(shown[i], plain, strict=True))
+        assert same == (noise is None)
+        if noise is not None and noise.noise.drop_first:  # the route reader learns the waypoints as drawn
+            assert sum(len(p.points) for p in shown[i]) == sum(len(p.points) for p in plain) - 1
+    with pytest.raises(VpnavError, match="bad noise spec"):
+        tiny_config("noise_ratio=0.5", "train_noises=salt-pepper:0.2;blur").validate()
+    with pytest.raises(VpnavError, match="noise_ratio needs a noise"):
+        tiny_config("noise_ratio=0.5", "train_noises=;").validate()
 
 
 def test_scaled_configs_keep_the_recipe():
@@ -372,7 +399,7 @@ def test_route_pretraining_needs_a_prompt_source():
     policy = CandidateMLP(SimpleNamespace(view_feature_dim=8, hidden=4))
     loss = RolloutLoss(policy, DiscreteEnv({SCAN: world.graph}, world))  # view features, no prompt source
     with pytest.raises(VpnavError, match="prompt source"):
-        loss(Batch(world.episodes(2, 3), [0, 0]), 1.0, torch.Generator(), prompts_only=True)
+        loss(Batch.clean(world.episodes(2, 3)), 1.0, torch.Generator(), prompts_only=True)
 
 
 def test_ce_training_runs_on_the_topological_map_and_resumes_exactly(world, tmp_path, capsys):

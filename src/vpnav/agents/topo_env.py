@@ -27,6 +27,7 @@ import numpy as np
 
 from vpnav.agents.topomap import PointController, TopoMap, waypoint_positions
 from vpnav.data.episodes import STOP, ContinuousEpisode
+from vpnav.data.prompts import SeededNoise
 from vpnav.env.continuous import ContinuousEnv, ContinuousObservation
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
@@ -96,9 +97,9 @@ class TopoEnv:
 
     # --- reset / step -----------------------------------------------------------------------------------
 
-    def reset(self, episodes: Sequence[ContinuousEpisode], prompt_rotations: Sequence[int] | None = None
-              ) -> list[Observation]:
-        observations = self.env.reset(episodes, prompt_rotations)
+    def reset(self, episodes: Sequence[ContinuousEpisode], prompt_rotations: Sequence[int] | None = None,
+              prompt_noises: Sequence[SeededNoise | None] | None = None) -> list[Observation]:
+        observations = self.env.reset(episodes, prompt_rotations, prompt_noises)
         self._episodes = [_Episode(TopoMap()) for _ in episodes]
         self._arrive(list(range(len(episodes))), observations, [None] * len(episodes))
         return self.observations()

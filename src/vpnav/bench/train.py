@@ -105,7 +105,7 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     def iteration(bc_weight: float) -> None:  # as vpnav.train.loop.train runs one
         optimizer.zero_grad(set_to_none=True)
         with autocast(cfg, device):
-            loss = loss_module(Batch(episodes, [0] * batch), bc_weight, generator)["loss"]
+            loss = loss_module(Batch.clean(episodes), bc_weight, generator)["loss"]
         loss.backward()
         optimizer.step()
 
@@ -119,7 +119,7 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     flops = float(counter.get_total_flops())
     pretrain_s = math.nan
     if model.route_reader is not None:
-        prompts = Batch(world.episodes(cfg.route_pretrain_batch, steps), [0] * cfg.route_pretrain_batch)
+        prompts = Batch.clean(world.episodes(cfg.route_pretrain_batch, steps))
 
         def pretrain_iteration() -> None:
             optimizer.zero_grad(set_to_none=True)

@@ -79,6 +79,22 @@ class Noise:
         return self.drop_first or self.jitter > 0
 
 
+@dataclass(frozen=True)
+class SeededNoise:
+    """A prompt noise with the seed of its random draws: the same noisy prompt every time it is drawn."""
+
+    noise: Noise
+    seed: int
+
+
+def noisy_prompt(source: object, episode: Episode | ContinuousEpisode, rotation: int, noise: SeededNoise) -> list:
+    """The episode's prompt from ``source`` with ``noise``; only prompts vpnav draws or stored (DrawnPrompts,
+    PrecomputedPrompts) take noise, any other source raises VpnavError."""
+    if not isinstance(source, DrawnPrompts | PrecomputedPrompts):
+        raise VpnavError(f"prompt noise needs prompts drawn by vpnav, not a {type(source).__name__}")
+    return source.get(episode, rotation, noise.noise, np.random.default_rng(noise.seed))
+
+
 def parse_noise(text: str | None) -> Noise:
     """Parse a noise spec: "salt-pepper:P", "drop-first", "jitter:SIGMA", comma-separated, or "none"."""
     if text is None or text.strip().lower() in ("", "none"):

@@ -32,7 +32,8 @@ import numpy as np
 
 from vpnav.data.episodes import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, ContinuousEpisode
 from vpnav.data.features import Encoder
-from vpnav.env.discrete import prompt_pixels
+from vpnav.data.prompts import SeededNoise
+from vpnav.env.discrete import episode_prompt, per_episode, prompt_pixels
 from vpnav.env.occupancy import DistanceField, Occupancy, load_occupancy
 from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer
@@ -154,15 +155,17 @@ class ContinuousEnv:
 
     # --- reset / step -----------------------------------------------------------------------------------
 
-    def reset(self, episodes: Sequence[ContinuousEpisode], prompt_rotations: Sequence[int] | None = None
-              ) -> list[ContinuousObservation]:
-        rotations = list(prompt_rotations) if prompt_rotations is not None else [0] * len(episodes)
-        self._agents = [self._start(e, r) for e, r in zip(episodes, rotations, strict=True)]
+    def reset(self, episodes: Sequence[ContinuousEpisode], prompt_rotations: Sequence[int] | None = None,
+              prompt_noises: Sequence[SeededNoise | None] | None = None) -> list[ContinuousObservation]:
+        """Start one agent per episode; prompts turned and noised as DiscreteEnv.reset's."""
+        rotations = per_episode(prompt_rotations, episodes, 0, "prompt rotations")
+        noises = per_episode(prompt_noises, episodes, None, "prompt noises")
+        self._agents = [self._start(e, r, n) for e, r, n in zip(episodes, rotations, noises, strict=True)]
         kept = {_goal_key(e) for e in episodes}  # a field is a few MB: keep only this batch's
         self._fields = {key: f for key, f in self._fields.items() if key in kept}
         return self.observations()
 
-    def _start(self, episode: ContinuousEpisode, rotation: int) -> _Agent:
+    def _start(self, episode: ContinuousEpisode, rotation: int, noise: SeededNoise | None = None) -> _Agent:
         occupancy = self.world.occupancy(episode.scan)
         start = np.asarray(episode.start_position, np.float64)
         node = int(occupancy.snap(start[None])[0])
@@ -179,7 +182,7 @@ class ContinuousEnv:
         agent = _Agent(episode, node, position[:2].copy(), heading, position.copy(),
                        0.0 if self.compass else heading)
         if self.prompts is not None:
-            agent.prompts = tuple(self.prompts.get(episode, rotation))
+            agent.prompts = tuple(episode_prompt(self.prompts, episode, rotation, noise))
             agent.prompt_pixels = prompt_pixels(agent.prompts)
         agent.positions.append(position)
         agent.headings.append(heading)

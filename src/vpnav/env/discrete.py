@@ -40,16 +40,19 @@ from __future__ import annotations
 import heapq
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
-from vpnav.data.episodes import Episode
+from vpnav.data.episodes import ContinuousEpisode, Episode
+from vpnav.data.prompts import SeededNoise, noisy_prompt
 from vpnav.errors import VpnavError
 from vpnav.world.geometry import ELEVATIONS, HEADING_STEP, NUM_HEADINGS, NUM_VIEWS, elevation_of, heading_of
 from vpnav.world.graph import GraphSource, NavGraph
 
 TWO_PI = 2 * np.pi
+T = TypeVar("T")
+E = TypeVar("E", Episode, ContinuousEpisode, contravariant=True)  # an episode of either setting
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -77,6 +80,24 @@ def prompt_pixels(prompts: Sequence) -> tuple[np.ndarray, ...]:
 class FeatureProvider(Protocol):
     def get(self, scan: str, viewpoint: str) -> np.ndarray:
         """(36, D) float32 view features of a panorama, stored in absolute order (view 12 at heading 0)."""
+
+
+def per_episode(values: Sequence[T] | None, episodes: Sequence[object], default: T, what: str) -> list[T]:
+    """``values`` as a list of one value per episode (``default`` for every one when None)."""
+    if values is None:
+        return [default] * len(episodes)
+    if len(values) != len(episodes):
+        raise ValueError(f"{len(values)} {what} for {len(episodes)} episodes")
+    return list(values)
+
+
+class _PromptSource(Protocol[E]):
+    def get(self, episode: E, rotation: int = 0) -> list: ...
+
+
+def episode_prompt(source: _PromptSource[E], episode: E, rotation: int, noise: SeededNoise | None) -> list:
+    """The episode's prompt images from ``source``, turned by ``rotation`` and drawn with ``noise`` if any."""
+    return source.get(episode, rotation) if noise is None else noisy_prompt(source, episode, rotation, noise)
 
 
 class PromptProvider(Protocol):
@@ -235,16 +256,19 @@ class DiscreteEnv:
             self._tables[scan] = _ScanTables(graph)
         return self._tables[scan]
 
-    def reset(self, episodes: Sequence[Episode], prompt_rotations: Sequence[int] | None = None) -> list[Observation]:
-        """Start one agent per episode at its first viewpoint; returns their first observations."""
-        if prompt_rotations is not None and len(prompt_rotations) != len(episodes):
-            raise ValueError(f"{len(prompt_rotations)} prompt rotations for {len(episodes)} episodes")
-        rotations = prompt_rotations if prompt_rotations is not None else [0] * len(episodes)
+    def reset(self, episodes: Sequence[Episode], prompt_rotations: Sequence[int] | None = None,
+              prompt_noises: Sequence[SeededNoise | None] | None = None) -> list[Observation]:
+        """Start one agent per episode at its first viewpoint; returns their first observations. Episode i's
+        prompt is turned by ``prompt_rotations[i]`` degrees and drawn with ``prompt_noises[i]`` (training
+        augmentation; None: clean)."""
+        rotations = per_episode(prompt_rotations, episodes, 0, "prompt rotations")
+        noises = per_episode(prompt_noises, episodes, None, "prompt noises")
         if self.random_heading:
             headings = self._rng.uniform(0.0, TWO_PI, size=len(episodes))
         else:
             headings = np.mod([e.heading for e in episodes], TWO_PI)
-        self._agents = [self._start(e, float(h), r) for e, h, r in zip(episodes, headings, rotations, strict=True)]
+        self._agents = [self._start(e, float(h), r, n)
+                        for e, h, r, n in zip(episodes, headings, rotations, noises, strict=True)]
         self._observations = [self._observe(a) for a in self._agents]
         return list(self._observations)
 
@@ -255,7 +279,8 @@ class DiscreteEnv:
         self._observations[i] = self._observe(self._agents[i])
         return self._observations[i]
 
-    def _start(self, episode: Episode, heading: float, rotation: int) -> _AgentState:
+    def _start(self, episode: Episode, heading: float, rotation: int, noise: SeededNoise | None = None
+               ) -> _AgentState:
         tables = self.tables(episode.scan)
         graph = tables.graph
         start, goal = graph.idx(episode.path[0]), graph.idx(episode.path[-1])
@@ -267,7 +292,7 @@ class DiscreteEnv:
         c, s = np.cos(offset), np.sin(offset)
         frame = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # p_episode = (p - origin) @ frame
         frame_positions = (graph.positions - graph.positions[start]) @ frame
-        prompts = tuple(self.prompts.get(episode, rotation)) if self.prompts is not None else ()
+        prompts = tuple(episode_prompt(self.prompts, episode, rotation, noise)) if self.prompts is not None else ()
         return _AgentState(episode, tables, start, goal, heading, frame_positions, offset, visited, {start}, seen,
                            prompts, prompt_pixels(prompts), [start], [heading])
 

@@ -7,7 +7,8 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 3 adds the continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
+Format versions: 4 adds the prompt-noise augmentation (``noise_ratio``, ``train_noises``). 3 adds the
+continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
 ``model.local_branch``). 2 stores
 every field of the config of its time. 1 could leave fields out, which then took the defaults
 of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset then), and may hold
@@ -33,7 +34,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 3
+VERSION = 4
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -75,8 +76,17 @@ def _config_from_version_2(config: dict[str, Any]) -> dict[str, Any]:
             "model": {"local_branch": True, **config["model"]}}
 
 
+def _config_from_version_3(config: dict[str, Any]) -> dict[str, Any]:
+    """A version-3 config as version 4: the prompt-noise augmentation (noise_ratio, train_noises) came in
+    version 4; older runs trained on clean prompts."""
+    if not isinstance(config, dict):
+        return config
+    return {"noise_ratio": 0.0, "train_noises": "salt-pepper:0.2;drop-first;jitter:2", **config}
+
+
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
-                                                                           2: _config_from_version_2}
+                                                                           2: _config_from_version_2,
+                                                                           3: _config_from_version_3}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 

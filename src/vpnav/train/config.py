@@ -18,7 +18,7 @@ from types import NoneType
 from typing import Any, Literal, TypeVar
 
 from vpnav.checks import check_field_kinds, first_failure, kind_name, type_options
-from vpnav.data.prompts import PromptForm
+from vpnav.data.prompts import Noise, PromptForm, parse_noise
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNetConfig
 
@@ -66,6 +66,10 @@ class TrainConfig:
     random_heading: bool = True  # view-level augmentation: initial agent heading uniform in [0, 2 pi)
     aug_in_ratio: float = 0.5  # trajectory-level augmentation: fraction of a batch from R2R_aug_in.json
     aug_out_ratio: float = 0.0  # ... and from R2R_aug_out.json
+    noise_ratio: float = 0.0  # prompt-noise augmentation: the share of each batch whose prompts are drawn with one
+    # of train_noises (each noised episode one of them, uniformly)
+    train_noises: str = "salt-pepper:0.2;drop-first;jitter:2"  # the noises of noise_ratio, ";"-separated, each a
+    # `vpnav eval --noise` spec (the evaluation's noises; jitter in pixels of the model's prompt size)
     val_every: int = 250  # validation on val_unseen every N iterations (and at the end)
     val_episodes: int = 200  # val_unseen episodes scored (a fixed seeded subset), 0 = all
     ckpt_every: int = 100  # RUN/last.pt every N iterations (and at the end)
@@ -128,14 +132,20 @@ class TrainConfig:
              f"route_pretrain_iters ({self.route_pretrain_iters}) must lie in [0, iters = {self.iters}]: lower it "
              f"with --set route_pretrain_iters=N"),
             (self.route_pretrain_batch >= 1, "route_pretrain_batch must be at least 1"),
+            (0.0 <= self.noise_ratio <= 1.0, "noise_ratio must lie in [0, 1]"),
             (self.max_steps >= 1, "max_steps must be at least 1"),
             (self.aug_in_ratio >= 0 and self.aug_out_ratio >= 0 and self.aug_in_ratio + self.aug_out_ratio < 1,
              "aug_in_ratio and aug_out_ratio must be >= 0 and sum to less than 1"),
             (min(self.val_every, self.ckpt_every, self.log_every) >= 1,
              "val_every, ckpt_every and log_every must be at least 1"),
             (min(self.val_episodes, self.threads, self.seed) >= 0, "val_episodes, threads and seed must be >= 0"),
+            (self.noise_ratio == 0 or bool(self.noise_choices()), "noise_ratio needs a noise in train_noises"),
         ])
         return self
+
+    def noise_choices(self) -> list[Noise]:
+        """The noises of the noise augmentation (``train_noises`` parsed); a bad spec raises VpnavError."""
+        return [parse_noise(spec) for spec in self.train_noises.split(";") if spec.strip()]
 
 
 def check_field_names(cls: type, values: dict[str, Any], prefix: str, skip: str = "") -> None:

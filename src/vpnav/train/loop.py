@@ -43,9 +43,9 @@ from vpnav.data.episodes import (
 )
 from vpnav.data.features import Encoder, FeatureStore, world_encoder
 from vpnav.data.maps import MapStore
-from vpnav.data.prompts import ROTATIONS, DrawnPrompts
+from vpnav.data.prompts import ROTATIONS, DrawnPrompts, SeededNoise
 from vpnav.env.continuous import ContinuousEnv, SceneWorld
-from vpnav.env.discrete import Action, DiscreteEnv
+from vpnav.env.discrete import Action, DiscreteEnv, episode_prompt
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.metrics_ce import ContinuousPredictions, occupancy_geodesics, score_ce_predictions
@@ -225,10 +225,16 @@ class Batch:
 
     episodes: list[Any]  # Episodes, or ContinuousEpisodes in the continuous setting
     rotations: list[int]
+    noises: list[SeededNoise | None]  # each episode's prompt noise (noise augmentation), None: clean
+
+    @classmethod
+    def clean(cls, episodes: list[Any]) -> Batch:
+        """The episodes unaugmented: prompts unrotated and clean."""
+        return cls(episodes, [0] * len(episodes), [None] * len(episodes))
 
     def shard(self, rank: int, world: int) -> Batch:
         """The part of the batch rank ``rank`` of ``world`` rolls out (disjoint across ranks)."""
-        return Batch(self.episodes[rank::world], self.rotations[rank::world])
+        return Batch(self.episodes[rank::world], self.rotations[rank::world], self.noises[rank::world])
 
 
 def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: int | None = None,
@@ -242,7 +248,14 @@ def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: 
     if cfg.random_heading:
         headings = rng.uniform(0.0, 2.0 * np.pi, size=len(episodes))
         episodes = [_with_heading(e, float(h)) for e, h in zip(episodes, headings, strict=True)]
-    return Batch(episodes, [int(r) for r in rotations])
+    noises: list[SeededNoise | None] = [None] * len(episodes)
+    if cfg.noise_ratio > 0:
+        choices = cfg.noise_choices()
+        noised = rng.random(len(episodes)) < cfg.noise_ratio
+        kinds, seeds = rng.integers(len(choices), size=len(episodes)), rng.integers(2 ** 31, size=len(episodes))
+        noises = [SeededNoise(choices[k], int(seed)) if on else None
+                  for on, k, seed in zip(noised, kinds, seeds, strict=True)]
+    return Batch(episodes, [int(r) for r in rotations], noises)
 
 
 def _with_heading(episode: Episode | ContinuousEpisode, heading: float) -> Episode | ContinuousEpisode:
@@ -283,7 +296,8 @@ class RolloutLoss(nn.Module):
         source = self.env.prompts
         if source is None:
             raise VpnavError("route pretraining needs an environment with a prompt source")
-        prompts = [source.get(e, r) for e, r in zip(batch.episodes, batch.rotations, strict=True)]
+        prompts = [episode_prompt(source, e, r, n)
+                   for e, r, n in zip(batch.episodes, batch.rotations, batch.noises, strict=True)]
         supervision = self.policy.auxiliary_supervision(prompts, self.route_jitter, generator)
         auxiliary = self.policy.pretraining_losses(prompts, supervision)
         loss = functools.reduce(torch.add, auxiliary.values())
@@ -298,7 +312,8 @@ class RolloutLoss(nn.Module):
         modes = (["bc"] if bc_weight > 0 else []) + (["dag"] if bc_weight < 1 else [])
         copies = len(modes)
         env = self.env
-        observations = env.reset(batch.episodes * copies, prompt_rotations=batch.rotations * copies)
+        observations = env.reset(batch.episodes * copies, prompt_rotations=batch.rotations * copies,
+                                 prompt_noises=batch.noises * copies)
         device = device_of(self.policy)
         # The auxiliary tasks learn from the prompts as drawn (their waypoints), the first copy's.
         supervision = self.policy.auxiliary_supervision([env.drawn_prompts(i) for i in range(B)],
