@@ -58,8 +58,9 @@ TINY_MODEL = {"hidden": 32, "n_heads": 2, "image_size": 32, "prompt_layers": 1, 
 def with_kind(config: dict) -> dict:
     """A config of main as this version writes it: the policy registry added model.kind (VPNet's), format
     version 3 the continuous setting's fields (a run of main is a discrete one), version 4 the prompt-noise
-    augmentation (off)."""
+    augmentation (off) and prompt_lr_scale."""
     return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True, "noise_ratio": 0.0,
+            "prompt_lr_scale": 1.0,
             "train_noises": "salt-pepper:0.2;drop-first;jitter:2",
             "model": {**config["model"], "kind": "vpnet", "local_branch": True}}
 
@@ -186,7 +187,7 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
 
 def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
     saved = preset("small").to_dict()
-    for name in ("setting", "waypoints", "teleport", "noise_ratio", "train_noises"):  # what versions 3, 4 added
+    for name in ("setting", "waypoints", "teleport", "noise_ratio", "train_noises", "prompt_lr_scale"):
         del saved[name]
     del saved["model"]["local_branch"]
     torch.save({"format": FORMAT, "version": 2, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v2.pt")
@@ -197,7 +198,7 @@ def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
 
 def test_checkpoints_of_format_version_3_trained_on_clean_prompts(tmp_path):
     saved = preset("small").to_dict()
-    del saved["noise_ratio"], saved["train_noises"]
+    del saved["noise_ratio"], saved["train_noises"], saved["prompt_lr_scale"]
     torch.save({"format": FORMAT, "version": 3, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v3.pt")
     assert load_checkpoint(tmp_path / "v3.pt")["config"] == preset("small")
 

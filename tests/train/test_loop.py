@@ -232,6 +232,19 @@ def test_learning_rate_schedules():
     assert prompt == cosine  # the prompt encoder and route reader: as cosine
     assert navigation[:10] == [0.0] * 10 and navigation[10:13] == [0.5, 1.0, 1.0] and navigation[-1] < 0.05
     assert rates(schedule="constant")[0][5:] == [1.0] * 15
+    scaled = make_optimizer(model, replace(preset("small"), schedule="cosine", prompt_lr_scale=0.1))[0]
+    assert [g["initial_lr"] for g in scaled.param_groups] == pytest.approx([3e-4, 3e-4, 3e-3, 3e-3])
+    assert {id(p) for g in scaled.param_groups[:2] for p in g["params"]} == {id(p) for g in groups[:2]
+                                                                             for p in g["params"]}
+
+
+def test_a_zero_prompt_lr_scale_freezes_the_prompt_encoder(world, tmp_path):
+    cfg = tiny_config("iters=2", "prompt_lr_scale=0", "model.route_tokens=0", "route_loss_weight=0")
+    start = VPNetPolicy(replace(cfg.model, view_feature_dim=152), seed=cfg.seed)
+    trained = train(cfg, world, tmp_path / "run", progress=False).model
+    assert all(torch.equal(a, b) for a, b in zip(start.vit.parameters(), trained.vit.parameters(), strict=True))
+    assert not torch.equal(start.graph_encoder.state_dict()[next(iter(start.graph_encoder.state_dict()))],
+                           trained.graph_encoder.state_dict()[next(iter(start.graph_encoder.state_dict()))])
 
 
 def test_train_command_writes_the_run_folder(world, tmp_path, capsys):

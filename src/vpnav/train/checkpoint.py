@@ -7,7 +7,8 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 4 adds the prompt-noise augmentation (``noise_ratio``, ``train_noises``). 3 adds the
+Format versions: 4 adds the prompt-noise augmentation (``noise_ratio``, ``train_noises``) and
+``prompt_lr_scale``. 3 adds the
 continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
 ``model.local_branch``). 2 stores
 every field of the config of its time. 1 could leave fields out, which then took the defaults
@@ -77,11 +78,12 @@ def _config_from_version_2(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _config_from_version_3(config: dict[str, Any]) -> dict[str, Any]:
-    """A version-3 config as version 4: the prompt-noise augmentation (noise_ratio, train_noises) came in
-    version 4; older runs trained on clean prompts."""
+    """A version-3 config as version 4: the prompt-noise augmentation (noise_ratio, train_noises) and
+    prompt_lr_scale came in version 4; older runs trained on clean prompts, every part at the same rate."""
     if not isinstance(config, dict):
         return config
-    return {"noise_ratio": 0.0, "train_noises": "salt-pepper:0.2;drop-first;jitter:2", **config}
+    return {"noise_ratio": 0.0, "train_noises": "salt-pepper:0.2;drop-first;jitter:2", "prompt_lr_scale": 1.0,
+            **config}
 
 
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,

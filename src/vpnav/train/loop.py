@@ -526,21 +526,23 @@ def _mean_across_ranks(values: Tensor, world: int) -> Tensor:
 def make_optimizer(policy: NavigationPolicy, cfg: TrainConfig
                    ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
     """AdamW with weight decay on matrices only (the fused kernel: 15 % faster than the default for `paper` on a
-    CPU), and the learning-rate schedule: warm-up, then constant or cosine decay to 0 over the run. With
+    CPU), and the learning-rate schedule: warm-up, then constant or cosine decay to 0 over the run; the groups that
+    prompt-only pretraining trains (VPNet: the prompt encoder and route reader) at lr * prompt_lr_scale. With
     ``phases`` the policy's parameter groups that prompt-only pretraining trains (VPNet: the prompt encoder and
     route reader) decay over the whole run, while the others, which it leaves untouched, get their own warm-up
     and cosine from the end of route pretraining."""
-    if cfg.schedule == "phases":
-        sides = [(group.params, 0 if group.learns_in_pretraining else cfg.route_pretrain_iters)
-                 for group in policy.parameter_groups()]
-    else:
-        sides = [(list(policy.parameters()), 0)]
+    sides: list[tuple[list[nn.Parameter], int, float]] = [(list(policy.parameters()), 0, 1.0)]
+    if cfg.schedule == "phases" or cfg.prompt_lr_scale != 1.0:
+        sides = [(group.params,
+                  cfg.route_pretrain_iters if cfg.schedule == "phases" and not group.learns_in_pretraining else 0,
+                  cfg.prompt_lr_scale if group.learns_in_pretraining else 1.0) for group in policy.parameter_groups()]
     groups: list[dict[str, Any]] = []
     schedules: list[Callable[[int], float]] = []
-    for params, begin in sides:
+    for params, begin, scale in sides:
         for decayed in (True, False):
             chosen = [p for p in params if (p.dim() >= 2) == decayed]
-            groups.append({"params": chosen, "weight_decay": cfg.weight_decay if decayed else 0.0})
+            groups.append({"params": chosen, "weight_decay": cfg.weight_decay if decayed else 0.0,
+                           "lr": cfg.lr * scale})
             schedules.append(functools.partial(_lr_factor, cfg, begin))
     optimizer = torch.optim.AdamW(groups, lr=cfg.lr, fused=True)
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedules)
