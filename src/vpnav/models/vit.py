@@ -10,9 +10,11 @@ The ViT keeps the parameter layout of ``transformers.ViTModel`` closely enough t
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import typing
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Literal
 
@@ -285,7 +287,6 @@ def save_hf_vit(vit: ViT, folder: str | os.PathLike) -> None:
     The folder appears whole or not at all. Raises ValueError for the convolutional stem."""
     from transformers import ViTConfig as HFViTConfig  # imported here: only this path needs transformers
     from transformers import ViTModel
-    from transformers.utils import logging as hf_logging
 
     _check_plain_stem(vit)
     cfg = vit.cfg
@@ -301,12 +302,20 @@ def save_hf_vit(vit: ViT, folder: str | os.PathLike) -> None:
     for ours, theirs in _hf_key_pairs(vit, names):
         state.update(zip(theirs, own[ours].detach().cpu().chunk(len(theirs), 0), strict=True))
     hf.load_state_dict({key: value.contiguous() for key, value in state.items()})
-    bars = hf_logging.is_progress_bar_enabled()
-    hf_logging.disable_progress_bar()  # one small file: no bar of its own in the middle of vpnav's
+    with without_hf_progress_bars(), staging_dir(folder) as staging:
+        hf.save_pretrained(str(staging))
+        replace_dir(staging, folder)
+
+
+@contextlib.contextmanager
+def without_hf_progress_bars() -> Iterator[None]:
+    """transformers' own progress bars off (reading or writing one small ViT needs none amid vpnav's)."""
+    from transformers.utils import logging as hf_logging
+
+    shown = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
     try:
-        with staging_dir(folder) as staging:
-            hf.save_pretrained(str(staging))
-            replace_dir(staging, folder)
+        yield
     finally:
-        if bars:
+        if shown:
             hf_logging.enable_progress_bar()

@@ -34,6 +34,7 @@ from vpnav.models.vit import (
     ViTConfig,
     load_hf_vit_state,
     run_layer,
+    without_hf_progress_bars,
 )
 
 POS_DIM = 6  # node position features: sin/cos heading, sin/cos elevation, straight-line and path distance
@@ -509,7 +510,8 @@ def load_pretrained_vit(model: VPNet, folder: str | Path) -> None:
     if not (folder / "config.json").is_file():
         raise VpnavError(f"no ViT checkpoint in {folder} (config.json missing)")
     try:
-        hf = ViTModel.from_pretrained(str(folder), local_files_only=True, add_pooling_layer=False)
+        with without_hf_progress_bars():
+            hf = ViTModel.from_pretrained(str(folder), local_files_only=True, add_pooling_layer=False)
     except (OSError, ValueError) as err:
         raise VpnavError(f"cannot read the ViT checkpoint in {folder}: {err}") from err
     try:
