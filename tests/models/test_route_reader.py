@@ -116,3 +116,22 @@ def test_reading_accuracy_counts_the_kinds_and_the_arrows_directions():
     short = RouteReader(VPNetConfig.preset("small", route_tokens=1, prompt_stem="conv"))
     # A reader of one move: both routes go on past it, so their first arrows have no drawn end point to compare.
     assert reading_accuracy(right[:, :1], route_supervision(two_episodes(), short), short) == (0, 0)
+
+
+def test_the_patch_head_learns_which_move_crosses_each_patch_and_its_direction():
+    reader = RouteReader(VPNetConfig(**{**TINY, "route_tokens": 3, "route_patch_head": True}))  # 2 x 2 patches
+    blank = np.zeros((32, 32, 3), np.uint8)
+    east_then_south = PromptImage(blank, 0, np.array([[2.0, 2.0], [29.0, 2.0], [29.0, 29.0]]))
+    upstairs = PromptImage(blank, 1, np.array([[2.0, 29.0], [2.0, 2.0]]))  # move 2 is the floor change
+    supervision = route_supervision([[east_then_south, upstairs], [east_then_south]], reader)
+    R = 3
+    assert supervision.patch_moves.tolist() == [[[0, 0, R, 1], [IGNORE, R, IGNORE, R]],
+                                                [[0, 0, R, 1], [IGNORE] * 4]]
+    east, south = 0, 2  # 45-degree bins, image y down
+    assert supervision.patch_directions[0, 0].tolist() == [east, east, IGNORE, south]
+    assert supervision.patch_directions[0, 1].tolist() == [IGNORE] * 4  # move 3 is past the reader's last
+    patches = torch.zeros(2, 2, 4, 32, requires_grad=True)
+    reading = reader(patches, torch.zeros(2, 2, 32, 4, 4), supervision.queries)
+    assert reading.patch_logits.shape == (2, 2, 4, R + 1 + 8)
+    route_loss(reading, supervision, reader).backward()
+    assert patches.grad.abs().sum() > 0  # the loss reaches the tokens through the linear head

@@ -62,7 +62,7 @@ def with_kind(config: dict) -> dict:
     return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True, "noise_ratio": 0.0,
             "prompt_lr_scale": 1.0,
             "train_noises": "salt-pepper:0.2;drop-first;jitter:2",
-            "model": {**config["model"], "kind": "vpnet", "local_branch": True}}
+            "model": {**config["model"], "kind": "vpnet", "local_branch": True, "route_patch_head": False}}
 
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
@@ -189,7 +189,7 @@ def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
     saved = preset("small").to_dict()
     for name in ("setting", "waypoints", "teleport", "noise_ratio", "train_noises", "prompt_lr_scale"):
         del saved[name]
-    del saved["model"]["local_branch"]
+    del saved["model"]["local_branch"], saved["model"]["route_patch_head"]
     torch.save({"format": FORMAT, "version": 2, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v2.pt")
     cfg = load_checkpoint(tmp_path / "v2.pt")["config"]
     assert (cfg.setting, cfg.waypoints, cfg.teleport) == ("discrete", "geometric", True)
@@ -198,7 +198,7 @@ def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
 
 def test_checkpoints_of_format_version_3_trained_on_clean_prompts(tmp_path):
     saved = preset("small").to_dict()
-    del saved["noise_ratio"], saved["train_noises"], saved["prompt_lr_scale"]
+    del saved["noise_ratio"], saved["train_noises"], saved["prompt_lr_scale"], saved["model"]["route_patch_head"]
     torch.save({"format": FORMAT, "version": 3, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v3.pt")
     assert load_checkpoint(tmp_path / "v3.pt")["config"] == preset("small")
 

@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 MOVE_ARROW, MOVE_NEXT_FLOOR, MOVE_END = 0, 1, 2  # what move r of the drawn route is
 ROUTE_FREQS = 4  # Fourier frequencies of a patch's offset from the reading point
 GLIMPSE = (-8.0, 0.0, 8.0)  # sample offsets (px, both axes) of the reader's look at the stem's fine map
+DIRECTION_BINS = 8  # the patch head's directions of a move (45 degrees each)
 
 
 @dataclass
@@ -47,11 +48,13 @@ class RouteReading:
     moves: Tensor  # (B, R, 3) the moves read: kind (MOVE_*), then dx, dy in pixels (0 unless an arrow)
     tokens: Tensor  # (B, R, H) one token per move, for the navigation encoders
     refined_start_logits: Tensor | None = None  # (B, K, C + 2) the start placed from the start head's guess
+    patch_logits: Tensor | None = None  # (B, K, G^2, R + 1 + DIRECTION_BINS) the patch head's: which move crosses
+    # each patch (R: none), then that move's direction
 
     def select(self, index: Tensor) -> RouteReading:
-        refined = None if self.refined_start_logits is None else self.refined_start_logits[index]
+        refined, patches = (None if t is None else t[index] for t in (self.refined_start_logits, self.patch_logits))
         return RouteReading(self.start_logits[index], self.move_logits[index], self.moves[index], self.tokens[index],
-                            refined)
+                            refined, patches)
 
 
 class RouteReader(nn.Module):
@@ -94,6 +97,7 @@ class RouteReader(nn.Module):
         self.cell_head = nn.Linear(H, self.sub ** 2)
         self.special_head = nn.Linear(H, 2)  # next floor, end
         self.move_embed = nn.Sequential(nn.Linear(8, H), nn.GELU(), nn.Linear(H, H))
+        self.patch_head = nn.Linear(H, cfg.route_tokens + 1 + DIRECTION_BINS) if cfg.route_patch_head else None
         patch = torch.arange(self.grid ** 2)
         self.register_buffer("patch_xy", torch.stack([patch % self.grid, patch // self.grid], -1).float()
                              * cfg.patch_size + (cfg.patch_size - 1) / 2, persistent=False)  # (G^2, 2) centres
@@ -198,13 +202,15 @@ class RouteReader(nn.Module):
         tokens, fine = self._per_image(patches, fine)  # (B*K, G^2, H), (B*K, s, s, H)
         start_logits, refined, starts = self._starts(patches, tokens, fine)  # (B, K, C), ..., (B, K, 2)
         steps = self.step_query(torch.arange(R, device=patches.device))  # (R, H)
+        patch_logits = None if self.patch_head is None else self.patch_head(patches)  # (B, K, G^2, R + 1 + 8)
         if queries is not None:
             image = (rows[:, None] * K + queries.image.clamp(max=K - 1)).flatten()  # (B*R,)
             logits, pooled = self._step(tokens, fine, image, queries.xy.flatten(0, 1),
                                         steps.repeat(B, 1))  # (B*R, C + 2), (B*R, H)
             moves = self._moves(logits, queries.xy.flatten(0, 1), ~queries.valid.flatten())
             move_tokens = self._tokens(moves, pooled).view(B, R, -1)
-            return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), move_tokens, refined)
+            return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), move_tokens, refined,
+                                patch_logits)
         image = torch.zeros(B, dtype=torch.long, device=patches.device)
         point, done = starts[:, 0], torch.zeros(B, dtype=torch.bool, device=patches.device)
         all_logits, all_moves, all_tokens = [], [], []
@@ -219,7 +225,7 @@ class RouteReader(nn.Module):
             image = torch.where(kind == MOVE_NEXT_FLOOR, (image + 1).clamp(max=K - 1), image)
             point = torch.where((kind == MOVE_NEXT_FLOOR)[:, None], starts[rows, image], point + move[:, 1:])
         return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
-                            torch.stack(all_tokens, 1), refined)
+                            torch.stack(all_tokens, 1), refined, patch_logits)
 
     def cell_of(self, xy: Tensor) -> Tensor:
         """(...) long cell index of pixel positions (..., 2), clamped to the image."""
@@ -234,6 +240,9 @@ class RouteSupervision:
     queries: RouteQueries
     moves: Tensor  # (B, R) long: cell of waypoint r + 1, C = next floor image, C + 1 = end; IGNORE past the end
     starts: Tensor  # (B, K) long: cell of the first waypoint of each floor image; IGNORE for padding images
+    patch_moves: Tensor | None = None  # (B, K, G^2) long, with a patch head: the first move r < R whose segment
+    # crosses each patch, R where none does; IGNORE for padding images and for patches only later moves cross
+    patch_directions: Tensor | None = None  # (B, K, G^2) long: that move's direction bin, IGNORE off the route
 
 
 def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader,
@@ -277,7 +286,40 @@ def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteRea
                          IGNORE)
     queries = RouteQueries(torch.from_numpy(image).to(device), torch.from_numpy(xy).to(device),
                            torch.from_numpy(valid).to(device))
-    return RouteSupervision(queries, moves, starts)
+    if reader.patch_head is None:
+        return RouteSupervision(queries, moves, starts)
+    patch_moves, patch_directions = patch_targets(prompts, reader)
+    return RouteSupervision(queries, moves, starts, torch.from_numpy(patch_moves).to(device),
+                            torch.from_numpy(patch_directions).to(device))
+
+
+def patch_targets(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader) -> tuple[np.ndarray, np.ndarray]:
+    """The patch head's targets (B, K, G^2) of each episode's drawn route: the first move r < R whose segment
+    (waypoint r to r + 1 on one image, sampled every half pixel) crosses a patch, and its direction bin in the
+    image frame; see RouteSupervision.patch_moves."""
+    R, size, grid = reader.moves, reader.size, reader.grid
+    B, K = len(prompts), max(len(p) for p in prompts)
+    moves = np.full((B, K, grid * grid), IGNORE, np.int64)
+    directions = np.full((B, K, grid * grid), IGNORE, np.int64)
+    for b, episode in enumerate(prompts):
+        waypoints = [(k, (np.asarray(prompt.points, np.float64) + 0.5) * (size / prompt.image.shape[1]) - 0.5)
+                     for k, prompt in enumerate(episode) if prompt.points is not None]
+        moves[b, :len(episode)] = R
+        r = 0
+        for k, points in waypoints:
+            for start, end in zip(points[:-1], points[1:], strict=True):
+                steps = max(2, int(np.ceil(2 * np.linalg.norm(end - start))) + 1)
+                xy = np.clip(start + np.linspace(0.0, 1.0, steps)[:, None] * (end - start), 0, size - 1)
+                col, row = (xy // (size / grid)).astype(int).T
+                cells = np.unique(row * grid + col)
+                free = cells[moves[b, k, cells] == R]
+                moves[b, k, free] = r if r < R else IGNORE
+                if r < R:
+                    angle = math.atan2(end[1] - start[1], end[0] - start[0])
+                    directions[b, k, free] = round(angle / (2 * math.pi / DIRECTION_BINS)) % DIRECTION_BINS
+                r += 1
+            r += 1  # the move to the next floor image
+    return moves, directions
 
 
 def soft_cell_loss(logits: Tensor, targets: Tensor, cell_xy: Tensor, sigma: float) -> Tensor:
@@ -296,13 +338,22 @@ def soft_cell_loss(logits: Tensor, targets: Tensor, cell_xy: Tensor, sigma: floa
 
 def route_loss(reading: RouteReading, supervision: RouteSupervision, reader: RouteReader) -> Tensor:
     """The route reader's loss: soft-cell cross-entropy of every move and of every floor image's start (the
-    start head's and, with ``route_refine_start``, the refined one)."""
+    start head's and, with ``route_refine_start``, the refined one); with the patch head, the cross-entropy of
+    the move crossing each patch and of its direction."""
     sigma = float(reader.cell_xy[1, 0] - reader.cell_xy[0, 0])  # one cell
     starts = supervision.starts.flatten()
     loss = soft_cell_loss(reading.move_logits.flatten(0, 1), supervision.moves.flatten(), reader.cell_xy, sigma)
     loss = loss + soft_cell_loss(reading.start_logits.flatten(0, 1), starts, reader.cell_xy, sigma)
     if reading.refined_start_logits is not None:
         loss = loss + soft_cell_loss(reading.refined_start_logits.flatten(0, 1), starts, reader.cell_xy, sigma)
+    if reading.patch_logits is not None and supervision.patch_moves is not None:
+        assert supervision.patch_directions is not None, "route_supervision gives both patch targets"
+        logits = reading.patch_logits.flatten(0, 2).float()  # (B*K*G^2, R + 1 + 8)
+        loss = loss + F.cross_entropy(logits[:, :reader.moves + 1], supervision.patch_moves.flatten(),
+                                      ignore_index=IGNORE)
+        on_route = supervision.patch_directions.flatten()
+        if bool((on_route != IGNORE).any()):
+            loss = loss + F.cross_entropy(logits[:, reader.moves + 1:], on_route, ignore_index=IGNORE)
     return loss
 
 

@@ -21,11 +21,12 @@ PRETRAIN_ITERS = 900  # the small preset's share of route pretraining
 
 def pretrain_config(name: str = "small", iters: int = PRETRAIN_ITERS) -> TrainConfig:
     """The trainer's config of a run that only pretrains the prompt ViT of preset ``name``: its ViT with the
-    plain patch embedding (the Hugging Face layout has no convolutional stem), a route reader on top as the
-    objective's head (discarded afterwards), every iteration route pretraining, prompts from R2R_train.json."""
+    plain patch embedding (the Hugging Face layout has no convolutional stem), a route reader with its patch head
+    on top as the objective's head (discarded afterwards), every iteration route pretraining, prompts from
+    R2R_train.json."""
     base = preset(name)
     model = replace(base.model, prompt_stem="patch", route_tokens=base.model.route_tokens or READER_MOVES,
-                    max_floors=None)
+                    max_floors=None, route_patch_head=True)
     return replace(base, model=model, iters=iters, route_pretrain_iters=iters, route_loss_weight=1.0,
                    aug_in_ratio=0.0, aug_out_ratio=0.0, val_every=min(base.val_every, iters),
                    ckpt_every=min(base.ckpt_every, iters))
