@@ -1,6 +1,7 @@
 """`vpnav ablate`: a two-row grid trains one shared run, evaluates both rows and writes the table."""
 
 import json
+import os
 
 import pytest
 
@@ -53,5 +54,13 @@ def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys, success_rate
         path.write_text("half a file")
     assert main(args) == 0  # everything exists: nothing runs again
     assert not any(path.exists() for path in stale)
+    evaluated = (out / "eval" / "base" / "metrics_per_episode.json").stat().st_mtime
+    longer = [*args[:args.index("--iters") + 1], "3", *args[args.index("--iters") + 2:]]
+    assert main(longer) == 0  # the run, cut short of 3 iterations, resumes from its last.pt
+    assert (out / "runs" / "base" / "log.csv").read_text().strip().splitlines()[-1].startswith("3,")
+    best = out / "runs" / "base" / "best.pt"
+    os.utime(best, (evaluated + 5, evaluated + 5))  # as a better checkpoint of the longer run would be
+    assert main(longer) == 0  # the rows of a newer best.pt are evaluated again
+    assert (out / "eval" / "base" / "metrics_per_episode.json").stat().st_mtime > evaluated
     assert main(["ablate", "--data", str(world), "--out", str(out), "--groups", "colour"]) == 2
     assert "unknown group(s) colour" in capsys.readouterr().err

@@ -4,7 +4,8 @@ Every row is a training run (``--set`` overrides on top of a common base) and an
 checkpoint on one split (with extra `vpnav eval` options for the noise rows). Rows that train the same config
 share one run, so the base run is trained once for all the groups it appears in. Each run and evaluation is an
 ordinary command line, executed as a subprocess (``jobs`` at a time) and skipped when its output exists, so an
-interrupted grid continues where it stopped; the table lists the command of every row.
+interrupted grid continues where it stopped (a training run cut short resumes from its last.pt); the table lists
+the command of every row.
 """
 
 from __future__ import annotations
@@ -89,9 +90,10 @@ def _vpnav(*words: str) -> list[str]:
     return [sys.executable, "-m", "vpnav", *words]
 
 
-def train_command(row: Ablation, data: Path, out: Path, iters: int, base: Sequence[str]) -> list[str]:
+def train_command(row: Ablation, data: Path, out: Path, iters: int, base: Sequence[str],
+                  resume: bool = False) -> list[str]:
     words = ["train", "--data", str(data), "--config", "small", "--out", str(out / "runs" / row.run_name),
-             "--iters", str(iters)]
+             "--iters", str(iters), *(["--resume"] if resume else [])]
     for item in (*base, *row.overrides):
         words += ["--set", item]
     return words
@@ -114,6 +116,17 @@ def _run(words: list[str], log: Path) -> None:
         raise VpnavError(f"`vpnav {shlex.join(words)}` failed (exit {done.returncode}); see {log}")
 
 
+def run_finished(run: Path, iters: int) -> bool:
+    """Whether the training run in ``run`` has done its ``iters`` iterations (its log's last row) and has a
+    best.pt; an interrupted one is continued with --resume."""
+    log = run / "log.csv"
+    if not (run / "best.pt").exists() or not log.exists():
+        return False
+    rows = log.read_text().strip().splitlines()
+    last = rows[-1].split(",", 1)[0] if len(rows) > 1 else ""
+    return last.isdigit() and int(last) >= iters
+
+
 def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str] = (),
              split: str = "val_unseen", jobs: int = 1) -> Path:
     """Train every distinct run, evaluate every row, write OUT/ablations.md and OUT/ablations.json."""
@@ -121,14 +134,17 @@ def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: 
     for folder in (out, *(out / "eval").glob("*")):
         remove_temporaries(folder)
     runs = {row.run_name: row for row in rows}
-    todo = [r for r in runs.values() if not (out / "runs" / r.run_name / "best.pt").exists()]
+    todo = [r for r in runs.values() if not run_finished(out / "runs" / r.run_name, iters)]
     with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(todo), desc="train", unit="run") as bar:
-        for _ in pool.map(lambda r: _run(train_command(r, data, out, iters, base),
+        for _ in pool.map(lambda r: _run(train_command(r, data, out, iters, base,
+                                                       resume=(out / "runs" / r.run_name / "last.pt").exists()),
                                          out / "logs" / f"train_{r.run_name}.log"), todo):
             bar.update()
 
     def evaluate(row: Ablation) -> None:
-        if not (out / "eval" / row.eval_name / "metrics_per_episode.json").exists():
+        metrics = out / "eval" / row.eval_name / "metrics_per_episode.json"
+        best = out / "runs" / row.run_name / "best.pt"
+        if not metrics.exists() or metrics.stat().st_mtime < best.stat().st_mtime:  # none, or of an older best.pt
             config = json.loads((out / "runs" / row.run_name / "config.json").read_text())
             _run(eval_command(row, data, out, split, config["compass"], config["model"]["image_size"]),
                  out / "logs" / f"eval_{row.eval_name}.log")
