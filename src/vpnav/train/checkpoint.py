@@ -7,8 +7,8 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 4 adds the prompt-noise augmentation (``noise_ratio``, ``train_noises``),
-``prompt_lr_scale`` and ``model.route_patch_head``. 3 adds the
+Format versions: 5 adds ``model.route_patch_head``. 4 adds the prompt-noise augmentation
+(``noise_ratio``, ``train_noises``) and ``prompt_lr_scale``. 3 adds the
 continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
 ``model.local_branch``). 2 stores
 every field of the config of its time. 1 could leave fields out, which then took the defaults
@@ -35,7 +35,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 4
+VERSION = 5
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -78,18 +78,26 @@ def _config_from_version_2(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _config_from_version_3(config: dict[str, Any]) -> dict[str, Any]:
-    """A version-3 config as version 4: the prompt-noise augmentation (noise_ratio, train_noises),
-    prompt_lr_scale and model.route_patch_head came in version 4; older runs trained on clean prompts, every part
-    at the same rate, without a patch head."""
-    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+    """A version-3 config as version 4: the prompt-noise augmentation (noise_ratio, train_noises) and
+    prompt_lr_scale came in version 4; older runs trained on clean prompts, every part at the same rate."""
+    if not isinstance(config, dict):
         return config
     return {"noise_ratio": 0.0, "train_noises": "salt-pepper:0.2;drop-first;jitter:2", "prompt_lr_scale": 1.0,
-            **config, "model": {"route_patch_head": False, **config["model"]}}
+            **config}
+
+
+def _config_from_version_4(config: dict[str, Any]) -> dict[str, Any]:
+    """A version-4 config as version 5: the route reader's patch head (model.route_patch_head) came in version
+    5; older readers have none."""
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+        return config
+    return {**config, "model": {"route_patch_head": False, **config["model"]}}
 
 
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
                                                                            2: _config_from_version_2,
-                                                                           3: _config_from_version_3}
+                                                                           3: _config_from_version_3,
+                                                                           4: _config_from_version_4}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 
