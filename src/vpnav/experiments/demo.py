@@ -1,7 +1,7 @@
 """The demo: the whole pipeline on VPN-Synth, from an empty folder to DIR/report.md.
 
 Stages: build the default world, render a panorama, build prompts, train VPNet `small`, evaluate the
-baselines and VPNet on val_seen and val_unseen, and write a report with the metrics table, the learning
+baselines and VPNet on val_seen, val_unseen and test, and write a report with the metrics table, the learning
 curves and trajectory pictures. Every stage is an ordinary vpnav command, so the report lists the commands
 that reproduce it; finished stages are skipped when the demo is run again on the same folder.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path, read_json
 
-SPLITS = ("val_seen", "val_unseen")
+SPLITS = ("val_seen", "val_unseen", "test")  # best.pt is chosen on val_unseen: test is the held-out score
 BASELINES = ("random", "follower", "oracle")
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 
@@ -124,7 +124,9 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
     for (name, split), avg in results.items():
         cells = " | ".join(f"{avg[k]:.2f}" for k in METRIC_KEYS)
         lines.append(f"| {name} | {split} | {cells} | {int(avg['episodes'])} |")
-    lines += ["", "SR, OSR, SPL, nDTW, SDTW, CLS in percent; TL and NE in metres; success within 3 m. Every agent "
+    lines += ["", "SR, OSR, SPL, nDTW, SDTW, CLS in percent; TL and NE in metres; success within 3 m. VPNet's "
+              "best.pt is the checkpoint of the best val_unseen SPL during training, so test (scenes no split "
+              "above has) is its held-out score. Every agent "
               + ("had the compass (its absolute heading), as VPNet `small` trains with it." if compass
                  else "ran without the compass (headings relative to its start)."), ""]
     lines += ["## What the agent sees", "", "A 36-view panorama (rows: +30, 0, -30 degrees elevation):", "",
