@@ -31,7 +31,7 @@ def test_bench_commands_print_their_tables(capsys):
                      "--threads", "1"]) == 0
         infer = capsys.readouterr().out
         assert main(["bench", "train", "--config", "small", "--batch", "2", "--steps", "3", "--repeats", "1",
-                     "--threads", "1", "--matmul", "256"]) == 0
+                     "--threads", "1", "--matmul", "256", "--profile", "5"]) == 0
         train = capsys.readouterr().out
     finally:
         torch.set_num_threads(threads)
@@ -39,6 +39,12 @@ def test_bench_commands_print_their_tables(capsys):
     assert "fraction of that" in train and "Against the official model" not in train  # shown for paper only
     small_row = next(line for line in train.splitlines() if line.startswith("| small | "))
     assert float(small_row.rstrip(" |").rsplit("|", 1)[1]) > 0  # the route-pretraining iteration was timed
+    profile = train[train.index("Profile of one small training iteration"):].splitlines()
+    assert profile[1].startswith("| operator | self CPU time (ms) | share | calls |")
+    operators = profile[3:8]
+    assert len(operators) == 5 and all(line.startswith("| `") for line in operators)
+    shares = [float(line.split("|")[3].strip(" %")) for line in operators]
+    assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 100
 
 
 def test_the_official_reference_is_scaled_by_the_ratio_of_matmul_rates():

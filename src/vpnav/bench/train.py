@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal, TypedDict
 
 import numpy as np
@@ -58,6 +58,9 @@ SCALED = ("encode_s", "step_s", "episode_s", "bc_iteration_s")  # times; memory 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_inference_arguments(parser)
     parser.add_argument("--matmul", type=int, default=2048, help="side of the reference matmul (default 2048)")
+    parser.add_argument("--profile", type=int, default=0, metavar="ROWS",
+                        help="also profile one training iteration (torch.profiler) and print its ROWS costliest "
+                             "operators by self time")
 
 
 def matmul_flops_per_s(device: torch.device, side: int = 2048, repeats: int = 5,
@@ -89,10 +92,33 @@ class TrainingNumbers(TypedDict):
     bc_iteration_s: float
     bc_peak_gib: float
     route_pretrain_iteration_s: float
+    profile: list[str]  # the markdown table of profile_table (empty unless asked for)
+
+
+def profile_table(work: Callable[[], None], device: torch.device, rows: int) -> list[str]:
+    """A markdown table of the ``rows`` operators with the most self time in one call of ``work`` (torch.profiler;
+    CPU time, and CUDA time on a GPU), with their share of the whole and their call counts."""
+    activities = [torch.profiler.ProfilerActivity.CPU]
+    if device.type == "cuda":
+        activities.append(torch.profiler.ProfilerActivity.CUDA)
+    with torch.profiler.profile(activities=activities) as profiler:
+        work()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+    events = profiler.key_averages()
+    attribute = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    total = sum(getattr(e, attribute) for e in events) or 1.0
+    lines = [f"| operator | self {'GPU' if device.type == 'cuda' else 'CPU'} time (ms) | share | calls |",
+             "|---|---:|---:|---:|"]
+    for event in sorted(events, key=lambda e: getattr(e, attribute), reverse=True)[:rows]:
+        share = getattr(event, attribute) / total
+        lines.append(f"| `{event.key}` | {getattr(event, attribute) / 1e3:.1f} | {100 * share:.1f} % | {event.count} |")
+    return lines
 
 
 def measure_training(config: str, batch: int, steps: int, repeats: int, device: torch.device, seed: int = 0,
-                     matmul_side: int = 2048, overrides: Sequence[str] = ()) -> TrainingNumbers:
+                     matmul_side: int = 2048, overrides: Sequence[str] = (), profile_rows: int = 0
+                     ) -> TrainingNumbers:
     """Training numbers of one preset (see the module docstring)."""
     cfg = bench_config(config, overrides)
     model = bench_model(cfg, device, seed).train()
@@ -137,7 +163,8 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
             "peak_gib": memory.peak_bytes / GIB, "gflop": flops / 1e9, "gflops_per_s": flops / iteration_s / 1e9,
             "fp32_matmul_gflops_per_s": fp32_rate / 1e9, "matmul_gflops_per_s": peak_rate / 1e9,
             "fraction": flops / iteration_s / peak_rate, "bc_iteration_s": bc_s,
-            "bc_peak_gib": bc_memory.peak_bytes / GIB, "route_pretrain_iteration_s": pretrain_s}
+            "bc_peak_gib": bc_memory.peak_bytes / GIB, "route_pretrain_iteration_s": pretrain_s,
+            "profile": profile_table(lambda: iteration(cfg.bc_weight), device, profile_rows) if profile_rows else []}
 
 
 def _seconds(value: float) -> str:
@@ -180,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for config in configs_of(args.config):
         t = measure_training(config, args.batch, args.steps, args.repeats, device, args.seed, args.matmul,
-                             args.overrides)
+                             args.overrides, args.profile)
         i = measure_inference(config, args.batch, args.steps, args.repeats, device, args.seed, args.overrides)
         results.append((t, i))
         print(f"| {config} | {t['parameters'] / 1e6:.1f} M | {t['precision']} | {t['batch']} | {t['steps']} "
@@ -188,6 +215,10 @@ def run(args: argparse.Namespace) -> int:
               f"| {t['gflops_per_s']:.1f} | {t['fp32_matmul_gflops_per_s']:.1f} | {t['matmul_gflops_per_s']:.1f} "
               f"| {100 * t['fraction']:.1f} % | {_seconds(t['route_pretrain_iteration_s'])} |", flush=True)
     print()
+    for t, _ in results:
+        if t["profile"]:
+            print(f"Profile of one {t['config']} training iteration (BC + DAgger, batch {t['batch']}):",
+                  *t["profile"], "", sep="\n")
     for t, i in results:
         if t["config"] == "paper":
             print("\n".join(official_comparison(t, i, args.batch, args.steps)))
