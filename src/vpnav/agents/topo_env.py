@@ -142,7 +142,6 @@ class TopoEnv:
         self._arrive(arrived, observations, [movers[i] for i in arrived])
         for i in [*stops, *movers]:
             self._episodes[i].done = dones[i]
-        for i in [*stops, *movers]:
             self._episodes[i].observation = self._observe(i, observations[i])
         return self.observations(), self.dones(), [self.info(i) for i in range(len(self._episodes))]
 

@@ -16,7 +16,7 @@ import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol, TypeVar
 
 import cv2
 import numpy as np
@@ -26,6 +26,8 @@ from vpnav.data.maps import MapStore, ScanMaps
 from vpnav.errors import VpnavError
 from vpnav.fileio import safe_name
 from vpnav.world.mapframe import MapFrame
+
+E = TypeVar("E", Episode, ContinuousEpisode, contravariant=True)  # an episode of either setting
 
 PromptForm = Literal["a", "b", "c", "d", "e"]
 FORMS: tuple[str, ...] = typing.get_args(PromptForm)
@@ -87,9 +89,15 @@ class SeededNoise:
     seed: int
 
 
-def noisy_prompt(source: object, episode: Episode | ContinuousEpisode, rotation: int, noise: SeededNoise) -> list:
-    """The episode's prompt from ``source`` with ``noise``; only prompts vpnav draws or stored (DrawnPrompts,
-    PrecomputedPrompts) take noise, any other source raises VpnavError."""
+class PromptSource(Protocol[E]):
+    def get(self, episode: E, rotation: int = 0) -> list: ...
+
+
+def episode_prompt(source: PromptSource[E], episode: E, rotation: int, noise: SeededNoise | None) -> list:
+    """The episode's prompt images from ``source``, turned by ``rotation`` and drawn with ``noise`` if any; only
+    prompts vpnav draws or stored (DrawnPrompts, PrecomputedPrompts) take noise, another source raises VpnavError."""
+    if noise is None:
+        return source.get(episode, rotation)
     if not isinstance(source, DrawnPrompts | PrecomputedPrompts):
         raise VpnavError(f"prompt noise needs prompts drawn by vpnav, not a {type(source).__name__}")
     return source.get(episode, rotation, noise.noise, np.random.default_rng(noise.seed))

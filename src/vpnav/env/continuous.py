@@ -32,8 +32,8 @@ import numpy as np
 
 from vpnav.data.episodes import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, ContinuousEpisode
 from vpnav.data.features import Encoder
-from vpnav.data.prompts import SeededNoise
-from vpnav.env.discrete import episode_prompt, per_episode, prompt_pixels
+from vpnav.data.prompts import SeededNoise, episode_prompt
+from vpnav.env.discrete import per_episode, prompt_pixels
 from vpnav.env.occupancy import DistanceField, Occupancy, load_occupancy
 from vpnav.errors import VpnavError
 from vpnav.render.raycast import Renderer

@@ -44,15 +44,14 @@ from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
-from vpnav.data.episodes import ContinuousEpisode, Episode
-from vpnav.data.prompts import SeededNoise, noisy_prompt
+from vpnav.data.episodes import Episode
+from vpnav.data.prompts import SeededNoise, episode_prompt
 from vpnav.errors import VpnavError
 from vpnav.world.geometry import ELEVATIONS, HEADING_STEP, NUM_HEADINGS, NUM_VIEWS, elevation_of, heading_of
 from vpnav.world.graph import GraphSource, NavGraph
 
 TWO_PI = 2 * np.pi
 T = TypeVar("T")
-E = TypeVar("E", Episode, ContinuousEpisode, contravariant=True)  # an episode of either setting
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -89,15 +88,6 @@ def per_episode(values: Sequence[T] | None, episodes: Sequence[object], default:
     if len(values) != len(episodes):
         raise ValueError(f"{len(values)} {what} for {len(episodes)} episodes")
     return list(values)
-
-
-class _PromptSource(Protocol[E]):
-    def get(self, episode: E, rotation: int = 0) -> list: ...
-
-
-def episode_prompt(source: _PromptSource[E], episode: E, rotation: int, noise: SeededNoise | None) -> list:
-    """The episode's prompt images from ``source``, turned by ``rotation`` and drawn with ``noise`` if any."""
-    return source.get(episode, rotation) if noise is None else noisy_prompt(source, episode, rotation, noise)
 
 
 class PromptProvider(Protocol):

@@ -261,10 +261,7 @@ def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteRea
     for b, episode in enumerate(prompts):
         waypoints: list[tuple[int, np.ndarray]] = []
         for k, prompt in enumerate(episode):
-            if prompt.points is None:
-                raise VpnavError("the route reader learns from drawn prompts (they know their waypoints); prompts "
-                                 "read back from PNG files do not")
-            points = (np.asarray(prompt.points, np.float64) + 0.5) * (size / prompt.image.shape[1]) - 0.5
+            points = model_points(prompt, size)
             waypoints += [(k, point) for point in points]
             start_xy[b, k], has_start[b, k] = points[0], True
         for r in range(min(len(waypoints), R)):
@@ -293,6 +290,15 @@ def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteRea
                             torch.from_numpy(patch_directions).to(device))
 
 
+def model_points(prompt: PromptImage, size: int) -> np.ndarray:
+    """The waypoints a prompt image was drawn with, (P, 2) pixel positions at the model's image size (pixel
+    centres at integers); a prompt without them (read back from a PNG) raises VpnavError."""
+    if prompt.points is None:
+        raise VpnavError("the route reader learns from drawn prompts (they know their waypoints); prompts "
+                         "read back from PNG files do not")
+    return (np.asarray(prompt.points, np.float64) + 0.5) * (size / prompt.image.shape[1]) - 0.5
+
+
 def patch_targets(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader) -> tuple[np.ndarray, np.ndarray]:
     """The patch head's targets (B, K, G^2) of each episode's drawn route: the first move r < R whose segment
     (waypoint r to r + 1 on one image, sampled every half pixel) crosses a patch, and its direction bin in the
@@ -302,11 +308,10 @@ def patch_targets(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader)
     moves = np.full((B, K, grid * grid), IGNORE, np.int64)
     directions = np.full((B, K, grid * grid), IGNORE, np.int64)
     for b, episode in enumerate(prompts):
-        waypoints = [(k, (np.asarray(prompt.points, np.float64) + 0.5) * (size / prompt.image.shape[1]) - 0.5)
-                     for k, prompt in enumerate(episode) if prompt.points is not None]
         moves[b, :len(episode)] = R
         r = 0
-        for k, points in waypoints:
+        for k, prompt in enumerate(episode):
+            points = model_points(prompt, size)
             for start, end in zip(points[:-1], points[1:], strict=True):
                 steps = max(2, int(np.ceil(2 * np.linalg.norm(end - start))) + 1)
                 xy = np.clip(start + np.linspace(0.0, 1.0, steps)[:, None] * (end - start), 0, size - 1)

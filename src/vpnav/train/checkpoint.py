@@ -32,7 +32,7 @@ from vpnav.fileio import atomic_path
 from vpnav.models.policy import NavigationPolicy, build_policy
 from vpnav.models.precision import inference_precision
 from vpnav.models.vpnet import VPNetConfig
-from vpnav.train.config import TrainConfig, config_differences
+from vpnav.train.config import EVAL_NOISES, TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
 VERSION = 5
@@ -82,8 +82,7 @@ def _config_from_version_3(config: dict[str, Any]) -> dict[str, Any]:
     prompt_lr_scale came in version 4; older runs trained on clean prompts, every part at the same rate."""
     if not isinstance(config, dict):
         return config
-    return {"noise_ratio": 0.0, "train_noises": "salt-pepper:0.2;drop-first;jitter:2", "prompt_lr_scale": 1.0,
-            **config}
+    return {"noise_ratio": 0.0, "train_noises": EVAL_NOISES, "prompt_lr_scale": 1.0, **config}
 
 
 def _config_from_version_4(config: dict[str, Any]) -> dict[str, Any]:

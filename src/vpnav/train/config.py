@@ -24,6 +24,7 @@ from vpnav.models.vpnet import VPNetConfig
 
 Schedule = Literal["constant", "cosine", "phases"]
 Setting = Literal["discrete", "ce"]
+EVAL_NOISES = "salt-pepper:0.2;drop-first;jitter:2"  # the evaluation's prompt noises, as a train_noises value
 C = TypeVar("C")  # a training config: a dataclass whose field ``model`` is its model's config dataclass
 
 
@@ -70,7 +71,7 @@ class TrainConfig:
     aug_out_ratio: float = 0.0  # ... and from R2R_aug_out.json
     noise_ratio: float = 0.0  # prompt-noise augmentation: the share of each batch whose prompts are drawn with one
     # of train_noises (each noised episode one of them, uniformly)
-    train_noises: str = "salt-pepper:0.2;drop-first;jitter:2"  # the noises of noise_ratio, ";"-separated, each a
+    train_noises: str = EVAL_NOISES  # the noises of noise_ratio, ";"-separated, each a
     # `vpnav eval --noise` spec (the evaluation's noises; jitter in pixels of the model's prompt size)
     val_every: int = 250  # validation on val_unseen every N iterations (and at the end)
     val_episodes: int = 200  # val_unseen episodes scored (a fixed seeded subset), 0 = all

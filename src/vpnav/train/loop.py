@@ -43,9 +43,9 @@ from vpnav.data.episodes import (
 )
 from vpnav.data.features import Encoder, FeatureStore, world_encoder
 from vpnav.data.maps import MapStore
-from vpnav.data.prompts import ROTATIONS, DrawnPrompts, SeededNoise
+from vpnav.data.prompts import ROTATIONS, DrawnPrompts, SeededNoise, episode_prompt
 from vpnav.env.continuous import ContinuousEnv, SceneWorld
-from vpnav.env.discrete import Action, DiscreteEnv, episode_prompt
+from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import THRESHOLD
 from vpnav.eval.metrics_ce import ContinuousPredictions, occupancy_geodesics, score_ce_predictions
