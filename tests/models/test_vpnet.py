@@ -181,14 +181,16 @@ def test_gradient_reaches_every_parameter_through_the_whole_pipeline():
     prompt = model.encode_prompts(images, floor_mask)
     graphs = []
     for b in range(2):
-        bank = NodeFeatureBank(cfg.hidden)
+        bank = NodeFeatureBank(cfg.hidden, episodes=1)
         nav_types = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0]])
         views = model.encode_panorama(torch.randn(2, V, cfg.view_feature_dim, generator=gen),
                                       angle_features(torch.rand(2, V, generator=gen) * 6, torch.zeros(2, V)), nav_types)
-        bank.visit(0, views[0], torch.tensor([1, 2, -1, -1, -1, -1]), num_nodes=3)
-        bank.visit(1, views[1], torch.tensor([0, 3, 4, -1, -1, -1]), num_nodes=5)
+        first = torch.tensor([0])
+        bank.visit(first, torch.tensor([0]), views[:1], torch.tensor([V]), torch.tensor([[1, 2, -1, -1, -1, -1]]), 3)
+        bank.visit(first, torch.tensor([1]), views[1:], torch.tensor([V]), torch.tensor([[0, 3, 4, -1, -1, -1]]), 5)
         dist = torch.rand(5, 5, generator=gen) * 5
-        graphs.append(EpisodeGraph(bank.features(), torch.tensor([1, 2, 0, 0, 0]), torch.randn(5, 3, generator=gen),
+        graphs.append(EpisodeGraph(bank.features(first, 5)[0], torch.tensor([1, 2, 0, 0, 0]),
+                                   torch.randn(5, 3, generator=gen),
                                    dist + dist.T, current=1, heading=0.1 * b, view_embeds=views[1],
                                    view_nodes=torch.tensor([0, 3, 4, -1, -1, -1])))
     out = model(prompt, collate_steps(graphs))

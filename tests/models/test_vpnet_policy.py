@@ -11,6 +11,7 @@ from tiny_vpnet import TINY, build_world, make_env
 
 from vpnav.agents.baselines import RandomAgent
 from vpnav.data.prompts import PromptImage
+from vpnav.env.discrete import Action
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
 from vpnav.models.vpnet import VPNet, VPNetConfig
@@ -33,14 +34,23 @@ def world(tmp_path_factory):
 
 
 def test_node_feature_bank_and_collate():
-    bank = NodeFeatureBank(hidden=2)
+    bank = NodeFeatureBank(hidden=2, episodes=3)
     views = torch.tensor([[1.0, 0.0], [3.0, 0.0], [0.0, 6.0]])
-    bank.visit(0, views, torch.tensor([1, 2, -1]), num_nodes=3)  # node 0 visited, sees nodes 1 and 2
-    bank.visit(1, torch.tensor([[5.0, 5.0], [7.0, 1.0]]), torch.tensor([0, 2]), num_nodes=3)
-    feats = bank.features()
+    other = torch.tensor([[2.0, 2.0], [4.0, 0.0], [9.0, 9.0]])  # episode 2: one view of padding (9, 9)
+    # Episode 0 visits node 0, which sees nodes 1 and 2; episode 2, visiting at the same time, sees its node 1.
+    bank.visit(torch.tensor([0, 2]), torch.tensor([0, 0]), torch.stack([views, other]), torch.tensor([3, 2]),
+               torch.tensor([[1, 2, -1], [1, -1, -1]]), num_nodes=3)
+    bank.visit(torch.tensor([0]), torch.tensor([1]), torch.tensor([[[5.0, 5.0], [7.0, 1.0]]]), torch.tensor([2]),
+               torch.tensor([[0, 2]]), num_nodes=3)
+    feats = bank.features(torch.tensor([0]), 3)[0]
     torch.testing.assert_close(feats[0], views.mean(0))  # visited: all its views, not the later partial view
     torch.testing.assert_close(feats[1], torch.tensor([6.0, 3.0]))  # visited at the second visit
     torch.testing.assert_close(feats[2], torch.tensor([5.0, 0.5]))  # mean of the partial views [3, 0], [7, 1]
+    # Episode 2's start averages its two real views only; its node 1 has the one partial view; episode 1 nothing.
+    torch.testing.assert_close(bank.features(torch.tensor([2, 1]), 2),
+                               torch.tensor([[[3.0, 1.0], [2.0, 2.0]], [[0.0, 0.0], [0.0, 0.0]]]))
+    with pytest.raises(ValueError, match="4 nodes asked"):
+        bank.features(torch.tensor([0]), 4)
 
     graph = EpisodeGraph(node_feats=feats, node_step_ids=torch.tensor([1, 2, 0]),
                          node_xyz=torch.tensor([[0.0, 0.0, 0.0], [0.0, 2.0, 0.0], [3.0, 2.0, 0.0]]),
@@ -72,7 +82,7 @@ def test_panorama_tokens_keep_one_token_per_candidate():
 def test_graph_memory_matches_the_environments_known_graph(world):
     env, episodes = make_env(world, max_steps=8)
     observations = env.reset(episodes)
-    memories = [GraphMemory(hidden=4) for _ in episodes]
+    memories = [GraphMemory() for _ in episodes]
     walker = RandomAgent(seed=0, min_moves=8, max_moves=8)
     walker.reset(observations)
     while True:
@@ -127,6 +137,49 @@ def test_navigator_scores_only_what_the_agent_may_choose(world):
         assert navigator.action(i, STOP).is_stop
         assert navigator.action(i, allowed[1]).viewpoint == observations[i].candidate_ids[0]
     assert len(navigator.memories[1]) == 0  # not stepped
+
+
+def test_copies_share_the_first_step_only_when_their_inputs_are_the_same(world):
+    """Training rolls out k copies of a batch side by side; their first step runs the network once and hands its
+    output to every copy. The scores, the later steps and the gradients are those of k separate rows."""
+    env, episodes = make_env(world)
+    model = VPNet(TINY).train()
+    runs, encoded = {}, []
+    encode_panorama = model.encode_panorama
+    model.encode_panorama = lambda feats, *rest: encoded.append(len(feats)) or encode_panorama(feats, *rest)
+    for copies in (1, 2):  # copies=1: the same 4 rows, each computed on its own
+        model.zero_grad()
+        observations = env.reset(episodes[:2] * 2)
+        navigator = Navigator(model)
+        navigator.start(observations, copies=copies)
+        first = navigator.step(observations, [0, 1, 2, 3]).fused_logits
+        assert encoded[-1] == 4 // copies  # panoramas encoded at the first step
+        moves = [Action.move(obs.candidate_ids[k % len(obs.candidate_ids)]) for k, obs in enumerate(observations)]
+        observations, _, _ = env.step(moves)  # the copies part ways
+        second = navigator.step(observations, [0, 1, 2, 3]).fused_logits
+        torch.where(torch.isfinite(second), second, 0.0).sum().backward()
+        runs[copies] = (first, second, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    (first, second, grads), (first_1, second_1, grads_1) = runs[2], runs[1]
+    torch.testing.assert_close(first, first_1)
+    torch.testing.assert_close(first[:2], first[2:], rtol=0, atol=0)  # one computation for both copies
+    torch.testing.assert_close(second, second_1)
+    assert grads.keys() == grads_1.keys()
+    for name, grad in grads.items():
+        torch.testing.assert_close(grad, grads_1[name], rtol=1e-4, atol=1e-6, msg=name)
+
+    # Copies that start apart (here: another heading, without the compass) are computed row by row.
+    from dataclasses import replace
+
+    env, _ = make_env(world, compass=False)
+    turned = [episodes[0], replace(episodes[0], heading=np.pi / 2)]
+    with torch.no_grad():
+        navigator = Navigator(model.eval())
+        observations = env.reset(turned)
+        navigator.start(observations, copies=2)
+        logits = navigator.step(observations, [0, 1]).fused_logits
+        alone = Navigator(model)
+        alone.start(observations[1:])
+        torch.testing.assert_close(logits[1:], alone.step(observations[1:], [0]).fused_logits)
 
 
 @pytest.mark.parametrize("compass", [True, False])

@@ -180,6 +180,10 @@ class VPNetOutput:
     view_logits: Tensor  # (B, 1 + V) local scores before mapping: stop, then views (non-navigable -inf)
     node_embeds: Tensor = field(repr=False)  # (B, N, H) graph-aware node representations
 
+    def select(self, index: Tensor) -> VPNetOutput:
+        """The rows at ``index`` (a (B',) long tensor)."""
+        return VPNetOutput(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
 
 # --------------------------------------------------------------------------------------------------------------
 # Position and direction features
@@ -193,14 +197,15 @@ def angle_features(heading: Tensor, elevation: Tensor) -> Tensor:
 
 def relative_position_features(node_xyz: Tensor, current_xyz: Tensor, heading: float | Tensor,
                                path_dist: Tensor) -> Tensor:
-    """(n, P) position of each node seen from the current node: angle features of its direction relative to the
-    agent's heading (heading = atan2(dx, dy), as vpnav.world.geometry), straight-line and path distance (m)."""
-    delta = node_xyz - current_xyz  # (n, 3)
-    horizontal = torch.linalg.vector_norm(delta[:, :2], dim=-1)
-    rel_heading = torch.atan2(delta[:, 0], delta[:, 1]) - heading
-    rel_elevation = torch.atan2(delta[:, 2], horizontal)
+    """(..., n, P) position of each node seen from the current node: angle features of its direction relative to
+    the agent's heading (heading = atan2(dx, dy), as vpnav.world.geometry), straight-line and path distance (m).
+    node_xyz (..., n, 3), current_xyz (..., 1, 3), heading a float or (..., 1), path_dist (..., n)."""
+    delta = node_xyz - current_xyz  # (..., n, 3)
+    horizontal = torch.linalg.vector_norm(delta[..., :2], dim=-1)
+    rel_heading = torch.atan2(delta[..., 0], delta[..., 1]) - heading
+    rel_elevation = torch.atan2(delta[..., 2], horizontal)
     straight = torch.linalg.vector_norm(delta, dim=-1)
-    return torch.cat([angle_features(rel_heading, rel_elevation), straight[:, None], path_dist[:, None]], dim=-1)
+    return torch.cat([angle_features(rel_heading, rel_elevation), straight[..., None], path_dist[..., None]], dim=-1)
 
 
 # --------------------------------------------------------------------------------------------------------------

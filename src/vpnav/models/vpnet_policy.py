@@ -44,67 +44,87 @@ PROMPT_SIDE = ("vit.", "floor_order.", "route_reader.")  # parameter names of th
 
 @dataclass
 class _NodeTensors:
-    """A NodeFeatureBank's tensors, one row per known node."""
+    """A NodeFeatureBank's tensors: one row per episode, one column per known node (zeros beyond its graph)."""
 
-    sums: Tensor  # (n, H) sum of partial views per node
-    counts: Tensor  # (n,) number of partial views
-    visited_feats: Tensor  # (n, H)
-    visited: Tensor  # (n,) bool
+    sums: Tensor  # (E, C, H) sum of partial views per node
+    counts: Tensor  # (E, C) number of partial views
+    visited_feats: Tensor  # (E, C, H)
+    visited: Tensor  # (E, C) bool
 
 
 class NodeFeatureBank:
-    """The Eq. 5 view averages of one episode's known nodes, updated once per visit.
+    """The Eq. 5 view averages of a batch of episodes' known nodes, updated once per visit, for every running
+    episode with a few batched operations.
 
     A visited node's feature is the mean of all its contextual view tokens at the visit; an unvisited node's is
     the mean of the candidate view tokens that pointed at it, from every visit so far. Out-of-place updates keep
     the autograd graph, so a training loop can back-propagate through every stored view.
     """
 
-    def __init__(self, hidden: int):
+    def __init__(self, hidden: int, episodes: int):
         self.hidden = hidden
+        self.episodes = episodes
         self._nodes: _NodeTensors | None = None  # made at the first visit, on its views' device and dtype
 
-    def __len__(self) -> int:
-        return 0 if self._nodes is None else self._nodes.sums.shape[0]
+    @property
+    def capacity(self) -> int:
+        """Node columns held per episode (the largest known graph so far)."""
+        return 0 if self._nodes is None else self._nodes.sums.shape[1]
 
     def _grown(self, num_nodes: int, like: Tensor) -> _NodeTensors:
-        """The tensors with at least ``num_nodes`` rows (new rows zero)."""
+        """The tensors with at least ``num_nodes`` columns (new columns zero)."""
         nodes = self._nodes
+        E = self.episodes
         if nodes is None:
-            nodes = _NodeTensors(like.new_zeros(0, self.hidden), like.new_zeros(0), like.new_zeros(0, self.hidden),
-                                 torch.zeros(0, dtype=torch.bool, device=like.device))
-        extra = num_nodes - nodes.sums.shape[0]
+            nodes = _NodeTensors(like.new_zeros(E, 0, self.hidden), like.new_zeros(E, 0),
+                                 like.new_zeros(E, 0, self.hidden),
+                                 torch.zeros(E, 0, dtype=torch.bool, device=like.device))
+        extra = num_nodes - nodes.sums.shape[1]
         if extra > 0:
             nodes = _NodeTensors(F.pad(nodes.sums, (0, 0, 0, extra)), F.pad(nodes.counts, (0, extra)),
                                  F.pad(nodes.visited_feats, (0, 0, 0, extra)), F.pad(nodes.visited, (0, extra)))
         return nodes
 
-    def visit(self, node: int, view_embeds: Tensor, view_nodes: Tensor, num_nodes: int) -> None:
-        """Record a visit to ``node``: ``view_embeds`` (V, H) its real view tokens, ``view_nodes`` (V,) long the
-        known-node index each token leads to (-1 = none); ``num_nodes`` the known graph's size after the visit."""
-        nodes = self._grown(max(num_nodes, node + 1), view_embeds)
+    def visit(self, episodes: Tensor, nodes: Tensor, view_embeds: Tensor, view_counts: Tensor, view_nodes: Tensor,
+              num_nodes: int) -> None:
+        """Record one visit of each episode in ``episodes`` (R,) long, to its node ``nodes`` (R,) long:
+        ``view_embeds`` (R, V, H) its view tokens, the first ``view_counts`` (R,) of each row real,
+        ``view_nodes`` (R, V) long the known-node index each token leads to (-1 = none, and for padding);
+        ``num_nodes`` at least the largest of their known graphs after the visit."""
+        state = self._grown(max(num_nodes, int(nodes.max()) + 1), view_embeds)
+        E, C, H = state.sums.shape
         leads = view_nodes >= 0
-        targets = view_nodes[leads]
-        sums = nodes.sums.index_add(0, targets, view_embeds[leads].to(nodes.sums.dtype))
-        counts = nodes.counts.index_add(0, targets, torch.ones_like(targets, dtype=nodes.counts.dtype))
-        is_node = torch.arange(sums.shape[0], device=view_embeds.device) == node
-        visited_feats = torch.where(is_node[:, None], view_embeds.mean(0).to(sums.dtype), nodes.visited_feats)
-        self._nodes = _NodeTensors(sums, counts, visited_feats, nodes.visited | is_node)
+        targets = (episodes[:, None] * C + view_nodes)[leads]  # flat (episode, node) cells
+        sums = state.sums.reshape(E * C, H).index_add(0, targets, view_embeds[leads].to(state.sums.dtype))
+        counts = state.counts.reshape(E * C).index_add(0, targets, torch.ones_like(targets, dtype=state.counts.dtype))
+        real = torch.arange(view_embeds.shape[1], device=view_embeds.device)[None, :] < view_counts[:, None]
+        means = view_embeds.masked_fill(~real[:, :, None], 0.0).sum(1) / view_counts[:, None]  # (R, H)
+        cells = episodes * C + nodes
+        visited_feats = state.visited_feats.reshape(E * C, H).index_copy(0, cells, means.to(sums.dtype))
+        visited = state.visited.reshape(E * C).index_fill(0, cells, True)
+        self._nodes = _NodeTensors(sums.view(E, C, H), counts.view(E, C), visited_feats.view(E, C, H),
+                                   visited.view(E, C))
 
-    def features(self) -> Tensor:
-        """(n, H) node features: visited -> full panorama mean, others -> mean of partial views (0 if none)."""
+    def features(self, episodes: Tensor, num_nodes: int) -> Tensor:
+        """(R, num_nodes, H) node features of ``episodes`` (R,) long: visited -> full panorama mean, others ->
+        mean of partial views (0 if none, and beyond an episode's graph)."""
         if self._nodes is None:
             raise ValueError("no node has been visited yet")
+        if num_nodes > self.capacity:
+            raise ValueError(f"{num_nodes} nodes asked of a bank holding {self.capacity}")
         nodes = self._nodes
-        partial = nodes.sums / nodes.counts.clamp(min=1)[:, None]
-        return torch.where(nodes.visited[:, None], nodes.visited_feats, partial)
+        sums, counts = nodes.sums[episodes, :num_nodes], nodes.counts[episodes, :num_nodes]
+        partial = sums / counts.clamp(min=1)[:, :, None]
+        return torch.where(nodes.visited[episodes, :num_nodes, None], nodes.visited_feats[episodes, :num_nodes],
+                           partial)
 
 
 @dataclass
 class EpisodeGraph:
-    """One episode's known graph at one step, as a graph memory hands it over (no stop node; node i = row i)."""
+    """One episode's known graph at one step (no stop node; node i = row i), for graphs built one at a time:
+    ``collate_steps`` batches them."""
 
-    node_feats: Tensor  # (n, H) e.g. NodeFeatureBank.features()
+    node_feats: Tensor  # (n, H) node features (Eq. 5)
     node_step_ids: Tensor  # (n,) long visit order (1 = start); the current node is visited, 0 = unvisited
     node_xyz: Tensor  # (n, 3) camera centres
     pair_dist: Tensor  # (n, n) shortest-path distances in the known graph, metres
@@ -114,35 +134,63 @@ class EpisodeGraph:
     view_nodes: Tensor  # (V,) long row of the node each view token leads to, -1 = none
 
 
-def collate_steps(graphs: Sequence[EpisodeGraph]) -> StepInputs:
-    """Pad a batch of episode graphs into StepInputs (stop node prepended at index 0, padding masked).
+@dataclass
+class KnownGraphs:
+    """A batch of episodes' known graphs at one step, padded (no stop node; node i = column i; padding zero, and
+    -1 in ``view_nodes``). ``step_inputs`` turns them into the network's StepInputs."""
 
-    All tensors of the graphs are expected on one device (the model's); visited = a step id above 0."""
+    node_feats: Tensor  # (B, n, H)
+    sizes: Tensor  # (B,) long known nodes per episode
+    node_step_ids: Tensor  # (B, n) long visit order (1 = start), 0 = unvisited or padding
+    node_xyz: Tensor  # (B, n, 3) camera centres
+    pair_dist: Tensor  # (B, n, n) shortest-path distances, metres
+    current: Tensor  # (B,) long column of the current node
+    heading: Tensor  # (B,) the agent's heading in the frame of node_xyz, radians
+    view_embeds: Tensor  # (B, V, H) the current node's contextual view tokens
+    view_counts: Tensor  # (B,) long real view tokens per episode
+    view_nodes: Tensor  # (B, V) long column of the node each view token leads to, -1 = none or padding
+
+    def step_inputs(self) -> StepInputs:
+        """The network's inputs: the stop node prepended at index 0, padding masked; visited = a step id above 0."""
+        B, n, _ = self.node_feats.shape
+        device, dtype = self.node_feats.device, self.node_feats.dtype
+        rows = torch.arange(B, device=device)
+        real = torch.arange(n, device=device)[None, :] < self.sizes[:, None]  # (B, n)
+        xyz = self.node_xyz.to(dtype)
+        positions = relative_position_features(xyz, xyz[rows, self.current][:, None], self.heading.to(dtype)[:, None],
+                                               self.pair_dist[rows, self.current].to(dtype))  # (B, n, P)
+        step_ids = F.pad(self.node_step_ids.long(), (1, 0))
+        view_mask = torch.arange(self.view_embeds.shape[1], device=device)[None, :] < self.view_counts[:, None]
+        return StepInputs(node_feats=F.pad(self.node_feats, (0, 0, 1, 0)), node_step_ids=step_ids,
+                          node_pos=F.pad(torch.where(real[:, :, None], positions, 0.0), (0, 0, 1, 0)),
+                          node_mask=F.pad(real, (1, 0), value=True), visited_mask=step_ids > 0,
+                          pair_dist=F.pad(self.pair_dist.to(dtype), (1, 0, 1, 0)), view_embeds=self.view_embeds,
+                          view_mask=view_mask, view_to_node=self.view_nodes.long() + 1)  # -1 -> 0 = none
+
+
+def collate_steps(graphs: Sequence[EpisodeGraph]) -> StepInputs:
+    """Pad a batch of episode graphs into StepInputs (KnownGraphs.step_inputs). All tensors of the graphs are
+    expected on one device (the model's)."""
     if not graphs:
         raise ValueError("collate_steps needs at least one episode")
     sizes = [g.node_feats.shape[0] for g in graphs]
-    B, N = len(graphs), 1 + max(sizes)
+    B, n = len(graphs), max(sizes)
     ref = graphs[0].node_feats
-    node_feats = pad_sequence([F.pad(g.node_feats, (0, 0, 1, 0)) for g in graphs], batch_first=True)
-    step_ids = pad_sequence([F.pad(g.node_step_ids.long(), (1, 0)) for g in graphs], batch_first=True)
-
-    def positions(g: EpisodeGraph) -> Tensor:  # (1 + n, P), zeros for the stop node
-        xyz = g.node_xyz.to(ref.dtype)
-        return F.pad(relative_position_features(xyz, xyz[g.current], g.heading, g.pair_dist[g.current].to(ref.dtype)),
-                     (0, 0, 1, 0))
-
-    node_pos = pad_sequence([positions(g) for g in graphs], batch_first=True)
-    pair_dist = ref.new_zeros(B, N, N)
+    pair_dist = ref.new_zeros(B, n, n)
     for b, g in enumerate(graphs):
-        pair_dist[b, 1:sizes[b] + 1, 1:sizes[b] + 1] = g.pair_dist
-    node_mask = torch.arange(N, device=ref.device)[None, :] <= torch.tensor(sizes, device=ref.device)[:, None]
-    view_embeds = pad_sequence([g.view_embeds for g in graphs], batch_first=True)
-    view_counts = torch.tensor([g.view_embeds.shape[0] for g in graphs], device=ref.device)
-    view_mask = torch.arange(view_embeds.shape[1], device=ref.device)[None, :] < view_counts[:, None]
-    view_to_node = pad_sequence([g.view_nodes.long() + 1 for g in graphs], batch_first=True)  # -1 -> 0 = none
-    return StepInputs(node_feats=node_feats, node_step_ids=step_ids, node_pos=node_pos, node_mask=node_mask,
-                      visited_mask=step_ids > 0, pair_dist=pair_dist, view_embeds=view_embeds, view_mask=view_mask,
-                      view_to_node=view_to_node)
+        pair_dist[b, :sizes[b], :sizes[b]] = g.pair_dist
+    device = ref.device
+    return KnownGraphs(
+        node_feats=pad_sequence([g.node_feats for g in graphs], batch_first=True),
+        sizes=torch.tensor(sizes, device=device),
+        node_step_ids=pad_sequence([g.node_step_ids.long() for g in graphs], batch_first=True),
+        node_xyz=pad_sequence([g.node_xyz.to(ref.dtype) for g in graphs], batch_first=True), pair_dist=pair_dist,
+        current=torch.tensor([g.current for g in graphs], device=device),
+        heading=torch.tensor([g.heading for g in graphs], device=device, dtype=ref.dtype),
+        view_embeds=pad_sequence([g.view_embeds for g in graphs], batch_first=True),
+        view_counts=torch.tensor([g.view_embeds.shape[0] for g in graphs], device=device),
+        view_nodes=pad_sequence([g.view_nodes.long() for g in graphs], batch_first=True, padding_value=-1),
+    ).step_inputs()
 
 
 def panorama_tokens(view_features: np.ndarray, view_headings: np.ndarray, view_elevations: np.ndarray,
@@ -155,7 +203,9 @@ def panorama_tokens(view_features: np.ndarray, view_headings: np.ndarray, view_e
     (-1 for plain views); V = K + 36 - (distinct candidate views).
     """
     candidate_views = np.asarray(candidate_views, dtype=np.int64)
-    plain = np.setdiff1d(np.arange(len(view_features)), candidate_views)
+    is_plain = np.ones(len(view_features), bool)
+    is_plain[candidate_views] = False
+    plain = np.flatnonzero(is_plain)
     feats = np.concatenate([view_features[candidate_views], view_features[plain]], axis=0)
     heading = np.concatenate([candidate_headings, view_headings[plain]])
     elevation = np.concatenate([candidate_elevations, view_elevations[plain]])
@@ -168,9 +218,10 @@ def panorama_tokens(view_features: np.ndarray, view_headings: np.ndarray, view_e
 
 
 class GraphMemory:
-    """One episode's known graph (rows = viewpoints in order of discovery) and its node features."""
+    """One episode's known graph (rows = viewpoints in order of discovery); its node features are the
+    Navigator's NodeFeatureBank row of the episode."""
 
-    def __init__(self, hidden: int):
+    def __init__(self) -> None:
         self.rows: dict[str, int] = {}
         self.ids: list[str] = []
         self.xyz = np.zeros((0, 3))
@@ -178,29 +229,32 @@ class GraphMemory:
         self.step_ids = np.zeros(0, np.int64)  # (n,) visit order, 1 = start, 0 = not visited
         self.current = -1
         self.heading = 0.0  # the heading the model's angles are relative to (see Navigator)
-        self.bank = NodeFeatureBank(hidden)
 
     def __len__(self) -> int:
         return len(self.ids)
 
-    def _add(self, viewpoint: str, position: np.ndarray) -> int:
-        """The row of ``viewpoint``, added when new; a known one takes its latest position (a place of the
-        continuous setting's topological map moves as its sightings are averaged; a graph viewpoint never does)."""
-        row = self.rows.get(viewpoint)
-        if row is None:
-            row = self.rows[viewpoint] = len(self.ids)
-            self.ids.append(viewpoint)
-            self.xyz = np.vstack([self.xyz, position[None]])
-        else:
-            self.xyz[row] = position
-        return row
+    def _add(self, viewpoints: Sequence[str], positions: np.ndarray) -> np.ndarray:
+        """The rows of ``viewpoints`` (positions (k, 3)), added when new; a known one takes its latest position (a
+        place of the continuous setting's topological map moves as its sightings are averaged; a graph viewpoint
+        never does)."""
+        rows = np.empty(len(viewpoints), np.int64)
+        for k, viewpoint in enumerate(viewpoints):
+            row = self.rows.get(viewpoint)
+            if row is None:
+                row = self.rows[viewpoint] = len(self.ids)
+                self.ids.append(viewpoint)
+            rows[k] = row
+        xyz = np.empty((len(self.ids), 3))
+        xyz[:len(self.xyz)] = self.xyz
+        xyz[rows] = positions
+        self.xyz = xyz
+        return rows
 
     def observe(self, obs: Observation) -> np.ndarray:
         """Arrive at ``obs.viewpoint``: add it and its candidates, their edges and the visit; returns the rows of
         the candidates (in ``obs.candidate_ids`` order)."""
-        current = self._add(obs.viewpoint, obs.position)
-        neighbours = np.array([self._add(c, p) for c, p in zip(obs.candidate_ids, obs.candidate_positions,
-                                                                  strict=True)], np.int64)
+        current = int(self._add([obs.viewpoint], np.asarray(obs.position)[None])[0])
+        neighbours = self._add(obs.candidate_ids, np.asarray(obs.candidate_positions).reshape(-1, 3))
         n, old = len(self.ids), self.dist.shape[0]
         dist = np.full((n, n), np.inf)
         dist[:old, :old] = self.dist
@@ -211,9 +265,11 @@ class GraphMemory:
         if len(neighbours):
             from_current = np.minimum(from_current, (obs.candidate_distances[:, None] + dist[neighbours]).min(0))
         self.dist = np.minimum(dist, from_current[:, None] + from_current[None, :])
-        self.step_ids = np.pad(self.step_ids, (0, n - len(self.step_ids)))
-        if self.step_ids[current] == 0:
-            self.step_ids[current] = self.step_ids.max() + 1
+        step_ids = np.zeros(n, np.int64)
+        step_ids[:len(self.step_ids)] = self.step_ids
+        if step_ids[current] == 0:
+            step_ids[current] = step_ids.max() + 1
+        self.step_ids = step_ids
         self.current = current
         self.heading = 0.0 if obs.heading is not None else float(obs.frame_heading)
         return neighbours
@@ -263,6 +319,8 @@ class Navigator:
         self.model = model
         self.device = torch.device(device)
         self.memories: list[GraphMemory] = []
+        self.bank = NodeFeatureBank(model.cfg.hidden, 0)
+        self._copies, self._first_step = 1, False  # the batch's copies; before its first step
         self.prompt: PromptMemory | None = None
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
@@ -287,7 +345,9 @@ class Navigator:
         if copies > 1:
             prompt = prompt.select(torch.arange(len(unique), device=self.device).repeat(copies))
         self.prompt = prompt
-        self.memories = [GraphMemory(cfg.hidden) for _ in observations]
+        self.memories = [GraphMemory() for _ in observations]
+        self.bank = NodeFeatureBank(cfg.hidden, len(observations))
+        self._copies, self._first_step = copies, True
         self._selected = (tuple(range(len(observations))), self.prompt)
 
     def step(self, observations: Sequence[Observation], active: Sequence[int]) -> VPNetOutput:
@@ -306,20 +366,50 @@ class Navigator:
                 obs.view_features, obs.view_headings + turn, obs.view_elevations, obs.candidate_views,
                 obs.candidate_headings + turn, obs.candidate_elevations)
             tokens.append((feats, angles, nav_types, np.append(neighbours, -1)[candidate]))
-        views, counts = self._encode_panoramas(tokens)
-        graphs = []
+        # The first step of k copies of a batch (training's rollouts side by side) sees k times the same inputs:
+        # it runs the network on the first copy and hands its output to every copy.
+        shared = self._copies if self._first_step and self._same_across_copies(active, tokens) else 1
+        self._first_step = False
+        unique = len(active) // shared
+        views, counts = self._encode_panoramas(tokens[:unique])  # (unique, V, H)
+        if shared > 1:
+            views, counts = views.repeat(shared, 1, 1), counts * shared  # (R, V, H), the list repeated
+        R, V, n = len(active), views.shape[1], max(len(self.memories[i]) for i in active)
+        step_ids, xyz, dist = np.zeros((R, n), np.int64), np.zeros((R, n, 3)), np.zeros((R, n, n))
+        view_nodes = np.full((R, V), -1, np.int64)
         for r, i in enumerate(active):
-            memory = self.memories[i]
-            view_embeds = views[r, :counts[r]]
-            view_nodes = torch.from_numpy(tokens[r][3]).to(self.device)
-            memory.bank.visit(memory.current, view_embeds, view_nodes, len(memory))
-            graphs.append(EpisodeGraph(
-                node_feats=memory.bank.features(),
-                node_step_ids=torch.from_numpy(memory.step_ids).to(self.device),
-                node_xyz=torch.from_numpy(memory.xyz).float().to(self.device),
-                pair_dist=torch.from_numpy(memory.dist).float().to(self.device),
-                current=memory.current, heading=memory.heading, view_embeds=view_embeds, view_nodes=view_nodes))
-        return self.model(self._prompts_of(prompt, tuple(active)), collate_steps(graphs))
+            memory, size = self.memories[i], len(self.memories[i])
+            step_ids[r, :size], xyz[r, :size], dist[r, :size, :size] = memory.step_ids, memory.xyz, memory.dist
+            view_nodes[r, :counts[r]] = tokens[r][3]
+        to = self.device
+        rows = torch.as_tensor(active, device=to)
+        current = torch.as_tensor([self.memories[i].current for i in active], device=to)
+        view_counts, view_nodes_t = torch.as_tensor(counts, device=to), torch.from_numpy(view_nodes).to(to)
+        self.bank.visit(rows, current, views, view_counts, view_nodes_t, n)
+        u = slice(0, unique)
+        graphs = KnownGraphs(
+            node_feats=self.bank.features(rows[u], n),
+            sizes=torch.as_tensor([len(self.memories[i]) for i in active[u]], device=to),
+            node_step_ids=torch.from_numpy(step_ids[u]).to(to), node_xyz=torch.from_numpy(xyz[u]).float().to(to),
+            pair_dist=torch.from_numpy(dist[u]).float().to(to), current=current[u],
+            heading=torch.as_tensor([self.memories[i].heading for i in active[u]], dtype=torch.float32, device=to),
+            view_embeds=views[u], view_counts=view_counts[u], view_nodes=view_nodes_t[u])
+        out = self.model(self._prompts_of(prompt, tuple(active[u])), graphs.step_inputs())
+        return out if shared == 1 else out.select(torch.arange(unique, device=to).repeat(shared))
+
+    def _same_across_copies(self, active: Sequence[int], tokens: Sequence[tuple[np.ndarray, ...]]) -> bool:
+        """Whether every copy's episodes have the same known graph and view tokens as the first copy's."""
+        if self._copies == 1 or len(active) != len(self.memories):
+            return False
+        unique = len(active) // self._copies
+
+        def same(a: int, b: int) -> bool:
+            m, o = self.memories[a], self.memories[b]
+            return (m.ids == o.ids and m.heading == o.heading and np.array_equal(m.xyz, o.xyz)
+                    and np.array_equal(m.dist, o.dist) and np.array_equal(m.step_ids, o.step_ids)
+                    and all(np.array_equal(x, y) for x, y in zip(tokens[a], tokens[b], strict=True)))
+
+        return all(same(r % unique, r) for r in range(unique, len(active)))
 
     def _prompts_of(self, prompt: PromptMemory, active: tuple[int, ...]) -> PromptMemory:
         """The prompt memory of the running episodes (selected again only when that set changes)."""
