@@ -2,8 +2,10 @@
 
 Shapes: B batch, L query tokens, S context tokens, D width, h heads, d = D / h per-head width.
 Attention goes through torch.nn.functional.scaled_dot_product_attention (fused kernels), except on a CPU while
-autograd records: there the fused CPU kernel's backward and its dropout fallback are several times slower than
-the two batched matmuls and a softmax of ``explicit_attention`` at VPNet's sequence lengths (37 to 197 tokens).
+autograd records in bf16 or with dropout: there the fused CPU kernel's backward (bf16) and its dropout fallback
+are 1.6 to 4 times slower than the two batched matmuls and a softmax of ``explicit_attention`` at VPNet's
+sequence lengths (25 to 197 tokens), while in fp32 the fused kernel is 1.05 to 1.6 times faster
+(docs/benchmarks.md).
 The ViT keeps the parameter layout of ``transformers.ViTModel`` closely enough that
 ``load_hf_vit_state`` can copy a Hugging Face checkpoint (e.g. google/vit-base-patch16-224-in21k) into it.
 """
@@ -58,7 +60,7 @@ class Attention(nn.Module):
         if mask is not None and mask.dtype != torch.bool:
             mask = mask.to(q.dtype)  # SDPA wants an additive mask in the query's dtype (bf16 under autocast)
         dropout = self.dropout if self.training else 0.0
-        if q.device.type == "cpu" and torch.is_grad_enabled():
+        if q.device.type == "cpu" and torch.is_grad_enabled() and (q.dtype != torch.float32 or dropout > 0):
             out = explicit_attention(q, k, v, mask, dropout)
         else:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
