@@ -55,6 +55,17 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys, success_rate
     assert averages["SR"] == pytest.approx(success_rate(GraphStore(world / "connectivity"), episodes, predictions))
     assert len(predictions) == 6 and all(len(p["trajectory"]) <= 1 + 15 * 30 for p in predictions)
     assert (out / "metrics.md").is_file()
+    # TINY reads routes: the evaluator scores each episode's reading, and splits SR by it.
+    rows = json.loads((out / "metrics_per_episode.json").read_text())
+    assert all(0 <= r["route_moves_right"] <= r["route_moves"] and r["route_moves"] > 0 for r in rows)
+    read = [r for r in rows if r["route_moves_right"] == r["route_moves"]]
+    assert [r["route_read"] for r in rows] == [100.0 if r in read else 0.0 for r in rows]
+    assert averages["route_read"] == pytest.approx(100.0 * len(read) / 6)
+    assert averages["route_moves_read"] == pytest.approx(
+        100.0 * sum(r["route_moves_right"] for r in rows) / sum(r["route_moves"] for r in rows))
+    split = len(read) * np.nan_to_num(averages["SR_read"]) + (6 - len(read)) * np.nan_to_num(averages["SR_misread"])
+    assert split == pytest.approx(6 * averages["SR"])
+    assert "Route reading:" in (out / "metrics.md").read_text()
     # The same agent twice gives the same trajectories (greedy decoding), with prompts drawn at the size the
     # checkpoint was trained at (eval's default for vpnet).
     env, episodes = make_env(world, size=TINY.image_size)

@@ -106,16 +106,16 @@ def test_reading_accuracy_counts_the_kinds_and_the_arrows_directions():
     right[0, 1, 0], right[0, 2, 0] = MOVE_NEXT_FLOOR, MOVE_END
     right[1, 0] = torch.tensor([MOVE_ARROW, *(xy[1, 1] - xy[1, 0])])
     right[1, 1, 0] = MOVE_END
-    assert reading_accuracy(right, truth, reader) == (5, 5)  # the padding moves past each route are not scored
+    assert reading_accuracy(right, truth, reader) == [(3, 3), (2, 2)]  # padding moves past a route: not scored
     turned = right.clone()
     turned[0, 0, 1:] = torch.tensor([-right[0, 0, 2], right[0, 0, 1]])  # 90 degrees off
     c, s = math.cos(0.3), math.sin(0.3)  # about 17 degrees off: still right
     turned[1, 0, 1:] = torch.tensor([[c, -s], [s, c]]) @ right[1, 0, 1:]
     turned[0, 2, 0] = MOVE_NEXT_FLOOR  # the end read as another floor
-    assert reading_accuracy(turned, truth, reader) == (3, 5)
+    assert reading_accuracy(turned, truth, reader) == [(1, 3), (2, 2)]
     short = RouteReader(VPNetConfig.preset("small", route_tokens=1, prompt_stem="conv"))
     # A reader of one move: both routes go on past it, so their first arrows have no drawn end point to compare.
-    assert reading_accuracy(right[:, :1], route_supervision(two_episodes(), short), short) == (0, 0)
+    assert reading_accuracy(right[:, :1], route_supervision(two_episodes(), short), short) == [(0, 0), (0, 0)]
 
 
 def test_the_patch_head_learns_which_move_crosses_each_patch_and_its_direction():

@@ -254,8 +254,8 @@ def test_vpnet_policy_route_supervision_losses_and_accuracy(world):
     torch.testing.assert_close(rollout[ROUTE_READING], pretraining[ROUTE_READING])  # the same reader, teacher-forced
     policy.eval()
     with torch.no_grad():
-        right, total = policy.auxiliary_accuracy(prompts)[ROUTE_READING]
-    assert 0 <= right <= total and total > 0
+        per_episode = policy.auxiliary_accuracy(prompts)[ROUTE_READING]
+    assert len(per_episode) == len(prompts) and all(0 <= right <= total and total > 0 for right, total in per_episode)
     with pytest.raises(VpnavError, match="drawn prompts"):
         policy.auxiliary_supervision([[PromptImage(p.image, p.floor) for p in prompts[0]]], 0.0, draws)
     without = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "route_tokens": 0}))

@@ -30,9 +30,13 @@ def metrics_table(averages: Mapping[str, float], keys: Sequence[str] = METRICS) 
 
 
 def write_metrics_markdown(path: str | os.PathLike, averages: Mapping[str, float], title: str, command: str = "",
-                           options: Mapping[str, str] | None = None, keys: Sequence[str] = METRICS) -> None:
-    """metrics.md: title, the table, the options and the command that produced it (atomically)."""
+                           options: Mapping[str, str] | None = None, keys: Sequence[str] = METRICS,
+                           notes: Sequence[str] = ()) -> None:
+    """metrics.md: title, the table, ``notes`` (lines), the options and the command that produced it
+    (atomically)."""
     lines = [f"# {title}", "", metrics_table(averages, keys), ""]
+    for note in notes:
+        lines += [note, ""]
     if options:
         lines += ["Options: " + ", ".join(f"{k} {v}" for k, v in options.items()), ""]
     if command:

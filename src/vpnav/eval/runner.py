@@ -14,14 +14,16 @@ from __future__ import annotations
 
 import os
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeGuard
 
 import numpy as np
 from tqdm import tqdm
 
 from vpnav.agents.base import Agent, agent_factory, make_agent
+from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.data.episodes import ContinuousEpisode, Episode, load_episodes, validate_episodes
 from vpnav.data.maps import MapStore
 from vpnav.data.prompts import (
@@ -36,9 +38,10 @@ from vpnav.data.prompts import (
 )
 from vpnav.env.discrete import DiscreteEnv, FeatureProvider, PromptProvider
 from vpnav.errors import VpnavError
-from vpnav.eval.metrics import Prediction, Scores, score_predictions
+from vpnav.eval.metrics import Prediction, Scores, reading_averages, score_predictions
 from vpnav.eval.report import write_metrics_markdown, write_trajectory_picture
 from vpnav.fileio import check_output_path, remove_path, replace_dir, safe_name, staging_dir, write_json
+from vpnav.models.policy import ROUTE_READING
 from vpnav.world.graph import GraphStore
 
 FEATURES_FILE = "features.h5"
@@ -165,8 +168,9 @@ def load_eval_data(cfg: EvalConfig) -> EvalData:
 
 
 def run_agent(env: DiscreteEnv, agent: Agent, episodes: Sequence[Episode], batch: int = 32,
-              desc: str = "episodes") -> list[dict]:
-    """Run `agent` over `episodes`, `batch` at a time, to the end of each; the predictions (submission format)."""
+              desc: str = "episodes", after_batch: Callable[[DiscreteEnv, int], None] | None = None) -> list[dict]:
+    """Run `agent` over `episodes`, `batch` at a time, to the end of each; the predictions (submission format).
+    ``after_batch(env, n)`` is called when the n episodes of a batch are done, before the next reset."""
     predictions: list[dict] = []
     with tqdm(total=len(episodes), desc=desc, unit="ep", disable=None) as bar:
         for start in range(0, len(episodes), batch):
@@ -176,8 +180,37 @@ def run_agent(env: DiscreteEnv, agent: Agent, episodes: Sequence[Episode], batch
             while not all(obs.done for obs in observations):
                 observations, _, _ = env.step(agent.act(observations))
             predictions.extend(env.prediction(i) for i in range(len(chunk)))
+            if after_batch is not None:
+                after_batch(env, len(chunk))
             bar.update(len(chunk))
     return predictions
+
+
+class RouteReadingScores:
+    """The evaluator's scoring of a route-reading agent's reading (``after_batch`` of run_agent): per episode,
+    the moves of the prompt it was given that its policy decodes right (ROUTE_READING). The truth (the waypoints
+    the prompt was drawn with) goes to the policy's scoring method only, never to the acting agent."""
+
+    def __init__(self, agent: VPNetAgent):
+        self.agent = agent
+        self.per_episode: list[tuple[int, int]] = []
+
+    @staticmethod
+    def applies(agent: Agent) -> TypeGuard[VPNetAgent]:
+        """Whether ``agent`` acts with a policy that reads routes (VPNet with a route reader)."""
+        return isinstance(agent, VPNetAgent) and ROUTE_READING in agent.policy.auxiliary_tasks
+
+    def __call__(self, env: DiscreteEnv, n: int) -> None:
+        with self.agent.inference_context():
+            scored = self.agent.policy.auxiliary_accuracy([env.drawn_prompts(i) for i in range(n)])
+        self.per_episode.extend(scored[ROUTE_READING])
+
+    def add_to(self, scores: Scores) -> None:
+        """Per-episode route_moves_right, route_moves and route_read (100: every move read right, else 0), and
+        their averages (vpnav.eval.metrics.reading_averages)."""
+        for row, (right, total) in zip(scores.per_episode, self.per_episode, strict=True):
+            row.update(route_moves_right=right, route_moves=total, route_read=100.0 * (total > 0 and right == total))
+        scores.averages.update(reading_averages(scores.per_episode))
 
 
 def score(episodes: Sequence[Episode], predictions: Sequence[dict], graphs: GraphStore) -> Scores:
@@ -196,19 +229,32 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
                       seed=cfg.seed)
     agent = make_agent(cfg.agent, seed=cfg.seed, max_steps=cfg.max_steps, form=cfg.form, teacher=env.teacher_next,
                        **prompt_scale(data.maps, data.episodes), **cfg.agent_options)
-    predictions = run_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}")
+    reading = RouteReadingScores(agent) if RouteReadingScores.applies(agent) else None  # VPNet with a reader
+    predictions = run_agent(env, agent, data.episodes, cfg.batch, desc=f"{cfg.agent} on {cfg.split or 'episodes'}",
+                            after_batch=reading)
     scores = score(data.episodes, predictions, data.graphs)
+    if reading is not None:
+        reading.add_to(scores)
     with staging_dir(out / PICTURES_DIR) as pictures:
         drawn = write_pictures(pictures, data, predictions, cfg.pictures, cfg.seed)
         write_json(out / "preds.json", predictions)
         write_json(out / "metrics_per_episode.json", scores.per_episode, indent=1)
         write_metrics_markdown(out / "metrics.md", scores.averages, title=_title(cfg), command=cfg.command,
-                               options=_options(cfg))
+                               options=_options(cfg), notes=reading_lines(scores.averages))
         if drawn:
             replace_dir(pictures, out / PICTURES_DIR)
         else:
             remove_path(out / PICTURES_DIR)
     return scores.averages
+
+
+def reading_lines(averages: dict[str, float]) -> list[str]:
+    """What metrics.md says of the route reading (nothing for an agent that does not read routes)."""
+    if "route_read" not in averages:
+        return []
+    return [f"Route reading: {averages['route_read']:.2f} % of the routes read wholly right "
+            f"({averages['route_moves_read']:.2f} % of the moves); SR {averages['SR_read']:.2f} on the routes read "
+            f"right, {averages['SR_misread']:.2f} on those misread."]
 
 
 def prompt_scale(maps: MapStore, episodes: Sequence[Episode | ContinuousEpisode]) -> dict[str, float]:

@@ -108,9 +108,9 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
 
 def _averages(eval_dir: Path) -> dict:
     rows = read_json(eval_dir / "metrics_per_episode.json", "per-episode metrics")
-    from vpnav.eval.metrics import average_metrics
+    from vpnav.eval.metrics import average_metrics, reading_averages
 
-    return average_metrics(rows)
+    return {**average_metrics(rows), **reading_averages(rows)}
 
 
 def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None, seconds: float,
@@ -129,6 +129,16 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
               "above has) is its held-out score. Every agent "
               + ("had the compass (its absolute heading), as VPNet `small` trains with it." if compass
                  else "ran without the compass (headings relative to its start)."), ""]
+    reading = [(name, split, avg) for (name, split), avg in results.items() if "route_read" in avg]
+    if reading:
+        lines += ["## Route reading", "", "How much of the drawn route the agent's route reader decodes right (a "
+                  "move: its kind, and an arrow's direction within 22.5 degrees), and SR on the routes read wholly "
+                  "right and on the others:", "",
+                  "| agent | split | routes read wholly right | moves read right | SR read right | SR misread |",
+                  "|---|---|---:|---:|---:|---:|"]
+        lines += [f"| {name} | {split} | {avg['route_read']:.2f} | {avg['route_moves_read']:.2f} | "
+                  f"{avg['SR_read']:.2f} | {avg['SR_misread']:.2f} |" for name, split, avg in reading]
+        lines.append("")
     lines += ["## What the agent sees", "", "A 36-view panorama (rows: +30, 0, -30 degrees elevation):", "",
               "![panorama](panorama.png)", "", "A visual prompt (the route drawn on the floor map):", "",
               "![prompt](prompt.png)", ""]

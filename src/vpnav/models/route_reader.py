@@ -363,12 +363,12 @@ def route_loss(reading: RouteReading, supervision: RouteSupervision, reader: Rou
 
 
 
-def reading_accuracy(moves: Tensor, truth: RouteSupervision, reader: RouteReader) -> tuple[int, int]:
-    """How many moves of the drawn routes the decoded ``moves`` (B, R, 3) read right, and how many were compared:
-    the kind (arrow, next floor image, end) and, for an arrow, a direction within 22.5 degrees of the drawn one.
-    ``truth`` is ``route_supervision`` of the same prompts, on the CPU like ``moves``. Compared in fp32 whatever
-    autocast the caller runs under."""
-    right = total = 0
+def reading_accuracy(moves: Tensor, truth: RouteSupervision, reader: RouteReader) -> list[tuple[int, int]]:
+    """Per episode, how many moves of its drawn route the decoded ``moves`` (B, R, 3) read right, and how many were
+    compared: the kind (arrow, next floor image, end) and, for an arrow, a direction within 22.5 degrees of the
+    drawn one. ``truth`` is ``route_supervision`` of the same prompts, on the CPU like ``moves``. Compared in fp32
+    whatever autocast the caller runs under."""
+    counts = [[0, 0] for _ in range(moves.shape[0])]
     C, R = reader.num_cells, reader.moves
     with torch.autocast("cpu", enabled=False):
         for b, r in zip(*np.nonzero(truth.queries.valid.numpy()), strict=True):
@@ -381,5 +381,6 @@ def reading_accuracy(moves: Tensor, truth: RouteSupervision, reader: RouteReader
                 drawn = truth.queries.xy[b, r + 1] - truth.queries.xy[b, r]
                 turn = torch.atan2(drawn[0] * moves[b, r, 2] - drawn[1] * moves[b, r, 1], drawn @ moves[b, r, 1:])
                 good = abs(float(turn)) < math.pi / 8
-            right, total = right + good, total + 1
-    return right, total
+            counts[b][0] += int(good)
+            counts[b][1] += 1
+    return [(right, total) for right, total in counts]

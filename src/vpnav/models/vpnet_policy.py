@@ -495,7 +495,7 @@ class VPNetPolicy(VPNet):
         assert self.route_reader is not None, "read_route has checked it"
         return {ROUTE_READING: route_loss(reading, supervision, self.route_reader)}
 
-    def auxiliary_accuracy(self, prompts: Sequence[Sequence[PromptImage]]) -> dict[str, tuple[int, int]]:
+    def auxiliary_accuracy(self, prompts: Sequence[Sequence[PromptImage]]) -> dict[str, list[tuple[int, int]]]:
         if self.route_reader is None:
             return {}
         images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], self.cfg.image_size,

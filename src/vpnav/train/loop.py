@@ -419,9 +419,9 @@ def auxiliary_accuracy(policy: NavigationPolicy, data: TrainData, episodes: list
             prompts = [source.get(e) for e in episodes[first:first + batch]]
             with torch.no_grad(), autocast_for(device, cfg.amp):
                 scored = policy.auxiliary_accuracy(prompts)
-            for task, (right, total) in scored.items():
+            for task, per_episode in scored.items():
                 before = counts.get(task, (0, 0))
-                counts[task] = (before[0] + right, before[1] + total)
+                counts[task] = (before[0] + sum(r for r, _ in per_episode), before[1] + sum(t for _, t in per_episode))
     finally:
         policy.train(was_training)
     return {task: 100.0 * right / max(total, 1) for task, (right, total) in counts.items()}
