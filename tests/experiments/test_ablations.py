@@ -21,8 +21,8 @@ TINY = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prom
 
 def test_grid_rows_share_runs_and_cover_the_paper_groups():
     rows = paper_grid()
-    assert {r.group for r in rows} == {"view augmentation", "trajectory augmentation", "prompt form", "noise",
-                                       "floor fusion"}
+    assert {r.group for r in rows} == {"preset", "view augmentation", "trajectory augmentation", "prompt form",
+                                       "noise", "floor fusion"}
     assert len({r.run_name for r in rows}) == 11  # the base run serves five rows
     base = preset("small")
     for row in rows:  # every run is a valid config of the preset, the one without the route reader included
@@ -42,25 +42,48 @@ def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys, success_rate
     assert sorted(p.name for p in (out / "runs").iterdir()) == ["base"]
     rows = json.loads((out / "ablations.json").read_text())
     assert [r["setting"] for r in rows] == ["clean", "salt-and-pepper 0.2", "first step removed"]
-    assert "--iters 2" in rows[0]["train_command"]
+    assert "--iters 2" in rows[0]["runs"][0]["train_command"]
     graphs, episodes = GraphStore(world / "connectivity"), load_episodes(world / "R2R_val_unseen.json")
     for row, ablation in zip(rows, [r for r in paper_grid() if r.group == "noise"], strict=True):
-        predictions = json.loads((out / "eval" / ablation.eval_name / "preds.json").read_text())
+        predictions = json.loads((out / "eval" / "val_unseen" / ablation.eval_name / "preds.json").read_text())
         assert row["SR"] == pytest.approx(success_rate(graphs, episodes, predictions)), row["setting"]
     table = (out / "ablations.md").read_text()
     assert "| noise | first step removed |" in table and "--noise drop-first" in table
-    stale = [out / ".ablations.md.k3j4h5g6.tmp.md", out / "eval" / "base" / ".preds.json.a1b2c3d4.tmp.json"]
+    stale = [out / ".ablations.md.k3j4h5g6.tmp.md",
+             out / "eval" / "val_unseen" / "base" / ".preds.json.a1b2c3d4.tmp.json"]
     for path in stale:  # as an interrupted grid leaves them
         path.write_text("half a file")
     assert main(args) == 0  # everything exists: nothing runs again
     assert not any(path.exists() for path in stale)
-    evaluated = (out / "eval" / "base" / "metrics_per_episode.json").stat().st_mtime
+    evaluated = (out / "eval" / "val_unseen" / "base" / "metrics_per_episode.json").stat().st_mtime
     longer = [*args[:args.index("--iters") + 1], "3", *args[args.index("--iters") + 2:]]
     assert main(longer) == 0  # the run, cut short of 3 iterations, resumes from its last.pt
     assert (out / "runs" / "base" / "log.csv").read_text().strip().splitlines()[-1].startswith("3,")
     best = out / "runs" / "base" / "best.pt"
     os.utime(best, (evaluated + 5, evaluated + 5))  # as a better checkpoint of the longer run would be
     assert main(longer) == 0  # the rows of a newer best.pt are evaluated again
-    assert (out / "eval" / "base" / "metrics_per_episode.json").stat().st_mtime > evaluated
+    assert (out / "eval" / "val_unseen" / "base" / "metrics_per_episode.json").stat().st_mtime > evaluated
     assert main(["ablate", "--data", str(world), "--out", str(out), "--groups", "colour"]) == 2
     assert "unknown group(s) colour" in capsys.readouterr().err
+
+    # The preset over two seeds, on two splits: the base run serves seed 0, one more run trains seed 1.
+    seeded = [*args[:args.index("--groups")], "--groups", "preset", "--seeds", "0,1", "--split", "val_unseen,train",
+              *args[args.index("--groups") + 2:]]
+    assert main(seeded) == 0
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["base", "seed-1"]
+    assert json.loads((out / "runs" / "seed-1" / "config.json").read_text())["seed"] == 1
+    rows = json.loads((out / "ablations.json").read_text())
+    assert [(r["split"], r["setting"], [run["seed"] for run in r["runs"]]) for r in rows] == [
+        ("val_unseen", "small", [None, 1]), ("train", "small", [None, 1])]
+    for row in rows:
+        srs = [run["SR"] for run in row["runs"]]
+        assert row["SR"] == pytest.approx(sum(srs) / 2)
+        assert row["SR_std"] == pytest.approx(abs(srs[0] - srs[1]) / 2 ** 0.5)  # sample std of two
+    table = (out / "ablations.md").read_text()
+    assert "## val_unseen" in table and "## train" in table and " ± " in table and "| base, 1 |" in table
+    for bad, message in ((["--seeds", "1,1"], "distinct"), (["--seeds", "x"], "integer seeds")):
+        with pytest.raises(SystemExit) as refused:  # argparse's one-line usage error
+            main([*args, *bad])
+        assert refused.value.code == 2 and message in capsys.readouterr().err
+    assert main([*args, "--split", "val_unseen,nowhere"]) == 2
+    assert "unknown split 'nowhere'" in capsys.readouterr().err

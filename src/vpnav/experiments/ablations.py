@@ -19,8 +19,9 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 from tqdm import tqdm
 
 from vpnav.errors import VpnavError
@@ -41,17 +42,27 @@ class Ablation:
     setting: str
     overrides: tuple[str, ...] = ()
     eval_options: tuple[str, ...] = ()
+    seed: int | None = None  # the training seed, when it is not the base config's (with_seed)
 
     @property
     def run_name(self) -> str:
-        """The training run's folder: one per distinct override set."""
-        return "base" if not self.overrides else "_".join(o.replace("=", "-").replace(".", "-") for o in
-                                                          sorted(self.overrides))
+        """The training run's folder: one per distinct override set and seed."""
+        words = [*self.overrides, *([f"seed={self.seed}"] if self.seed is not None else [])]
+        return "base" if not words else "_".join(o.replace("=", "-").replace(".", "-") for o in sorted(words))
 
     @property
     def eval_name(self) -> str:
         extra = "_".join(o.strip("-").replace(":", "-") for o in self.eval_options)
         return self.run_name + (f"__{extra}" if extra else "")
+
+    @property
+    def train_overrides(self) -> tuple[str, ...]:
+        """The row's `vpnav train --set` overrides, its seed included."""
+        return (*self.overrides, *([f"seed={self.seed}"] if self.seed is not None else []))
+
+    def with_seed(self, seed: int, base_seed: int) -> Ablation:
+        """The row trained with ``seed`` (the base config's seed: the row as it is)."""
+        return replace(self, seed=None if seed == base_seed else seed)
 
 
 def paper_grid(base: TrainConfig | None = None) -> list[Ablation]:
@@ -61,6 +72,7 @@ def paper_grid(base: TrainConfig | None = None) -> list[Ablation]:
 
     base = base or preset("small")
     rows = [
+        Ablation("preset", base.preset),
         Ablation("view augmentation", "none", ("prompt_rotation=false", "random_heading=false")),
         Ablation("view augmentation", "agent heading", ("prompt_rotation=false", "random_heading=true")),
         Ablation("view augmentation", "prompt rotation", ("prompt_rotation=true", "random_heading=false")),
@@ -94,15 +106,20 @@ def train_command(row: Ablation, data: Path, out: Path, iters: int, base: Sequen
                   resume: bool = False) -> list[str]:
     words = ["train", "--data", str(data), "--config", "small", "--out", str(out / "runs" / row.run_name),
              "--iters", str(iters), *(["--resume"] if resume else [])]
-    for item in (*base, *row.overrides):
+    for item in (*base, *row.train_overrides):
         words += ["--set", item]
     return words
+
+
+def eval_dir(row: Ablation, out: Path, split: str) -> Path:
+    """Where the evaluation of ``row`` on ``split`` goes."""
+    return out / "eval" / split / row.eval_name
 
 
 def eval_command(row: Ablation, data: Path, out: Path, split: str, compass: bool, size: int) -> list[str]:
     words = ["eval", "--data", str(data), "--split", split, "--agent", "vpnet",
              "--ckpt", str(out / "runs" / row.run_name / "best.pt"), "--size", str(size), "--pictures", "0",
-             "--out", str(out / "eval" / row.eval_name), *row.eval_options]
+             "--out", str(eval_dir(row, out, split)), *row.eval_options]
     return words + (["--compass"] if compass else [])
 
 
@@ -128,10 +145,11 @@ def run_finished(run: Path, iters: int) -> bool:
 
 
 def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str] = (),
-             split: str = "val_unseen", jobs: int = 1) -> Path:
-    """Train every distinct run, evaluate every row, write OUT/ablations.md and OUT/ablations.json."""
+             splits: Sequence[str] = ("val_unseen",), jobs: int = 1) -> Path:
+    """Train every distinct run, evaluate every row on every split, write OUT/ablations.md and
+    OUT/ablations.json."""
     # What an interrupted grid was writing; `vpnav train` clears its run folders itself.
-    for folder in (out, *(out / "eval").glob("*")):
+    for folder in (out, *(out / "eval").glob("*/*")):
         remove_temporaries(folder)
     runs = {row.run_name: row for row in rows}
     todo = [r for r in runs.values() if not run_finished(out / "runs" / r.run_name, iters)]
@@ -141,41 +159,71 @@ def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: 
                                          out / "logs" / f"train_{r.run_name}.log"), todo):
             bar.update()
 
-    def evaluate(row: Ablation) -> None:
-        metrics = out / "eval" / row.eval_name / "metrics_per_episode.json"
+    def evaluate(task: tuple[Ablation, str]) -> None:
+        row, split = task
+        metrics = eval_dir(row, out, split) / "metrics_per_episode.json"
         best = out / "runs" / row.run_name / "best.pt"
         if not metrics.exists() or metrics.stat().st_mtime < best.stat().st_mtime:  # none, or of an older best.pt
             config = json.loads((out / "runs" / row.run_name / "config.json").read_text())
             _run(eval_command(row, data, out, split, config["compass"], config["model"]["image_size"]),
-                 out / "logs" / f"eval_{row.eval_name}.log")
+                 out / "logs" / f"eval_{split}_{row.eval_name}.log")
 
-    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(rows), desc="eval", unit="row") as bar:
-        for _ in pool.map(evaluate, rows):
+    tasks = [(row, split) for split in splits for row in rows]
+    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(tasks), desc="eval", unit="row") as bar:
+        for _ in pool.map(evaluate, tasks):
             bar.update()
-    return write_table(rows, data, out, iters, base, split)
+    return write_table(rows, data, out, iters, base, splits)
+
+
+def _cell(values: Sequence[float]) -> str:
+    """A table cell: the value, or the mean and standard deviation over seeds."""
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}"
 
 
 def write_table(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str],
-                split: str) -> Path:
+                splits: Sequence[str]) -> Path:
+    """The table of every row (seeds of a row together: mean ± sample standard deviation) on every split."""
     from vpnav.eval.metrics import average_metrics
 
+    settings: dict[tuple[str, str, tuple[str, ...], tuple[str, ...]], list[Ablation]] = {}
+    for row in rows:
+        settings.setdefault((row.group, row.setting, row.overrides, row.eval_options), []).append(row)
+    seeded = any(len(same) > 1 for same in settings.values())
     results = []
-    lines = [f"# VPNet ablations on {split}", "",
+    lines = ["# VPNet ablations", "",
              f"Each run: `vpnav train --config small --iters {iters}` with the base overrides "
              f"{', '.join(f'`{b}`' for b in base) or '(none)'} and the row's own; evaluated greedily with its "
-             "best checkpoint (best val_unseen SPL during training).", "",
-             "| group | setting | " + " | ".join(TABLE_KEYS) + " | train overrides | eval options |",
-             "|---|---|" + "---:|" * len(TABLE_KEYS) + "---|---|"]
-    for row in rows:
-        per_episode = json.loads((out / "eval" / row.eval_name / "metrics_per_episode.json").read_text())
-        averages = average_metrics(per_episode)
-        results.append({"group": row.group, "setting": row.setting, "overrides": list(row.overrides),
-                        "eval_options": list(row.eval_options), **{k: averages[k] for k in TABLE_KEYS},
-                        "train_command": shlex.join(["vpnav", *train_command(row, data, out, iters, base)])})
-        cells = " | ".join(f"{averages[k]:.2f}" for k in TABLE_KEYS)
-        lines.append(f"| {row.group} | {row.setting} | {cells} | {' '.join(row.overrides) or '-'} | "
-                     f"{' '.join(row.eval_options) or '-'} |")
-    lines += ["", "SR, SPL, nDTW in percent, NE in metres."]
+             "best checkpoint (best val_unseen SPL during training)"
+             + (", over the seeds shown (mean ± sample standard deviation)." if seeded else "."), ""]
+    for split in splits:
+        lines += [f"## {split}", "",
+                  "| group | setting | " + " | ".join(TABLE_KEYS) + " | train overrides | eval options |"
+                  + (" seeds |" if seeded else ""),
+                  "|---|---|" + "---:|" * len(TABLE_KEYS) + "---|---|" + ("---|" if seeded else "")]
+        for (group, setting, overrides, eval_options), same in settings.items():
+            runs: list[dict[str, Any]] = []
+            values: dict[str, list[float]] = {k: [] for k in TABLE_KEYS}
+            for row in same:
+                per_episode = json.loads((eval_dir(row, out, split) / "metrics_per_episode.json").read_text())
+                averages = average_metrics(per_episode)
+                for k in TABLE_KEYS:
+                    values[k].append(averages[k])
+                runs.append({"seed": row.seed, **{k: averages[k] for k in TABLE_KEYS},
+                             "train_command": shlex.join(["vpnav", *train_command(row, data, out, iters, base)])})
+            results.append({"split": split, "group": group, "setting": setting, "overrides": list(overrides),
+                            "eval_options": list(eval_options),
+                            **{k: float(np.mean(v)) for k, v in values.items()},
+                            **({f"{k}_std": float(np.std(v, ddof=1)) for k, v in values.items()}
+                               if len(runs) > 1 else {}),
+                            "runs": runs})
+            seeds = ", ".join("base" if r["seed"] is None else str(r["seed"]) for r in runs)
+            lines.append(f"| {group} | {setting} | {' | '.join(_cell(values[k]) for k in TABLE_KEYS)} | "
+                         f"{' '.join(overrides) or '-'} | {' '.join(eval_options) or '-'} |"
+                         + (f" {seeds} |" if seeded else ""))
+        lines.append("")
+    lines += ["SR, SPL, nDTW in percent, NE in metres."]
     for path, text in ((out / "ablations.json", json.dumps(results, indent=1)),
                        (out / "ablations.md", "\n".join(lines) + "\n")):
         with atomic_path(path) as tmp:
