@@ -17,8 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "ablate", help="train and evaluate VPNet over the paper's ablation grid",
         description="Train VPNet small once per distinct setting of the ablation grid (view augmentation, "
                     "trajectory augmentation, prompt forms, noise, floor fusion) and evaluate each row's best "
-                    "checkpoint. Writes OUT/runs/, OUT/eval/, OUT/logs/ and the table OUT/ablations.md (with "
-                    "OUT/ablations.json). Finished runs and evaluations are kept, so running it again resumes.")
+                    "checkpoint on each split. Writes OUT/runs/, OUT/eval/SPLIT/, OUT/logs/ and the table "
+                    "OUT/ablations.md (with OUT/ablations.json). Finished runs and evaluations are kept, so running "
+                    "it again resumes.")
     parser.add_argument("--data", type=existing_dir, required=True, help="dataset folder (VPN-Synth layout)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--iters", type=positive_int, default=400, help="iterations per training run (default 400)")
