@@ -90,8 +90,8 @@ class NodeFeatureBank:
         """Record one visit of each episode in ``episodes`` (R,) long, to its node ``nodes`` (R,) long:
         ``view_embeds`` (R, V, H) its view tokens, the first ``view_counts`` (R,) of each row real,
         ``view_nodes`` (R, V) long the known-node index each token leads to (-1 = none, and for padding);
-        ``num_nodes`` at least the largest of their known graphs after the visit."""
-        state = self._grown(max(num_nodes, int(nodes.max()) + 1), view_embeds)
+        ``num_nodes`` at least the largest of their known graphs after the visit (so above every node index)."""
+        state = self._grown(num_nodes, view_embeds)
         E, C, H = state.sums.shape
         leads = view_nodes >= 0
         targets = (episodes[:, None] * C + view_nodes)[leads]  # flat (episode, node) cells
