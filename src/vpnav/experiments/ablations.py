@@ -47,7 +47,7 @@ class Ablation:
     @property
     def run_name(self) -> str:
         """The training run's folder: one per distinct override set and seed."""
-        words = [*self.overrides, *([f"seed={self.seed}"] if self.seed is not None else [])]
+        words = self.train_overrides
         return "base" if not words else "_".join(o.replace("=", "-").replace(".", "-") for o in sorted(words))
 
     @property
