@@ -371,6 +371,22 @@ def test_precomputed_and_on_the_fly_prompts_are_identical(dataset, capsys):
         stored.get(episodes[0], noise=parse_noise("drop-first"))
 
 
+def test_floor_maps_are_cached_within_their_byte_budget(dataset):
+    root, episodes = dataset
+    one_map = MapStore(root / "maps")["scan"].floor_image(0).nbytes
+    drawn = DrawnPrompts(MapStore(root / "maps"), floor_map_bytes=one_map)
+    first = drawn.get(episodes[0])
+    assert list(drawn._floor_maps) == [("scan", 0)]
+    drawn.get(episodes[1])  # two floors: the older one goes, the newest one stays
+    assert list(drawn._floor_maps) == [("scan", 1)] and drawn._cached_bytes == one_map
+    again = drawn.get(episodes[0])
+    np.testing.assert_array_equal(first[0].image, again[0].image)
+    everything = DrawnPrompts(MapStore(root / "maps"))
+    for episode in episodes:
+        everything.get(episode)
+    assert set(everything._floor_maps) == {("scan", 0), ("scan", 1)}
+
+
 def test_continuous_episode_draws_like_its_pixels(dataset):
     root, _ = dataset
     drawn = DrawnPrompts(MapStore(root / "maps"))

@@ -468,14 +468,18 @@ def prompt_dir(data_dir: str | os.PathLike, split: str, form: str = DEFAULT_FORM
 
 
 class DrawnPrompts:
-    """Prompts drawn on the fly from LED-layout maps, caching floor maps (LRU) and episode waypoints."""
+    """Prompts drawn on the fly from LED-layout maps, caching the decoded floor maps (least recently used first
+    out, at most ``floor_map_bytes`` of them: the default holds a whole VPN-Synth world, whose training batches
+    draw from every scene) and the episodes' waypoints."""
 
-    def __init__(self, maps: MapStore, form: str = DEFAULT_FORM, size: int = DEFAULT_SIZE, max_floor_maps: int = 64):
+    def __init__(self, maps: MapStore, form: str = DEFAULT_FORM, size: int = DEFAULT_SIZE,
+                 floor_map_bytes: int = 256 * 2 ** 20):
         if form not in FORMS:
             raise VpnavError(f"unknown prompt form {form!r} (expected one of {', '.join(FORMS)})")
         self.maps, self.form, self.size = maps, form, size
-        self.max_floor_maps = max_floor_maps
+        self.floor_map_bytes = floor_map_bytes
         self._floor_maps: collections.OrderedDict[tuple[str, int], np.ndarray] = collections.OrderedDict()
+        self._cached_bytes = 0
         self._scans: dict[str, ScanMaps] = {}
         self._waypoints: dict[tuple[bool, str, str], list[Waypoint]] = {}
 
@@ -489,9 +493,11 @@ class DrawnPrompts:
         if key in self._floor_maps:
             self._floor_maps.move_to_end(key)
         else:
-            self._floor_maps[key] = self.scan_maps(scan).floor_image(floor)
-            if len(self._floor_maps) > self.max_floor_maps:
-                self._floor_maps.popitem(last=False)
+            image = self.scan_maps(scan).floor_image(floor)
+            self._floor_maps[key] = image
+            self._cached_bytes += image.nbytes
+            while self._cached_bytes > self.floor_map_bytes and len(self._floor_maps) > 1:
+                self._cached_bytes -= self._floor_maps.popitem(last=False)[1].nbytes
         return self._floor_maps[key]
 
     def waypoints(self, episode: Episode | ContinuousEpisode) -> list[Waypoint]:
