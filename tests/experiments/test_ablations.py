@@ -7,7 +7,7 @@ import pytest
 
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes
-from vpnav.experiments.ablations import Ablation, paper_grid
+from vpnav.experiments.ablations import Ablation, paper_grid, pretraining_sources
 from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.train.config import apply_overrides, preset
 from vpnav.world.graph import GraphStore
@@ -29,6 +29,33 @@ def test_grid_rows_share_runs_and_cover_the_paper_groups():
         apply_overrides(base, list(row.overrides)).validate()
     assert len({r.eval_name for r in rows}) == 13  # plus the two noisy evaluations of the base run
     assert Ablation("g", "s", ("b=1", "a=2")).run_name == Ablation("g", "t", ("a=2", "b=1")).run_name
+
+
+def test_view_augmentation_runs_take_over_the_base_runs_route_pretraining():
+    runs = list({row.run_name: row for row in paper_grid()}.values())
+    assert pretraining_sources(runs, 1300, ()) == {"random_heading-false": "base", "prompt_rotation-true": "base",
+                                                   "prompt_rotation-true_random_heading-false": "base"}
+    # With prompt noise in training the noise draws follow the headings': a changed heading changes them.
+    assert pretraining_sources(runs, 1300, ("noise_ratio=0.3",)) == {
+        "prompt_rotation-true": "base", "prompt_rotation-true_random_heading-false": "random_heading-false"}
+
+
+def test_ablate_starts_runs_from_a_shared_route_pretraining(tmp_path):
+    world = tmp_path / "world"
+    build_synth(world, SynthConfig(**WORLD), workers=1)
+    out = tmp_path / "ablate"
+    args = ["ablate", "--data", str(world), "--out", str(out), "--iters", "2", "--groups", "view"]
+    for item in [*TINY, "log_every=1"]:
+        args += ["--set", item]
+    assert main(args) == 0
+    runs = {row.setting: row.run_name for row in paper_grid() if row.group == "view augmentation"}
+    first = (out / "runs" / runs["none"] / "log.csv").read_text().splitlines()  # the group's first run
+    assert "--from-pretraining" not in (out / "logs" / f"train_{runs['none']}.log").read_text()
+    for setting in ("agent heading", "prompt rotation", "both"):  # each started from its pretrained.pt
+        assert "--from-pretraining" in (out / "logs" / f"train_{runs[setting]}.log").read_text()
+        log = (out / "runs" / runs[setting] / "log.csv").read_text().splitlines()
+        assert log[1].rsplit(",", 1)[0] == first[1].rsplit(",", 1)[0]  # iteration 1, route pretraining
+    assert "take over the route pretraining" in (out / "ablations.md").read_text()
 
 
 def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys, success_rate):

@@ -119,6 +119,37 @@ def test_resume_continues_exactly(world, tmp_path):
     assert resume_config(tmp_path / "parts", ["val_every=5"], iters=9).iters == 9
 
 
+def test_a_run_starts_exactly_from_another_runs_route_pretraining(world, tmp_path, capsys):
+    # Two runs that differ only after route pretraining: the second takes over the first's pretrained.pt and
+    # ends exactly where training it from iteration 0 ends.
+    reader = ("iters=5", "route_pretrain_iters=2", "route_pretrain_batch=4", "model.route_tokens=2",
+              "model.prompt_stem=conv", "aug_in_ratio=0.5", "val_every=5", "ckpt_every=5")
+    first = train(tiny_config(*reader), world, tmp_path / "first", progress=False)
+    pretrained = tmp_path / "first" / "pretrained.pt"
+    assert pretrained.exists() and len(first.losses) == 5
+    other = tiny_config(*reader, "random_heading=false", "prompt_rotation=true", "bc_only_iters=3")
+    whole = train(other, world, tmp_path / "whole", progress=False)
+    forked = train(other, world, tmp_path / "forked", progress=False, start_from=pretrained)
+    assert first.losses[:2] == whole.losses[:2] and forked.losses == whole.losses[2:]
+    for a, b in zip(whole.model.parameters(), forked.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    timeless = [[{k: v for k, v in row.items() if k != "elapsed_s"} for row in run.history] for run in (whole, forked)]
+    assert timeless[0] == timeless[1]
+    # What would change the pretraining, and what is no pretraining's end, are refused.
+    with pytest.raises(VpnavError, match="differs in aug_in_ratio"):
+        train(tiny_config(*reader, "aug_in_ratio=0"), world, tmp_path / "bad", start_from=pretrained)
+    train(tiny_config(*reader, "noise_ratio=0.5"), world, tmp_path / "noisy", progress=False, stop_after=2)
+    with pytest.raises(VpnavError, match=r"differs in random_heading\)"):  # the noise draws follow the headings
+        train(tiny_config(*reader, "noise_ratio=0.5", "random_heading=false"), world, tmp_path / "bad",
+              start_from=tmp_path / "noisy" / "pretrained.pt")
+    with pytest.raises(VpnavError, match="not the end of a route pretraining"):
+        train(other, world, tmp_path / "bad", start_from=tmp_path / "first" / "last.pt")
+    data = str(world)
+    assert main(["train", "--data", data, "--out", str(tmp_path / "cli"), "--resume", "--from-pretraining",
+                 str(pretrained)]) == 2
+    assert "pass one of them" in capsys.readouterr().err
+
+
 def test_overrides_are_typed_and_checked():
     cfg = apply_overrides(preset("small"), ["lr=3e-4", "batch_size=8", "prompt_rotation=on", "model.hidden=64",
                                             "model.max_floors=none", "prompt_form=d"])

@@ -14,7 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "train", help="train VPNet with behaviour cloning and DAgger",
         description="Train VPNet on DIR (VPN-Synth layout). Writes RUN/config.json, RUN/log.csv, RUN/curves.png, "
-                    "RUN/last.pt (for --resume) and RUN/best.pt (best SPL on val_unseen; use it with "
+                    "RUN/last.pt (for --resume), RUN/pretrained.pt (the end of route pretraining, for "
+                    "--from-pretraining) and RUN/best.pt (best SPL on val_unseen; use it with "
                     "`vpnav eval --agent vpnet --ckpt RUN/best.pt`). Under torchrun every process trains a shard of "
                     "each batch. `vpnav train waypoints ...` trains the waypoint predictor of the continuous setting "
                     "instead (RUN/best.pt: best recall on val_unseen; config small).")
@@ -35,6 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--waypoints", default=None, metavar="SOURCE",
                         help="ce: the waypoint source, geometric (default) or a checkpoint of `vpnav train waypoints`")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    parser.add_argument("--from-pretraining", type=Path, metavar="CKPT",
+                        help="vpnet: start at the end of another run's route pretraining (its RUN/pretrained.pt), "
+                             "as if this run had trained it; the config may differ from that run's only in what "
+                             "acts after route pretraining (random_heading, prompt_rotation, compass, max_steps, "
+                             "bc_weight, bc_only_iters, branch_loss_weight) and in logging and threads")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available (vpnet)")
     parser.add_argument("--cache", type=Path, help="waypoints: folder of the sampled panoramas and targets, "
                         "shared by runs on one world (default RUN/cache)")
@@ -49,11 +55,14 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_path(args.out, folder=True, what="run folder")
     if args.model == "waypoints":
-        if args.setting is not None or args.waypoints is not None:
-            raise VpnavError("--setting and --waypoints are options of `vpnav train` (VPNet), not of waypoints")
+        if args.setting is not None or args.waypoints is not None or args.from_pretraining is not None:
+            raise VpnavError("--setting, --waypoints and --from-pretraining are options of `vpnav train` (VPNet), "
+                             "not of waypoints")
         return run_waypoints(args)
     if args.cache is not None:
         raise VpnavError("--cache is an option of `vpnav train waypoints`")
+    if args.from_pretraining is not None and args.resume:
+        raise VpnavError("--from-pretraining starts a new run; --resume continues one: pass one of them")
     chosen = [f"setting={args.setting}"] if args.setting else []
     if args.setting == "ce" and not args.resume:
         chosen.append("model.local_branch=false")  # VPNet-CE: the global branch alone, as the paper's
@@ -72,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
         from vpnav.train.waypoints import load_waypoint_checkpoint
 
         load_waypoint_checkpoint(cfg.waypoints)  # a wrong file fails before any data is read
-    result = train(cfg, args.data, args.out, resume=args.resume, device=args.device)
+    result = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
+                   start_from=args.from_pretraining)
     if result.rank != 0:
         return 0
     best = result.best

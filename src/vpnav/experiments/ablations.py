@@ -2,7 +2,9 @@
 
 Every row is a training run (``--set`` overrides on top of a common base) and an evaluation of its best
 checkpoint on one split (with extra `vpnav eval` options for the noise rows). Rows that train the same config
-share one run, so the base run is trained once for all the groups it appears in. Each run and evaluation is an
+share one run, so the base run is trained once for all the groups it appears in; a run that differs from an
+earlier one only in what acts after route pretraining (the view augmentations) starts from that run's
+pretrained.pt instead of computing the same route pretraining again. Each run and evaluation is an
 ordinary command line, executed as a subprocess (``jobs`` at a time) and skipped when its output exists, so an
 interrupted grid continues where it stopped (a training run cut short resumes from its last.pt); the table lists
 the command of every row.
@@ -16,7 +18,7 @@ import shlex
 import subprocess
 import sys
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -103,12 +105,43 @@ def _vpnav(*words: str) -> list[str]:
 
 
 def train_command(row: Ablation, data: Path, out: Path, iters: int, base: Sequence[str],
-                  resume: bool = False) -> list[str]:
+                  resume: bool = False, start_from: Path | None = None) -> list[str]:
     words = ["train", "--data", str(data), "--config", "small", "--out", str(out / "runs" / row.run_name),
-             "--iters", str(iters), *(["--resume"] if resume else [])]
+             "--iters", str(iters), *(["--resume"] if resume else []),
+             *(["--from-pretraining", str(start_from)] if start_from is not None else [])]
     for item in (*base, *row.train_overrides):
         words += ["--set", item]
     return words
+
+
+def run_config(row: Ablation, iters: int, base: Sequence[str]) -> TrainConfig:
+    """The training config of the row's run (what its train_command trains)."""
+    from vpnav.train.config import apply_overrides, preset
+
+    return apply_overrides(preset("small").scaled_to(iters), [*base, *row.train_overrides])
+
+
+def pretraining_sources(rows: Sequence[Ablation], iters: int, base: Sequence[str]) -> dict[str, str]:
+    """Runs that compute another run's route pretraining (they differ from it only in what acts after it, see
+    vpnav.train.loop.AFTER_PRETRAINING_KEYS): run name -> the first such run's name, whose pretrained.pt they
+    start from."""
+    from vpnav.train.config import config_differences
+    from vpnav.train.loop import keys_free_after_pretraining
+
+    firsts: list[tuple[str, TrainConfig]] = []
+    sources: dict[str, str] = {}
+    for row in rows:
+        cfg = run_config(row, iters, base)
+        if cfg.route_pretrain_iters == 0:
+            continue
+        free = keys_free_after_pretraining(cfg)
+        source = next((name for name, other in firsts
+                       if set(config_differences(other, cfg)) <= set(free)), None)
+        if source is None:
+            firsts.append((row.run_name, cfg))
+        else:
+            sources[row.run_name] = source
+    return sources
 
 
 def eval_dir(row: Ablation, out: Path, split: str) -> Path:
@@ -127,6 +160,8 @@ def _run(words: list[str], log: Path) -> None:
     """Run `vpnav WORDS` quietly, its output in ``log``; a failure raises VpnavError naming the command."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as handle:
+        handle.write(f"$ vpnav {shlex.join(words)}\n")
+        handle.flush()
         done = subprocess.run(_vpnav(*words), stdout=handle, stderr=subprocess.STDOUT,
                               env={**os.environ, "TQDM_DISABLE": "1"})
     if done.returncode != 0:
@@ -152,11 +187,29 @@ def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: 
     for folder in (out, *(out / "eval").glob("*/*")):
         remove_temporaries(folder)
     runs = {row.run_name: row for row in rows}
-    todo = [r for r in runs.values() if not run_finished(out / "runs" / r.run_name, iters)]
+    sources = pretraining_sources(list(runs.values()), iters, base)
+    # Runs that take over another's route pretraining come last, so their source is under way or done first.
+    todo = sorted((r for r in runs.values() if not run_finished(out / "runs" / r.run_name, iters)),
+                  key=lambda r: r.run_name in sources)
+    started: dict[str, Future[None]] = {}
+
+    def train_run(row: Ablation) -> None:
+        folder = out / "runs" / row.run_name
+        resume, start_from = (folder / "last.pt").exists(), None
+        source = sources.get(row.run_name)
+        if not resume and source is not None:
+            if source in started:
+                started[source].result()
+            if (out / "runs" / source / "pretrained.pt").exists():  # absent in runs of older versions
+                start_from = out / "runs" / source / "pretrained.pt"
+        _run(train_command(row, data, out, iters, base, resume, start_from),
+             out / "logs" / f"train_{row.run_name}.log")
+
     with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(todo), desc="train", unit="run") as bar:
-        for _ in pool.map(lambda r: _run(train_command(r, data, out, iters, base,
-                                                       resume=(out / "runs" / r.run_name / "last.pt").exists()),
-                                         out / "logs" / f"train_{r.run_name}.log"), todo):
+        for row in todo:
+            started[row.run_name] = pool.submit(train_run, row)
+        for future in as_completed(started.values()):
+            future.result()
             bar.update()
 
     def evaluate(task: tuple[Ablation, str]) -> None:
@@ -196,7 +249,14 @@ def write_table(rows: Sequence[Ablation], data: Path, out: Path, iters: int, bas
              f"Each run: `vpnav train --config small --iters {iters}` with the base overrides "
              f"{', '.join(f'`{b}`' for b in base) or '(none)'} and the row's own; evaluated greedily with its "
              "best checkpoint (best val_unseen SPL during training)"
-             + (", over the seeds shown (mean ± sample standard deviation)." if seeded else "."), ""]
+             + (", over the seeds shown (mean ± sample standard deviation)." if seeded else ".")]
+    shared = pretraining_sources(list({row.run_name: row for row in rows}.values()), iters, base)
+    if shared:
+        lines += ["Runs that differ from an earlier one only in what acts after route pretraining take over the "
+                  "route pretraining of that run (`vpnav train --from-pretraining RUN/pretrained.pt`, which computes "
+                  "the same iterations): " + ", ".join(f"{name} from {source}" for name, source in shared.items())
+                  + "."]
+    lines.append("")
     for split in splits:
         lines += [f"## {split}", "",
                   "| group | setting | " + " | ".join(TABLE_KEYS) + " | train overrides | eval options |"

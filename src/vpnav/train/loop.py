@@ -62,6 +62,11 @@ POOLS = ("train", "aug_in", "aug_out")
 RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads",
                   "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
+AFTER_PRETRAINING_KEYS = ("random_heading", "prompt_rotation", "compass", "max_steps", "bc_weight",
+                          "bc_only_iters", "branch_loss_weight")
+"""Config keys that act only after route pretraining (on rollouts): a run that differs from another only in these
+computes the same route-pretraining iterations, so it may start from that run's RUN/pretrained.pt (``start_from``
+of ``train``). random_heading only where noise_ratio is 0: the noise draws follow the headings'."""
 STATS = {"loss": 5, "loss_bc": 5, "loss_dag": 5, "loss_route": 5, "train_sr": 2}
 """The statistics of every iteration (RolloutLoss's results), in the order the statistics window of a checkpoint
 holds them, with the digits log.csv rounds their means to."""
@@ -644,10 +649,28 @@ def resume_config(out: str | os.PathLike, overrides: Sequence[str] = (), iters: 
     return resumed_config(saved, overrides, iters, RESUMABLE_KEYS, out)
 
 
+def pretrained_state(path: str | os.PathLike, cfg: TrainConfig) -> dict[str, Any]:
+    """The run state in ``path``, another run's RUN/pretrained.pt, for a run of ``cfg`` to start from; a
+    VpnavError when ``cfg`` would have computed other route-pretraining iterations."""
+    checkpoint = load_checkpoint(path)
+    saved: TrainConfig = checkpoint["config"]
+    if "optimizer" not in checkpoint or not 0 < saved.route_pretrain_iters == int(checkpoint["iteration"]):
+        raise VpnavError(f"{path} is not the end of a route pretraining (a run's pretrained.pt)")
+    check_config(checkpoint, cfg, path, may_differ=keys_free_after_pretraining(cfg))
+    return checkpoint
+
+
+def keys_free_after_pretraining(cfg: TrainConfig) -> tuple[str, ...]:
+    """The config keys in which a run of ``cfg`` may differ from the run whose pretrained.pt it starts from."""
+    return tuple(k for k in (*RESUMABLE_KEYS, *AFTER_PRETRAINING_KEYS)
+                 if k != "iters" and not (k == "random_heading" and cfg.noise_ratio > 0))
+
+
 def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
-           device: str | None = None) -> Session:
+           device: str | None = None, start_from: str | os.PathLike | None = None) -> Session:
     """Everything a session needs: the process group, the data, the policy, its optimiser and the run state,
-    resumed from out/last.pt (``resume``) or seeded afresh; writes out/config.json."""
+    resumed from out/last.pt (``resume``), taken over from another run's route pretraining (``start_from``, its
+    pretrained.pt; see AFTER_PRETRAINING_KEYS) or seeded afresh; writes out/config.json."""
     cfg.validate()
     out = Path(out)
     ddp = setup_distributed(device)
@@ -663,6 +686,8 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
         check_config(checkpoint, cfg, last_path, may_differ=RESUMABLE_KEYS)
     elif last_path.exists():
         raise VpnavError(f"{out} already holds a run (last.pt): pass --resume to continue it or choose a new --out")
+    elif start_from is not None:
+        checkpoint = pretrained_state(start_from, cfg)
     if ddp.main:
         remove_temporaries(out)  # what an interrupted session was writing
 
@@ -775,24 +800,28 @@ def write_logs(session: Session, row: dict[str, Any]) -> None:
             write_curves(session.out / "curves.png", session.state.history)
 
 
-def save_last(session: Session) -> None:
-    """RUN/last.pt: the config and the run state (every rank takes part)."""
+def save_last(session: Session, name: str = "last.pt") -> None:
+    """RUN/last.pt (or RUN/``name``): the config and the run state (every rank takes part)."""
     snapshot = session.state.state_dict()
     if session.ddp.main:
-        save_checkpoint(session.out / "last.pt", {"config": session.cfg.to_dict(), **snapshot})
+        save_checkpoint(session.out / name, {"config": session.cfg.to_dict(), **snapshot})
     if session.ddp.world > 1:
         dist.barrier()
 
 
 def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
-          device: str | None = None, stop_after: int | None = None, progress: bool = True) -> TrainResult:
+          device: str | None = None, stop_after: int | None = None, progress: bool = True,
+          start_from: str | os.PathLike | None = None) -> TrainResult:
     """Train the policy ``cfg.model`` names on the dataset in ``data_dir``, writing the run folder ``out``.
 
     ``resume`` continues from out/last.pt (``cfg`` may differ from the saved config only in RESUMABLE_KEYS).
+    A run with route pretraining also writes out/pretrained.pt at its end; ``start_from`` = another run's
+    pretrained.pt starts there instead of at iteration 0, exactly as if this run had trained it (``cfg`` may
+    differ from that run's config only in AFTER_PRETRAINING_KEYS and RESUMABLE_KEYS, ``iters`` excepted).
     ``stop_after`` ends the session after that iteration (writing last.pt), as an interruption would.
     ``cfg.model.view_feature_dim`` is set to the dataset's feature dimension.
     """
-    session = set_up(cfg, data_dir, out, resume, device)
+    session = set_up(cfg, data_dir, out, resume, device, start_from)
     cfg, state = session.cfg, session.state
     end = cfg.iters if stop_after is None else min(cfg.iters, stop_after)
     losses: list[float] = []
@@ -814,5 +843,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
             write_logs(session, row)
         if done % cfg.ckpt_every == 0 or done == end:
             save_last(session)
+        if done == cfg.route_pretrain_iters < cfg.iters:
+            save_last(session, "pretrained.pt")
     bar.close()
     return TrainResult(state.policy, state.iteration, state.history, state.best, losses, session.ddp.rank)
