@@ -55,7 +55,11 @@ def test_ablate_starts_runs_from_a_shared_route_pretraining(tmp_path):
         assert "--from-pretraining" in (out / "logs" / f"train_{runs[setting]}.log").read_text()
         log = (out / "runs" / runs[setting] / "log.csv").read_text().splitlines()
         assert log[1].rsplit(",", 1)[0] == first[1].rsplit(",", 1)[0]  # iteration 1, route pretraining
-    assert "take over the route pretraining" in (out / "ablations.md").read_text()
+        origin = json.loads((out / "runs" / runs[setting] / "origin.json").read_text())
+        assert origin == {"from_pretraining": str(out / "runs" / runs["none"] / "pretrained.pt"), "iteration": 1}
+    table = (out / "ablations.md").read_text()
+    assert "took over the route pretraining" in table and "base from random_heading-false" in table
+    assert "| routes read |" in table and "| view augmentation | none |" in table
 
 
 def test_ablate_command_trains_once_and_tabulates(tmp_path, capsys, success_rate):

@@ -131,6 +131,7 @@ def test_a_run_starts_exactly_from_another_runs_route_pretraining(world, tmp_pat
     whole = train(other, world, tmp_path / "whole", progress=False)
     forked = train(other, world, tmp_path / "forked", progress=False, start_from=pretrained)
     assert first.losses[:2] == whole.losses[:2] and forked.losses == whole.losses[2:]
+    assert json.loads((tmp_path / "forked" / "origin.json").read_text())["from_pretraining"] == str(pretrained)
     for a, b in zip(whole.model.parameters(), forked.model.parameters(), strict=True):
         assert torch.equal(a, b)
     timeless = [[{k: v for k, v in row.items() if k != "elapsed_s"} for row in run.history] for run in (whole, forked)]

@@ -238,7 +238,8 @@ def _cell(values: Sequence[float]) -> str:
 def write_table(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str],
                 splits: Sequence[str]) -> Path:
     """The table of every row (seeds of a row together: mean ± sample standard deviation) on every split."""
-    from vpnav.eval.metrics import average_metrics
+    from vpnav.eval.metrics import average_metrics, reading_averages
+    from vpnav.train.loop import ORIGIN_FILE
 
     settings: dict[tuple[str, str, tuple[str, ...], tuple[str, ...]], list[Ablation]] = {}
     for row in rows:
@@ -250,28 +251,32 @@ def write_table(rows: Sequence[Ablation], data: Path, out: Path, iters: int, bas
              f"{', '.join(f'`{b}`' for b in base) or '(none)'} and the row's own; evaluated greedily with its "
              "best checkpoint (best val_unseen SPL during training)"
              + (", over the seeds shown (mean ± sample standard deviation)." if seeded else ".")]
-    shared = pretraining_sources(list({row.run_name: row for row in rows}.values()), iters, base)
+    shared = {name: Path(json.loads(origin.read_text())["from_pretraining"]).parent.name
+              for name in dict.fromkeys(row.run_name for row in rows)
+              if (origin := out / "runs" / name / ORIGIN_FILE).exists()}
     if shared:
-        lines += ["Runs that differ from an earlier one only in what acts after route pretraining take over the "
+        lines += ["Runs that differ from an earlier one only in what acts after route pretraining took over the "
                   "route pretraining of that run (`vpnav train --from-pretraining RUN/pretrained.pt`, which computes "
-                  "the same iterations): " + ", ".join(f"{name} from {source}" for name, source in shared.items())
-                  + "."]
+                  "the same iterations; the commands below train the same from iteration 0): "
+                  + ", ".join(f"{name} from {source}" for name, source in shared.items()) + "."]
     lines.append("")
     for split in splits:
         lines += [f"## {split}", "",
-                  "| group | setting | " + " | ".join(TABLE_KEYS) + " | train overrides | eval options |"
+                  "| group | setting | " + " | ".join(TABLE_KEYS) + " | routes read | train overrides | eval options |"
                   + (" seeds |" if seeded else ""),
-                  "|---|---|" + "---:|" * len(TABLE_KEYS) + "---|---|" + ("---|" if seeded else "")]
+                  "|---|---|" + "---:|" * (len(TABLE_KEYS) + 1) + "---|---|" + ("---|" if seeded else "")]
         for (group, setting, overrides, eval_options), same in settings.items():
             runs: list[dict[str, Any]] = []
-            values: dict[str, list[float]] = {k: [] for k in TABLE_KEYS}
+            values: dict[str, list[float]] = {k: [] for k in (*TABLE_KEYS, "route_read")}
             for row in same:
                 per_episode = json.loads((eval_dir(row, out, split) / "metrics_per_episode.json").read_text())
-                averages = average_metrics(per_episode)
-                for k in TABLE_KEYS:
+                averages = {**average_metrics(per_episode), **reading_averages(per_episode)}
+                reported = [k for k in values if k in averages]
+                for k in reported:
                     values[k].append(averages[k])
-                runs.append({"seed": row.seed, **{k: averages[k] for k in TABLE_KEYS},
+                runs.append({"seed": row.seed, **{k: averages[k] for k in reported},
                              "train_command": shlex.join(["vpnav", *train_command(row, data, out, iters, base)])})
+            values = {k: v for k, v in values.items() if v}  # the reading: of agents with a route reader
             results.append({"split": split, "group": group, "setting": setting, "overrides": list(overrides),
                             "eval_options": list(eval_options),
                             **{k: float(np.mean(v)) for k, v in values.items()},
@@ -279,11 +284,13 @@ def write_table(rows: Sequence[Ablation], data: Path, out: Path, iters: int, bas
                                if len(runs) > 1 else {}),
                             "runs": runs})
             seeds = ", ".join("base" if r["seed"] is None else str(r["seed"]) for r in runs)
-            lines.append(f"| {group} | {setting} | {' | '.join(_cell(values[k]) for k in TABLE_KEYS)} | "
+            read = _cell(values["route_read"]) if "route_read" in values else "-"
+            lines.append(f"| {group} | {setting} | {' | '.join(_cell(values[k]) for k in TABLE_KEYS)} | {read} | "
                          f"{' '.join(overrides) or '-'} | {' '.join(eval_options) or '-'} |"
                          + (f" {seeds} |" if seeded else ""))
         lines.append("")
-    lines += ["SR, SPL, nDTW in percent, NE in metres."]
+    lines += ["SR, SPL, nDTW in percent, NE in metres; routes read: the percentage of routes the route reader "
+              "reads wholly right (- without a reader)."]
     for path, text in ((out / "ablations.json", json.dumps(results, indent=1)),
                        (out / "ablations.md", "\n".join(lines) + "\n")):
         with atomic_path(path) as tmp:

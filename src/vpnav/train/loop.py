@@ -59,6 +59,7 @@ from vpnav.train.config import TrainConfig, resumed_config
 from vpnav.train.rng import rng_state, seed_of, set_rng_state
 
 POOLS = ("train", "aug_in", "aug_out")
+ORIGIN_FILE = "origin.json"  # in the folder of a run started from another's pretrained.pt: that file's path
 RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads",
                   "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
@@ -717,6 +718,8 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
     val_episodes = validation_episodes(data.val, cfg.val_episodes, cfg.seed)
     if ddp.main:
         write_json(out / "config.json", cfg.to_dict(), indent=1)
+        if start_from is not None and not resume:  # where the run's route-pretraining iterations come from
+            write_json(out / ORIGIN_FILE, {"from_pretraining": str(start_from), "iteration": state.iteration})
     return Session(cfg, out, ddp, data, loss, val_episodes, state)
 
 
