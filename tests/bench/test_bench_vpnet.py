@@ -45,6 +45,8 @@ def test_bench_commands_print_their_tables(capsys):
     assert len(operators) == 5 and all(line.startswith("| `") for line in operators)
     shares = [float(line.split("|")[3].strip(" %")) for line in operators]
     assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 100
+    pretraining = train[train.index("Profile of one small route-pretraining iteration"):].splitlines()
+    assert len([line for line in pretraining[3:] if line.startswith("| `")]) == 5
 
 
 def test_the_official_reference_is_scaled_by_the_ratio_of_matmul_rates():

@@ -59,8 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_inference_arguments(parser)
     parser.add_argument("--matmul", type=int, default=2048, help="side of the reference matmul (default 2048)")
     parser.add_argument("--profile", type=int, default=0, metavar="ROWS",
-                        help="also profile one training iteration (torch.profiler) and print its ROWS costliest "
-                             "operators by self time")
+                        help="also profile one training iteration and, for a preset with a route reader, one "
+                             "route-pretraining iteration (torch.profiler), printing their ROWS costliest operators "
+                             "by self time")
 
 
 def matmul_flops_per_s(device: torch.device, side: int = 2048, repeats: int = 5,
@@ -93,6 +94,7 @@ class TrainingNumbers(TypedDict):
     bc_peak_gib: float
     route_pretrain_iteration_s: float
     profile: list[str]  # the markdown table of profile_table (empty unless asked for)
+    route_pretrain_profile: list[str]  # the same of a route-pretraining iteration (empty without a reader)
 
 
 def profile_table(work: Callable[[], None], device: torch.device, rows: int) -> list[str]:
@@ -143,7 +145,7 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
     with counter:
         iteration(cfg.bc_weight)
     flops = float(counter.get_total_flops())
-    pretrain_s = math.nan
+    pretrain_s, pretrain_profile = math.nan, []
     if model.route_reader is not None:
         prompts = Batch.clean(world.episodes(cfg.route_pretrain_batch, steps))
 
@@ -155,6 +157,8 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
             optimizer.step()
 
         pretrain_s = best_time(pretrain_iteration, repeats, device)
+        if profile_rows:
+            pretrain_profile = profile_table(pretrain_iteration, device, profile_rows)
     bf16 = uses_bf16(cfg, device)
     fp32_rate = matmul_flops_per_s(device, matmul_side)
     peak_rate = matmul_flops_per_s(device, matmul_side, dtype=torch.bfloat16) if bf16 else fp32_rate
@@ -164,7 +168,8 @@ def measure_training(config: str, batch: int, steps: int, repeats: int, device: 
             "fp32_matmul_gflops_per_s": fp32_rate / 1e9, "matmul_gflops_per_s": peak_rate / 1e9,
             "fraction": flops / iteration_s / peak_rate, "bc_iteration_s": bc_s,
             "bc_peak_gib": bc_memory.peak_bytes / GIB, "route_pretrain_iteration_s": pretrain_s,
-            "profile": profile_table(lambda: iteration(cfg.bc_weight), device, profile_rows) if profile_rows else []}
+            "profile": profile_table(lambda: iteration(cfg.bc_weight), device, profile_rows) if profile_rows else [],
+            "route_pretrain_profile": pretrain_profile}
 
 
 def _seconds(value: float) -> str:
@@ -219,6 +224,9 @@ def run(args: argparse.Namespace) -> int:
         if t["profile"]:
             print(f"Profile of one {t['config']} training iteration (BC + DAgger, batch {t['batch']}):",
                   *t["profile"], "", sep="\n")
+        if t["route_pretrain_profile"]:
+            print(f"Profile of one {t['config']} route-pretraining iteration:", *t["route_pretrain_profile"], "",
+                  sep="\n")
     for t, i in results:
         if t["config"] == "paper":
             print("\n".join(official_comparison(t, i, args.batch, args.steps)))
