@@ -5,8 +5,8 @@ checkpoint on one split (with extra `vpnav eval` options for the noise rows). Ro
 share one run, so the base run is trained once for all the groups it appears in; a run that differs from an
 earlier one only in what acts after route pretraining (the view augmentations) starts from that run's
 pretrained.pt instead of computing the same route pretraining again. Each run and evaluation is an
-ordinary command line, executed as a subprocess (``jobs`` at a time) and skipped when its output exists, so an
-interrupted grid continues where it stopped (a training run cut short resumes from its last.pt); the table lists
+ordinary command line, executed as a subprocess (``jobs`` runs at a time, each run's evaluations as soon as it
+is trained) and skipped when its output exists, so an interrupted grid continues where it stopped (a training run cut short resumes from its last.pt); the table lists
 the command of every row.
 """
 
@@ -179,51 +179,68 @@ def run_finished(run: Path, iters: int) -> bool:
     return last.isdigit() and int(last) >= iters
 
 
+@dataclass
+class _Grid:
+    """The runs of a grid being trained and evaluated: what a worker needs to do one run."""
+
+    rows: Sequence[Ablation]
+    data: Path
+    out: Path
+    iters: int
+    base: Sequence[str]
+    splits: Sequence[str]
+    sources: dict[str, str]  # run name -> the run whose route pretraining it takes over (pretraining_sources)
+    trained: dict[str, Future[None]]  # run name -> done when the run is trained
+
+    def train(self, row: Ablation) -> None:
+        folder = self.out / "runs" / row.run_name
+        resume, start_from = (folder / "last.pt").exists(), None
+        source = self.sources.get(row.run_name)
+        if not resume and source is not None:
+            self.trained[source].result()
+            if (self.out / "runs" / source / "pretrained.pt").exists():  # absent in runs of older versions
+                start_from = self.out / "runs" / source / "pretrained.pt"
+        _run(train_command(row, self.data, self.out, self.iters, self.base, resume, start_from),
+             self.out / "logs" / f"train_{row.run_name}.log")
+
+    def evaluate(self, row: Ablation, split: str) -> None:
+        metrics = eval_dir(row, self.out, split) / "metrics_per_episode.json"
+        best = self.out / "runs" / row.run_name / "best.pt"
+        if not metrics.exists() or metrics.stat().st_mtime < best.stat().st_mtime:  # none, or of an older best.pt
+            config = json.loads((self.out / "runs" / row.run_name / "config.json").read_text())
+            _run(eval_command(row, self.data, self.out, split, config["compass"], config["model"]["image_size"]),
+                 self.out / "logs" / f"eval_{split}_{row.eval_name}.log")
+
+    def train_and_evaluate(self, run: Ablation) -> None:
+        """Train the run unless it is done, then evaluate the rows it serves."""
+        try:
+            if not run_finished(self.out / "runs" / run.run_name, self.iters):
+                self.train(run)
+        except BaseException as e:
+            self.trained[run.run_name].set_exception(e)
+            raise
+        self.trained[run.run_name].set_result(None)
+        for split in self.splits:
+            for row in self.rows:
+                if row.run_name == run.run_name:
+                    self.evaluate(row, split)
+
+
 def run_grid(rows: Sequence[Ablation], data: Path, out: Path, iters: int, base: Sequence[str] = (),
              splits: Sequence[str] = ("val_unseen",), jobs: int = 1) -> Path:
-    """Train every distinct run, evaluate every row on every split, write OUT/ablations.md and
-    OUT/ablations.json."""
+    """Train every distinct run and evaluate its rows on every split as soon as it is trained (``jobs`` runs at a
+    time), then write OUT/ablations.md and OUT/ablations.json."""
     # What an interrupted grid was writing; `vpnav train` clears its run folders itself.
     for folder in (out, *(out / "eval").glob("*/*")):
         remove_temporaries(folder)
     runs = {row.run_name: row for row in rows}
-    sources = pretraining_sources(list(runs.values()), iters, base)
+    grid = _Grid(rows, data, out, iters, base, splits, pretraining_sources(list(runs.values()), iters, base),
+                 {name: Future() for name in runs})
     # Runs that take over another's route pretraining come last, so their source is under way or done first.
-    todo = sorted((r for r in runs.values() if not run_finished(out / "runs" / r.run_name, iters)),
-                  key=lambda r: r.run_name in sources)
-    started: dict[str, Future[None]] = {}
-
-    def train_run(row: Ablation) -> None:
-        folder = out / "runs" / row.run_name
-        resume, start_from = (folder / "last.pt").exists(), None
-        source = sources.get(row.run_name)
-        if not resume and source is not None:
-            if source in started:
-                started[source].result()
-            if (out / "runs" / source / "pretrained.pt").exists():  # absent in runs of older versions
-                start_from = out / "runs" / source / "pretrained.pt"
-        _run(train_command(row, data, out, iters, base, resume, start_from),
-             out / "logs" / f"train_{row.run_name}.log")
-
-    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(todo), desc="train", unit="run") as bar:
-        for row in todo:
-            started[row.run_name] = pool.submit(train_run, row)
-        for future in as_completed(started.values()):
+    order = sorted(runs.values(), key=lambda r: r.run_name in grid.sources)
+    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(order), desc="train + eval", unit="run") as bar:
+        for future in as_completed([pool.submit(grid.train_and_evaluate, run) for run in order]):
             future.result()
-            bar.update()
-
-    def evaluate(task: tuple[Ablation, str]) -> None:
-        row, split = task
-        metrics = eval_dir(row, out, split) / "metrics_per_episode.json"
-        best = out / "runs" / row.run_name / "best.pt"
-        if not metrics.exists() or metrics.stat().st_mtime < best.stat().st_mtime:  # none, or of an older best.pt
-            config = json.loads((out / "runs" / row.run_name / "config.json").read_text())
-            _run(eval_command(row, data, out, split, config["compass"], config["model"]["image_size"]),
-                 out / "logs" / f"eval_{split}_{row.eval_name}.log")
-
-    tasks = [(row, split) for split in splits for row in rows]
-    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(tasks), desc="eval", unit="row") as bar:
-        for _ in pool.map(evaluate, tasks):
             bar.update()
     return write_table(rows, data, out, iters, base, splits)
 
