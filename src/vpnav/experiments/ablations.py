@@ -6,8 +6,8 @@ share one run, so the base run is trained once for all the groups it appears in;
 earlier one only in what acts after route pretraining (the view augmentations) starts from that run's
 pretrained.pt instead of computing the same route pretraining again. Each run and evaluation is an
 ordinary command line, executed as a subprocess (``jobs`` runs at a time, each run's evaluations as soon as it
-is trained) and skipped when its output exists, so an interrupted grid continues where it stopped (a training run cut short resumes from its last.pt); the table lists
-the command of every row.
+is trained) and skipped when its output exists, so an interrupted grid continues where it stopped (a
+training run cut short resumes from its last.pt); the table lists the command of every row.
 """
 
 from __future__ import annotations
