@@ -18,10 +18,8 @@ from vpnav.models.route_reader import (
     MOVE_ARROW,
     MOVE_END,
     MOVE_NEXT_FLOOR,
-    RouteQueries,
     RouteReader,
     RouteReading,
-    previous_points,
     reading_accuracy,
     route_loss,
     route_supervision,
@@ -137,38 +135,3 @@ def test_the_patch_head_learns_which_move_crosses_each_patch_and_its_direction()
     assert reading.patch_logits.shape == (2, 2, 4, R + 1 + 8)
     route_loss(reading, supervision, reader).backward()
     assert patches.grad.abs().sum() > 0  # the loss reaches the tokens through the linear head
-
-
-def test_previous_points_are_the_earlier_waypoint_on_the_same_image():
-    queries = route_supervision(two_episodes(), RouteReader(VPNetConfig.preset("small", route_tokens=4))).queries
-    previous = previous_points(queries)
-    xy = queries.xy
-    assert torch.equal(previous[0, 0], xy[0, 0]) and torch.equal(previous[0, 1], xy[0, 0])
-    assert torch.equal(previous[0, 2], xy[0, 2])  # waypoint 2 opens the second floor image
-    assert torch.equal(previous[1, 1], xy[1, 0])
-
-
-def test_decoding_with_history_scores_as_teacher_forcing_at_the_decoded_waypoints():
-    torch.manual_seed(0)
-    reader = RouteReader(VPNetConfig(**{**TINY, "image_size": 64, "route_tokens": 4, "route_history": True})).eval()
-    B, K, G2, H = 3, 2, 16, 32
-    patches, fine = torch.randn(B, K, G2, H), torch.randn(B, K, H, 8, 8)
-    with torch.no_grad():
-        decoded = reader(patches, fine)
-        image = torch.zeros(B, 4, dtype=torch.long)
-        xy = torch.zeros(B, 4, 2)
-        starts = reader.cell_xy[decoded.start_logits.argmax(-1)]  # (B, K, 2)
-        for b in range(B):
-            k, point = 0, starts[b, 0]
-            for r in range(4):
-                image[b, r], xy[b, r] = k, point
-                kind, delta = int(decoded.moves[b, r, 0]), decoded.moves[b, r, 1:]
-                if kind == MOVE_END:
-                    break
-                k, point = (min(k + 1, K - 1), starts[b, min(k + 1, K - 1)]) if kind == MOVE_NEXT_FLOOR else (
-                    k, point + delta)
-        forced = reader(patches, fine, RouteQueries(image, xy, torch.ones(B, 4, dtype=torch.bool)))
-    ended = torch.cumsum((decoded.moves[..., 0] == MOVE_END).long(), 1) - (decoded.moves[..., 0] == MOVE_END).long()
-    same = ended == 0  # steps up to the first end: decoding stood where the forced steps stand
-    assert bool(same[:, 1:].any())
-    assert torch.allclose(forced.move_logits[same], decoded.move_logits[same], atol=1e-5)

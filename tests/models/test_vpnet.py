@@ -363,8 +363,7 @@ def test_route_reader_refines_the_start_from_the_start_heads_guess():
     with torch.no_grad():  # the first move is read standing at the refined start
         per_image = reader._per_image(tokens[:, :, 1:], fine)
         step_0 = reader.step_query.weight[:1].expand(3, -1)
-        first, _ = reader._step(*per_image, torch.arange(3) * 2, starts[:, 0], step_0,
-                                starts[:, 0])  # image 0 of each episode
+        first, _ = reader._step(*per_image, torch.arange(3) * 2, starts[:, 0], step_0)  # image 0 of each episode
     torch.testing.assert_close(memory.route.move_logits[:, 0], first)
     plain = tiny(route_tokens=2, prompt_stem="conv")
     assert plain.encode_prompts(images, floor_mask).route.refined_start_logits is None

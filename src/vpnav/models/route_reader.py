@@ -90,7 +90,6 @@ class RouteReader(nn.Module):
         self.start_head = nn.Sequential(nn.LayerNorm(H, eps=LN_EPS), nn.Linear(H, H), nn.GELU(),
                                         nn.Linear(H, self.sub ** 2))
         self.offset_in = nn.Linear(2 + 4 * ROUTE_FREQS, H)
-        self.history_in = nn.Linear(2 + 4 * ROUTE_FREQS, H) if cfg.route_history else None
         self.step_query = nn.Embedding(cfg.route_tokens, H)
         self.refine_query = nn.Parameter(torch.zeros(H)) if cfg.route_refine_start else None
         self.glimpse = nn.Linear(len(GLIMPSE) ** 2 * H, H)
@@ -141,20 +140,15 @@ class RouteReader(nn.Module):
             out = out + flat.index_select(0, index.flatten()).view_as(out) * weight[..., None].to(fine.dtype)
         return out
 
-    def _step(self, tokens: Tensor, fine: Tensor, image: Tensor, point: Tensor, step_query: Tensor,
-              previous: Tensor) -> tuple[Tensor, Tensor]:
+    def _step(self, tokens: Tensor, fine: Tensor, image: Tensor, point: Tensor, step_query: Tensor
+              ) -> tuple[Tensor, Tensor]:
         """Step logits (M, C + 2) and pooled pair features (M, H) of M steps, step m standing at pixel
-        ``point[m]`` of image ``image[m]``, having come from ``previous[m]`` (``point[m]`` itself at an image's
-        first waypoint); ``tokens`` (N, G^2, H) the images' projected patch tokens, ``fine`` (N, s, s, H) their
-        channels-last stride-8 maps, ``step_query`` (M, H) which step it is."""
+        ``point[m]`` of image ``image[m]``; ``tokens`` (N, G^2, H) the images' projected patch tokens, ``fine``
+        (N, s, s, H) their channels-last stride-8 maps, ``step_query`` (M, H) which step it is."""
         look = self._look(fine, image, point[:, None] + self.glimpse_offsets)  # (M, 9, H)
         query = step_query.to(look.dtype) + self.glimpse(look.flatten(1))  # (M, H)
         offsets = self._offset_features(self.patch_xy[None] - point[:, None]).to(tokens.dtype)  # (M, G^2, 2+4F)
-        pair_in = tokens.index_select(0, image) + self.offset_in(offsets) + query[:, None]  # (M, G^2, H)
-        if self.history_in is not None:
-            came = self._offset_features(self.patch_xy[None] - previous[:, None]).to(tokens.dtype)
-            pair_in = pair_in + self.history_in(came)
-        pairs = self.pair(pair_in)  # (M, G^2, H)
+        pairs = self.pair(tokens.index_select(0, image) + self.offset_in(offsets) + query[:, None])  # (M, G^2, H)
         pooled = pairs.amax(1)  # (M, H)
         return torch.cat([self._to_cells(self.cell_head(pairs)), self.special_head(pooled)], dim=1), pooled + query
 
@@ -195,8 +189,7 @@ class RouteReader(nn.Module):
         if self.refine_query is None:
             return start_logits, None, starts
         every = torch.arange(B * K, device=patches.device)
-        refined, _ = self._step(tokens, fine, every, starts.flatten(0, 1), self.refine_query.expand(B * K, -1),
-                                starts.flatten(0, 1))
+        refined, _ = self._step(tokens, fine, every, starts.flatten(0, 1), self.refine_query.expand(B * K, -1))
         refined = refined.view(B, K, -1)  # (B, K, C + 2)
         return start_logits, refined, self.cell_xy[refined[..., :self.num_cells].argmax(-1)]
 
@@ -212,18 +205,17 @@ class RouteReader(nn.Module):
         patch_logits = None if self.patch_head is None else self.patch_head(patches)  # (B, K, G^2, R + 1 + 8)
         if queries is not None:
             image = (rows[:, None] * K + queries.image.clamp(max=K - 1)).flatten()  # (B*R,)
-            logits, pooled = self._step(tokens, fine, image, queries.xy.flatten(0, 1), steps.repeat(B, 1),
-                                        previous_points(queries).flatten(0, 1))  # (B*R, C + 2), (B*R, H)
+            logits, pooled = self._step(tokens, fine, image, queries.xy.flatten(0, 1),
+                                        steps.repeat(B, 1))  # (B*R, C + 2), (B*R, H)
             moves = self._moves(logits, queries.xy.flatten(0, 1), ~queries.valid.flatten())
             move_tokens = self._tokens(moves, pooled).view(B, R, -1)
             return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), move_tokens, refined,
                                 patch_logits)
         image = torch.zeros(B, dtype=torch.long, device=patches.device)
         point, done = starts[:, 0], torch.zeros(B, dtype=torch.bool, device=patches.device)
-        previous = point
         all_logits, all_moves, all_tokens = [], [], []
         for r in range(R):
-            logits, pooled = self._step(tokens, fine, rows * K + image, point, steps[r].expand(B, -1), previous)
+            logits, pooled = self._step(tokens, fine, rows * K + image, point, steps[r].expand(B, -1))
             move = self._moves(logits, point, done)
             all_logits.append(logits)
             all_moves.append(move)
@@ -231,9 +223,7 @@ class RouteReader(nn.Module):
             kind = move[:, 0].long()
             done = done | (kind == MOVE_END) | ((kind == MOVE_NEXT_FLOOR) & (image == K - 1))
             image = torch.where(kind == MOVE_NEXT_FLOOR, (image + 1).clamp(max=K - 1), image)
-            next_floor = (kind == MOVE_NEXT_FLOOR)[:, None]
-            previous = torch.where(next_floor, starts[rows, image], point)
-            point = torch.where(next_floor, previous, point + move[:, 1:])
+            point = torch.where((kind == MOVE_NEXT_FLOOR)[:, None], starts[rows, image], point + move[:, 1:])
         return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
                             torch.stack(all_tokens, 1), refined, patch_logits)
 
@@ -241,15 +231,6 @@ class RouteReader(nn.Module):
         """(...) long cell index of pixel positions (..., 2), clamped to the image."""
         col, row = ((xy + 0.5) * (self.side / self.size)).floor().long().clamp(0, self.side - 1).unbind(-1)
         return row * self.side + col
-
-
-def previous_points(queries: RouteQueries) -> Tensor:
-    """(B, R, 2) where each teacher-forced step came from: waypoint r - 1 when it lies on the same image, else
-    waypoint r itself (an image's first waypoint has no earlier one there)."""
-    earlier = torch.cat([queries.xy[:, :1], queries.xy[:, :-1]], dim=1)
-    same = torch.cat([torch.zeros_like(queries.image[:, :1], dtype=torch.bool),
-                      queries.image[:, 1:] == queries.image[:, :-1]], dim=1)
-    return torch.where(same[..., None], earlier, queries.xy)
 
 
 @dataclass

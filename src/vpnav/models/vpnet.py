@@ -72,8 +72,6 @@ class VPNetConfig:
     route_tokens: int = 0  # route reader (beyond the paper): moves read from the prompt, end included; 0 = off
     route_cells: int = 4  # route reader: position cells per patch side (16 px patches, 4 -> 4 px cells)
     route_refine_start: bool = False  # route reader: one pointer step from the start head's guess places the start
-    route_history: bool = False  # route reader: each step also sees every patch's offset from the waypoint it came
-    # from (which stroke it arrived along)
     route_patch_head: bool = False  # route reader: a linear head on every patch token names the drawn move
     # crossing it and that move's direction (`vpnav pretrain prompt`: routes readable from the tokens themselves)
     grad_checkpoint: Literal["none", "prompt", "all"] = "none"  # gradient checkpointing: "none", "prompt" (the

@@ -7,7 +7,7 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 6 adds ``model.route_history``. 5 adds ``model.route_patch_head``. 4 adds the prompt-noise augmentation
+Format versions: 5 adds ``model.route_patch_head``. 4 adds the prompt-noise augmentation
 (``noise_ratio``, ``train_noises``) and ``prompt_lr_scale``. 3 adds the
 continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
 ``model.local_branch``). 2 stores
@@ -35,7 +35,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import EVAL_NOISES, TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 6
+VERSION = 5
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -93,19 +93,10 @@ def _config_from_version_4(config: dict[str, Any]) -> dict[str, Any]:
     return {**config, "model": {"route_patch_head": False, **config["model"]}}
 
 
-def _config_from_version_5(config: dict[str, Any]) -> dict[str, Any]:
-    """A version-5 config as version 6: the route reader's history (model.route_history) came in version 6; older
-    readers see only where they stand."""
-    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
-        return config
-    return {**config, "model": {"route_history": False, **config["model"]}}
-
-
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
                                                                            2: _config_from_version_2,
                                                                            3: _config_from_version_3,
-                                                                           4: _config_from_version_4,
-                                                                           5: _config_from_version_5}
+                                                                           4: _config_from_version_4}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 
