@@ -72,7 +72,7 @@ def test_soft_cell_loss_spreads_cell_targets_and_ignores_padding():
 
 
 def test_route_loss_adds_the_refined_start_when_the_reader_refines():
-    reader = RouteReader(VPNetConfig.preset("small", route_refine_start=True))
+    reader = RouteReader(VPNetConfig.preset("small", route_refine_start=True, route_turns=1))
     C, gen = reader.num_cells, torch.Generator().manual_seed(0)
     first = PromptImage(np.zeros((112, 112, 3), np.uint8), 0, np.array([[10.0, 20.0], [60.0, 40.0]]))
     sup = route_supervision([[first]], reader)

@@ -349,7 +349,7 @@ def test_route_reader_on_the_plain_patch_embedding_looks_at_the_patch_tokens():
 
 
 def test_route_reader_refines_the_start_from_the_start_heads_guess():
-    model = tiny(route_tokens=2, prompt_stem="conv", route_refine_start=True)
+    model = tiny(route_tokens=2, prompt_stem="conv", route_refine_start=True, route_turns=1)
     reader = model.route_reader
     images, floor_mask, _, _ = batch(model)
     C = reader.num_cells
@@ -414,3 +414,38 @@ def test_without_the_local_branch_the_global_scores_act_alone():
     assert torch.equal(out.fused_logits, out.global_logits) and torch.all(out.sigma == 1)
     assert torch.isneginf(out.view_logits).all()
     assert torch.isfinite(out.fused_logits[:, 0]).all()  # stop stays choosable
+
+
+def test_the_reader_turns_points_and_cells_as_torch_rot90_turns_the_image():
+    reader = tiny(route_tokens=2, prompt_stem="conv", image_size=64).route_reader
+    S, C = reader.size, reader.num_cells
+    image = torch.zeros(S, S)
+    image[5, 40] = 1.0  # pixel (x, y) = (40, 5)
+    for k in range(4):
+        y, x = (int(v) for v in torch.nonzero(torch.rot90(image, k, dims=(-2, -1)))[0])
+        assert reader.turn_points(torch.tensor([40.0, 5.0]), k).tolist() == [x, y]
+        assert sorted(reader.turned_cells[k].tolist()) == list(range(C))  # the cell grid turns onto itself
+    assert torch.equal(reader.turned_cells[0], torch.arange(C))
+    assert torch.equal(reader.turned_cells[1][reader.turned_cells[3]], torch.arange(C))
+
+
+def test_reading_a_turned_prompt_in_all_turns_gives_the_same_scores_turned_back():
+    model = tiny(seed=3, route_tokens=3, prompt_stem="conv", image_size=64, route_turns=4)
+    reader = model.route_reader
+    images, floor_mask, _, _ = batch(model)
+    with torch.no_grad():
+        drawn = model.encode_prompts(images, floor_mask).route
+        turned = model.encode_prompts(torch.rot90(images, 1, dims=(-2, -1)), floor_mask).route
+        plain = tiny(seed=3, route_tokens=3, prompt_stem="conv", image_size=64, route_turns=1).encode_prompts(images,
+                                                                                                  floor_mask).route
+    with torch.no_grad():
+        training = model.train().encode_prompts(images, floor_mask).route  # rollouts in training read as drawn
+    assert torch.equal(training.start_logits, plain.start_logits)
+    cells = reader.turned_cells[1]
+    torch.testing.assert_close(turned.start_logits[..., cells], drawn.start_logits, atol=1e-5, rtol=0)
+    assert not torch.allclose(plain.start_logits.log_softmax(-1), drawn.start_logits, atol=1e-3)  # turns were read
+    same_start = (turned.start_logits.argmax(-1)[:, 0] == cells[drawn.start_logits.argmax(-1)[:, 0]])
+    assert int(same_start.sum()) >= 2
+    first = turned.move_logits[same_start, 0]  # the first move's scores, standing at the same start
+    torch.testing.assert_close(torch.cat([first[:, :-2][:, cells], first[:, -2:]], 1), drawn.move_logits[same_start, 0],
+                               atol=1e-5, rtol=0)

@@ -54,6 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--view-size", type=positive_int, default=64, help="ce: pixels per side of the 12 views")
     parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet), or of the waypoint "
                         "predictor (waypoints)")
+    parser.add_argument("--route-turns", type=int, choices=(1, 2, 4), help="vpnet: decode the drawn route from "
+                        "the prompt turned by 1, 2 or 4 quarter turns, averaging the reader's scores (default: as "
+                        "the checkpoint trained)")
     parser.add_argument("--waypoints", metavar="SOURCE", help="ce, vpnet: the waypoint source, geometric or a "
                         "checkpoint of `vpnav train waypoints` (default: the one the checkpoint trained with)")
     parser.add_argument("--per-scene", type=positive_int, help="waypoints: samples per scene (default: as the "
@@ -66,8 +69,8 @@ def command_line(args: argparse.Namespace) -> str:
     words = ["vpnav", "eval"]
     if args.setting != "discrete":
         words += ["--setting", args.setting]
-    for name in ("data", "split", "connectivity", "episodes", "gt", "maps", "agent", "ckpt", "waypoints", "noise",
-                 "form", "size", "batch", "seed", "max_steps", "view_size", "pictures", "out"):
+    for name in ("data", "split", "connectivity", "episodes", "gt", "maps", "agent", "ckpt", "route_turns", "waypoints",
+                 "noise", "form", "size", "batch", "seed", "max_steps", "view_size", "pictures", "out"):
         value = getattr(args, name)
         if value is not None:
             words += [f"--{name.replace('_', '-')}", str(value)]
@@ -87,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
         raise VpnavError("--agent is required (random, oracle, follower, ...)")
     if args.per_scene is not None:
         raise VpnavError("--per-scene is an option of `vpnav eval waypoints`")
+    if args.route_turns is not None and (args.agent != "vpnet" or args.ckpt is None):
+        raise VpnavError("--route-turns is an option of the vpnet agent with a checkpoint (--ckpt)")
     if args.setting == "ce":
         if args.shuffle_prompts:
             raise VpnavError("--shuffle-prompts is an option of the discrete setting")
@@ -102,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     if args.agent == "vpnet" and args.ckpt:  # read once: the policy, and the prompt size and compass it trained with
         from vpnav.train.checkpoint import load_for_inference
 
-        policy, trained = load_for_inference(args.ckpt)
+        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns)
         if trained.setting != "discrete":
             raise VpnavError(f"{args.ckpt} was trained in the continuous setting: evaluate it with --setting ce")
         size, compass, options = trained.model.image_size, trained.compass, {"policy": policy}
@@ -142,7 +147,7 @@ def run_continuous(args: argparse.Namespace) -> int:
 
         if args.ckpt is None:
             raise VpnavError("the vpnet agent needs a checkpoint of `vpnav train --setting ce` (--ckpt RUN/best.pt)")
-        policy, trained = load_for_inference(args.ckpt)
+        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns)
         if trained.setting != "ce":
             raise VpnavError(f"{args.ckpt} was trained in the discrete setting: evaluate it without --setting ce")
         args.waypoints = trained.waypoints if args.waypoints is None else args.waypoints

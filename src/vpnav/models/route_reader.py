@@ -28,6 +28,7 @@ MOVE_ARROW, MOVE_NEXT_FLOOR, MOVE_END = 0, 1, 2  # what move r of the drawn rout
 ROUTE_FREQS = 4  # Fourier frequencies of a patch's offset from the reading point
 GLIMPSE = (-8.0, 0.0, 8.0)  # sample offsets (px, both axes) of the reader's look at the stem's fine map
 DIRECTION_BINS = 8  # the patch head's directions of a move (45 degrees each)
+TURNS = {1: (0,), 2: (0, 2), 4: (0, 1, 2, 3)}  # model.route_turns -> the quarter turns the route is read in
 
 
 @dataclass
@@ -107,6 +108,15 @@ class RouteReader(nn.Module):
                              * cell_size - 0.5, persistent=False)  # (C, 2) cell centres, pixel centres at integers
         offsets = torch.tensor([(dx, dy) for dy in GLIMPSE for dx in GLIMPSE])
         self.register_buffer("glimpse_offsets", offsets, persistent=False)  # (9, 2)
+        turned = [self.cell_of(self.turn_points(self.cell_xy, k)) for k in range(4)]  # the grid turns onto itself
+        self.register_buffer("turned_cells", torch.stack(turned), persistent=False)  # (4, C) cell in turned image
+
+    def turn_points(self, xy: Tensor, quarter_turns: int) -> Tensor:
+        """Pixel positions (..., 2) -> their positions in the image turned counter-clockwise ``quarter_turns``
+        times (torch.rot90 over the image's (height, width) axes moves pixel (x, y) to (y, S - 1 - x))."""
+        for _ in range(quarter_turns % 4):
+            xy = torch.stack([xy[..., 1], self.size - 1 - xy[..., 0]], dim=-1)
+        return xy
 
     def _to_cells(self, per_patch: Tensor) -> Tensor:
         """(..., G^2, U^2) scores per patch and cell within it -> (..., C) in the row-major cell grid."""
@@ -193,14 +203,25 @@ class RouteReader(nn.Module):
         refined = refined.view(B, K, -1)  # (B, K, C + 2)
         return start_logits, refined, self.cell_xy[refined[..., :self.num_cells].argmax(-1)]
 
-    def forward(self, patches: Tensor, fine: Tensor, queries: RouteQueries | None = None) -> RouteReading:
+    def forward(self, patches: Tensor, fine: Tensor, queries: RouteQueries | None = None,
+                turned: Sequence[tuple[int, Tensor, Tensor]] = ()) -> RouteReading:
         """patches (B, K, G^2, H) patch tokens, fine (B, K, H, S/8, S/8) stem maps -> RouteReading; with
-        ``queries`` the steps stand at the given waypoints (teacher forcing), else at the decoded ones."""
+        ``queries`` the steps stand at the given waypoints (teacher forcing), else at the decoded ones. ``turned``
+        holds (k, patches, fine) of the same prompts turned k quarter turns: decoding then stands all of them at
+        the same waypoints and chooses every start and move by their log-softmax scores averaged over the
+        turns (the tokens' pooled features stay those of the prompts as drawn)."""
         B, K = patches.shape[:2]
         R = self.moves
         rows = torch.arange(B, device=patches.device)
         tokens, fine = self._per_image(patches, fine)  # (B*K, G^2, H), (B*K, s, s, H)
         start_logits, refined, starts = self._starts(patches, tokens, fine)  # (B, K, C), ..., (B, K, 2)
+        views = [(k, *self._per_image(p, f)) for k, p, f in turned if queries is None]
+        if views:
+            if refined is not None:
+                raise ValueError("reading turned prompts needs the start head's start (route_refine_start=False)")
+            start_logits = self._mean_scores(start_logits, [self._to_cells(self.start_head(p)) for _, p, _ in turned],
+                                             [k for k, *_ in views])
+            starts = self.cell_xy[start_logits.argmax(-1)]
         steps = self.step_query(torch.arange(R, device=patches.device))  # (R, H)
         patch_logits = None if self.patch_head is None else self.patch_head(patches)  # (B, K, G^2, R + 1 + 8)
         if queries is not None:
@@ -216,6 +237,10 @@ class RouteReader(nn.Module):
         all_logits, all_moves, all_tokens = [], [], []
         for r in range(R):
             logits, pooled = self._step(tokens, fine, rows * K + image, point, steps[r].expand(B, -1))
+            if views:
+                logits = self._mean_scores(logits, [self._step(t, f, rows * K + image, self.turn_points(point, k),
+                                                               steps[r].expand(B, -1))[0] for k, t, f in views],
+                                           [k for k, *_ in views])
             move = self._moves(logits, point, done)
             all_logits.append(logits)
             all_moves.append(move)
@@ -226,6 +251,15 @@ class RouteReader(nn.Module):
             point = torch.where((kind == MOVE_NEXT_FLOOR)[:, None], starts[rows, image], point + move[:, 1:])
         return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
                             torch.stack(all_tokens, 1), refined, patch_logits)
+
+    def _mean_scores(self, own: Tensor, turned: Sequence[Tensor], turns: Sequence[int]) -> Tensor:
+        """The log-softmax scores (..., C + extra) averaged over ``own`` and the ``turned`` readings (their cells
+        those of images turned by ``turns`` quarter turns, brought back to the image as drawn)."""
+        C = self.num_cells
+        scores = [own.log_softmax(-1)]
+        for k, logits in zip(turns, turned, strict=True):
+            scores.append(torch.cat([logits[..., :C][..., self.turned_cells[k]], logits[..., C:]], -1).log_softmax(-1))
+        return torch.stack(scores).mean(0)
 
     def cell_of(self, xy: Tensor) -> Tensor:
         """(...) long cell index of pixel positions (..., 2), clamped to the image."""

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from vpnav.checks import check_field_kinds, first_failure
 from vpnav.errors import VpnavError
-from vpnav.models.route_reader import RouteQueries, RouteReader, RouteReading
+from vpnav.models.route_reader import TURNS, RouteQueries, RouteReader, RouteReading
 from vpnav.models.vit import (
     LN_EPS,
     MLP,
@@ -72,6 +72,8 @@ class VPNetConfig:
     route_tokens: int = 0  # route reader (beyond the paper): moves read from the prompt, end included; 0 = off
     route_cells: int = 4  # route reader: position cells per patch side (16 px patches, 4 -> 4 px cells)
     route_refine_start: bool = False  # route reader: one pointer step from the start head's guess places the start
+    route_turns: int = 1  # route reader, in eval mode: decode the route from the prompt turned by 1, 2 (0 and 180
+    # degrees) or 4 quarter turns, averaging the reader's scores at every step (a reader trained on turned prompts)
     route_patch_head: bool = False  # route reader: a linear head on every patch token names the drawn move
     # crossing it and that move's direction (`vpnav pretrain prompt`: routes readable from the tokens themselves)
     grad_checkpoint: Literal["none", "prompt", "all"] = "none"  # gradient checkpointing: "none", "prompt" (the
@@ -108,6 +110,8 @@ class VPNetConfig:
             (min(self.max_floor_positions, self.max_steps, self.route_cells) >= 1,
              "max_floor_positions, max_steps and route_cells must be at least 1"),
             (self.distance_scale > 0, "distance_scale must be positive"),
+            (self.route_turns in TURNS, f"route_turns must be one of {', '.join(map(str, TURNS))}"),
+            (self.route_turns == 1 or not self.route_refine_start, "route_turns > 1 needs route_refine_start=False"),
         ])
         if self.route_tokens > 0 and self.max_floors is not None:
             raise VpnavError("the route reader (route_tokens > 0) needs max_floors=None (it reads every floor image)")
@@ -119,10 +123,11 @@ class VPNetConfig:
 
 PRESETS: dict[str, VPNetConfig] = {
     # Trains from scratch on a 2-core CPU: 112 px prompts in 7 x 7 patches (50 tokens per floor) behind a
-    # convolutional stem, and the route reader (up to 6 moves and the end, in 4 px cells).
+    # convolutional stem, and the route reader (up to 6 moves and the end, in 4 px cells), which reads every prompt in
+    # its four quarter turns at inference.
     "small": VPNetConfig(hidden=128, n_heads=4, dropout=0.1, image_size=112, patch_size=16, prompt_layers=3,
                          pano_layers=1, graph_layers=2, local_layers=1, view_feature_dim=256, prompt_stem="conv",
-                         route_tokens=7),
+                         route_tokens=7, route_turns=4),
     # The paper: ViT-B/16 at 224 px, layers 12 / 2 / 4 / 4, hidden 768, DUET's 768-D ViT view features. The
     # ViT's activations are recomputed in the backward pass: 0.35 GiB less at batch 10 on a CPU (5.17 against
     # 5.52 GiB), the time within run-to-run noise (docs/benchmarks.md).
@@ -350,7 +355,7 @@ class VPNet(nn.Module):
         B, K, T, H = tokens.shape
         route = taught = None
         if self.route_reader is not None:
-            route = self.route_reader(tokens[:, :, 1:], fine)
+            route = self.route_reader(tokens[:, :, 1:], fine, turned=self._turned_floors(images, floor_mask))
             if route_queries is not None:
                 taught = self.route_reader(tokens[:, :, 1:], fine, route_queries)
         tokens = tokens.reshape(B, K * T, H)  # Eq. 2
@@ -360,6 +365,20 @@ class VPNet(nn.Module):
             mask = F.pad(mask, (0, self.cfg.route_tokens), value=True)
         local_kv = () if self.local_encoder is None else self.local_encoder.project_prompt(tokens)
         return PromptMemory(tokens, mask, self.graph_encoder.project_prompt(tokens), local_kv, route, taught)
+
+    def _turned_floors(self, images: Tensor, floor_mask: Tensor) -> list[tuple[int, Tensor, Tensor]]:
+        """(k, patch tokens, fine maps) of the prompts turned by each of ``route_turns``' quarter turns but the
+        first, for the reader's decoding (no gradients: they only choose the moves); one ViT pass for all. Only in
+        eval mode: training rollouts decode the prompt as drawn (test-time augmentation, no training cost)."""
+        turns = TURNS[self.cfg.route_turns][1:]
+        if not turns or self.training:
+            return []
+        with torch.no_grad():
+            turned = torch.cat([torch.rot90(images, k, dims=(-2, -1)) for k in turns])  # (n*B, K, 3, S, S)
+            tokens, fine, _ = self._floor_tokens(turned, floor_mask.repeat(len(turns), 1))
+        assert fine is not None, "a VPNet with a route reader has its fine maps"
+        return [(k, t[:, :, 1:], f) for k, t, f in zip(turns, tokens.chunk(len(turns)), fine.chunk(len(turns)),
+                                                          strict=True)]
 
     def read_route(self, images: Tensor, floor_mask: Tensor, route_queries: RouteQueries) -> RouteReading:
         """Only the route reader, teacher-forced at ``route_queries`` (route pretraining): no decoding, no

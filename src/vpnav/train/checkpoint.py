@@ -7,7 +7,7 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 5 adds ``model.route_patch_head``. 4 adds the prompt-noise augmentation
+Format versions: 6 adds ``model.route_turns``. 5 adds ``model.route_patch_head``. 4 adds the prompt-noise augmentation
 (``noise_ratio``, ``train_noises``) and ``prompt_lr_scale``. 3 adds the
 continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
 ``model.local_branch``). 2 stores
@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import EVAL_NOISES, TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 5
+VERSION = 6
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -93,10 +93,19 @@ def _config_from_version_4(config: dict[str, Any]) -> dict[str, Any]:
     return {**config, "model": {"route_patch_head": False, **config["model"]}}
 
 
+def _config_from_version_5(config: dict[str, Any]) -> dict[str, Any]:
+    """A version-5 config as version 6: reading the route from turned prompts (model.route_turns) came in version
+    6; older readers read the prompt as drawn."""
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+        return config
+    return {**config, "model": {"route_turns": 1, **config["model"]}}
+
+
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
                                                                            2: _config_from_version_2,
                                                                            3: _config_from_version_3,
-                                                                           4: _config_from_version_4}
+                                                                           4: _config_from_version_4,
+                                                                           5: _config_from_version_5}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 
@@ -187,21 +196,27 @@ def load_weights(model: NavigationPolicy, state: dict[str, Any], path: str | os.
         raise VpnavError(f"checkpoint {path}: the weights do not fit the model ({first_line})") from None
 
 
-def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[NavigationPolicy,
-                                                                                      TrainConfig]:
-    """The policy of a checkpoint, in eval mode on ``device``, and the training config it was trained with."""
+def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None
+                 ) -> tuple[NavigationPolicy, TrainConfig]:
+    """The policy of a checkpoint, in eval mode on ``device``, and the training config it was trained with;
+    ``route_turns`` overrides how many turns of the prompt its route reader decodes from (no weights change)."""
     state = load_checkpoint(path, device="cpu")
+    if route_turns is not None:
+        if state["config"].model.route_tokens == 0:
+            raise VpnavError(f"checkpoint {path} has no route reader to read turned prompts (route_turns)")
+        trained = state["config"]
+        state["config"] = replace(trained, model=replace(trained.model, route_turns=route_turns))
     cfg: VPNetConfig = state["config"].model
     model = build_policy(cfg)
     load_weights(model, state, path)
     return model.to(device).eval(), state["config"]
 
 
-def load_for_inference(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[NavigationPolicy,
-                                                                                            TrainConfig]:
+def load_for_inference(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None
+                       ) -> tuple[NavigationPolicy, TrainConfig]:
     """The policy of a checkpoint ready to act (eval mode, bf16 weights where its config trained with amp and
-    bf16 is fast on ``device``) and its training config."""
-    policy, cfg = load_trained(path, device)
+    bf16 is fast on ``device``) and its training config (``route_turns`` as in ``load_trained``)."""
+    policy, cfg = load_trained(path, device, route_turns)
     return inference_precision(policy, cfg.amp, device), cfg
 
 
