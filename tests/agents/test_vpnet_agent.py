@@ -4,7 +4,7 @@ and its model inputs: tests/models/test_vpnet_policy.py); it and the follower ac
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -95,6 +95,28 @@ def test_eval_defaults_to_the_compass_setting_the_checkpoint_trained_with(world,
                      "--out", str(out), "--batch", "4", "--pictures", "0", *flags]) == 0
         assert f"compass {expected}" in (out / "metrics.md").read_text()
     capsys.readouterr()
+
+
+def test_eval_reads_the_route_in_the_turns_asked_for(world, tmp_path, capsys):
+    ckpt = save_checkpoint(tmp_path / "best.pt", {"config": TrainConfig(model=TINY, compass=False).to_dict(),
+                                                  "model": VPNet(TINY).state_dict(), "iteration": 0})
+    base = ["eval", "--data", str(world), "--split", "val_unseen", "--batch", "4", "--pictures", "0"]
+    reads = {}
+    for turns in ("1", "4"):
+        out = tmp_path / f"turns_{turns}"
+        assert main([*base, "--agent", "vpnet", "--ckpt", str(ckpt), "--route-turns", turns, "--out", str(out)]) == 0
+        assert f"--route-turns {turns}" in (out / "metrics.md").read_text()
+        reads[turns] = [r["route_moves_right"] for r in json.loads((out / "metrics_per_episode.json").read_text())]
+    assert len(reads["1"]) == len(reads["4"]) == 6
+    plain = replace(TINY, route_tokens=0)
+    no_reader = save_checkpoint(tmp_path / "plain.pt", {"config": TrainConfig(model=plain).to_dict(),
+                                                        "model": VPNet(plain).state_dict(), "iteration": 0})
+    capsys.readouterr()
+    assert main([*base, "--agent", "vpnet", "--ckpt", str(no_reader), "--route-turns", "4",
+                 "--out", str(tmp_path / "e1")]) == 2
+    assert "has no route reader" in capsys.readouterr().err
+    assert main([*base, "--agent", "follower", "--route-turns", "4", "--out", str(tmp_path / "e2")]) == 2
+    assert "--route-turns is an option of the vpnet agent" in capsys.readouterr().err
 
 
 def test_an_agent_with_bf16_weights_runs_under_autocast_and_agrees_with_fp32(world):
