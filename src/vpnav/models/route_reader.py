@@ -79,6 +79,7 @@ class RouteReader(nn.Module):
     patch_xy: Tensor  # (G^2, 2) buffers: patch centres, cell centres and the glimpse's pixel offsets
     cell_xy: Tensor  # (C, 2)
     glimpse_offsets: Tensor  # (9, 2)
+    turned_cells: Tensor  # (4, C) each cell's index in the image turned 0 to 3 quarter turns
 
     def __init__(self, cfg: VPNetConfig):
         super().__init__()
