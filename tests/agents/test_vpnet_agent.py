@@ -52,7 +52,9 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys, success_rate
     predictions = json.loads((out / "preds.json").read_text())
     episodes = load_episodes(world / "R2R_val_unseen.json")
     assert averages["episodes"] == 6
-    assert averages["SR"] == pytest.approx(success_rate(GraphStore(world / "connectivity"), episodes, predictions))
+    printed = 1e-4  # the command prints its averages rounded to 4 decimals
+    assert averages["SR"] == pytest.approx(success_rate(GraphStore(world / "connectivity"), episodes, predictions),
+                                           abs=printed)
     assert len(predictions) == 6 and all(len(p["trajectory"]) <= 1 + 15 * 30 for p in predictions)
     assert (out / "metrics.md").is_file()
     # TINY reads routes: the evaluator scores each episode's reading, and splits SR by it.
@@ -60,11 +62,11 @@ def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys, success_rate
     assert all(0 <= r["route_moves_right"] <= r["route_moves"] and r["route_moves"] > 0 for r in rows)
     read = [r for r in rows if r["route_moves_right"] == r["route_moves"]]
     assert [r["route_read"] for r in rows] == [100.0 if r in read else 0.0 for r in rows]
-    assert averages["route_read"] == pytest.approx(100.0 * len(read) / 6)
+    assert averages["route_read"] == pytest.approx(100.0 * len(read) / 6, abs=printed)
     assert averages["route_moves_read"] == pytest.approx(
-        100.0 * sum(r["route_moves_right"] for r in rows) / sum(r["route_moves"] for r in rows))
+        100.0 * sum(r["route_moves_right"] for r in rows) / sum(r["route_moves"] for r in rows), abs=printed)
     split = len(read) * np.nan_to_num(averages["SR_read"]) + (6 - len(read)) * np.nan_to_num(averages["SR_misread"])
-    assert split == pytest.approx(6 * averages["SR"])
+    assert split == pytest.approx(6 * averages["SR"], abs=12 * printed)
     assert "Route reading:" in (out / "metrics.md").read_text()
     # The same agent twice gives the same trajectories (greedy decoding), with prompts drawn at the size the
     # checkpoint was trained at (eval's default for vpnet).
