@@ -103,13 +103,12 @@ def test_eval_reads_the_route_in_the_turns_asked_for(world, tmp_path, capsys):
     ckpt = save_checkpoint(tmp_path / "best.pt", {"config": TrainConfig(model=TINY, compass=False).to_dict(),
                                                   "model": VPNet(TINY).state_dict(), "iteration": 0})
     base = ["eval", "--data", str(world), "--split", "val_unseen", "--batch", "4", "--pictures", "0"]
-    reads = {}
     for turns in ("1", "4"):
         out = tmp_path / f"turns_{turns}"
         assert main([*base, "--agent", "vpnet", "--ckpt", str(ckpt), "--route-turns", turns, "--out", str(out)]) == 0
         assert f"--route-turns {turns}" in (out / "metrics.md").read_text()
-        reads[turns] = [r["route_moves_right"] for r in json.loads((out / "metrics_per_episode.json").read_text())]
-    assert len(reads["1"]) == len(reads["4"]) == 6
+        rows = json.loads((out / "metrics_per_episode.json").read_text())
+        assert len(rows) == 6 and all(0 <= r["route_moves_right"] <= r["route_moves"] for r in rows)
     plain = replace(TINY, route_tokens=0)
     no_reader = save_checkpoint(tmp_path / "plain.pt", {"config": TrainConfig(model=plain).to_dict(),
                                                         "model": VPNet(plain).state_dict(), "iteration": 0})

@@ -216,12 +216,12 @@ class RouteReader(nn.Module):
         rows = torch.arange(B, device=patches.device)
         tokens, fine = self._per_image(patches, fine)  # (B*K, G^2, H), (B*K, s, s, H)
         start_logits, refined, starts = self._starts(patches, tokens, fine)  # (B, K, C), ..., (B, K, 2)
-        views = [(k, *self._per_image(p, f)) for k, p, f in turned if queries is None]
+        views = [] if queries is not None else [(k, *self._per_image(p, f)) for k, p, f in turned]
         if views:
             if refined is not None:
                 raise ValueError("reading turned prompts needs the start head's start (route_refine_start=False)")
-            start_logits = self._mean_scores(start_logits, [self._to_cells(self.start_head(p)) for _, p, _ in turned],
-                                             [k for k, *_ in views])
+            turned_starts = [(k, self._to_cells(self.start_head(p))) for k, p, _ in turned]  # (B, K, C) each
+            start_logits = self._mean_scores(start_logits, turned_starts)
             starts = self.cell_xy[start_logits.argmax(-1)]
         steps = self.step_query(torch.arange(R, device=patches.device))  # (R, H)
         patch_logits = None if self.patch_head is None else self.patch_head(patches)  # (B, K, G^2, R + 1 + 8)
@@ -239,9 +239,8 @@ class RouteReader(nn.Module):
         for r in range(R):
             logits, pooled = self._step(tokens, fine, rows * K + image, point, steps[r].expand(B, -1))
             if views:
-                logits = self._mean_scores(logits, [self._step(t, f, rows * K + image, self.turn_points(point, k),
-                                                               steps[r].expand(B, -1))[0] for k, t, f in views],
-                                           [k for k, *_ in views])
+                logits = self._mean_scores(logits, [(k, self._step(t, f, rows * K + image, self.turn_points(point, k),
+                                                                   steps[r].expand(B, -1))[0]) for k, t, f in views])
             move = self._moves(logits, point, done)
             all_logits.append(logits)
             all_moves.append(move)
@@ -253,12 +252,12 @@ class RouteReader(nn.Module):
         return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
                             torch.stack(all_tokens, 1), refined, patch_logits)
 
-    def _mean_scores(self, own: Tensor, turned: Sequence[Tensor], turns: Sequence[int]) -> Tensor:
-        """The log-softmax scores (..., C + extra) averaged over ``own`` and the ``turned`` readings (their cells
-        those of images turned by ``turns`` quarter turns, brought back to the image as drawn)."""
+    def _mean_scores(self, own: Tensor, turned: Sequence[tuple[int, Tensor]]) -> Tensor:
+        """The log-softmax scores (..., C + extra) averaged over ``own`` and the ``turned`` readings, (k, logits)
+        of the image turned k quarter turns, their cells brought back to the image as drawn."""
         C = self.num_cells
         scores = [own.log_softmax(-1)]
-        for k, logits in zip(turns, turned, strict=True):
+        for k, logits in turned:
             scores.append(torch.cat([logits[..., :C][..., self.turned_cells[k]], logits[..., C:]], -1).log_softmax(-1))
         return torch.stack(scores).mean(0)
 
