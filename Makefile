@@ -2,6 +2,8 @@
 PYTHON ?= python3.11
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
+# pytest-xdist workers (auto: one per core); a test file stays on one worker, so its module fixtures build once.
+TEST_WORKERS ?= auto
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
@@ -21,7 +23,7 @@ demo: $(STAMP)
 	$(BIN)/vpnav demo --out runs/demo
 
 test: lint browser
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 # The page's browser test drives Debian's Chromium: install it where it is missing and apt-get can (as root).
 browser:
