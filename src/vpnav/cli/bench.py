@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+from typing import Any
 
 BENCHMARKS = {
     "render": "panoramas and rays per second against the raw Embree ray rate",
@@ -16,14 +17,30 @@ BENCHMARKS = {
 }
 
 
+class _BenchParser(argparse.ArgumentParser):
+    """A benchmark's parser: imports vpnav.bench.NAME (torch and the rest) and adds its options only when that
+    benchmark is the one asked for, so `vpnav --help` and the other commands do not pay for every benchmark's
+    imports."""
+
+    def __init__(self, *args: Any, module: str, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.module = module
+        self.loaded = False
+
+    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+        if not self.loaded:
+            self.loaded = True
+            try:
+                module = importlib.import_module(self.module)
+            except ModuleNotFoundError as e:
+                self.error(f"this benchmark needs the package {e.name!r}, which is not installed")
+            module.add_arguments(self)
+            self.set_defaults(func=module.run)
+        return super().parse_known_args(args, namespace)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("bench", help="measure performance (results go to docs/benchmarks.md)")
-    benches = parser.add_subparsers(dest="bench", metavar="NAME")
+    benches = parser.add_subparsers(dest="bench", metavar="NAME", parser_class=_BenchParser)
     for name, help_text in BENCHMARKS.items():
-        try:
-            module = importlib.import_module(f"vpnav.bench.{name}")
-        except ModuleNotFoundError:
-            continue
-        p = benches.add_parser(name, help=help_text)
-        module.add_arguments(p)
-        p.set_defaults(func=module.run)
+        benches.add_parser(name, help=help_text, module=f"vpnav.bench.{name}")
