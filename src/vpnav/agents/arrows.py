@@ -228,9 +228,13 @@ def _split_lines(pts: np.ndarray, w: np.ndarray) -> list[tuple[np.ndarray, np.nd
         rho = pts[idx] @ normals.T  # (k, A)
         offset = rho.min()
         bins = np.floor((rho - offset) / bin_px).astype(np.int64)
-        votes = np.zeros((len(angles), int(bins.max()) + 4))
-        np.add.at(votes, (np.broadcast_to(np.arange(len(angles)), bins.shape), bins), w[idx, None] ** 2)
-        votes = votes + np.roll(votes, 1, axis=1) + np.roll(votes, 2, axis=1)  # a band 3 bins (1.5 half-widths) wide
+        # Votes per (angle, bin) cell, behind two empty bins: each pixel's weight added in turn, as np.add.at
+        # would, then a band 3 bins (1.5 half-widths) wide summed as v[j] + v[j - 1] + v[j - 2].
+        columns = int(bins.max()) + 6
+        cells = (bins + 2 + np.arange(len(angles)) * columns).ravel()
+        weights = np.broadcast_to(w[idx, None] ** 2, bins.shape).ravel()
+        padded = np.bincount(cells, weights, minlength=len(angles) * columns).reshape(len(angles), columns)
+        votes = padded[:, 2:] + padded[:, 1:-1] + padded[:, :-2]
         a, b = np.unravel_index(np.argmax(votes), votes.shape)
         centre = offset + (b - 0.5) * bin_px
         band = np.abs(rho[:, a] - centre) <= LINE_BAND * half
