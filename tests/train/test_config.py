@@ -75,7 +75,8 @@ def small_reading_as_drawn() -> TrainConfig:
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
     small = with_kind(SMALL_ON_MAIN)
-    assert preset("small").to_dict() == {**small, "model": {**small["model"], "route_turns": 4}}  # since version 6
+    since = {"iters": 1450, "route_pretrain_iters": 750, "bc_only_iters": 1350}  # the navigation phase doubled
+    assert preset("small").to_dict() == {**small, **since, "model": {**small["model"], "route_turns": 4}}  # version 6
     assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)
     assert TrainConfig() == PRESETS["small"] == preset("small")
     assert preset("small") is not PRESETS["small"] and preset("small").model is not PRESETS["small"].model

@@ -31,7 +31,7 @@ class ContinuousDemoConfig:
     train_scenes: int = 60
     val_unseen_scenes: int = 10
     waypoint_iters: int = 300
-    iters: int = 1300  # the `small` preset's recipe, as the discrete demo's
+    iters: int = 1300  # the recipe of the CE rows in docs/results.md (the discrete `small` preset's until 2026-12-22)
     route_pretrain_iters: int = 900
     bc_only_iters: int = 1200
     seed: int = 0

@@ -32,9 +32,10 @@ C = TypeVar("C")  # a training config: a dataclass whose field ``model`` is its 
 class TrainConfig:
     """One training run of VPNet (BC + DAgger, paper Eq. 9-10). The defaults are the ``small`` preset.
 
-    ``small`` fits a 2-core CPU within the demo budget (docs/results.md): 900 route-pretraining iterations of 64
-    prompts (about 0.45 s each), then 300 of behaviour cloning and 100 of BC + DAgger (batch 16), two threads;
-    the navigation layers get their own warm-up and cosine from iteration 900 (schedule "phases"). With the
+    ``small`` fits a 2-core CPU within the demo budget (docs/results.md): 750 route-pretraining iterations of 64
+    prompts (about 0.5 s each), then 600 of behaviour cloning (about 0.55 s) and 100 of BC + DAgger (batch 16),
+    two threads; the navigation layers get their own warm-up and cosine from iteration 750 (schedule "phases").
+    SR grows with the navigation iterations more than with the reader's last ones (docs/results.md). With the
     compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
     augmentation (aug_in) adds prompts the route reader has not seen. No dropout: a few hundred updates
     underfit. Its matrices are too small to gain from bf16 on a CPU.
@@ -42,7 +43,7 @@ class TrainConfig:
 
     preset: str = "small"  # the preset this config started from (informative)
     model: VPNetConfig = field(default_factory=lambda: VPNetConfig.preset("small", dropout=0.0))
-    iters: int = 1300  # optimiser updates
+    iters: int = 1450  # optimiser updates
     batch_size: int = 16  # episodes per update (split across DDP ranks)
     lr: float = 3e-3
     weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, embeddings of size 1)
@@ -54,10 +55,10 @@ class TrainConfig:
     warmup_iters: int = 50  # linear learning-rate warm-up
     grad_clip: float = 5.0  # max gradient norm, 0 = off
     bc_weight: float = 0.5  # lambda of L = lambda L_BC + (1 - lambda) L_DAG
-    bc_only_iters: int = 1200  # behaviour-cloning warm-up: lambda = 1 for the first iterations
+    bc_only_iters: int = 1350  # behaviour-cloning warm-up: lambda = 1 for the first iterations
     branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
     route_loss_weight: float = 1.0  # auxiliary loss of the route reader (needs model.route_tokens > 0)
-    route_pretrain_iters: int = 900  # first iterations: prompts only, the route reader's loss (part of iters)
+    route_pretrain_iters: int = 750  # first iterations: prompts only, the route reader's loss (part of iters)
     route_pretrain_batch: int = 64  # episodes' prompts per route-pretraining iteration
     route_jitter: float = 3.0  # px (at the model's image size) the route reader's teacher-forced points move
     route_pretrain_rotation: bool = True  # rotate route-pretraining prompts by 0/90/180/270 (even without
