@@ -16,7 +16,7 @@ from vpnav.train.loop import TrainResult, train
 
 VIT_FOLDER = "vit"  # RUN/vit: the pretrained ViT, for --set prompt_weights=RUN/vit
 READER_MOVES = 7  # the route reader's moves when the preset has none (as `small`: six moves and the end)
-PRETRAIN_ITERS = 900  # route pretraining as long as the `small` preset had it until 2026-12-22 (the rows of docs/results.md)
+PRETRAIN_ITERS = 900  # as long as the `small` preset's route pretraining until 2026-12-22 (docs/results.md)
 
 
 def pretrain_config(name: str = "small", iters: int = PRETRAIN_ITERS) -> TrainConfig:
