@@ -75,7 +75,7 @@ def small_reading_as_drawn() -> TrainConfig:
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
     small = with_kind(SMALL_ON_MAIN)
-    since = {"iters": 1450, "route_pretrain_iters": 750, "bc_only_iters": 1350}  # the navigation phase doubled
+    since = {"iters": 1450, "route_pretrain_iters": 750, "bc_only_iters": 1350}  # 700 navigation iterations (were 400)
     assert preset("small").to_dict() == {**small, **since, "model": {**small["model"], "route_turns": 4}}  # version 6
     assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)
     assert TrainConfig() == PRESETS["small"] == preset("small")

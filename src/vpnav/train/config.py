@@ -33,7 +33,7 @@ class TrainConfig:
     """One training run of VPNet (BC + DAgger, paper Eq. 9-10). The defaults are the ``small`` preset.
 
     ``small`` fits a 2-core CPU within the demo budget (docs/results.md): 750 route-pretraining iterations of 64
-    prompts (about 0.5 s each), then 600 of behaviour cloning (about 0.55 s) and 100 of BC + DAgger (batch 16),
+    prompts (about 0.5 s each), then 600 of behaviour cloning (about 0.6 s) and 100 of BC + DAgger (0.9 s; batch 16),
     two threads; the navigation layers get their own warm-up and cosine from iteration 750 (schedule "phases").
     SR grows with the navigation iterations more than with the reader's last ones (docs/results.md). With the
     compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
