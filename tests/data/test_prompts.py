@@ -21,11 +21,13 @@ from vpnav.data.prompts import (
     continuous_waypoints,
     crop_box,
     draw_prompt,
+    fill_holes,
     floor_runs,
     parse_noise,
     prompt_dir,
     prompt_from_taps,
     render_floor,
+    repair_salt_and_pepper,
     route_prompt_from_taps,
     salt_and_pepper,
 )
@@ -229,6 +231,30 @@ def test_salt_and_pepper_ratio_and_halves():
     prompt = draw_prompt({0: grey_map()}, [(0, tuple(p)) for p in POINTS], form="b",
                          noise=parse_noise("salt-pepper:0.2"), rng=np.random.default_rng(1))[0].image
     assert abs(((prompt == 0).all(2) | (prompt == 255).all(2)).mean() - 0.2) < 0.005
+
+
+def test_repair_mends_salt_and_pepper_and_leaves_clean_prompts_alone():
+    clean = draw_prompt({0: grey_map()}, [(0, tuple(p)) for p in POINTS], form="e", size=112)[0].image
+    assert repair_salt_and_pepper(clean) is clean  # its few white pixels (the dots' digits) are no noise
+    noisy = salt_and_pepper(clean, 0.2, np.random.default_rng(0))
+    mended = repair_salt_and_pepper(noisy)
+    error = np.abs(mended.astype(int) - clean).mean(), np.abs(noisy.astype(int) - clean).mean()
+    assert error[0] < 0.25 * error[1]
+    arrows = green_mask(clean)
+    assert (green_mask(mended) == arrows).mean() > 0.98 and green_mask(mended)[arrows].mean() > 0.9
+
+
+def test_fill_holes_takes_the_mean_of_the_other_neighbours():
+    values = np.arange(25, dtype=np.float32).reshape(5, 5)
+    holes = np.zeros((5, 5), bool)
+    holes[2, 2] = holes[0, 0] = True
+    filled = fill_holes(values, holes)
+    assert filled[2, 2] == pytest.approx((values[1:4, 1:4].sum() - 12) / 8)
+    assert filled[0, 0] == pytest.approx((1 + 5 + 6) / 3)  # the border counts no pixels outside the image
+    assert (filled[~holes] == values[~holes]).all()
+    rgb = np.stack([values, 2 * values, values + 1], -1)
+    np.testing.assert_allclose(fill_holes(rgb, holes), np.stack([filled, 2 * filled, filled + 1], -1), rtol=1e-6)
+    assert fill_holes(values, np.ones((5, 5), bool)).max() == 0  # no pixel to take from: 0
 
 
 def test_drop_first_removes_exactly_the_first_arrow():

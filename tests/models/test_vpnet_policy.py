@@ -10,7 +10,7 @@ from scipy.sparse.csgraph import shortest_path
 from tiny_vpnet import TINY, build_world, make_env
 
 from vpnav.agents.baselines import RandomAgent
-from vpnav.data.prompts import PromptImage
+from vpnav.data.prompts import PromptImage, salt_and_pepper
 from vpnav.env.discrete import Action
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
@@ -117,6 +117,15 @@ def test_prompt_tensors_pad_floors_and_resize():
     assert int(images[0, 0].min()) == 200 and int(images[1, 1].max()) == 9
     with pytest.raises(VpnavError, match="no prompt images"):
         prompt_tensors([[]], 32)
+
+
+def test_prompt_tensors_mend_salt_and_pepper_before_resizing_when_asked():
+    image = np.full((64, 64, 3), 120, np.uint8)
+    noisy = salt_and_pepper(image, 0.2, np.random.default_rng(0))
+    assert int(prompt_tensors([[noisy]], 32)[0].max()) > 120  # the noise survives the area filter ...
+    mended = prompt_tensors([[noisy]], 32, repair=True)[0]
+    assert int(mended.min()) == int(mended.max()) == 120  # ... unless mended first
+    assert VPNetConfig.preset("small").prompt_repair and not VPNetConfig.preset("paper").prompt_repair
 
 
 def test_navigator_scores_only_what_the_agent_may_choose(world):

@@ -59,24 +59,26 @@ def with_kind(config: dict) -> dict:
     """A config of main as this version writes it: the policy registry added model.kind (VPNet's), format
     version 3 the continuous setting's fields (a run of main is a discrete one), version 4 the prompt-noise
     augmentation (off) and prompt_lr_scale, version 5 the route reader's patch head (off), version 6 its reading of
-    turned prompts (one turn: as drawn)."""
+    turned prompts (one turn: as drawn), version 7 the mending of salt-and-pepper pixels (off)."""
     return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True, "noise_ratio": 0.0,
             "prompt_lr_scale": 1.0,
             "train_noises": "salt-pepper:0.2;drop-first;jitter:2",
             "model": {**config["model"], "kind": "vpnet", "local_branch": True, "route_patch_head": False,
-                      "route_turns": 1}}
+                      "route_turns": 1, "prompt_repair": False}}
 
 
 def small_reading_as_drawn() -> TrainConfig:
-    """The small preset as a checkpoint of format version 5 or older loads: its reader reads the prompt as drawn."""
+    """The small preset as a checkpoint of format version 5 or older loads: its reader reads the prompt as drawn,
+    and its pixels as they come."""
     small = preset("small")
-    return replace(small, model=replace(small.model, route_turns=1))
+    return replace(small, model=replace(small.model, route_turns=1, prompt_repair=False))
 
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
     small = with_kind(SMALL_ON_MAIN)
     since = {"iters": 1450, "route_pretrain_iters": 750, "bc_only_iters": 1350}  # 700 navigation iterations (were 400)
-    assert preset("small").to_dict() == {**small, **since, "model": {**small["model"], "route_turns": 4}}  # version 6
+    assert preset("small").to_dict() == {**small, **since, "model": {**small["model"], "route_turns": 4,
+                                                                              "prompt_repair": True}}  # versions 6, 7
     assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)
     assert TrainConfig() == PRESETS["small"] == preset("small")
     assert preset("small") is not PRESETS["small"] and preset("small").model is not PRESETS["small"].model
@@ -168,7 +170,7 @@ def _version_1_checkpoint(path, config: dict, model: VPNet | None = None) -> Non
 
 
 def test_checkpoints_of_format_version_1_load(tmp_path):
-    assert VERSION == 6
+    assert VERSION == 7
     written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
     model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
     _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
@@ -181,9 +183,9 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == with_kind(BARE_ON_MAIN)
     assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**with_kind(PAPER_ON_MAIN)["model"],
                                                                    "grad_checkpoint": "none"}
-    # This version writes version 5, whose configs are complete.
+    # This version writes version 7, whose configs are complete.
     save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
-    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 6
+    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 7
     incomplete = {k: v for k, v in TrainConfig().to_dict().items() if k != "lr"}
     save_checkpoint(tmp_path / "incomplete.pt", {"config": incomplete, "model": {}, "iteration": 0})
     with pytest.raises(VpnavError, match=r"incomplete.pt: not a vpnav training config \(missing lr\)"):
@@ -200,22 +202,31 @@ def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
     for name in ("setting", "waypoints", "teleport", "noise_ratio", "train_noises", "prompt_lr_scale"):
         del saved[name]
     del saved["model"]["local_branch"], saved["model"]["route_patch_head"], saved["model"]["route_turns"]
+    del saved["model"]["prompt_repair"]
     torch.save({"format": FORMAT, "version": 2, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v2.pt")
     cfg = load_checkpoint(tmp_path / "v2.pt")["config"]
     assert (cfg.setting, cfg.waypoints, cfg.teleport) == ("discrete", "geometric", True)
     assert cfg.to_dict() == small_reading_as_drawn().to_dict()
 
 
+def test_checkpoints_of_format_version_6_read_the_pixels_as_they_come(tmp_path):
+    saved = preset("small").to_dict()
+    del saved["model"]["prompt_repair"]
+    torch.save({"format": FORMAT, "version": 6, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v6.pt")
+    cfg = load_checkpoint(tmp_path / "v6.pt")["config"]
+    assert (cfg.model.prompt_repair, cfg.model.route_turns) == (False, 4)
+
+
 def test_checkpoints_of_format_version_5_read_the_prompt_as_drawn(tmp_path):
     saved = preset("small").to_dict()
-    del saved["model"]["route_turns"]
+    del saved["model"]["route_turns"], saved["model"]["prompt_repair"]
     torch.save({"format": FORMAT, "version": 5, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v5.pt")
-    assert load_checkpoint(tmp_path / "v5.pt")["config"].model.route_turns == 1
+    assert load_checkpoint(tmp_path / "v5.pt")["config"] == small_reading_as_drawn()
 
 
 def test_checkpoints_of_format_version_4_have_no_patch_head(tmp_path):
     saved = preset("small").to_dict()
-    del saved["model"]["route_patch_head"], saved["model"]["route_turns"]
+    del saved["model"]["route_patch_head"], saved["model"]["route_turns"], saved["model"]["prompt_repair"]
     torch.save({"format": FORMAT, "version": 4, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v4.pt")
     assert load_checkpoint(tmp_path / "v4.pt")["config"] == small_reading_as_drawn()
 
@@ -223,7 +234,7 @@ def test_checkpoints_of_format_version_4_have_no_patch_head(tmp_path):
 def test_checkpoints_of_format_version_3_trained_on_clean_prompts(tmp_path):
     saved = preset("small").to_dict()
     del saved["noise_ratio"], saved["train_noises"], saved["prompt_lr_scale"], saved["model"]["route_patch_head"]
-    del saved["model"]["route_turns"]
+    del saved["model"]["route_turns"], saved["model"]["prompt_repair"]
     torch.save({"format": FORMAT, "version": 3, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v3.pt")
     assert load_checkpoint(tmp_path / "v3.pt")["config"] == small_reading_as_drawn()
 

@@ -15,7 +15,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vpnav.data.prompts import ARROW_COLOR, ARROW_SHORT_SHARE, ARROW_SHORTEN, ARROW_TIP, CROP_MARGIN
+from vpnav.data.prompts import (
+    ARROW_COLOR,
+    ARROW_SHORT_SHARE,
+    ARROW_SHORTEN,
+    ARROW_TIP,
+    CROP_MARGIN,
+    fill_holes,
+    impulse_pixels,
+)
 
 # What the drawing fixes (vpnav.data.prompts), as the parser uses it
 STROKE_CHANNEL = int(np.argmax(ARROW_COLOR))  # the arrows are drawn in this pure channel (green) ...
@@ -25,7 +33,6 @@ SHORT_CUT = ARROW_SHORT_SHARE / (1 - 2 * ARROW_SHORT_SHARE)  # a short step's cu
 CORE_EXCESS = 150  # G - max(R, B) of a stroke's core pixels (furniture plants reach about 130)
 EDGE_EXCESS = 30  # ... of the faintest rim pixels kept
 MIN_MASS = 2.5  # components lighter than this (summed weight) are noise
-NOISE_FRACTION = 0.01  # more pure-white pixels than this: the image carries salt-and-pepper noise
 TAIL_BIAS = 1.25  # the half-mass crossing lies this many map px beyond the true tail (round caps) ...
 HEAD_BIAS = 1.7  # ... and beyond the true tip (the wings' caps); measured on clean prompts
 JOINT_PULL = 0.05  # weight of the a = b pull on the joints
@@ -127,14 +134,8 @@ def green_weight(image: np.ndarray) -> np.ndarray:
     rgb16 = rgb.astype(np.int16)
     excess = rgb16[..., STROKE_CHANNEL] - np.maximum(rgb16[..., RIVAL_CHANNELS[0]], rgb16[..., RIVAL_CHANNELS[1]])
     weight = np.clip(excess, 0, 255).astype(np.float32) / 255.0
-    white = (rgb == 255).all(-1)
-    if white.mean() > NOISE_FRACTION:
-        extreme = white | (rgb == 0).all(-1)
-        valid = (~extreme).astype(np.float32)
-        total = cv2.boxFilter(weight * valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        count = cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        weight = np.where(extreme, total / np.maximum(count, 1.0), weight).astype(np.float32)
-    return weight
+    holes = impulse_pixels(rgb)
+    return weight if holes is None else fill_holes(weight, holes)
 
 
 def stroke_components(weight: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -48,6 +48,7 @@ DOT_COLOR = (255, 0, 0)
 DOT_TEXT_COLOR = (255, 255, 255)
 DOT_RADIUS = 7
 GREY_THRESHOLD = 1
+IMPULSE_FRACTION = 0.01  # more pure-white pixels than this: an image carries salt-and-pepper noise
 SHIFT = 4  # cv2 drawing works in fixed point with 4 fractional bits (1/16 px)
 _ONE = 1 << SHIFT
 
@@ -210,6 +211,35 @@ def salt_and_pepper(image: np.ndarray, ratio: float, rng: np.random.Generator) -
     flat[chosen[: count // 2]] = 0
     flat[chosen[count // 2:]] = 255
     return flat.reshape(image.shape)
+
+
+def impulse_pixels(image: np.ndarray) -> np.ndarray | None:
+    """(H, W) bool: the pure white and pure black pixels of an RGB image (H, W, 3) that carries salt-and-pepper
+    noise, which is when more than IMPULSE_FRACTION of its pixels are pure white; None for an image without it."""
+    white = (image == 255).all(-1)
+    if white.mean() <= IMPULSE_FRACTION:
+        return None
+    return white | (image == 0).all(-1)
+
+
+def fill_holes(values: np.ndarray, holes: np.ndarray) -> np.ndarray:
+    """float32 ``values`` (H, W) or (H, W, C) with every hole (``holes``, (H, W) bool) set to the mean of the
+    pixels of its 3 x 3 neighbourhood that are not holes (0 where all are)."""
+    valid = (~holes).astype(np.float32)
+    count = np.maximum(cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT), 1.0)
+    if values.ndim == 3:  # one mask for every channel
+        valid, count, holes = valid[..., None], count[..., None], holes[..., None]
+    total = cv2.boxFilter(values * valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return np.where(holes, total / count, values).astype(np.float32)
+
+
+def repair_salt_and_pepper(image: np.ndarray) -> np.ndarray:
+    """An RGB uint8 image with its salt-and-pepper pixels (``impulse_pixels``) replaced by the mean of their other
+    3 x 3 neighbours; an image without such noise is returned as it is."""
+    holes = impulse_pixels(image)
+    if holes is None:
+        return image
+    return np.rint(fill_holes(image.astype(np.float32), holes)).astype(np.uint8)
 
 
 def _shortened_arrows(points: np.ndarray) -> np.ndarray:

@@ -76,6 +76,8 @@ class VPNetConfig:
     # degrees) or 4 quarter turns, averaging the reader's scores at every step (a reader trained on turned prompts)
     route_patch_head: bool = False  # route reader: a linear head on every patch token names the drawn move
     # crossing it and that move's direction (`vpnav pretrain prompt`: routes readable from the tokens themselves)
+    prompt_repair: bool = False  # mend the prompt's salt-and-pepper pixels before encoding (beyond the paper): in an
+    # image with more than 1 % pure white pixels, every pure white or black one takes its 3 x 3 neighbours' mean
     grad_checkpoint: Literal["none", "prompt", "all"] = "none"  # gradient checkpointing: "none", "prompt" (the
     # ViT) or "all" (every encoder)
     kind: str = "vpnet"  # the policy these sizes build (vpnav.models.policy.POLICIES); another one reads the sizes
@@ -124,10 +126,10 @@ class VPNetConfig:
 PRESETS: dict[str, VPNetConfig] = {
     # Trains from scratch on a 2-core CPU: 112 px prompts in 7 x 7 patches (50 tokens per floor) behind a
     # convolutional stem, and the route reader (up to 6 moves and the end, in 4 px cells), which reads every prompt in
-    # its four quarter turns at inference.
+    # its four quarter turns at inference; salt-and-pepper pixels are mended before encoding.
     "small": VPNetConfig(hidden=128, n_heads=4, dropout=0.1, image_size=112, patch_size=16, prompt_layers=3,
                          pano_layers=1, graph_layers=2, local_layers=1, view_feature_dim=256, prompt_stem="conv",
-                         route_tokens=7, route_turns=4),
+                         route_tokens=7, route_turns=4, prompt_repair=True),
     # The paper: ViT-B/16 at 224 px, layers 12 / 2 / 4 / 4, hidden 768, DUET's 768-D ViT view features. The
     # ViT's activations are recomputed in the backward pass: 0.35 GiB less at batch 10 on a CPU (5.17 against
     # 5.52 GiB), the time within run-to-run noise (docs/benchmarks.md).

@@ -18,7 +18,7 @@ import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor
 from torch.nn.utils.rnn import pad_sequence
 
-from vpnav.data.prompts import PromptImage
+from vpnav.data.prompts import PromptImage, repair_salt_and_pepper
 from vpnav.env.discrete import Action, Observation, prompt_pixels
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, ParameterGroup, StepScores, device_of
@@ -284,11 +284,12 @@ class GraphMemory:
 
 
 
-def prompt_tensors(prompts: Sequence[Sequence[np.ndarray]], size: int,
-                   device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
+def prompt_tensors(prompts: Sequence[Sequence[np.ndarray]], size: int, device: torch.device | str = "cpu",
+                   repair: bool = False) -> tuple[Tensor, Tensor]:
     """Episodes' prompt images (their pixels, H x W x 3 uint8, in traversal order, as observations carry them) ->
     uint8 images (B, K, 3, S, S) and a mask (B, K) of the real images (from how many each episode has); images
-    of another size are resized to S (area filter)."""
+    of another size are resized to S (area filter). ``repair``: salt-and-pepper pixels are mended first
+    (vpnav.data.prompts.repair_salt_and_pepper)."""
     if any(len(p) == 0 for p in prompts):
         raise VpnavError("an episode has no prompt images (the environment needs a prompt source)")
     floors = max(len(p) for p in prompts)
@@ -296,6 +297,8 @@ def prompt_tensors(prompts: Sequence[Sequence[np.ndarray]], size: int,
     mask = np.zeros((len(prompts), floors), bool)
     for b, episode_prompts in enumerate(prompts):
         for k, image in enumerate(episode_prompts):
+            if repair:
+                image = repair_salt_and_pepper(image)
             if image.shape[:2] != (size, size):
                 image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
             images[b, k] = image
@@ -340,7 +343,8 @@ class Navigator:
             raise VpnavError(f"the model expects {cfg.view_feature_dim}-D view features but the environment gives "
                              f"{', '.join(map(str, sorted(dims)))}-D ones (another feature file?)")
         unique = observations[:len(observations) // copies]
-        images, floor_mask = prompt_tensors([obs.prompts for obs in unique], cfg.image_size, self.device)
+        images, floor_mask = prompt_tensors([obs.prompts for obs in unique], cfg.image_size, self.device,
+                                            cfg.prompt_repair)
         prompt = self.model.encode_prompts(images, floor_mask, route_queries)
         if copies > 1:
             prompt = prompt.select(torch.arange(len(unique), device=self.device).repeat(copies))
@@ -490,7 +494,7 @@ class VPNetPolicy(VPNet):
         if supervision is None:
             return {}
         images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], self.cfg.image_size,
-                                            device_of(self))
+                                            device_of(self), self.cfg.prompt_repair)
         reading = self.read_route(images, floor_mask, supervision.queries)
         assert self.route_reader is not None, "read_route has checked it"
         return {ROUTE_READING: route_loss(reading, supervision, self.route_reader)}
@@ -499,7 +503,7 @@ class VPNetPolicy(VPNet):
         if self.route_reader is None:
             return {}
         images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], self.cfg.image_size,
-                                            device_of(self))
+                                            device_of(self), self.cfg.prompt_repair)
         route = self.encode_prompts(images, floor_mask).route
         assert route is not None, "a VPNet with a route reader reads every prompt's route"
         read = route.moves.float().cpu()  # (B, R, 3)
