@@ -5,21 +5,27 @@ TORCH_SPEC ?= torch==2.13.0
 # pytest-xdist workers (auto: one per core); a test file stays on one worker, so its module fixtures build once.
 TEST_WORKERS ?= auto
 BIN := $(VENV)/bin
+# Two install stamps: the project with what it runs on (all the demo needs), then the development tools too.
+RUNTIME := $(VENV)/.runtime-installed
 STAMP := $(VENV)/.installed
 
 .PHONY: demo test lint install browser clean
 
-$(STAMP): pyproject.toml
+$(RUNTIME): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (set PYTHON=...)"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(RUNTIME)
+
+$(STAMP): $(RUNTIME)
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
 install: $(STAMP)
 
-demo: $(STAMP)
+demo: $(RUNTIME)
 	$(BIN)/vpnav demo --out runs/demo
 
 test: lint browser

@@ -16,6 +16,9 @@ def test_the_report_shows_the_route_reading_of_agents_that_read(tmp_path):
     vpnet = tmp_path / "eval" / "vpnet_val_unseen"
     vpnet.mkdir(parents=True)
     (vpnet / "metrics_per_episode.json").write_text(json.dumps(rows))
+    (vpnet / "trajectories").mkdir()
+    for path_id in (7, 3, 5):
+        (vpnet / "trajectories" / f"{path_id}.png").write_bytes(b"")
     averages = _averages(vpnet)
     assert averages["route_read"] == 50.0 and averages["route_moves_read"] == 75.0
     assert averages["SR_read"] == 100.0 and averages["SR_misread"] == 50.0 and averages["SR"] == 75.0
@@ -27,5 +30,8 @@ def test_the_report_shows_the_route_reading_of_agents_that_read(tmp_path):
     assert "## Route reading" in text
     assert "| vpnet | val_unseen | 50.00 | 75.00 | 100.00 | 50.00 |" in text
     assert "| follower | val_unseen | 50.00" not in text
+    shown = [line for line in text.splitlines() if line.startswith("![vpnet")]
+    assert shown == ["![vpnet 3](eval/vpnet_val_unseen/trajectories/3.png)",
+                     "![vpnet 5](eval/vpnet_val_unseen/trajectories/5.png)"]  # REPORT_PICTURES of them
     all_read = reading_averages([r for r in rows if r["route_read"] > 0])
     assert all_read["route_read"] == 100.0 and math.isnan(all_read["SR_misread"])

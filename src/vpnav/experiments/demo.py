@@ -21,6 +21,7 @@ from vpnav.fileio import atomic_path, read_json
 SPLITS = ("val_seen", "val_unseen", "test")  # best.pt is chosen on val_unseen: test is the held-out score
 BASELINES = ("random", "follower", "oracle")
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
+REPORT_PICTURES = {"val_unseen": 2}  # trajectory pictures per agent and split: the ones the report shows
 
 Command = Callable[[list[str]], int]  # runs `vpnav ARGV` in-process, returns its exit status (vpnav.cli.main)
 
@@ -99,7 +100,8 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
             target = evals / f"{name}_{split}"
             stages.run(f"evaluate {name} on {split}", ["eval", "--data", str(world), "--split", split,
                                                         "--agent", name, "--out", str(target), *extra,
-                                                        "--compass" if compass else "--no-compass"])
+                                                        "--compass" if compass else "--no-compass",
+                                                        "--pictures", str(REPORT_PICTURES.get(split, 0))])
             results[name, split] = _averages(target)
     report = write_report(out, stages, results, run_dir if cfg.vpnet else None, time.perf_counter() - start,
                           compass)
@@ -147,7 +149,7 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
         lines += ["## VPNet learning curves", "", "![curves](curves.png)", ""]
     lines += ["## Trajectories", "", "Reference and predicted paths on the floor map, val_unseen:", ""]
     for name in dict.fromkeys(n for n, _ in results):
-        pictures = sorted((out / "eval" / f"{name}_val_unseen" / "trajectories").glob("*.png"))[:2]
+        pictures = sorted((out / "eval" / f"{name}_val_unseen" / "trajectories").glob("*.png"))[:REPORT_PICTURES["val_unseen"]]
         for picture in pictures:
             lines.append(f"![{name} {picture.stem}]({picture.relative_to(out).as_posix()})")
     return write_markdown(out / "report.md", lines + ["", *commands_table(stages)])
