@@ -97,6 +97,20 @@ def test_route_reader_looks_at_the_fine_map_as_grid_sample_does():
     torch.testing.assert_close(looked, expected, rtol=1e-5, atol=1e-6)
 
 
+def test_decoding_moves_to_the_next_image_only_before_the_last_and_ends_only_on_it():
+    reader = RouteReader(VPNetConfig.preset("small", **{**TINY, "route_tokens": 3, "route_turns": 1})).eval()
+    with torch.no_grad():
+        reader.special_head.bias.copy_(torch.tensor([50.0, 100.0]))  # every step prefers the end, then next floor
+    gen = torch.Generator().manual_seed(0)
+    patches, fine = torch.randn(3, 2, 4, 32, generator=gen), torch.randn(3, 2, 32, 4, 4, generator=gen)
+    with torch.no_grad():
+        every_image_real = reader(patches, fine).moves[..., 0].long()
+        moves = reader(patches, fine, floors=torch.tensor([2, 1, 2])).moves[..., 0].long()
+    crossing = [MOVE_NEXT_FLOOR, MOVE_END, MOVE_END]  # no end before the last image, no next image after it
+    assert every_image_real.tolist() == [crossing] * 3
+    assert moves.tolist() == [crossing, [MOVE_END] * 3, crossing]  # episode 1 has one image: it may end at once
+
+
 def test_reading_accuracy_counts_the_kinds_and_the_arrows_directions():
     reader = RouteReader(VPNetConfig.preset("small", route_tokens=4, prompt_stem="conv"))
     truth = route_supervision(two_episodes(), reader)

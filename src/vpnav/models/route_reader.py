@@ -205,12 +205,14 @@ class RouteReader(nn.Module):
         return start_logits, refined, self.cell_xy[refined[..., :self.num_cells].argmax(-1)]
 
     def forward(self, patches: Tensor, fine: Tensor, queries: RouteQueries | None = None,
-                turned: Sequence[tuple[int, Tensor, Tensor]] = ()) -> RouteReading:
+                turned: Sequence[tuple[int, Tensor, Tensor]] = (), floors: Tensor | None = None) -> RouteReading:
         """patches (B, K, G^2, H) patch tokens, fine (B, K, H, S/8, S/8) stem maps -> RouteReading; with
         ``queries`` the steps stand at the given waypoints (teacher forcing), else at the decoded ones. ``turned``
         holds (k, patches, fine) of the same prompts turned k quarter turns: decoding then stands all of them at
         the same waypoints and chooses every start and move by their log-softmax scores averaged over the
-        turns (the tokens' pooled features stay those of the prompts as drawn)."""
+        turns (the tokens' pooled features stay those of the prompts as drawn). ``floors`` (B,) long, each
+        prompt's number of real images (all K without it): decoding moves to the next image only before the
+        last one, and ends only on the last (the images hold the route's floors in traversal order)."""
         B, K = patches.shape[:2]
         R = self.moves
         rows = torch.arange(B, device=patches.device)
@@ -234,6 +236,7 @@ class RouteReader(nn.Module):
             return RouteReading(start_logits, logits.view(B, R, -1), moves.view(B, R, 3), move_tokens, refined,
                                 patch_logits)
         image = torch.zeros(B, dtype=torch.long, device=patches.device)
+        last = (torch.full_like(image, K) if floors is None else floors.to(image.device).clamp(1, K)) - 1  # (B,)
         point, done = starts[:, 0], torch.zeros(B, dtype=torch.bool, device=patches.device)
         all_logits, all_moves, all_tokens = [], [], []
         for r in range(R):
@@ -241,16 +244,23 @@ class RouteReader(nn.Module):
             if views:
                 logits = self._mean_scores(logits, [(k, self._step(t, f, rows * K + image, self.turn_points(point, k),
                                                                    steps[r].expand(B, -1))[0]) for k, t, f in views])
-            move = self._moves(logits, point, done)
+            move = self._moves(self._possible(logits, image == last), point, done)
             all_logits.append(logits)
             all_moves.append(move)
             all_tokens.append(self._tokens(move, pooled))
             kind = move[:, 0].long()
-            done = done | (kind == MOVE_END) | ((kind == MOVE_NEXT_FLOOR) & (image == K - 1))
-            image = torch.where(kind == MOVE_NEXT_FLOOR, (image + 1).clamp(max=K - 1), image)
+            done = done | (kind == MOVE_END) | ((kind == MOVE_NEXT_FLOOR) & (image == last))
+            image = torch.where(kind == MOVE_NEXT_FLOOR, torch.minimum(image + 1, last), image)
             point = torch.where((kind == MOVE_NEXT_FLOOR)[:, None], starts[rows, image], point + move[:, 1:])
         return RouteReading(start_logits, torch.stack(all_logits, 1), torch.stack(all_moves, 1),
                             torch.stack(all_tokens, 1), refined, patch_logits)
+
+    def _possible(self, logits: Tensor, on_last: Tensor) -> Tensor:
+        """(M, C + 2) move logits with the impossible special move ruled out: "next floor image" on the last image
+        (``on_last`` (M,) bool), "end" before it."""
+        C = self.num_cells
+        impossible = torch.stack([on_last, ~on_last], dim=1)  # (M, 2): next floor, end
+        return torch.cat([logits[:, :C], logits[:, C:].masked_fill(impossible, float("-inf"))], dim=1)
 
     def _mean_scores(self, own: Tensor, turned: Sequence[tuple[int, Tensor]]) -> Tensor:
         """The log-softmax scores (..., C + extra) averaged over ``own`` and the ``turned`` readings, (k, logits)

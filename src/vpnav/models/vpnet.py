@@ -357,7 +357,8 @@ class VPNet(nn.Module):
         B, K, T, H = tokens.shape
         route = taught = None
         if self.route_reader is not None:
-            route = self.route_reader(tokens[:, :, 1:], fine, turned=self._turned_floors(images, floor_mask))
+            route = self.route_reader(tokens[:, :, 1:], fine, turned=self._turned_floors(images, floor_mask),
+                                      floors=floor_mask.sum(1))
             if route_queries is not None:
                 taught = self.route_reader(tokens[:, :, 1:], fine, route_queries)
         tokens = tokens.reshape(B, K * T, H)  # Eq. 2
