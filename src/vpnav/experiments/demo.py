@@ -149,8 +149,8 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
         lines += ["## VPNet learning curves", "", "![curves](curves.png)", ""]
     lines += ["## Trajectories", "", "Reference and predicted paths on the floor map, val_unseen:", ""]
     for name in dict.fromkeys(n for n, _ in results):
-        pictures = sorted((out / "eval" / f"{name}_val_unseen" / "trajectories").glob("*.png"))[:REPORT_PICTURES["val_unseen"]]
-        for picture in pictures:
+        pictures = sorted((out / "eval" / f"{name}_val_unseen" / "trajectories").glob("*.png"))
+        for picture in pictures[:REPORT_PICTURES["val_unseen"]]:
             lines.append(f"![{name} {picture.stem}]({picture.relative_to(out).as_posix()})")
     return write_markdown(out / "report.md", lines + ["", *commands_table(stages)])
 
