@@ -35,9 +35,8 @@ def test_view_augmentation_runs_take_over_the_base_runs_route_pretraining():
     runs = list({row.run_name: row for row in paper_grid()}.values())
     assert pretraining_sources(runs, 1300, ()) == {"random_heading-false": "base", "prompt_rotation-true": "base",
                                                    "prompt_rotation-true_random_heading-false": "base"}
-    # With prompt noise in training the noise draws follow the headings': a changed heading changes them.
-    assert pretraining_sources(runs, 1300, ("noise_ratio=0.3",)) == {
-        "prompt_rotation-true": "base", "prompt_rotation-true_random_heading-false": "random_heading-false"}
+    # The prompt noises of a batch are drawn apart from its headings: the same sharing with noise in training.
+    assert pretraining_sources(runs, 1300, ("noise_ratio=0.3",)) == pretraining_sources(runs, 1300, ())
 
 
 def test_ablate_starts_runs_from_a_shared_route_pretraining(tmp_path):

@@ -76,7 +76,8 @@ def small_reading_as_drawn() -> TrainConfig:
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
     small = with_kind(SMALL_ON_MAIN)
-    since = {"iters": 1450, "route_pretrain_iters": 750, "bc_only_iters": 1350}  # 700 navigation iterations (were 400)
+    since = {"iters": 1450, "route_pretrain_iters": 750, "bc_only_iters": 1350,  # 700 navigation iterations (were
+             "noise_ratio": 0.3}  # 400), noise augmentation
     assert preset("small").to_dict() == {**small, **since, "model": {**small["model"], "route_turns": 4,
                                                                               "prompt_repair": True}}  # versions 6, 7
     assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)
@@ -206,7 +207,7 @@ def test_checkpoints_of_format_version_2_are_discrete_runs(tmp_path):
     torch.save({"format": FORMAT, "version": 2, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v2.pt")
     cfg = load_checkpoint(tmp_path / "v2.pt")["config"]
     assert (cfg.setting, cfg.waypoints, cfg.teleport) == ("discrete", "geometric", True)
-    assert cfg.to_dict() == small_reading_as_drawn().to_dict()
+    assert cfg.to_dict() == replace(small_reading_as_drawn(), noise_ratio=0.0).to_dict()
 
 
 def test_checkpoints_of_format_version_6_read_the_pixels_as_they_come(tmp_path):
@@ -236,7 +237,7 @@ def test_checkpoints_of_format_version_3_trained_on_clean_prompts(tmp_path):
     del saved["noise_ratio"], saved["train_noises"], saved["prompt_lr_scale"], saved["model"]["route_patch_head"]
     del saved["model"]["route_turns"], saved["model"]["prompt_repair"]
     torch.save({"format": FORMAT, "version": 3, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v3.pt")
-    assert load_checkpoint(tmp_path / "v3.pt")["config"] == small_reading_as_drawn()
+    assert load_checkpoint(tmp_path / "v3.pt")["config"] == replace(small_reading_as_drawn(), noise_ratio=0.0)
 
 
 def test_configs_of_the_retired_learned_query_reader(tmp_path):

@@ -140,9 +140,8 @@ def test_a_run_starts_exactly_from_another_runs_route_pretraining(world, tmp_pat
     with pytest.raises(VpnavError, match="differs in aug_in_ratio"):
         train(tiny_config(*reader, "aug_in_ratio=0"), world, tmp_path / "bad", start_from=pretrained)
     train(tiny_config(*reader, "noise_ratio=0.5"), world, tmp_path / "noisy", progress=False, stop_after=2)
-    with pytest.raises(VpnavError, match=r"differs in random_heading\)"):  # the noise draws follow the headings
-        train(tiny_config(*reader, "noise_ratio=0.5", "random_heading=false"), world, tmp_path / "bad",
-              start_from=tmp_path / "noisy" / "pretrained.pt")
+    train(tiny_config(*reader, "noise_ratio=0.5", "random_heading=false"), world, tmp_path / "noisy_north",
+          progress=False, stop_after=3, start_from=tmp_path / "noisy" / "pretrained.pt")  # same noise draws
     with pytest.raises(VpnavError, match="not the end of a route pretraining"):
         train(other, world, tmp_path / "bad", start_from=tmp_path / "first" / "last.pt")
     data = str(world)
@@ -214,6 +213,8 @@ def test_noise_augmentation_draws_a_share_of_each_batch_with_the_eval_noises(wor
     assert 15 <= len(noised) <= 45 and {n.noise for n in noised} == set(cfg.noise_choices())
     again = draw_batch(EpisodeSampler(data.pools, {"train": 1.0}, 0), cfg, 4)
     assert again.noises == batch.noises  # the iteration decides
+    north = draw_batch(EpisodeSampler(data.pools, {"train": 1.0}, 0), replace(cfg, random_heading=False), 4)
+    assert north.noises == batch.noises  # ... not whether headings were drawn
     clean = draw_batch(EpisodeSampler(data.pools, {"train": 1.0}, 0), replace(cfg, noise_ratio=0.0), 4)
     assert clean.episodes == batch.episodes and clean.rotations == batch.rotations and not any(clean.noises)
     env = make_env(data, cfg)

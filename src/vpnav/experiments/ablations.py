@@ -126,7 +126,7 @@ def pretraining_sources(rows: Sequence[Ablation], iters: int, base: Sequence[str
     vpnav.train.loop.AFTER_PRETRAINING_KEYS): run name -> the first such run's name, whose pretrained.pt they
     start from."""
     from vpnav.train.config import config_differences
-    from vpnav.train.loop import keys_free_after_pretraining
+    from vpnav.train.loop import FREE_AFTER_PRETRAINING
 
     firsts: list[tuple[str, TrainConfig]] = []
     sources: dict[str, str] = {}
@@ -134,9 +134,8 @@ def pretraining_sources(rows: Sequence[Ablation], iters: int, base: Sequence[str
         cfg = run_config(row, iters, base)
         if cfg.route_pretrain_iters == 0:
             continue
-        free = keys_free_after_pretraining(cfg)
         source = next((name for name, other in firsts
-                       if set(config_differences(other, cfg)) <= set(free)), None)
+                       if set(config_differences(other, cfg)) <= set(FREE_AFTER_PRETRAINING)), None)
         if source is None:
             firsts.append((row.run_name, cfg))
         else:

@@ -37,8 +37,9 @@ class TrainConfig:
     two threads; the navigation layers get their own warm-up and cosine from iteration 750 (schedule "phases").
     SR grows with the navigation iterations more than with the reader's last ones (docs/results.md). With the
     compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
-    augmentation (aug_in) adds prompts the route reader has not seen. No dropout: a few hundred updates
-    underfit. Its matrices are too small to gain from bf16 on a CPU.
+    augmentation (aug_in) adds prompts the route reader has not seen; 30 % of every batch is drawn with one of the
+    evaluation's prompt noises. No dropout: a few hundred updates underfit. Its matrices are too small to gain
+    from bf16 on a CPU.
     """
 
     preset: str = "small"  # the preset this config started from (informative)
@@ -70,7 +71,7 @@ class TrainConfig:
     random_heading: bool = True  # view-level augmentation: initial agent heading uniform in [0, 2 pi)
     aug_in_ratio: float = 0.5  # trajectory-level augmentation: fraction of a batch from R2R_aug_in.json
     aug_out_ratio: float = 0.0  # ... and from R2R_aug_out.json
-    noise_ratio: float = 0.0  # prompt-noise augmentation: the share of each batch whose prompts are drawn with one
+    noise_ratio: float = 0.3  # prompt-noise augmentation: the share of each batch whose prompts are drawn with one
     # of train_noises (each noised episode one of them, uniformly)
     train_noises: str = EVAL_NOISES  # the noises of noise_ratio, ";"-separated, each a
     # `vpnav eval --noise` spec (the evaluation's noises; jitter in pixels of the model's prompt size)
@@ -165,12 +166,13 @@ def check_field_names(cls: type, values: dict[str, Any], prefix: str, skip: str 
 PRESETS: dict[str, TrainConfig] = {
     "small": TrainConfig(),  # see TrainConfig's docstring
     # The paper: AdamW, lr 1.5e-5, batch 10, 400k iterations, VPNet layers 12/2/4/4 at hidden 768, DUET's
-    # lambda = 0.5 from the start; no route reader, rotated prompts, no compass, no trajectory augmentation,
-    # bf16 where it is fast.
+    # lambda = 0.5 from the start; no route reader, rotated prompts, no compass, no trajectory or prompt-noise
+    # augmentation, bf16 where it is fast.
     "paper": TrainConfig(preset="paper", model=VPNetConfig.preset("paper"), iters=400_000, batch_size=10, lr=1.5e-5,
                          schedule="constant", warmup_iters=0, grad_clip=40.0, bc_only_iters=0, route_loss_weight=0.0,
                          route_pretrain_iters=0, compass=False, prompt_rotation=True, aug_in_ratio=0.0,
-                         val_every=2000, val_episodes=0, ckpt_every=2000, log_every=100, threads=0, amp=True),
+                         noise_ratio=0.0, val_every=2000, val_episodes=0, ckpt_every=2000, log_every=100, threads=0,
+                         amp=True),
 }
 
 

@@ -67,7 +67,10 @@ AFTER_PRETRAINING_KEYS = ("random_heading", "prompt_rotation", "compass", "max_s
                           "bc_only_iters", "branch_loss_weight")
 """Config keys that act only after route pretraining (on rollouts): a run that differs from another only in these
 computes the same route-pretraining iterations, so it may start from that run's RUN/pretrained.pt (``start_from``
-of ``train``). random_heading only where noise_ratio is 0: the noise draws follow the headings'."""
+of ``train``)."""
+FREE_AFTER_PRETRAINING = tuple(k for k in (*RESUMABLE_KEYS, *AFTER_PRETRAINING_KEYS) if k != "iters")
+"""The config keys in which a run may differ from the run whose pretrained.pt it starts from."""
+NOISE_STREAM = 1  # a batch's prompt noises come from the generator seeded [seed, iteration, NOISE_STREAM]
 STATS = {"loss": 5, "loss_bc": 5, "loss_dag": 5, "loss_route": 5, "train_sr": 2}
 """The statistics of every iteration (RolloutLoss's results), in the order the statistics window of a checkpoint
 holds them, with the digits log.csv rounds their means to."""
@@ -255,10 +258,12 @@ def draw_batch(sampler: EpisodeSampler, cfg: TrainConfig, iteration: int, size: 
         headings = rng.uniform(0.0, 2.0 * np.pi, size=len(episodes))
         episodes = [_with_heading(e, float(h)) for e, h in zip(episodes, headings, strict=True)]
     noises: list[SeededNoise | None] = [None] * len(episodes)
-    if cfg.noise_ratio > 0:
+    if cfg.noise_ratio > 0:  # a stream of its own: the same noises whether headings were drawn or not
+        noise_rng = np.random.default_rng([cfg.seed, iteration, NOISE_STREAM])
         choices = cfg.noise_choices()
-        noised = rng.random(len(episodes)) < cfg.noise_ratio
-        kinds, seeds = rng.integers(len(choices), size=len(episodes)), rng.integers(2 ** 31, size=len(episodes))
+        noised = noise_rng.random(len(episodes)) < cfg.noise_ratio
+        kinds = noise_rng.integers(len(choices), size=len(episodes))
+        seeds = noise_rng.integers(2 ** 31, size=len(episodes))
         noises = [SeededNoise(choices[k], int(seed)) if on else None
                   for on, k, seed in zip(noised, kinds, seeds, strict=True)]
     return Batch(episodes, [int(r) for r in rotations], noises)
@@ -657,14 +662,8 @@ def pretrained_state(path: str | os.PathLike, cfg: TrainConfig) -> dict[str, Any
     saved: TrainConfig = checkpoint["config"]
     if "optimizer" not in checkpoint or not 0 < saved.route_pretrain_iters == int(checkpoint["iteration"]):
         raise VpnavError(f"{path} is not the end of a route pretraining (a run's pretrained.pt)")
-    check_config(checkpoint, cfg, path, may_differ=keys_free_after_pretraining(cfg))
+    check_config(checkpoint, cfg, path, may_differ=FREE_AFTER_PRETRAINING)
     return checkpoint
-
-
-def keys_free_after_pretraining(cfg: TrainConfig) -> tuple[str, ...]:
-    """The config keys in which a run of ``cfg`` may differ from the run whose pretrained.pt it starts from."""
-    return tuple(k for k in (*RESUMABLE_KEYS, *AFTER_PRETRAINING_KEYS)
-                 if k != "iters" and not (k == "random_heading" and cfg.noise_ratio > 0))
 
 
 def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
