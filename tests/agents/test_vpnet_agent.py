@@ -120,6 +120,22 @@ def test_eval_reads_the_route_in_the_turns_asked_for(world, tmp_path, capsys):
     assert "--route-turns is an option of the vpnet agent" in capsys.readouterr().err
 
 
+def test_eval_mends_salt_and_pepper_pixels_when_asked(world, tmp_path, capsys):
+    ckpt = save_checkpoint(tmp_path / "best.pt", {"config": TrainConfig(model=TINY, compass=False).to_dict(),
+                                                  "model": VPNet(TINY).state_dict(), "iteration": 0})
+    assert load_for_inference(ckpt)[1].model.prompt_repair == TINY.prompt_repair  # as the checkpoint trained
+    assert load_for_inference(ckpt, prompt_repair=not TINY.prompt_repair)[1].model.prompt_repair != TINY.prompt_repair
+    base = ["eval", "--data", str(world), "--split", "val_unseen", "--batch", "4", "--pictures", "0", "--noise",
+            "salt-pepper:0.2"]
+    for flag in ("--prompt-repair", "--no-prompt-repair"):
+        out = tmp_path / flag
+        assert main([*base, "--agent", "vpnet", "--ckpt", str(ckpt), flag, "--out", str(out)]) == 0
+        assert flag in (out / "metrics.md").read_text()
+    capsys.readouterr()
+    assert main([*base, "--agent", "follower", "--prompt-repair", "--out", str(tmp_path / "e")]) == 2
+    assert "--prompt-repair is an option of the vpnet agent" in capsys.readouterr().err
+
+
 def test_an_agent_with_bf16_weights_runs_under_autocast_and_agrees_with_fp32(world):
     env, episodes = make_env(world)
     model = VPNetPolicy(TINY, seed=1).eval()

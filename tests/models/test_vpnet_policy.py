@@ -264,6 +264,8 @@ def test_vpnet_policy_route_supervision_losses_and_accuracy(world):
     policy.eval()
     with torch.no_grad():
         per_episode = policy.auxiliary_accuracy(prompts)[ROUTE_READING]
+        acted = policy.start(env.reset(episodes[:3]))
+        assert policy.auxiliary_accuracy(prompts, acted)[ROUTE_READING] == per_episode  # its reading, not a new one
     assert len(per_episode) == len(prompts) and all(0 <= right <= total and total > 0 for right, total in per_episode)
     with pytest.raises(VpnavError, match="drawn prompts"):
         policy.auxiliary_supervision([[PromptImage(p.image, p.floor) for p in prompts[0]]], 0.0, draws)

@@ -407,7 +407,7 @@ class CandidateMLP(nn.Module):
     def pretraining_losses(self, prompts, supervision):
         return {}
 
-    def auxiliary_accuracy(self, prompts):
+    def auxiliary_accuracy(self, prompts, context=None):
         return {}
 
     def parameter_groups(self) -> list[ParameterGroup]:

@@ -57,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--route-turns", type=int, choices=(1, 2, 4), help="vpnet: decode the drawn route from "
                         "the prompt turned by 1, 2 or 4 quarter turns, averaging the reader's scores (default: as "
                         "the checkpoint trained)")
+    parser.add_argument("--prompt-repair", action=argparse.BooleanOptionalAction, help="vpnet: mend the prompt's "
+                        "salt-and-pepper pixels before encoding, or not (default: as the checkpoint trained)")
     parser.add_argument("--waypoints", metavar="SOURCE", help="ce, vpnet: the waypoint source, geometric or a "
                         "checkpoint of `vpnav train waypoints` (default: the one the checkpoint trained with)")
     parser.add_argument("--per-scene", type=positive_int, help="waypoints: samples per scene (default: as the "
@@ -74,6 +76,8 @@ def command_line(args: argparse.Namespace) -> str:
         value = getattr(args, name)
         if value is not None:
             words += [f"--{name.replace('_', '-')}", str(value)]
+    if args.prompt_repair is not None:
+        words.append("--prompt-repair" if args.prompt_repair else "--no-prompt-repair")
     if args.compass:
         words.append("--compass")
     if args.shuffle_prompts:
@@ -90,8 +94,9 @@ def run(args: argparse.Namespace) -> int:
         raise VpnavError("--agent is required (random, oracle, follower, ...)")
     if args.per_scene is not None:
         raise VpnavError("--per-scene is an option of `vpnav eval waypoints`")
-    if args.route_turns is not None and (args.agent != "vpnet" or args.ckpt is None):
-        raise VpnavError("--route-turns is an option of the vpnet agent with a checkpoint (--ckpt)")
+    for name, value in (("route-turns", args.route_turns), ("prompt-repair", args.prompt_repair)):
+        if value is not None and (args.agent != "vpnet" or args.ckpt is None):
+            raise VpnavError(f"--{name} is an option of the vpnet agent with a checkpoint (--ckpt)")
     if args.setting == "ce":
         if args.shuffle_prompts:
             raise VpnavError("--shuffle-prompts is an option of the discrete setting")
@@ -107,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     if args.agent == "vpnet" and args.ckpt:  # read once: the policy, and the prompt size and compass it trained with
         from vpnav.train.checkpoint import load_for_inference
 
-        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns)
+        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair)
         if trained.setting != "discrete":
             raise VpnavError(f"{args.ckpt} was trained in the continuous setting: evaluate it with --setting ce")
         size, compass, options = trained.model.image_size, trained.compass, {"policy": policy}
@@ -147,7 +152,7 @@ def run_continuous(args: argparse.Namespace) -> int:
 
         if args.ckpt is None:
             raise VpnavError("the vpnet agent needs a checkpoint of `vpnav train --setting ce` (--ckpt RUN/best.pt)")
-        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns)
+        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair)
         if trained.setting != "ce":
             raise VpnavError(f"{args.ckpt} was trained in the discrete setting: evaluate it without --setting ce")
         args.waypoints = trained.waypoints if args.waypoints is None else args.waypoints

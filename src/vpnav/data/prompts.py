@@ -216,8 +216,11 @@ def salt_and_pepper(image: np.ndarray, ratio: float, rng: np.random.Generator) -
 def impulse_pixels(image: np.ndarray) -> np.ndarray | None:
     """(H, W) bool: the pure white and pure black pixels of an RGB image (H, W, 3) that carries salt-and-pepper
     noise, which is when more than IMPULSE_FRACTION of its pixels are pure white; None for an image without it."""
+    limit = IMPULSE_FRACTION * image.shape[0] * image.shape[1]
+    if np.count_nonzero(image[..., 2] == 255) <= limit:  # a bound from one channel: pure white has blue 255
+        return None
     white = (image == 255).all(-1)
-    if white.mean() <= IMPULSE_FRACTION:
+    if np.count_nonzero(white) <= limit:
         return None
     return white | (image == 0).all(-1)
 

@@ -202,7 +202,8 @@ class RouteReadingScores:
 
     def __call__(self, env: DiscreteEnv, n: int) -> None:
         with self.agent.inference_context():
-            scored = self.agent.policy.auxiliary_accuracy([env.drawn_prompts(i) for i in range(n)])
+            scored = self.agent.policy.auxiliary_accuracy([env.drawn_prompts(i) for i in range(n)],
+                                                          self.agent.context)
         self.per_episode.extend(scored[ROUTE_READING])
 
     def add_to(self, scores: Scores) -> None:

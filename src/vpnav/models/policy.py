@@ -99,9 +99,11 @@ class NavigationPolicy(Protocol[ContextT]):
                            ) -> dict[str, Tensor]:
         """Each auxiliary task's loss from the prompts alone (prompt-only pretraining, no rollout)."""
 
-    def auxiliary_accuracy(self, prompts: Sequence[Sequence[PromptImage]]) -> dict[str, list[tuple[int, int]]]:
+    def auxiliary_accuracy(self, prompts: Sequence[Sequence[PromptImage]], context: ContextT | None = None
+                           ) -> dict[str, list[tuple[int, int]]]:
         """Per auxiliary task and per episode, how many items of its drawn prompt the policy gets right, and how
-        many it was scored on (validation, and the reading statistics of an evaluation)."""
+        many it was scored on (validation, and the reading statistics of an evaluation). ``context``: the
+        episode context that ran on these prompts, in order (its reading is scored, not computed again)."""
 
     def parameter_groups(self) -> list[ParameterGroup]:
         """Every parameter in exactly one group (for the ``phases`` learning-rate schedule)."""

@@ -499,12 +499,15 @@ class VPNetPolicy(VPNet):
         assert self.route_reader is not None, "read_route has checked it"
         return {ROUTE_READING: route_loss(reading, supervision, self.route_reader)}
 
-    def auxiliary_accuracy(self, prompts: Sequence[Sequence[PromptImage]]) -> dict[str, list[tuple[int, int]]]:
+    def auxiliary_accuracy(self, prompts: Sequence[Sequence[PromptImage]], context: Navigator | None = None
+                           ) -> dict[str, list[tuple[int, int]]]:
         if self.route_reader is None:
             return {}
-        images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], self.cfg.image_size,
-                                            device_of(self), self.cfg.prompt_repair)
-        route = self.encode_prompts(images, floor_mask).route
+        route = None if context is None or context.prompt is None else context.prompt.route
+        if route is None or route.moves.shape[0] != len(prompts):
+            images, floor_mask = prompt_tensors([prompt_pixels(p) for p in prompts], self.cfg.image_size,
+                                                device_of(self), self.cfg.prompt_repair)
+            route = self.encode_prompts(images, floor_mask).route
         assert route is not None, "a VPNet with a route reader reads every prompt's route"
         read = route.moves.float().cpu()  # (B, R, 3)
         return {ROUTE_READING: reading_accuracy(read, route_supervision(prompts, self.route_reader), self.route_reader)}

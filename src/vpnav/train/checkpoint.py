@@ -204,27 +204,31 @@ def load_weights(model: NavigationPolicy, state: dict[str, Any], path: str | os.
         raise VpnavError(f"checkpoint {path}: the weights do not fit the model ({first_line})") from None
 
 
-def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None
-                 ) -> tuple[NavigationPolicy, TrainConfig]:
+def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None,
+                 prompt_repair: bool | None = None) -> tuple[NavigationPolicy, TrainConfig]:
     """The policy of a checkpoint, in eval mode on ``device``, and the training config it was trained with;
-    ``route_turns`` overrides how many turns of the prompt its route reader decodes from (no weights change)."""
+    ``route_turns`` overrides how many turns of the prompt its route reader decodes from, ``prompt_repair``
+    whether salt-and-pepper pixels are mended before encoding (neither changes a weight)."""
     state = load_checkpoint(path, device="cpu")
-    if route_turns is not None:
-        if state["config"].model.route_tokens == 0:
-            raise VpnavError(f"checkpoint {path} has no route reader to read turned prompts (route_turns)")
+    if route_turns is not None and state["config"].model.route_tokens == 0:
+        raise VpnavError(f"checkpoint {path} has no route reader to read turned prompts (route_turns)")
+    changes = {name: value for name, value in (("route_turns", route_turns), ("prompt_repair", prompt_repair))
+               if value is not None}
+    if changes:
         trained = state["config"]
-        state["config"] = replace(trained, model=replace(trained.model, route_turns=route_turns))
+        state["config"] = replace(trained, model=replace(trained.model, **changes))
     cfg: VPNetConfig = state["config"].model
     model = build_policy(cfg)
     load_weights(model, state, path)
     return model.to(device).eval(), state["config"]
 
 
-def load_for_inference(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None
-                       ) -> tuple[NavigationPolicy, TrainConfig]:
+def load_for_inference(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None,
+                       prompt_repair: bool | None = None) -> tuple[NavigationPolicy, TrainConfig]:
     """The policy of a checkpoint ready to act (eval mode, bf16 weights where its config trained with amp and
-    bf16 is fast on ``device``) and its training config (``route_turns`` as in ``load_trained``)."""
-    policy, cfg = load_trained(path, device, route_turns)
+    bf16 is fast on ``device``) and its training config (``route_turns`` and ``prompt_repair`` as in
+    ``load_trained``)."""
+    policy, cfg = load_trained(path, device, route_turns, prompt_repair)
     return inference_precision(policy, cfg.amp, device), cfg
 
 
