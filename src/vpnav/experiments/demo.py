@@ -8,10 +8,13 @@ that reproduce it; finished stages are skipped when the demo is run again on the
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import shlex
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,18 +26,21 @@ BASELINES = ("random", "follower", "oracle")
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 REPORT_PICTURES = {"val_unseen": 2}  # trajectory pictures per agent and split: the ones the report shows
 
+EVAL_JOBS = 2  # evaluations run two at a time, one torch thread each: the follower's work is one thread's
 Command = Callable[[list[str]], int]  # runs `vpnav ARGV` in-process, returns its exit status (vpnav.cli.main)
 
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """The demo's options: the world's size and seed, VPNet's iterations (None: the small config's), VPNet or not."""
+    """The demo's options: the world's size and seed, VPNet's iterations (None: the small config's), VPNet or not,
+    and how many evaluations run at a time."""
 
     train_scenes: int = 60
     val_unseen_scenes: int = 10
     iters: int | None = None
     vpnet: bool = True
     seed: int = 0
+    eval_jobs: int = EVAL_JOBS
 
 
 class Stages:
@@ -54,6 +60,39 @@ class Stages:
         if self.command(argv) != 0:
             raise VpnavError(f"demo stage '{name}' failed (command: {command})")
         self.log.append((name, command, time.perf_counter() - start))
+
+    def run_together(self, stages: Sequence[tuple[str, list[str]]], jobs: int, order: Sequence[int] | None = None
+                     ) -> None:
+        """Run independent stages ``jobs`` at a time, each in a fresh process with one torch thread (the command
+        must be a module-level function), started in ``order`` (indices into ``stages``; default as given) and
+        logged as given."""
+        if jobs <= 1:
+            for name, argv in stages:
+                self.run(name, argv)
+            return
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_one_thread_worker) as pool:
+            started = {k: pool.submit(_timed, self.command, stages[k][1]) for k in order or range(len(stages))}
+            for (name, argv), future in zip(stages, (started[k] for k in range(len(stages))), strict=True):
+                status, took = future.result()
+                command = shlex.join(["vpnav", *argv])
+                print(f"== {name} ({took:.0f} s): {command}", flush=True)
+                if status != 0:
+                    raise VpnavError(f"demo stage '{name}' failed (command: {command})")
+                self.log.append((name, command, took))
+
+
+def _one_thread_worker() -> None:
+    """Set up a process of ``Stages.run_together``: one torch thread, no progress bars (they would interleave)."""
+    os.environ["TQDM_DISABLE"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _timed(command: Command, argv: list[str]) -> tuple[int, float]:
+    start = time.perf_counter()
+    return command(argv), time.perf_counter() - start
 
 
 def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[tuple[str, str], dict]]:
@@ -94,15 +133,14 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
     # Every agent gets what VPNet was trained with: the compass when its config has it.
     compass = cfg.vpnet and bool(read_json(run_dir / "config.json", "training config").get("compass"))
 
-    results: dict[tuple[str, str], dict] = {}
-    for name, extra in agents:
-        for split in SPLITS:
-            target = evals / f"{name}_{split}"
-            stages.run(f"evaluate {name} on {split}", ["eval", "--data", str(world), "--split", split,
-                                                        "--agent", name, "--out", str(target), *extra,
-                                                        "--compass" if compass else "--no-compass",
-                                                        "--pictures", str(REPORT_PICTURES.get(split, 0))])
-            results[name, split] = _averages(target)
+    evaluations = [(f"evaluate {name} on {split}", ["eval", "--data", str(world), "--split", split, "--agent", name,
+                                                    "--out", str(evals / f"{name}_{split}"), *extra,
+                                                    "--compass" if compass else "--no-compass",
+                                                    "--pictures", str(REPORT_PICTURES.get(split, 0))])
+                   for name, extra in agents for split in SPLITS]
+    # VPNet's evaluations, the longest, start first
+    stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1])
+    results = {(name, split): _averages(evals / f"{name}_{split}") for name, _ in agents for split in SPLITS}
     report = write_report(out, stages, results, run_dir if cfg.vpnet else None, time.perf_counter() - start,
                           compass)
     return report, results
