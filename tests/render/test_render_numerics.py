@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tests.render.test_raycast import CAMERA, box_room
+from vpnav.errors import VpnavError
 from vpnav.render import raycast
 from vpnav.render.raycast import Renderer, camera_frames, camera_rays, panorama_poses
 from vpnav.render.topview import render_floor_maps
@@ -99,14 +100,16 @@ def reference_render(scene: Scene, renderer: Renderer, positions, headings, elev
 
 
 @pytest.mark.parametrize("size", [(33, 25), (3, 3)])
-@pytest.mark.parametrize("chunk_rays", [None, 2000])
-def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, chunk_rays, size):
+@pytest.mark.parametrize(("chunk_rays", "threads"), [(None, 1), (2000, 1), (2000, 3)])
+def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, request, chunk_rays, threads, size):
     """Runs of views at one position, as panoramas and agents render them, in chunks of two views (33 x 25) or
-    all at once; at 3 x 3 the single-view runs have fewer rays (9) than the room has faces (12), so they take
-    n . o per ray while the others take it from their own table."""
+    all at once, in the calling thread or by three threads; at 3 x 3 the single-view runs have fewer rays (9) than
+    the room has faces (12), so they take n . o per ray while the others take it from their own table."""
     scene, renderer = tilted
     if chunk_rays is not None:
         monkeypatch.setattr(raycast, "CHUNK_RAYS", chunk_rays)
+    raycast.set_render_threads(threads)
+    request.addfinalizer(lambda: raycast.set_render_threads(1))
     rng = np.random.default_rng(1)
     runs = [1, 4, 7, 2, 12, 1, 9, 5]
     positions = np.repeat(turn(rng.uniform([-1.5, -3.0, 0.4], [2.5, 4.0, 2.1], size=(len(runs), 3))), runs, axis=0)
@@ -116,6 +119,11 @@ def test_render_many_is_bit_identical_to_the_reference(tilted, monkeypatch, chun
     assert (rgb > 0).any(axis=-1).mean() > 0.9  # the test sees shaded walls, not the black background
     np.testing.assert_array_equal(view.depth, depth)
     np.testing.assert_array_equal(view.rgb, rgb)
+
+
+def test_rendering_needs_a_thread():
+    with pytest.raises(VpnavError, match="at least one thread"):
+        raycast.set_render_threads(0)
 
 
 def test_views_with_fewer_rays_than_faces_are_bit_identical_too(tilted):

@@ -8,6 +8,8 @@ the process (time.process_time), so that another job's turns on the same core do
 shown beside them. Runs alternate between the three, --repeats rounds of them; the times and rates are the
 best of the rounds, and "vs raw" is the median over the rounds of each round's raw time over its own time,
 which damps the rest of the noise of a shared machine (the speed of the raw call alone varies by 20 % there).
+With --threads N, a last part times the renderer unpinned in wall seconds with one thread and with N
+(vpnav.render.raycast.set_render_threads), alternately, and checks that both give the same pixels.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 from vpnav.bench.cores import one_core
 from vpnav.cli.args import positive_int
 from vpnav.data.features import get_encoder
-from vpnav.render.raycast import Renderer, panorama_poses
+from vpnav.render.raycast import Renderer, panorama_poses, render_threads, set_render_threads
 from vpnav.world.geometry import NUM_VIEWS, PANO_VFOV_DEG
 from vpnav.world.house import generate_house
 from vpnav.world.navgraph import build_navgraph
@@ -31,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=positive_int, default=64, help="side of each square view in px (default 64)")
     parser.add_argument("--panoramas", type=positive_int, default=20, help="panoramas per batch (default 20)")
     parser.add_argument("--repeats", type=positive_int, default=5, help="timed runs of each, best kept (default 5)")
+    parser.add_argument("--threads", type=positive_int, default=1,
+                        help="also time the renderer with this many threads against one, unpinned (default 1: not)")
 
 
 TARGET = 0.8  # the renderer's RGB + depth at this fraction of the raw Embree ray rate at least (issue 18)
@@ -79,4 +83,27 @@ def run(args: argparse.Namespace) -> int:
     verdict = "meets" if ratio >= TARGET else "misses"
     print(f"rgb + depth at {ratio:.2f} of the raw Embree ray rate ({verdict} the {TARGET} target); CPU seconds, "
           f"best of {args.repeats} rounds; vs raw: the median of the rounds' ratios")
+    if args.threads > 1:
+        threaded_rounds(renderer, positions, size, args.threads, args.repeats)
     return 0
+
+
+def threaded_rounds(renderer: Renderer, positions: np.ndarray, size: int, threads: int, repeats: int) -> None:
+    """Wall seconds of the renderer (RGB + depth) with one thread and with `threads`, alternately, unpinned."""
+    before = render_threads()
+    seconds: dict[int, list[float]] = {1: [], threads: []}
+    views: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    try:
+        for _ in range(repeats):
+            for count in seconds:
+                set_render_threads(count)
+                start = time.perf_counter()
+                views[count] = renderer.panoramas(positions, 0.0, (size, size))
+                seconds[count].append(time.perf_counter() - start)
+    finally:
+        set_render_threads(before)
+    same = all(np.array_equal(a, b) for a, b in zip(views[1], views[threads], strict=True))
+    one, many = min(seconds[1]), min(seconds[threads])
+    print(f"unpinned, wall seconds (best of {repeats}): 1 thread {one:.3f} s ({len(positions) / one:.1f} pano/s), "
+          f"{threads} threads {many:.3f} s ({len(positions) / many:.1f} pano/s): {one / many:.2f} x; "
+          f"{'the same' if same else 'DIFFERENT'} pixels")

@@ -131,13 +131,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_continuous(args: argparse.Namespace) -> int:
+    import torch
+
     from vpnav.data.prompts import DEFAULT_SIZE
     from vpnav.env.continuous import DEFAULT_MAX_STEPS
     from vpnav.errors import VpnavError
     from vpnav.eval.runner_ce import ContinuousEvalConfig, evaluate_continuous
     from vpnav.fileio import check_output_path
+    from vpnav.render.raycast import set_render_threads
 
     check_output_path(args.out, folder=True, what="output folder")
+    set_render_threads(torch.get_num_threads())
     for name in ("connectivity", "maps"):
         if getattr(args, name) is not None:
             raise VpnavError(f"--{name} is not an option of the continuous setting (it reads DIR/scenes and DIR/maps)")
@@ -174,13 +178,17 @@ def run_continuous(args: argparse.Namespace) -> int:
 
 
 def run_waypoints(args: argparse.Namespace) -> int:
+    import torch
+
     from vpnav.errors import VpnavError
     from vpnav.eval.waypoints import WaypointSource, evaluate_predictor, load_samples
     from vpnav.fileio import atomic_path, check_output_path, write_json
     from vpnav.models.waypoints import GeometricWaypoints, WaypointConfig
+    from vpnav.render.raycast import set_render_threads
     from vpnav.train.waypoints import WaypointTrainConfig, load_waypoint_checkpoint, load_waypoint_predictor
 
     check_output_path(args.out, folder=True, what="output folder")
+    set_render_threads(torch.get_num_threads())
     if args.data is None:
         raise VpnavError("`vpnav eval waypoints` needs --data DIR (its scenes, occupancy grids and graphs)")
     trained = load_waypoint_checkpoint(args.ckpt)["config"] if args.ckpt else WaypointTrainConfig()

@@ -22,13 +22,15 @@ Embree call to its last shading step, and its ray origins are one position broad
 Everything a hit needs of its face (plane and colour) is one 32-byte row of a table, so a chunk gathers
 its faces with one `np.take`; a run of views at one position with more rays than the scene has faces first
 computes every face's c - n . o into a copy of that table, once, instead of n . o for each ray. The outputs
-are those of the whole batch shaded at once, bit for bit.
+are those of the whole batch shaded at once, bit for bit. Embree and numpy release the GIL, so with
+`set_render_threads(n)` a call's chunks are cast and shaded by n threads, with the same outputs.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +55,41 @@ class View:
 
     rgb: np.ndarray
     depth: np.ndarray
+
+
+class _RenderThreads:
+    """The process's rendering threads (set_render_threads): Embree and numpy release the GIL, so chunks of one
+    render_many call are cast and shaded side by side."""
+
+    def __init__(self) -> None:
+        self.count = 1
+        self._pool: ThreadPoolExecutor | None = None
+
+    def pool(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.count, thread_name_prefix="vpnav-render")
+        return self._pool
+
+    def set(self, count: int) -> None:
+        if count < 1:
+            raise VpnavError(f"rendering needs at least one thread, got {count}")
+        if count != self.count and self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        self.count = count
+
+
+_THREADS = _RenderThreads()
+
+
+def set_render_threads(count: int) -> None:
+    """Cast and shade with `count` threads (1, the default: in the calling thread). The outputs do not depend on
+    it: every chunk's rays are cast and shaded on their own."""
+    _THREADS.set(count)
+
+
+def render_threads() -> int:
+    return _THREADS.count
 
 
 def check_image_size(width: int, height: int) -> None:
@@ -276,21 +313,31 @@ class Renderer:
         rgb = np.empty((n, pixels, 3), np.uint8)
         depth = np.empty((n, pixels), np.float32)
         views_per_chunk = max(1, CHUNK_RAYS // pixels)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            for run in position_runs(positions):
-                origin, run_views = positions[run.start], run.stop - run.start
-                # A run with more rays than the scene has faces takes c - n . o from a table of its own.
-                table, ray_origin = ((self._seen_from(origin), None) if run_views * pixels > self.num_faces
-                                     else (self._face_table, tuple(origin)))
-                origins = np.broadcast_to(origin, (min(run_views, views_per_chunk) * pixels, 3))  # no copies
-                for views in even_chunks(run, views_per_chunk):
-                    directions = view_directions(camera, frames[views])
-                    face = self.raw_first_hit(origins[:len(directions)], directions)
-                    rows = self._face_rows(table, face).reshape(-1, pixels, FACE_TABLE_WIDTH)
-                    directions = directions.reshape(-1, pixels, 3)
-                    n_dot_d = self._plane_hits(rows, tuple(directions[..., axis] for axis in range(3)), depth[views],
-                                               ray_origin)
-                    self._shade(rows, depth[views], n_dot_d, length, side_gain, rgb[views])
+        chunks = []  # (views, face table, ray origin for _plane_hits, origins for Embree) of every chunk
+        for run in position_runs(positions):
+            origin, run_views = positions[run.start], run.stop - run.start
+            # A run with more rays than the scene has faces takes c - n . o from a table of its own.
+            table, ray_origin = ((self._seen_from(origin), None) if run_views * pixels > self.num_faces
+                                 else (self._face_table, tuple(origin)))
+            origins = np.broadcast_to(origin, (min(run_views, views_per_chunk) * pixels, 3))  # no copies
+            chunks += [(views, table, ray_origin, origins) for views in even_chunks(run, views_per_chunk)]
+
+        def cast_and_shade(chunk: tuple) -> None:
+            views, table, ray_origin, origins = chunk
+            directions = view_directions(camera, frames[views])
+            face = self.raw_first_hit(origins[:len(directions)], directions)
+            rows = self._face_rows(table, face).reshape(-1, pixels, FACE_TABLE_WIDTH)
+            directions = directions.reshape(-1, pixels, 3)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                n_dot_d = self._plane_hits(rows, tuple(directions[..., axis] for axis in range(3)), depth[views],
+                                           ray_origin)
+                self._shade(rows, depth[views], n_dot_d, length, side_gain, rgb[views])
+
+        if _THREADS.count > 1 and len(chunks) > 1:
+            list(_THREADS.pool().map(cast_and_shade, chunks))  # chunks write disjoint views
+        else:
+            for chunk in chunks:
+                cast_and_shade(chunk)
         return View(rgb.reshape(n, height, width, 3), depth.reshape(n, height, width))
 
     @staticmethod

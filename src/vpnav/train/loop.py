@@ -54,6 +54,7 @@ from vpnav.eval.runner_ce import run_continuous_agent
 from vpnav.fileio import atomic_path, remove_temporaries, write_json
 from vpnav.models.policy import IGNORE, ROUTE_READING, NavigationPolicy, build_policy, device_of
 from vpnav.models.precision import autocast_for
+from vpnav.render.raycast import set_render_threads
 from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
 from vpnav.train.config import TrainConfig, resumed_config
 from vpnav.train.rng import rng_state, seed_of, set_rng_state
@@ -676,6 +677,7 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
     ddp = setup_distributed(device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    set_render_threads(torch.get_num_threads())  # the continuous setting renders its views
     data = load_train_data(data_dir, cfg)
     if cfg.model.view_feature_dim != data.feature_dim:
         cfg = replace(cfg, model=replace(cfg.model, view_feature_dim=data.feature_dim))

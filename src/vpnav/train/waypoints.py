@@ -43,6 +43,7 @@ from vpnav.models.waypoints import (
     WaypointPredictor,
     decode_heatmap,
 )
+from vpnav.render.raycast import set_render_threads
 from vpnav.train.checkpoint import WAYPOINT_FORMAT, read_tagged, save_tagged
 from vpnav.train.config import check_field_names, config_differences, resumed_config
 from vpnav.train.loop import write_log
@@ -276,6 +277,7 @@ def set_up(cfg: WaypointTrainConfig, data_dir: str | os.PathLike, out: str | os.
     out = Path(out)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    set_render_threads(torch.get_num_threads())  # the continuous setting renders its views
     last_path = out / "last.pt"
     checkpoint: dict[str, Any] | None = None
     if resume:
