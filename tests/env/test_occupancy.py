@@ -41,6 +41,20 @@ def test_geodesic_distance_in_an_l_corridor_matches_the_analytic_length(corridor
     assert abs(float(arm(start[None])[0]) - 4.0) <= 0.05
 
 
+def test_a_growing_field_reads_as_the_whole_one_beyond_its_first_limit(corridor):
+    goal, start = np.array([5.5, 5.5, 0.0]), np.array([0.5, 0.5, 0.0])
+    whole = corridor.distance_field(goal)
+    field = corridor.distance_field(goal, limit=2.0, grow=True)
+    near = np.array([[5.5, 4.5, 0.0], [5.2, 5.0, 0.0]])
+    np.testing.assert_array_equal(field(near), whole(near))
+    assert field.pending == 2.0 and not np.isfinite(field.distances).all()  # the near reads needed no more
+    np.testing.assert_array_equal(field.path_from(start), whole.path_from(start))  # a far read completes it
+    assert np.isinf(field.pending)
+    np.testing.assert_array_equal(field.distances, whole.distances)
+    limited = corridor.distance_field(goal, limit=2.0)  # without grow, the limit stays
+    assert np.isinf(limited(start[None])[0])
+
+
 def test_grid_distances_in_the_open_stay_within_three_percent_in_every_direction():
     occupancy = build_occupancy(wall_room())
     start = np.array([0.3, 0.3, 0.0])

@@ -49,6 +49,7 @@ VIEW_FOV_DEG = 90.0
 DEFAULT_VIEWS = 12
 DEFAULT_MAX_STEPS = 500
 GOTO_REACHED = 0.2  # goto stops this near its target (metres)
+GOAL_FIELD_MARGIN = 8.0  # metres beyond the start's distance the goal's first distance search reaches
 TWO_PI = 2 * np.pi
 # _STEP_OF[dy + 1, dx + 1]: index in vpnav.env.occupancy.STEPS of a move to a neighbouring cell (-1: same cell).
 _STEP_OF = np.array([[5, 6, 7], [4, -1, 0], [3, 2, 1]])
@@ -422,11 +423,14 @@ class ContinuousEnv:
         return list(self._agents[i].actions)
 
     def goal_field(self, i: int) -> DistanceField:
-        """The geodesic distance field to agent i's goal (computed once per scan and goal)."""
+        """The geodesic distance field to agent i's goal (computed once per scan and goal). When the episode knows
+        its start's distance, the search first stops GOAL_FIELD_MARGIN beyond it and goes on only if a read
+        reaches farther (vpnav.env.occupancy.Occupancy.distance_field's `grow`): the reads are the same."""
         episode = self._agents[i].episode
         key = _goal_key(episode)
         if key not in self._fields:
-            self._fields[key] = self.world.occupancy(episode.scan).distance_field(episode.goal)
+            limit = np.inf if episode.geodesic_distance is None else episode.geodesic_distance + GOAL_FIELD_MARGIN
+            self._fields[key] = self.world.occupancy(episode.scan).distance_field(episode.goal, limit, grow=True)
         return self._fields[key]
 
     def distance_to_goal(self, i: int) -> float:

@@ -223,15 +223,17 @@ class Occupancy:
         """(N,) connected component of each node: two nodes are joined by a walkable path when they share one."""
         return connected_components(self.graph, directed=False)[1]
 
-    def distance_field(self, goal: np.ndarray, limit: float = np.inf) -> DistanceField:
+    def distance_field(self, goal: np.ndarray, limit: float = np.inf, grow: bool = False) -> DistanceField:
         """Geodesic distance from every node to the walkable node nearest `goal` (x, y, z); a VpnavError when the
-        goal is off the walkable area. With `limit`, nodes farther than it are left at inf (faster)."""
+        goal is off the walkable area. With `limit`, nodes farther than it are left at inf (faster); with `grow`
+        as well, the field computes the rest of the grid the first time a read reaches such a node, so that every
+        read is exact and the common reads near the goal cost only the limited search."""
         node = int(self.snap(np.asarray(goal, np.float64).reshape(1, 3))[0])
         if node < 0:
             raise VpnavError(f"scan {self.scan}: goal {np.round(goal, 2).tolist()} is not on the walkable area")
         distances, predecessors = dijkstra(self.graph, indices=node, return_predecessors=True,
                                              limit=limit)
-        return DistanceField(self, node, distances, predecessors)
+        return DistanceField(self, node, distances, predecessors, limit if grow else np.inf)
 
     def walkable_image(self, floor: int) -> np.ndarray:
         """(H, W) bool: cells with a walkable node on `floor` (row 0 at the grid's lowest y)."""
@@ -275,13 +277,24 @@ class DistanceField:
 
     occupancy: Occupancy
     goal_node: int
-    distances: np.ndarray  # (N,) metres, inf where unreachable
+    distances: np.ndarray  # (N,) metres, inf where unreachable (or, while `pending` is finite, farther than it)
     predecessors: np.ndarray  # (N,) next node towards the goal, -9999 at the goal and where unreachable
+    pending: float = np.inf  # the search stopped at this distance: a read beyond it completes the field
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """(n,) geodesic distance of (x, y, z) points to the goal (inf off the walkable area or unreachable)."""
         nodes = self.occupancy.locate(points)
-        return np.where(nodes >= 0, self.distances[np.maximum(nodes, 0)], np.inf)
+        return np.where(nodes >= 0, self._read(np.maximum(nodes, 0)), np.inf)
+
+    def _read(self, nodes: np.ndarray) -> np.ndarray:
+        """The distances of nodes, after completing the field when one of them lies beyond a pending limit."""
+        distances = self.distances[nodes]
+        if np.isfinite(self.pending) and not np.all(np.isfinite(distances)):
+            self.distances, self.predecessors = dijkstra(self.occupancy.graph, indices=self.goal_node,
+                                                         return_predecessors=True)
+            self.pending = np.inf
+            distances = self.distances[nodes]
+        return distances
 
     @property
     def goal(self) -> np.ndarray:
@@ -291,7 +304,7 @@ class DistanceField:
         """(K, 3) node positions of the shortest path from the node nearest `point` towards the goal, up to the
         goal or the first node more than `max_length` metres along it (empty when there is none)."""
         node = int(self.occupancy.snap(np.asarray(point, np.float64).reshape(1, 3))[0])
-        if node < 0 or not np.isfinite(self.distances[node]):
+        if node < 0 or not np.isfinite(self._read(np.array([node]))[0]):
             return np.zeros((0, 3))
         chain = [node]
         stop_at = self.distances[node] - max_length
