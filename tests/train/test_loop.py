@@ -269,6 +269,11 @@ def test_learning_rate_schedules():
     assert [g["initial_lr"] for g in scaled.param_groups] == pytest.approx([3e-4, 3e-4, 3e-3, 3e-3])
     assert {id(p) for g in scaled.param_groups[:2] for p in g["params"]} == {id(p) for g in groups[:2]
                                                                              for p in g["params"]}
+    held, _, navigating, _ = rates(schedule="phases", prompt_lr_in_navigation=0.25)
+    assert held[:10] == prompt[:10] and held[10:] == pytest.approx([0.25 * f for f in prompt[10:]])
+    assert navigating == navigation  # the navigation layers keep their schedule
+    frozen = rates(schedule="cosine", prompt_lr_in_navigation=0.0)[0]
+    assert frozen[:10] == cosine[:10] and frozen[10:] == [0.0] * 10
 
 
 def test_a_zero_prompt_lr_scale_freezes_the_prompt_encoder(world, tmp_path):

@@ -50,6 +50,8 @@ class TrainConfig:
     weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, embeddings of size 1)
     prompt_lr_scale: float = 1.0  # the prompt encoder's (and route reader's) learning rate is lr times this; 0
     # freezes them (a pretrained ViT, `vpnav pretrain prompt`)
+    prompt_lr_in_navigation: float = 1.0  # ... times this too once route pretraining is over (0: the reader
+    # stays as pretraining left it while the navigation layers learn)
     schedule: Schedule = "phases"  # learning rate after warm-up: constant, cosine decay to 0, or phases (as
     # cosine, but the navigation layers warm up and decay again from the end of route pretraining: they start
     # learning then)
@@ -122,7 +124,8 @@ class TrainConfig:
             (self.iters >= 1, "iters must be at least 1"),
             (self.batch_size >= 1, "batch_size must be at least 1"),
             (self.lr > 0, "lr must be positive"),
-            (self.prompt_lr_scale >= 0, "prompt_lr_scale must be non-negative"),
+            (self.prompt_lr_scale >= 0 and self.prompt_lr_in_navigation >= 0,
+             "prompt_lr_scale and prompt_lr_in_navigation must be non-negative"),
             (self.weight_decay >= 0, "weight_decay must be non-negative"),
             (self.warmup_iters >= 0 and self.bc_only_iters >= 0, "warmup_iters and bc_only_iters must be >= 0"),
             (self.grad_clip >= 0, "grad_clip must be non-negative"),

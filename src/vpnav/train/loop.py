@@ -65,7 +65,7 @@ RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every
                   "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
 AFTER_PRETRAINING_KEYS = ("random_heading", "prompt_rotation", "compass", "max_steps", "bc_weight",
-                          "bc_only_iters", "branch_loss_weight")
+                          "bc_only_iters", "branch_loss_weight", "prompt_lr_in_navigation")
 """Config keys that act only after route pretraining (on rollouts): a run that differs from another only in these
 computes the same route-pretraining iterations, so it may start from that run's RUN/pretrained.pt (``start_from``
 of ``train``)."""
@@ -543,25 +543,30 @@ def make_optimizer(policy: NavigationPolicy, cfg: TrainConfig
     ``phases`` the policy's parameter groups that prompt-only pretraining trains (VPNet: the prompt encoder and
     route reader) decay over the whole run, while the others, which it leaves untouched, get their own warm-up
     and cosine from the end of route pretraining."""
-    sides: list[tuple[list[nn.Parameter], int, float]] = [(list(policy.parameters()), 0, 1.0)]
-    if cfg.schedule == "phases" or cfg.prompt_lr_scale != 1.0:
+    sides: list[tuple[list[nn.Parameter], int, float, float]] = [(list(policy.parameters()), 0, 1.0, 1.0)]
+    if cfg.schedule == "phases" or cfg.prompt_lr_scale != 1.0 or cfg.prompt_lr_in_navigation != 1.0:
         sides = [(group.params,
                   cfg.route_pretrain_iters if cfg.schedule == "phases" and not group.learns_in_pretraining else 0,
-                  cfg.prompt_lr_scale if group.learns_in_pretraining else 1.0) for group in policy.parameter_groups()]
+                  cfg.prompt_lr_scale if group.learns_in_pretraining else 1.0,
+                  cfg.prompt_lr_in_navigation if group.learns_in_pretraining else 1.0)
+                 for group in policy.parameter_groups()]
     groups: list[dict[str, Any]] = []
     schedules: list[Callable[[int], float]] = []
-    for params, begin, scale in sides:
+    for params, begin, scale, in_navigation in sides:
         for decayed in (True, False):
             chosen = [p for p in params if (p.dim() >= 2) == decayed]
             groups.append({"params": chosen, "weight_decay": cfg.weight_decay if decayed else 0.0,
                            "lr": cfg.lr * scale})
-            schedules.append(functools.partial(_lr_factor, cfg, begin))
+            schedules.append(functools.partial(_lr_factor, cfg, begin, in_navigation))
     optimizer = torch.optim.AdamW(groups, lr=cfg.lr, fused=True)
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedules)
 
 
-def _lr_factor(cfg: TrainConfig, begin: int, step: int) -> float:
-    """The learning-rate factor at ``step`` of parameters that start learning at iteration ``begin``."""
+def _lr_factor(cfg: TrainConfig, begin: int, in_navigation: float, step: int) -> float:
+    """The learning-rate factor at ``step`` of parameters that start learning at iteration ``begin``, times
+    ``in_navigation`` from the end of route pretraining on."""
+    if step >= cfg.route_pretrain_iters and in_navigation != 1.0:
+        return in_navigation * _lr_factor(cfg, begin, 1.0, step)
     step -= begin
     if step < 0:
         return 0.0
