@@ -31,9 +31,11 @@ class ContinuousDemoConfig:
     train_scenes: int = 60
     val_unseen_scenes: int = 10
     waypoint_iters: int = 300
-    iters: int = 1450  # the best VPNet-CE recipe of docs/results.md: the discrete `small` preset's 750 iterations
-    route_pretrain_iters: int = 750  # of route pretraining and 700 of navigation, 300 of them BC + DAgger (the
-    bc_only_iters: int = 1050  # preset's 100 left VPNet-CE 4.25 SR points lower)
+    # The best VPNet-CE recipe of docs/results.md: the `small` preset's 750 iterations of route pretraining and 700
+    # of navigation, but 300 of them in BC + DAgger (the preset's 100 left VPNet-CE 4.25 SR points lower).
+    iters: int = 1450
+    route_pretrain_iters: int = 750
+    bc_only_iters: int = 1050
     seed: int = 0
     train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring

@@ -565,17 +565,16 @@ def make_optimizer(policy: NavigationPolicy, cfg: TrainConfig
 def _lr_factor(cfg: TrainConfig, begin: int, in_navigation: float, step: int) -> float:
     """The learning-rate factor at ``step`` of parameters that start learning at iteration ``begin``, times
     ``in_navigation`` from the end of route pretraining on."""
-    if step >= cfg.route_pretrain_iters and in_navigation != 1.0:
-        return in_navigation * _lr_factor(cfg, begin, 1.0, step)
+    phase = in_navigation if step >= cfg.route_pretrain_iters else 1.0
     step -= begin
     if step < 0:
         return 0.0
     if step < cfg.warmup_iters:
-        return (step + 1) / cfg.warmup_iters
+        return phase * (step + 1) / cfg.warmup_iters
     if cfg.schedule == "constant":
-        return 1.0
+        return phase
     progress = min(1.0, (step - cfg.warmup_iters) / max(1, cfg.iters - begin - cfg.warmup_iters))
-    return 0.5 * (1.0 + math.cos(math.pi * progress))
+    return phase * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 # --------------------------------------------------------------------------------------------------------------

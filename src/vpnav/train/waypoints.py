@@ -277,7 +277,7 @@ def set_up(cfg: WaypointTrainConfig, data_dir: str | os.PathLike, out: str | os.
     out = Path(out)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    set_render_threads(torch.get_num_threads())  # the continuous setting renders its views
+    set_render_threads(torch.get_num_threads())  # the samples' depth panoramas are rendered
     last_path = out / "last.pt"
     checkpoint: dict[str, Any] | None = None
     if resume:
