@@ -60,9 +60,10 @@ def with_kind(config: dict) -> dict:
     version 3 the continuous setting's fields (a run of main is a discrete one), version 4 the prompt-noise
     augmentation (off) and prompt_lr_scale, version 5 the route reader's patch head (off), version 6 its reading of
     turned prompts (one turn: as drawn), version 7 the mending of salt-and-pepper pixels (off), version 8 the
-    prompt side's learning-rate factor in navigation (1: one rate)."""
+    prompt side's learning-rate factor in navigation (1: one rate), version 9 the weights a run starts from (its
+    seed's)."""
     return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True, "noise_ratio": 0.0,
-            "prompt_lr_scale": 1.0, "prompt_lr_in_navigation": 1.0,
+            "prompt_lr_scale": 1.0, "prompt_lr_in_navigation": 1.0, "init_weights": None,
             "train_noises": "salt-pepper:0.2;drop-first;jitter:2",
             "model": {**config["model"], "kind": "vpnet", "local_branch": True, "route_patch_head": False,
                       "route_turns": 1, "prompt_repair": False}}
@@ -172,7 +173,7 @@ def _version_1_checkpoint(path, config: dict, model: VPNet | None = None) -> Non
 
 
 def test_checkpoints_of_format_version_1_load(tmp_path):
-    assert VERSION == 8
+    assert VERSION == 9
     written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
     model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
     _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
@@ -185,9 +186,9 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == with_kind(BARE_ON_MAIN)
     assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**with_kind(PAPER_ON_MAIN)["model"],
                                                                    "grad_checkpoint": "none"}
-    # This version writes version 8, whose configs are complete.
+    # This version writes version 9, whose configs are complete.
     save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
-    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 8
+    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 9
     incomplete = {k: v for k, v in TrainConfig().to_dict().items() if k != "lr"}
     save_checkpoint(tmp_path / "incomplete.pt", {"config": incomplete, "model": {}, "iteration": 0})
     with pytest.raises(VpnavError, match=r"incomplete.pt: not a vpnav training config \(missing lr\)"):

@@ -28,7 +28,7 @@ from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.policy import POLICIES, ROUTE_READING, ParameterGroup, StepScores
 from vpnav.models.vpnet import VPNet
 from vpnav.models.vpnet_policy import VPNetPolicy
-from vpnav.train.checkpoint import load_model
+from vpnav.train.checkpoint import load_checkpoint, load_model
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
 from vpnav.train.loop import (
     Batch,
@@ -40,6 +40,7 @@ from vpnav.train.loop import (
     make_env,
     make_optimizer,
     resume_config,
+    set_up,
     train,
     validation_episodes,
 )
@@ -474,6 +475,25 @@ def test_ce_training_runs_on_the_topological_map_and_resumes_exactly(world, tmp_
     assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet", "--ckpt", str(ckpt),
                  "--out", str(tmp_path / "eval_discrete")]) == 2
     assert "trained in the continuous setting" in capsys.readouterr().err
+
+
+def test_a_ce_run_starts_from_the_weights_of_a_discrete_vpnet(world, tmp_path, capsys):
+    train(tiny_config("iters=2"), world, tmp_path / "discrete", progress=False)
+    ckpt = tmp_path / "discrete" / "last.pt"
+    ce = tiny_config("setting=ce", "iters=1", "model.view_feature_dim=152", "model.local_branch=false",
+                     f"init_weights={ckpt}")
+    own = set_up(ce, world, tmp_path / "ce").state.policy.state_dict()
+    saved = load_checkpoint(ckpt)["model"]
+    assert all(torch.equal(tensor, saved[name]) for name, tensor in own.items())
+    assert any(name.startswith("local_encoder.") for name in saved)  # the discrete local branch is left out
+    assert not any(name.startswith("local_encoder.") for name in own)
+    with pytest.raises(VpnavError, match="of another size"):
+        set_up(replace(ce, model=replace(ce.model, hidden=48)), world, tmp_path / "wider")
+    args = ["train", "--setting", "ce", "--data", str(world), "--out", str(tmp_path / "cli"), "--init-from"]
+    assert main([*args, str(tmp_path / "missing.pt")]) == 2
+    assert "--init-from: no such checkpoint" in capsys.readouterr().err
+    assert main([*args, str(ckpt), "--from-pretraining", str(ckpt)]) == 2
+    assert "not with --resume or --from-pretraining" in capsys.readouterr().err
 
 
 def test_ce_training_refuses_a_world_without_continuous_files(tmp_path):

@@ -41,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                              "as if this run had trained it; the config may differ from that run's only in what "
                              "acts after route pretraining (random_heading, prompt_rotation, compass, max_steps, "
                              "bc_weight, bc_only_iters, branch_loss_weight) and in logging and threads")
+    parser.add_argument("--init-from", type=Path, metavar="CKPT",
+                        help="vpnet: start the policy from the weights of another run's checkpoint of either "
+                             "setting, e.g. VPNet-CE from the discrete VPNet's RUN/best.pt (the config's "
+                             "init_weights); every weight of the new policy must be there with its size")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available (vpnet)")
     parser.add_argument("--cache", type=Path, help="waypoints: folder of the sampled panoramas and targets, "
                         "shared by runs on one world (default RUN/cache)")
@@ -55,21 +59,13 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_path(args.out, folder=True, what="run folder")
     if args.model == "waypoints":
-        if args.setting is not None or args.waypoints is not None or args.from_pretraining is not None:
-            raise VpnavError("--setting, --waypoints and --from-pretraining are options of `vpnav train` (VPNet), "
-                             "not of waypoints")
+        if any(value is not None for value in (args.setting, args.waypoints, args.from_pretraining, args.init_from)):
+            raise VpnavError("--setting, --waypoints, --from-pretraining and --init-from are options of `vpnav train` "
+                             "(VPNet), not of waypoints")
         return run_waypoints(args)
     if args.cache is not None:
         raise VpnavError("--cache is an option of `vpnav train waypoints`")
-    if args.from_pretraining is not None and args.resume:
-        raise VpnavError("--from-pretraining starts a new run; --resume continues one: pass one of them")
-    chosen = [f"setting={args.setting}"] if args.setting else []
-    if args.setting == "ce" and not args.resume:
-        chosen.append("model.local_branch=false")  # VPNet-CE: the global branch alone, as the paper's
-    if args.waypoints is not None:
-        if args.waypoints not in ("geometric", "truth") and not Path(args.waypoints).is_file():
-            raise VpnavError(f"--waypoints: no such checkpoint {args.waypoints} (or say geometric or truth)")
-        chosen.append(f"waypoints={args.waypoints}")
+    chosen = _chosen_overrides(args)
     if args.resume:
         cfg = resume_config(args.out, chosen + args.overrides, args.iters)
         if args.config is not None and args.config != cfg.preset:
@@ -91,6 +87,29 @@ def run(args: argparse.Namespace) -> int:
                       "best_val_sr": None if best["sr"] is None else round(best["sr"], 2),
                       "best_iteration": best["iteration"]}))
     return 0
+
+
+def _chosen_overrides(args: argparse.Namespace) -> list[str]:
+    """The config overrides that `vpnav train`'s own options (not --set) stand for, checked."""
+    from vpnav.errors import VpnavError
+
+    if args.from_pretraining is not None and args.resume:
+        raise VpnavError("--from-pretraining starts a new run; --resume continues one: pass one of them")
+    chosen = [f"setting={args.setting}"] if args.setting else []
+    if args.setting == "ce" and not args.resume:
+        chosen.append("model.local_branch=false")  # VPNet-CE: the global branch alone, as the paper's
+    if args.init_from is not None:
+        if args.resume or args.from_pretraining is not None:
+            raise VpnavError("--init-from starts a new run from another's weights: not with --resume or "
+                             "--from-pretraining")
+        if not args.init_from.is_file():
+            raise VpnavError(f"--init-from: no such checkpoint {args.init_from}")
+        chosen.append(f"init_weights={args.init_from}")
+    if args.waypoints is not None:
+        if args.waypoints not in ("geometric", "truth") and not Path(args.waypoints).is_file():
+            raise VpnavError(f"--waypoints: no such checkpoint {args.waypoints} (or say geometric or truth)")
+        chosen.append(f"waypoints={args.waypoints}")
+    return chosen
 
 
 def run_waypoints(args: argparse.Namespace) -> int:

@@ -7,12 +7,12 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 8 adds ``prompt_lr_in_navigation``. 7 adds ``model.prompt_repair``. 6 adds ``model.route_turns``. 5
-adds ``model.route_patch_head``. 4 adds the prompt-noise augmentation (``noise_ratio``, ``train_noises``) and
-``prompt_lr_scale``. 3 adds the continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
-``model.local_branch``). 2 stores every field of the config of its time. 1 could leave fields out, which then took
-the defaults of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset then), and may
-hold ``model.route_layers`` of the retired learned-query route reader.
+Format versions: 9 adds ``init_weights``. 8 adds ``prompt_lr_in_navigation``. 7 adds ``model.prompt_repair``. 6 adds
+``model.route_turns``. 5 adds ``model.route_patch_head``. 4 adds the prompt-noise augmentation (``noise_ratio``,
+``train_noises``) and ``prompt_lr_scale``. 3 adds the continuous setting's fields (``setting``, ``waypoints``,
+``teleport``, ``model.local_branch``). 2 stores every field of the config of its time. 1 could leave fields out,
+which then took the defaults of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset
+then), and may hold ``model.route_layers`` of the retired learned-query route reader.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import EVAL_NOISES, TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 8
+VERSION = 9
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -116,13 +116,22 @@ def _config_from_version_7(config: dict[str, Any]) -> dict[str, Any]:
     return {"prompt_lr_in_navigation": 1.0, **config}
 
 
+def _config_from_version_8(config: dict[str, Any]) -> dict[str, Any]:
+    """A version-8 config as version 9: starting from another run's trained weights (init_weights) came in
+    version 9; older runs started from their seed."""
+    if not isinstance(config, dict):
+        return config
+    return {"init_weights": None, **config}
+
+
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
                                                                            2: _config_from_version_2,
                                                                            3: _config_from_version_3,
                                                                            4: _config_from_version_4,
                                                                            5: _config_from_version_5,
                                                                            6: _config_from_version_6,
-                                                                           7: _config_from_version_7}
+                                                                           7: _config_from_version_7,
+                                                                           8: _config_from_version_8}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 
@@ -211,6 +220,22 @@ def load_weights(model: NavigationPolicy, state: dict[str, Any], path: str | os.
     except (RuntimeError, TypeError, AttributeError) as e:
         first_line = str(e).strip().splitlines()[0]
         raise VpnavError(f"checkpoint {path}: the weights do not fit the model ({first_line})") from None
+
+
+def take_weights(model: NavigationPolicy, path: str | os.PathLike) -> None:
+    """Start ``model`` from the weights of another run's trained policy (either setting): every tensor of
+    ``model`` must be in the checkpoint with its shape; the checkpoint's others (the discrete VPNet's local
+    branch) are left out. A VpnavError names the first that does not fit."""
+    state = load_checkpoint(path)
+    if state["config"].model.kind != model.cfg.kind:
+        raise VpnavError(f"checkpoint {path} holds a {state['config'].model.kind} policy, not a {model.cfg.kind}")
+    own, saved = model.state_dict(), state["model"]
+    misfits = [name for name, tensor in own.items()
+               if name not in saved or tuple(saved[name].shape) != tuple(tensor.shape)]
+    if misfits:
+        raise VpnavError(f"checkpoint {path}: {len(misfits)} of the model's {len(own)} weights are missing there or "
+                         f"of another size (the first: {misfits[0]}); start from a policy of the same sizes")
+    model.load_state_dict({name: saved[name] for name in own})
 
 
 def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None,

@@ -85,6 +85,8 @@ class TrainConfig:
     threads: int = 2  # torch CPU threads per process (0 = torch default)
     amp: bool = False  # bf16 autocast on GPU and on CPUs with AMX tiles (vpnav.models.precision.bf16_is_fast)
     prompt_weights: str | None = None  # local Hugging Face ViT folder the prompt encoder starts from (paper: ViT-B/16)
+    init_weights: str | None = None  # a trained VPNet checkpoint (RUN/best.pt, either setting) the whole policy starts
+    # from: VPNet-CE from the discrete VPNet, as ETPNav starts from its discrete pretraining
     setting: Setting = "discrete"  # discrete (graph moves) or ce: the continuous setting through the topological
     # map (vpnav.agents.topo_env), R2R-CE episodes
     waypoints: str = "geometric"  # ce: the waypoint source, "geometric" (free-space peaks of the depth panorama)
@@ -149,6 +151,8 @@ class TrainConfig:
              "val_every, ckpt_every and log_every must be at least 1"),
             (min(self.val_episodes, self.threads, self.seed) >= 0, "val_episodes, threads and seed must be >= 0"),
             (self.noise_ratio == 0 or bool(self.noise_choices()), "noise_ratio needs a noise in train_noises"),
+            (self.init_weights is None or self.prompt_weights is None,
+             "init_weights and prompt_weights both give the prompt encoder its weights: set one of them"),
         ])
         return self
 

@@ -55,7 +55,7 @@ from vpnav.fileio import atomic_path, remove_temporaries, write_json
 from vpnav.models.policy import IGNORE, ROUTE_READING, NavigationPolicy, build_policy, device_of
 from vpnav.models.precision import autocast_for
 from vpnav.render.raycast import set_render_threads
-from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint
+from vpnav.train.checkpoint import check_config, load_checkpoint, load_weights, save_checkpoint, take_weights
 from vpnav.train.config import TrainConfig, resumed_config
 from vpnav.train.rng import rng_state, seed_of, set_rng_state
 
@@ -675,7 +675,8 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
            device: str | None = None, start_from: str | os.PathLike | None = None) -> Session:
     """Everything a session needs: the process group, the data, the policy, its optimiser and the run state,
     resumed from out/last.pt (``resume``), taken over from another run's route pretraining (``start_from``, its
-    pretrained.pt; see AFTER_PRETRAINING_KEYS) or seeded afresh; writes out/config.json."""
+    pretrained.pt; see AFTER_PRETRAINING_KEYS) or seeded afresh, then started from ``cfg.init_weights`` when
+    given; writes out/config.json."""
     cfg.validate()
     out = Path(out)
     ddp = setup_distributed(device)
@@ -698,6 +699,8 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
         remove_temporaries(out)  # what an interrupted session was writing
 
     policy = build_policy(cfg.model, seed=cfg.seed, pretrained=cfg.prompt_weights if checkpoint is None else None)
+    if checkpoint is None and cfg.init_weights is not None:
+        take_weights(policy, cfg.init_weights)
     _check_auxiliary_tasks(cfg, policy)
     policy = policy.to(ddp.device).train()
     optimizer, scheduler = make_optimizer(policy, cfg)
