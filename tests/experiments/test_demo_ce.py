@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 from vpnav.cli import main
 from vpnav.experiments.demo_ce import ContinuousDemoConfig, run_continuous_demo
 from vpnav.experiments.synth import SynthConfig, build_synth
@@ -16,7 +14,7 @@ TINY = ("model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.prom
 
 def test_the_continuous_demo_writes_its_report(tmp_path):
     build_synth(tmp_path / "world", SynthConfig(**WORLD), workers=1)  # the discrete demo's world, reused
-    cfg = ContinuousDemoConfig(discrete_iters=3, waypoint_iters=2, iters=3, bc_only_iters=2,
+    cfg = ContinuousDemoConfig(waypoint_iters=2, iters=3, route_pretrain_iters=1, bc_only_iters=2,
                                train_overrides=TINY + ("aug_in_ratio=0",), waypoint_samples=8)
     report, rows = run_continuous_demo(tmp_path, cfg, command=main)
     text = report.read_text()
@@ -26,6 +24,3 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
     assert "## Waypoints" in text and "geometric baseline" in text and "vpnet_truth" in text
     assert "vpnav train --setting ce" in text and (tmp_path / "curves_ce.png").exists()
     assert "| build the world (continuous files) | 0 |" in text  # the world was there: reused
-    assert "--init-from" in text and (tmp_path / "vpnet" / "best.pt").exists()  # VPNet-CE from the discrete VPNet
-    origin = json.loads((tmp_path / "ce" / "vpnet" / "config.json").read_text())["init_weights"]
-    assert origin == str(tmp_path / "vpnet" / "best.pt")

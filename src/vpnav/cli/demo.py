@@ -16,12 +16,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--train-scenes", type=positive_int, default=60)
     parser.add_argument("--val-unseen-scenes", type=positive_int, default=10)
     parser.add_argument("--iters", type=positive_int, default=None, help="VPNet training iterations "
-                        "(default: the small config's; with --setting ce VPNet-CE's, default 700)")
+                        "(default: the small config's)")
     parser.add_argument("--no-vpnet", action="store_true", help="skip training and evaluating VPNet")
     parser.add_argument("--setting", choices=("discrete", "ce"), default="discrete",
                         help="discrete (default; DIR/report.md) or ce: the continuous setting end to end, waypoint "
-                             "predictor and VPNet-CE started from the discrete VPNet, on DIR/world and DIR/vpnet (the "
-                             "discrete demo's, reused; made when missing) into DIR/ce and DIR/report_ce.md")
+                             "predictor and VPNet-CE, on DIR/world (the discrete demo's, reused) into DIR/ce and "
+                             "DIR/report_ce.md")
     parser.add_argument("--seed", type=int, default=0)
     parser.set_defaults(func=run)
 
@@ -52,8 +52,11 @@ def run_ce(args: argparse.Namespace, out: Path) -> int:
         raise VpnavError("--no-vpnet is an option of the discrete demo")
     cfg = ContinuousDemoConfig(train_scenes=args.train_scenes, val_unseen_scenes=args.val_unseen_scenes,
                                seed=args.seed)
-    if args.iters:  # VPNet-CE's behaviour-cloning phase scales with its iterations
-        cfg = replace(cfg, iters=args.iters, bc_only_iters=round(cfg.bc_only_iters * args.iters / cfg.iters))
+    if args.iters:  # the recipe's phases scale with the iterations
+        scale = args.iters / cfg.iters
+        cfg = replace(cfg, iters=args.iters, route_pretrain_iters=min(args.iters - 1,
+                                                                      round(cfg.route_pretrain_iters * scale)),
+                      bc_only_iters=round(cfg.bc_only_iters * scale))
     report, rows = run_continuous_demo(out, cfg, command=main)
     print(f"wrote {report}")
     print(json.dumps({label: {k: round(v[k], 2) for k in ("SR", "SPL")} for label, v in rows.items()}))

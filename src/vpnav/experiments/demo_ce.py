@@ -1,12 +1,10 @@
 """The continuous demo (VPN-CE): VPN-Synth from a world folder to DIR/report_ce.md, every stage a vpnav command.
 
-Stages: the world (the discrete demo's, which gains the continuous files, or a new one), the discrete VPNet
-`small` (the discrete demo's, reused, or trained by the same command), the waypoint predictor (a short run of
-`vpnav train waypoints`, scored beside the geometric baseline), VPNet-CE `small` started from the discrete
-VPNet's weights (as ETPNav starts from its discrete pretraining) and trained on the topological maps of the
-better-scoring of the two, and val_unseen evaluations of the random walker, the oracle, VPNet-CE with its
-waypoints and VPNet-CE with the true ones (what the policy loses without the predictor's errors). Finished
-stages are skipped when the demo runs again on the same folder.
+Stages: the world (the discrete demo's, which gains the continuous files, or a new one), the waypoint predictor
+(a short run of `vpnav train waypoints`, scored beside the geometric baseline), VPNet-CE `small` trained on the
+topological maps of the better-scoring of the two, and val_unseen evaluations of the random walker, the oracle,
+VPNet-CE with its waypoints and VPNet-CE with the true ones (what the policy loses without the predictor's
+errors). Finished stages are skipped when the demo runs again on the same folder.
 """
 
 from __future__ import annotations
@@ -27,23 +25,19 @@ SPLIT = "val_unseen"
 
 @dataclass(frozen=True)
 class ContinuousDemoConfig:
-    """The continuous demo's options: the world's size and seed (as the discrete demo's), the discrete VPNet's
-    iterations (None: the preset's, as the discrete demo's), the waypoint predictor's iterations, and VPNet-CE's
-    recipe from the discrete VPNet's weights (iterations, behaviour cloning only, learning rate and warm-up)."""
+    """The continuous demo's options: the world's size and seed (as the discrete demo's), the waypoint
+    predictor's iterations, and VPNet-CE's recipe (iterations, route pretraining, behaviour cloning only)."""
 
     train_scenes: int = 60
     val_unseen_scenes: int = 10
-    discrete_iters: int | None = None
     waypoint_iters: int = 300
-    # VPNet-CE starts from the discrete VPNet, which already reads the route and moves on a graph: no route
-    # pretraining; 400 BC iterations then 300 of BC + DAgger, at a third of the preset's learning rate
-    # (docs/results.md, "VPNet-CE from the discrete VPNet").
-    iters: int = 700
-    bc_only_iters: int = 400
-    lr: float = 1e-3
-    warmup_iters: int = 20
+    # The best VPNet-CE recipe of docs/results.md: the `small` preset's 750 iterations of route pretraining and 700
+    # of navigation, but 300 of them in BC + DAgger (the preset's 100 left VPNet-CE 4.25 SR points lower).
+    iters: int = 1450
+    route_pretrain_iters: int = 750
+    bc_only_iters: int = 1050
     seed: int = 0
-    train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of both VPNets' training (tests: a tiny model)
+    train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
     # (None: the predictor's config's)
 
@@ -61,13 +55,6 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                                       "--train-scenes", str(cfg.train_scenes),
                                                       "--val-unseen-scenes", str(cfg.val_unseen_scenes)],
                done=built)
-
-    overrides = [word for item in cfg.train_overrides for word in ("--set", item)]
-    discrete = out / "vpnet"  # the discrete demo's run folder and command
-    stages.run("train VPNet small (discrete)", ["train", "--data", str(world), "--config", "small", "--out",
-                                                str(discrete), *(["--iters", str(cfg.discrete_iters)]
-                                                                 if cfg.discrete_iters else []), *overrides],
-               done=(discrete / "best.pt").exists())
 
     waypoint_run, waypoint_eval = ce / "waypoints", ce / "eval" / "waypoints"
     samples = [] if cfg.waypoint_samples is None else [str(cfg.waypoint_samples)]
@@ -87,12 +74,11 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
     source = str(waypoint_run / "best.pt") if _f1(scored[learned]) >= _f1(scored[geometric]) else "geometric"
 
     run_dir = ce / "vpnet"
-    recipe = [f"{key}={value}" for key, value in (("route_pretrain_iters", 0), ("bc_only_iters", cfg.bc_only_iters),
-                                                 ("lr", cfg.lr), ("warmup_iters", cfg.warmup_iters))]
     stages.run("train VPNet-CE small", ["train", "--setting", "ce", "--data", str(world), "--out", str(run_dir),
-                                        "--waypoints", source, "--init-from", str(discrete / "best.pt"),
-                                        "--iters", str(cfg.iters),
-                                        *(word for item in recipe for word in ("--set", item)), *overrides],
+                                        "--waypoints", source, "--iters", str(cfg.iters),
+                                        "--set", f"route_pretrain_iters={cfg.route_pretrain_iters}",
+                                        "--set", f"bc_only_iters={cfg.bc_only_iters}",
+                                        *(word for item in cfg.train_overrides for word in ("--set", item))],
                done=(run_dir / "best.pt").exists())
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
     rows: dict[str, dict] = {}
