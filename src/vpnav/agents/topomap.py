@@ -51,10 +51,21 @@ class Ghost:
     points: list[np.ndarray]
     features: list[np.ndarray]
     nodes: set[int] = field(default_factory=set)  # the nodes it was seen from
+    _position: np.ndarray | None = field(default=None, repr=False)  # the mean of points, kept until one more comes
+
+    def add(self, point: np.ndarray, feature: np.ndarray, node: int) -> None:
+        """One more sighting: a waypoint merged into the ghost, the feature of the view that saw it, from node."""
+        self.points.append(point)
+        self.features.append(feature)
+        self.nodes.add(node)
+        self._position = None
 
     @property
     def position(self) -> np.ndarray:
-        return np.mean(self.points, axis=0)
+        if self._position is None:  # read at every distance the map measures: kept between sightings
+            self._position = np.mean(self.points, axis=0)
+            self._position.flags.writeable = False
+        return self._position
 
     @property
     def feature(self) -> np.ndarray:
@@ -110,9 +121,7 @@ class TopoMap:
             ghost = self._next_ghost
             self._next_ghost += 1
             self.ghosts[ghost] = Ghost([], [])
-        self.ghosts[ghost].points.append(point)
-        self.ghosts[ghost].features.append(feature)
-        self.ghosts[ghost].nodes.add(node)
+        self.ghosts[ghost].add(point, feature, node)
 
     def _join(self, a: int, b: int) -> None:
         if a != b:
