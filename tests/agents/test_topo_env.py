@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.env.box_scenes import l_corridor
+from tests.env.box_scenes import l_corridor, two_storeys
 from vpnav.agents.topo_env import TopoEnv
 from vpnav.data.episodes import STOP, ContinuousEpisode
 from vpnav.env.continuous import ContinuousEnv, SceneWorld
@@ -81,6 +81,33 @@ def test_the_pseudo_label_heads_for_the_goal_and_stops_near_it(corridor):
     assert env.distance_to_goal(0) == pytest.approx(1.0, abs=0.1)
     assert env.pseudo_label(0) is None  # within a metre of the goal: stop
     assert env.reference_next(0) is None
+
+
+class Ahead:
+    """A scripted waypoint source: one waypoint 2.5 m ahead, whatever it sees."""
+
+    def predict_waypoints(self, rgb: np.ndarray | None, depth: np.ndarray) -> list[np.ndarray]:
+        return [np.array([[0.0, 2.5]]) for _ in depth]
+
+
+def test_the_teacher_takes_a_ghost_up_the_stairs_and_training_sets_the_agent_down_on_them(tmp_path):
+    scene = two_storeys(ceiling=5.0)
+    save_scene(scene, tmp_path / "scenes")
+    load_occupancy(tmp_path, scene.scan)
+    start, goal = np.array([0.5, 1.0, 0.0]), np.array([0.5, 9.0, 2.8])
+    up = ContinuousEpisode(0, 0, "storeys", np.stack([start, goal]), goal, start_position=start, start_heading=0.0)
+    env = TopoEnv(ContinuousEnv(SceneWorld(tmp_path), view_size=16), Ahead(), teleport=True)
+    env.reset([up])
+    # The ghost 2.5 m ahead is (0.5, 3.5), over the flight: a walk there climbs to about 0.9 m, nearer the goal.
+    assert env.pseudo_label(0) == "g0"
+    env.step([Action.move("g0")])
+    assert env.env.actions(0) == [] and 0.6 < env.env.world_position(0)[2] < 1.2  # set down on the steps
+    for _ in range(3):
+        label = env.pseudo_label(0)
+        if label is None:
+            break
+        env.step([Action.move(label)])
+    assert env.env.world_position(0)[2] == pytest.approx(2.8) and env.distance_to_goal(0) < 1.0
 
 
 def test_stop_and_the_step_limit_end_the_episode(corridor):

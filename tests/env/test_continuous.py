@@ -183,3 +183,20 @@ def test_views_alone_load_no_occupancy_grid(tmp_path):
     assert world.renderer("wallroom") is world.renderer("wallroom")
     assert not (tmp_path / "occupancy").exists()  # the page's discrete views must not build a grid
     assert len(world.occupancy("wallroom")) > 0 and (tmp_path / "occupancy" / "wallroom.npz").is_file()
+
+
+def test_a_straight_walk_ends_on_the_floor_it_reaches(world):
+    env = ContinuousEnv(world, observe=False)
+    env.reset([episode("storeys", (0.5, 1.0, 0.0), 0.0, (0.5, 9.0, 2.8))])
+    origin = env.to_world(0, np.zeros(2))[0]
+    axes = np.stack([env.to_world(0, np.eye(2)[k])[0] - origin for k in range(2)], 1)
+    frame_xy = np.linalg.solve(axes, np.array([[0.5, 8.0], [2.0, 8.0], [2.0, 1.0]]).T - origin[:, None]).T
+    start = env.pose(0)[0]
+    side = np.append(frame_xy[2], start[2])  # (2.0, 1.0) on the ground floor, beside the flight
+    ends = env.walk_end(0, np.stack([start, side]), frame_xy[:2])
+    frame_xy = frame_xy[:2]
+    # The same (x, y) lies on both floors: up the flight it is the upper one, beside the flight the ground one.
+    assert np.allclose(ends[:, :2], frame_xy, atol=0.05)
+    assert ends[0, 2] == pytest.approx(2.8) and ends[1, 2] == pytest.approx(0.0)
+    short = env.walk_end(0, start[None], np.array([[start[0] - 5.0, start[1]]]))[0]  # off the floor's edge
+    assert short[2] == 0.0 and np.linalg.norm(short[:2] - start[:2]) < 0.6

@@ -16,13 +16,16 @@ from vpnav.eval.metrics_ce import (
     OFF_MAP,
     ContinuousPrediction,
     ContinuousPredictions,
+    averages_by_floors,
     collapse_repeated_positions,
     continuous_episode_metrics,
+    crosses_floors,
     load_ce_predictions,
     parse_ce_predictions,
     save_ce_predictions,
     score_ce_predictions,
 )
+from vpnav.eval.runner_ce import floors_note
 
 
 def euclidean_to(goal) -> object:
@@ -322,3 +325,18 @@ def test_collisions_become_a_column_when_any_run_flags_them():
     scores = score_ce_predictions(episodes, truth, predictions(runs), geodesics)
     assert [row[COLLISIONS] for row in scores.per_episode] == [3.0, 0.0]
     assert scores.averages[COLLISIONS] == 1.5
+
+
+def test_averages_by_floors_split_the_routes_that_change_floor():
+    flat = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.1], [4.0, 0.0, 0.0]])
+    stairs = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 1.4], [4.0, 0.0, 2.8]])
+    episodes = [ContinuousEpisode(k, k, "s", path, path[-1]) for k, path in enumerate((flat, stairs, flat))]
+    per_episode = [{"episode_id": 0, "SR": 100.0, "SPL": 80.0}, {"episode_id": 1, "SR": 0.0, "SPL": 0.0},
+                   {"episode_id": 2, "SR": 0.0, "SPL": 0.0}]
+    assert [crosses_floors(e) for e in episodes] == [False, True, False]
+    groups = averages_by_floors(episodes, per_episode)
+    assert groups == {"across floors": {"episodes": 1.0, "SR": 0.0, "SPL": 0.0},
+                      "one floor": {"episodes": 2.0, "SR": 50.0, "SPL": 40.0}}
+    note = floors_note(episodes, per_episode)[0]
+    assert "across floors: 1 episodes, SR 0.00" in note and "one floor: 2 episodes, SR 50.00, SPL 40.00" in note
+    assert floors_note(episodes[::2], per_episode[::2]) == []  # no route changes floor: no line

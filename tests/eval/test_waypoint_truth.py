@@ -10,13 +10,16 @@ from tests.eval.waypoint_world import build_world, t_room_graph
 from vpnav.env.continuous import ContinuousEnv, SceneWorld
 from vpnav.eval.waypoints import (
     SampleSpec,
+    TrueWaypoints,
     WaypointSamples,
     choose_targets,
     grid_free_distance,
     load_samples,
     relative_polar,
+    score_by_kind,
     score_waypoints,
     target_heatmaps,
+    waypoint_table,
 )
 from vpnav.models.waypoints import BIN_DISTANCES, GeometricWaypoints, WaypointConfig, angle_bin, depth_free_distance
 
@@ -86,5 +89,24 @@ def test_scores_and_the_depth_baseline_on_the_room(world):
                               np.array([[[np.pi / 2, 2.0], [0.0, 1.0]] + [[np.nan, np.nan]] * 3]),
                               np.array([[[np.pi / 2, 2.0]]]), np.zeros((1, 12, 1, 16, 16), np.float16))
     scores = score_waypoints([np.array([[np.pi / 2, 2.3], [np.pi, 1.0]])], samples)
-    assert scores == {"precision": 50.0, "recall": 50.0, "coverage": 100.0, "waypoints": 2.0, "targets": 2.0}
+    assert scores == {"precision": 50.0, "recall": 50.0, "coverage": 100.0, "waypoints": 2.0, "targets": 2.0,
+                      "neighbours": 1.0, "samples": 1.0}
     assert len(GeometricWaypoints().predict_waypoints(None, depth)[0]) >= 1
+
+
+def test_scores_by_kind_keep_viewpoints_and_free_space_apart(world):
+    spec = SampleSpec("train", 6, 4 / 6, seed=1, render_size=32)  # the 4 viewpoints and 2 random nodes
+    samples = load_samples(world, spec, WaypointConfig(view_size=16))
+    truth = TrueWaypoints.sample_waypoints(samples)
+    # Away from viewpoints the targets are the free-space rule itself: the truth finds every one of them.
+    assert all(np.allclose(truth[i], samples.valid_targets(i), atol=1e-5) for i in (4, 5))
+    nothing = [np.zeros((0, 2))] * 4 + truth[4:]
+    scores = score_by_kind(nothing, samples)
+    assert scores["free_space"]["recall"] == 100.0 and scores["free_space"]["samples"] == 2.0
+    assert scores["viewpoints"]["recall"] == 0.0 and scores["viewpoints"]["waypoints"] == 0.0
+    found = sum(len(samples.valid_targets(i)) for i in (4, 5))
+    total = sum(len(samples.valid_targets(i)) for i in range(6))
+    assert scores["all"]["recall"] == pytest.approx(100.0 * found / total)
+    table = waypoint_table({"truth": scores})
+    assert len(table) == 2 + 3 and "| truth | away from viewpoints (free-space targets) (2) | " in table[3]
+    assert table[3].split(" | ")[4] == "-"  # no graph neighbours away from the viewpoints: no coverage

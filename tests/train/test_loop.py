@@ -28,7 +28,7 @@ from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.policy import POLICIES, ROUTE_READING, ParameterGroup, StepScores
 from vpnav.models.vpnet import VPNet
 from vpnav.models.vpnet_policy import VPNetPolicy
-from vpnav.train.checkpoint import load_checkpoint, load_model
+from vpnav.train.checkpoint import load_checkpoint, load_model, save_checkpoint, take_weights
 from vpnav.train.config import TrainConfig, apply_overrides, config_differences, preset
 from vpnav.train.loop import (
     Batch,
@@ -489,6 +489,11 @@ def test_a_ce_run_starts_from_the_weights_of_a_discrete_vpnet(world, tmp_path, c
     assert not any(name.startswith("local_encoder.") for name in own)
     with pytest.raises(VpnavError, match="of another size"):
         set_up(replace(ce, model=replace(ce.model, hidden=48)), world, tmp_path / "wider")
+    other = load_checkpoint(ckpt)
+    other["config"] = replace(other["config"], model=replace(other["config"].model, kind="another")).to_dict()
+    save_checkpoint(tmp_path / "another.pt", other)
+    with pytest.raises(VpnavError, match="holds a another policy, not a vpnet"):
+        take_weights(VPNet(ce.model), tmp_path / "another.pt")
     args = ["train", "--setting", "ce", "--data", str(world), "--out", str(tmp_path / "cli"), "--init-from"]
     assert main([*args, str(tmp_path / "missing.pt")]) == 2
     assert "--init-from: no such checkpoint" in capsys.readouterr().err

@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from vpnav.agents.topomap import PointController, TopoMap, waypoint_positions
+from vpnav.agents.topomap import MERGE_RADIUS, PointController, TopoMap, waypoint_positions
 from vpnav.data.episodes import STOP, ContinuousEpisode
 from vpnav.data.prompts import SeededNoise
 from vpnav.env.continuous import ContinuousEnv, ContinuousObservation
@@ -130,7 +130,7 @@ class TopoEnv:
                 raise VpnavError(f"agent {i} moved to {action.viewpoint!r}, not a place of its map")
             start, points, target = self._trip(episode, *place)
             movers[i] = start
-            if self.teleport and self.env.teleport(i, target):
+            if self.teleport and self.env.teleport(i, self._landing(i, episode, *place)):
                 continue
             controllers[i] = PointController()
             controllers[i].go(points)
@@ -155,6 +155,26 @@ class TopoEnv:
         chain = topomap.route(episode.current, start) or [episode.current]
         points = [topomap.node_positions[n][:2] for n in chain[1:]] + [np.asarray(target, np.float64)]
         return chain[-1], points, np.asarray(target, np.float64)
+
+    def _landing(self, i: int, episode: _Episode, kind: str, place: int) -> np.ndarray:
+        """Where a teleport to a place sets agent i down (episode frame): a node where it stood, a ghost on the
+        floor a walk to it reaches (``_ghost_floors``)."""
+        if kind != "ghost":
+            return episode.topomap.node_positions[place]
+        return self._ghost_floors(i, episode, [place])[0]
+
+    def _ghost_floors(self, i: int, episode: _Episode, ghosts: list[int]) -> np.ndarray:
+        """(n, 3) episode-frame places of ghosts for the teachers and teleports (the environment's truth): each
+        ghost's (x, y) at the height where a straight walk from its approach node ends, when that walk ends
+        within MERGE_RADIUS of it (the floor the walk reaches, up or down stairs), else at the node's height."""
+        if not ghosts:
+            return np.zeros((0, 3))
+        topomap = episode.topomap
+        starts = np.array([topomap.node_positions[topomap.approach(g)] for g in ghosts])
+        positions = np.array([topomap.ghosts[g].position for g in ghosts])
+        ends = self.env.walk_end(i, starts, positions)
+        reached = np.linalg.norm(ends[:, :2] - positions, axis=1) <= MERGE_RADIUS  # False on NaN rows
+        return np.column_stack([positions, np.where(reached, ends[:, 2], starts[:, 2])])
 
     def _walk(self, controllers: dict[int, PointController]) -> None:
         """Drive the agents with controllers until each has arrived, given up, or spent its actions."""
@@ -254,12 +274,13 @@ class TopoEnv:
             return None
         from_here = topomap.node_distances(episode.current)
         keys, points, trips = [], [], []
-        for ghost in topomap.ghost_ids():
-            start = topomap.approach(ghost)
-            position = topomap.ghosts[ghost].position
+        ghosts = topomap.ghost_ids()
+        for ghost, end in zip(ghosts, self._ghost_floors(i, episode, ghosts), strict=True):  # each ghost on the
+            start = topomap.approach(ghost)  # floor a walk to it reaches
+            leg = np.linalg.norm(topomap.ghosts[ghost].position - topomap.node_positions[start][:2])
             keys.append(f"g{ghost}")
-            points.append(np.append(position, topomap.node_positions[start][2]))
-            trips.append(from_here[start] + np.linalg.norm(position - topomap.node_positions[start][:2]))
+            points.append(end)
+            trips.append(from_here[start] + leg)
         if not keys:
             for node in range(topomap.num_nodes):
                 if node != episode.current:

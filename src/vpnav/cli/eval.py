@@ -181,7 +181,16 @@ def run_waypoints(args: argparse.Namespace) -> int:
     import torch
 
     from vpnav.errors import VpnavError
-    from vpnav.eval.waypoints import WaypointSource, evaluate_predictor, load_samples
+    from vpnav.eval.waypoints import (
+        TRUTH_NOTE,
+        TRUTH_ROW,
+        TrueWaypoints,
+        WaypointSource,
+        evaluate_predictor,
+        load_samples,
+        score_by_kind,
+        waypoint_table,
+    )
     from vpnav.fileio import atomic_path, check_output_path, write_json
     from vpnav.models.waypoints import GeometricWaypoints, WaypointConfig
     from vpnav.render.raycast import set_render_threads
@@ -200,17 +209,16 @@ def run_waypoints(args: argparse.Namespace) -> int:
     if args.ckpt:
         predictors = {f"learned ({args.ckpt})": load_waypoint_predictor(args.ckpt), **predictors}
     rows = {name: evaluate_predictor(p, args.data, samples, spec.render_size) for name, p in predictors.items()}
+    rows[TRUTH_ROW] = score_by_kind(TrueWaypoints.sample_waypoints(samples), samples)
     command = shlex.join(["vpnav", "eval", "waypoints", "--data", str(args.data), "--split", split,
                           *(["--ckpt", str(args.ckpt)] if args.ckpt else []), "--per-scene", str(spec.per_scene),
                           "--out", str(args.out)])
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "waypoints.json", {"command": command, "samples": len(samples), "rows": rows}, indent=1)
     lines = [f"`{command}` ({len(samples)} samples of {split}, {int(samples.at_viewpoint.sum())} at viewpoints)", "",
-             "| predictor | precision | recall | graph coverage | waypoints | targets |", "|---|---|---|---|---|---|"]
-    lines += [f"| {name} | {r['precision']:.1f} | {r['recall']:.1f} | {r['coverage']:.1f} | {r['waypoints']:.2f} | "
-              f"{r['targets']:.2f} |" for name, r in rows.items()]
+             *waypoint_table(rows), "", TRUTH_NOTE]
     with atomic_path(args.out / "waypoints.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}/waypoints.json, waypoints.md")
-    print(json.dumps({name: {k: round(v, 2) for k, v in r.items()} for name, r in rows.items()}))
+    print(json.dumps({name: {k: round(v, 2) for k, v in r["all"].items()} for name, r in rows.items()}))
     return 0

@@ -218,14 +218,16 @@ class ContinuousEnv:
         agent = self._agents[i]
         return self._to_frame(agent, agent.positions[-1]), float(np.mod(agent.heading - agent.frame_offset, TWO_PI))
 
-    def teleport(self, i: int, frame_xy: np.ndarray, radius: float = 0.5) -> bool:
-        """Set agent i down on the walkable cell nearest the episode-frame point `frame_xy`, within `radius` and
-        reachable from where it stands (training's shortcut past the low-level actions: no action, no step, the
-        position enters the trajectory); False, and no move, when there is no such cell."""
+    def teleport(self, i: int, frame_point: np.ndarray, radius: float = 0.5) -> bool:
+        """Set agent i down on the walkable cell nearest the episode-frame point `frame_point` (x, y at the
+        agent's height, or x, y, z), within `radius` and reachable from where it stands (training's shortcut past
+        the low-level actions: no action, no step, the position enters the trajectory); False, and no move, when
+        there is no such cell."""
         agent = self._agents[i]
         occupancy = self.world.occupancy(agent.episode.scan)
-        here = agent.positions[-1]
-        target = np.append(self.to_world(i, frame_xy)[0], here[2])
+        point = np.asarray(frame_point, np.float64).reshape(-1)
+        height = agent.positions[-1][2] if len(point) == 2 else point[2] + agent.frame_origin[2]
+        target = np.append(self.to_world(i, point[:2])[0], height)
         node = int(occupancy.snap(target[None], radius=radius, tolerance=np.inf)[0])
         if node < 0 or occupancy.components[node] != occupancy.components[agent.node]:
             return False
@@ -395,6 +397,24 @@ class ContinuousEnv:
 
     # --- the truth (evaluation, teachers) ---------------------------------------------------------------
 
+    def walk_end(self, i: int, frame_from: np.ndarray, frame_to: np.ndarray) -> np.ndarray:
+        """(n, 3) episode-frame places where straight walks of agent i end: from the places ``frame_from`` (n, 3)
+        (where it has stood) towards the (x, y) points ``frame_to`` (n, 2), half a cell at a time over the
+        walkable surface as the simulator moves (up and down stairs), until the point or an obstacle. This is
+        the floor a waypoint seen from a place lies on; NaN rows for a start off the walkable area."""
+        agent = self._agents[i]
+        occupancy = self.world.occupancy(agent.episode.scan)
+        starts = np.asarray(frame_from, np.float64).reshape(-1, 3)
+        origin = np.column_stack([self.to_world(i, starts[:, :2]), starts[:, 2] + agent.frame_origin[2]])
+        node = occupancy.snap(origin)
+        offset = self.to_world(i, np.asarray(frame_to, np.float64).reshape(-1, 2)) - origin[:, :2]
+        steps = np.ceil(np.linalg.norm(offset, axis=1) / (0.5 * occupancy.resolution)).astype(np.int64)
+        steps[node < 0] = 0
+        _, node, _ = march(occupancy, origin[:, :2], node, offset / np.maximum(steps, 1)[:, None], steps)
+        ends = np.full((len(starts), 3), np.nan)
+        ends[node >= 0] = [self._to_frame(agent, p) for p in occupancy.node_positions[node[node >= 0]]]
+        return ends
+
     def episode(self, i: int) -> ContinuousEpisode:
         return self._agents[i].episode
 
@@ -480,6 +500,26 @@ def try_move(occupancy: Occupancy, xy: np.ndarray, node: np.ndarray, delta: np.n
     k = _STEP_OF[step[:, 1] + 1, step[:, 0] + 1]
     moved_node = np.where(k < 0, node, occupancy.neighbours[np.maximum(k, 0), node])
     return target, np.where(k < 0, node, moved_node)
+
+
+def march(occupancy: Occupancy, xy: np.ndarray, node: np.ndarray, delta: np.ndarray, steps: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Straight walks as the simulator moves: from (n, 2) world points on their nodes (n,), up to ``steps`` (n,)
+    sub-steps of ``delta`` (n, 2) each (``try_move``'s, at most one cell), each walk ending at its first blocked
+    sub-step. Returns the end points, their nodes and the sub-steps made."""
+    xy, node = np.array(xy, np.float64), np.array(node, np.int64)
+    made = np.zeros(len(xy), np.int64)
+    going = np.asarray(steps) > 0
+    for k in range(int(np.max(steps, initial=0))):
+        live = np.flatnonzero(going & (steps > k))
+        if not len(live):
+            break
+        moved, moved_node = try_move(occupancy, xy[live], node[live], delta[live])
+        blocked = moved_node < 0
+        xy[live[~blocked]], node[live[~blocked]] = moved[~blocked], moved_node[~blocked]
+        made[live[~blocked]] += 1
+        going[live[blocked]] = False
+    return xy, node, made
 
 
 def _farthest_in_sight(occupancy: Occupancy, here: np.ndarray, path: np.ndarray) -> int:

@@ -54,6 +54,9 @@ COLLISIONS = "collisions"
 START_TOLERANCE = 0.5
 """How far (metres) a trajectory's first position may be from its episode's start_position."""
 
+FLOOR_CHANGE = 1.0
+"""Metres a reference path rises or falls from its lowest to its highest point when it crosses floors."""
+
 EMPTY = "empty trajectory"
 OFF_MAP = "final position off the walkable area"
 CE_PROBLEM_KINDS = (MALFORMED, EMPTY, DUPLICATE, UNKNOWN_EPISODE, WRONG_START, OFF_MAP, MISSING)
@@ -296,3 +299,21 @@ def occupancy_geodesics(data_dir: str | os.PathLike) -> Callable[[ContinuousEpis
         return grids[episode.scan].distance_field(episode.goal)
 
     return to_goal
+
+
+def crosses_floors(episode: ContinuousEpisode) -> bool:
+    """Whether the episode's reference path goes from one floor to another (FLOOR_CHANGE)."""
+    return bool(np.ptp(episode.reference_path[:, 2]) > FLOOR_CHANGE)
+
+
+def averages_by_floors(episodes: Iterable[ContinuousEpisode], per_episode: Sequence[Mapping[str, Any]],
+                       keys: Sequence[str] = ("SR", "SPL")) -> dict[str, dict[str, float]]:
+    """The means of ``keys`` over the scored episodes (``Scores.per_episode``) whose route crosses floors
+    ("across floors") and over the others ("one floor"), each with its "episodes"; a group without any is left
+    out."""
+    across = {str(e.episode_id): crosses_floors(e) for e in episodes}
+    groups: dict[str, list[Mapping[str, Any]]] = {"across floors": [], "one floor": []}
+    for row in per_episode:
+        groups["across floors" if across[str(row["episode_id"])] else "one floor"].append(row)
+    return {name: {"episodes": float(len(rows)), **{k: float(np.mean([r[k] for r in rows])) for k in keys}}
+            for name, rows in groups.items() if rows}

@@ -36,8 +36,10 @@ from vpnav.errors import VpnavError
 from vpnav.eval.metrics_ce import (
     CE_METRICS,
     COLLISIONS,
+    FLOOR_CHANGE,
     ContinuousPrediction,
     ContinuousPredictions,
+    averages_by_floors,
     occupancy_geodesics,
     save_ce_predictions,
     score_ce_predictions,
@@ -156,7 +158,8 @@ def evaluate_continuous(cfg: ContinuousEvalConfig) -> dict[str, float]:
         save_ce_predictions(out / "preds.json", runs)
         write_json(out / "metrics_per_episode.json", scores.per_episode, indent=1)
         write_metrics_markdown(out / "metrics.md", scores.averages, title=_title(cfg), command=cfg.command,
-                               options=_options(cfg), keys=CE_METRICS + (COLLISIONS,))
+                               options=_options(cfg), keys=CE_METRICS + (COLLISIONS,),
+                               notes=floors_note(data.episodes, scores.per_episode))
         if drawn:
             replace_dir(pictures, out / PICTURES_DIR)
         else:
@@ -175,6 +178,17 @@ def write_pictures(directory: Path, data: ContinuousEvalData, runs: Sequence[Con
                                         title=f"episode {episode.episode_id} (scan {episode.scan})")
         paths.append(path)
     return paths
+
+
+def floors_note(episodes: Sequence[ContinuousEpisode], per_episode: Sequence[dict[str, Any]]) -> list[str]:
+    """metrics.md's line on the routes that cross floors against those on one floor (none when no route does)."""
+    groups = averages_by_floors(episodes, per_episode)
+    if "across floors" not in groups:
+        return []
+    parts = [f"{name}: {int(g['episodes'])} episodes, SR {g['SR']:.2f}, SPL {g['SPL']:.2f}"
+             for name, g in groups.items()]
+    return [f"By floors (a route crosses floors when its reference path rises or falls more than {FLOOR_CHANGE:g} m): "
+            + "; ".join(parts) + "."]
 
 
 def _title(cfg: ContinuousEvalConfig) -> str:

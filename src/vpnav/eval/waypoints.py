@@ -19,7 +19,10 @@ the cells farther than the free distance of their direction (behind obstacles).
 
 Scores (pooled over samples): precision = predicted waypoints within 0.5 m of a navigable point (a target or a
 reachable graph neighbour) / predicted waypoints; recall = targets within 0.5 m of a prediction / targets;
-coverage = reachable graph neighbours within 0.5 m of a prediction / reachable graph neighbours.
+coverage = reachable graph neighbours within 0.5 m of a prediction / reachable graph neighbours. ``score_by_kind``
+gives them over all samples and apart for the two kinds of sample: away from the viewpoints every target is a
+free-space point, which the views show; at a viewpoint the targets are its graph neighbours first, which the
+views do not place (VPN-Synth's viewpoints are a Poisson-disk draw, docs/results.md).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import numpy as np
 import torch
 
 from vpnav.agents.topo_env import WaypointSource
-from vpnav.env.continuous import ContinuousEnv, SceneWorld, try_move
+from vpnav.env.continuous import ContinuousEnv, SceneWorld, march
 from vpnav.env.occupancy import Occupancy
 from vpnav.errors import VpnavError
 from vpnav.fileio import atomic_path, read_json
@@ -141,21 +144,10 @@ def grid_free_distance(occupancy: Occupancy, positions: np.ndarray, headings: np
     p = len(positions)
     step = 0.5 * occupancy.resolution
     ray_heading = (np.asarray(headings)[:, None] + np.arange(ANGLE_BINS) * BIN_ANGLE).reshape(-1)
-    delta = direction(ray_heading)[:, :2] * step
     xy = np.repeat(np.asarray(positions, np.float64)[:, :2], ANGLE_BINS, 0)
-    node = np.repeat(nodes, ANGLE_BINS)
-    free = np.zeros(p * ANGLE_BINS)
-    going = np.ones(p * ANGLE_BINS, bool)
-    for k in range(int(np.ceil(reach / step))):
-        live = np.flatnonzero(going)
-        if not len(live):
-            break
-        moved, moved_node = try_move(occupancy, xy[live], node[live], delta[live])
-        blocked = moved_node < 0
-        xy[live[~blocked]], node[live[~blocked]] = moved[~blocked], moved_node[~blocked]
-        free[live[~blocked]] = (k + 1) * step
-        going[live[blocked]] = False
-    return np.minimum(free, reach).reshape(p, ANGLE_BINS)
+    steps = np.full(p * ANGLE_BINS, int(np.ceil(reach / step)))
+    _, _, made = march(occupancy, xy, np.repeat(nodes, ANGLE_BINS), direction(ray_heading)[:, :2] * step, steps)
+    return np.minimum(made * step, reach).reshape(p, ANGLE_BINS)
 
 
 def relative_polar(origin: np.ndarray, heading: float, points: np.ndarray) -> np.ndarray:
@@ -294,11 +286,15 @@ def _found(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (np.linalg.norm(_xy(a)[:, None] - _xy(b)[None], axis=-1) <= MATCH_RADIUS).any(1)
 
 
-def score_waypoints(predictions: Sequence[np.ndarray], samples: WaypointSamples) -> dict[str, float]:
+def score_waypoints(predictions: Sequence[np.ndarray], samples: WaypointSamples,
+                    members: np.ndarray | None = None) -> dict[str, float]:
     """Precision, recall and graph coverage (percentages, see the module docstring) of per-sample (K, 2)
-    predictions, and the mean number of predictions and targets."""
+    predictions, and the mean number of predictions, targets and reachable graph neighbours, over the samples
+    ``members`` (default all)."""
     right = predicted = found = targets = covered = neighbours = 0
-    for i, prediction in enumerate(predictions):
+    chosen = range(len(predictions)) if members is None else members
+    for i in chosen:
+        prediction = predictions[i]
         target, graph = samples.valid_targets(i), samples.valid_neighbours(i)
         right += int(_found(prediction, np.concatenate([target, graph])).sum())
         predicted += len(prediction)
@@ -307,8 +303,38 @@ def score_waypoints(predictions: Sequence[np.ndarray], samples: WaypointSamples)
         covered += int(_found(graph, prediction).sum())
         neighbours += len(graph)
     return {"precision": 100.0 * right / max(predicted, 1), "recall": 100.0 * found / max(targets, 1),
-            "coverage": 100.0 * covered / max(neighbours, 1), "waypoints": predicted / max(len(predictions), 1),
-            "targets": targets / max(len(predictions), 1)}
+            "coverage": 100.0 * covered / max(neighbours, 1), "waypoints": predicted / max(len(chosen), 1),
+            "targets": targets / max(len(chosen), 1), "neighbours": neighbours / max(len(chosen), 1),
+            "samples": float(len(chosen))}
+
+
+SAMPLE_KINDS = {"all": "all positions", "free_space": "away from viewpoints (free-space targets)",
+                "viewpoints": "at graph viewpoints (graph neighbours first)"}
+
+
+def score_by_kind(predictions: Sequence[np.ndarray], samples: WaypointSamples) -> dict[str, dict[str, float]]:
+    """``score_waypoints`` over all samples, over those away from the graph's viewpoints and over those at them
+    (keys of SAMPLE_KINDS)."""
+    kinds = {"all": None, "free_space": np.flatnonzero(~samples.at_viewpoint),
+             "viewpoints": np.flatnonzero(samples.at_viewpoint)}
+    return {kind: score_waypoints(predictions, samples, members) for kind, members in kinds.items()}
+
+
+TRUTH_ROW = "true waypoints (the free-space rule on the grid)"
+TRUTH_NOTE = (f"{TRUTH_ROW}: the targets' own rule on the occupancy grid's free distances, what `--waypoints truth` "
+              "gives VPNet-CE; at graph viewpoints it shows what free space alone places of the graph neighbours.")
+
+
+def waypoint_table(rows: dict[str, dict[str, dict[str, float]]]) -> list[str]:
+    """Markdown table lines of ``score_by_kind`` scores by predictor (rows' keys) and kind of sample."""
+    lines = ["| predictor | positions | precision | recall | graph coverage | waypoints | targets |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for name, by_kind in rows.items():
+        for kind, r in by_kind.items():
+            coverage = f"{r['coverage']:.1f}" if r["neighbours"] > 0 else "-"
+            lines.append(f"| {name} | {SAMPLE_KINDS[kind]} ({int(r['samples'])}) | {r['precision']:.1f} | "
+                         f"{r['recall']:.1f} | {coverage} | {r['waypoints']:.2f} | {r['targets']:.2f} |")
+    return lines
 
 
 class TrueWaypoints:
@@ -329,11 +355,16 @@ class TrueWaypoints:
             out.append(choose_targets(np.zeros((0, 2)), free))
         return out
 
+    @staticmethod
+    def sample_waypoints(samples: WaypointSamples) -> list[np.ndarray]:
+        """The true waypoints of every sample, from its stored grid free distances."""
+        return [choose_targets(np.zeros((0, 2)), free.astype(np.float64)) for free in samples.free]
+
 
 def evaluate_predictor(predictor: WaypointSource, data_dir: str | os.PathLike, samples: WaypointSamples,
-                       render_size: int = 64, batch: int = 64) -> dict[str, float]:
-    """The scores of ``predictor`` on ``samples``, from their panoramas rendered afresh at ``render_size`` (what
-    ContinuousObservation holds) through its ``predict_waypoints``."""
+                       render_size: int = 64, batch: int = 64) -> dict[str, dict[str, float]]:
+    """The scores of ``predictor`` on ``samples`` by kind (``score_by_kind``), from their panoramas rendered afresh
+    at ``render_size`` (what ContinuousObservation holds) through its ``predict_waypoints``."""
     env = ContinuousEnv(SceneWorld(Path(data_dir), cache_size=1), observe=False, view_size=render_size)
     predictions: list[np.ndarray] = [np.zeros((0, 2))] * len(samples)
     for scan in dict.fromkeys(samples.scans.tolist()):
@@ -343,4 +374,4 @@ def evaluate_predictor(predictor: WaypointSource, data_dir: str | os.PathLike, s
             rgb, depth = env.panoramas(scan, samples.positions[chunk], samples.headings[chunk])
             for i, waypoints in zip(chunk, predictor.predict_waypoints(rgb, depth), strict=True):
                 predictions[i] = waypoints
-    return score_waypoints(predictions, samples)
+    return score_by_kind(predictions, samples)

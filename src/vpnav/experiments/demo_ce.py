@@ -17,6 +17,7 @@ from pathlib import Path
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics import average_metrics
 from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS
+from vpnav.eval.waypoints import TRUTH_NOTE, waypoint_table
 from vpnav.experiments.demo import Command, Stages, commands_table, write_markdown
 from vpnav.fileio import read_json
 
@@ -71,7 +72,8 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
     scored = read_json(waypoint_eval / "waypoints.json", "waypoint scores")["rows"]
     learned = next(name for name in scored if name.startswith("learned"))
     geometric = next(name for name in scored if name.startswith("geometric"))
-    source = str(waypoint_run / "best.pt") if _f1(scored[learned]) >= _f1(scored[geometric]) else "geometric"
+    source = str(waypoint_run / "best.pt") if _f1(scored[learned]["all"]) >= _f1(scored[geometric]["all"]) \
+        else "geometric"
 
     run_dir = ce / "vpnet"
     stages.run("train VPNet-CE small", ["train", "--setting", "ce", "--data", str(world), "--out", str(run_dir),
@@ -110,11 +112,7 @@ def write_continuous_report(out: Path, stages: Stages, rows: dict[str, dict], wa
     keys = CE_METRICS + (COLLISIONS,)
     lines = ["# vpnav continuous demo report (VPN-CE)", "",
              f"VPN-CE on VPN-Synth in {seconds / 60:.1f} minutes (stages skipped when already done).", "",
-             "## Waypoints", "", "| predictor | precision | recall | graph coverage | waypoints per position |",
-             "|---|---:|---:|---:|---:|"]
-    for name, row in waypoints.items():
-        lines.append(f"| {name} | {row['precision']:.1f} | {row['recall']:.1f} | {row['coverage']:.1f} | "
-                     f"{row['waypoints']:.2f} |")
+             "## Waypoints", "", *waypoint_table(waypoints), "", TRUTH_NOTE]
     lines += ["", f"## Navigation, {SPLIT}", "", "| agent | " + " | ".join(keys) + " | episodes |",
               "|---|" + "---:|" * (len(keys) + 1)]
     for label, avg in rows.items():
