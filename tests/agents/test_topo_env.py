@@ -83,6 +83,26 @@ def test_the_pseudo_label_heads_for_the_goal_and_stops_near_it(corridor):
     assert env.reference_next(0) is None
 
 
+class Behind:
+    """A scripted waypoint source: one waypoint 2 m behind, whatever it sees."""
+
+    def predict_waypoints(self, rgb: np.ndarray | None, depth: np.ndarray) -> list[np.ndarray]:
+        return [np.array([[np.pi, 2.0]]) for _ in depth]
+
+
+def test_the_teacher_goes_on_through_a_place_farther_from_the_goal_only_beyond_the_success_radius(corridor):
+    start = np.array([2.5, 0.5, 0.0])
+    far, near = np.array([5.5, 5.5, 0.0]), np.array([4.5, 0.5, 0.0])
+    episodes = [ContinuousEpisode(k, 0, "corridor", np.stack([start, goal]), goal, start_position=start,
+                                  start_heading=np.pi / 2) for k, goal in enumerate((far, near))]
+    env = TopoEnv(ContinuousEnv(corridor, view_size=16), Behind(), teleport=True)
+    env.reset(episodes)
+    # No place is nearer either goal. 8 m from the far one, stopping fails for sure: the teacher goes on (the
+    # ghost behind is the only place); 2 m from the near one it stops, a success.
+    assert env.distance_to_goal(0) > 3.0 and env.pseudo_label(0) == "g0"
+    assert env.distance_to_goal(1) < 3.0 and env.pseudo_label(1) is None
+
+
 class Ahead:
     """A scripted waypoint source: one waypoint 2.5 m ahead, whatever it sees."""
 

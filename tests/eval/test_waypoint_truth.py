@@ -6,8 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.env.box_scenes import RISE, TREAD, box_scene
 from tests.eval.waypoint_world import build_world, t_room_graph
 from vpnav.env.continuous import ContinuousEnv, SceneWorld
+from vpnav.env.occupancy import load_occupancy
 from vpnav.eval.waypoints import (
     SampleSpec,
     TrueWaypoints,
@@ -22,6 +24,7 @@ from vpnav.eval.waypoints import (
     waypoint_table,
 )
 from vpnav.models.waypoints import BIN_DISTANCES, GeometricWaypoints, WaypointConfig, angle_bin, depth_free_distance
+from vpnav.world.meshio import save_scene
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +113,22 @@ def test_scores_by_kind_keep_viewpoints_and_free_space_apart(world):
     table = waypoint_table({"truth": scores})
     assert len(table) == 2 + 3 and "| truth | away from viewpoints (free-space targets) (2) | " in table[3]
     assert table[3].split(" | ")[4] == "-"  # no graph neighbours away from the viewpoints: no coverage
+
+
+def test_the_depth_baseline_reads_a_flight_of_stairs_as_open_and_a_bed_as_an_obstacle(tmp_path):
+    # A flight of 16 steps on x 0..1 climbing +y from y = 2 between walls, a bed 0.5 m high on x 2..3, y 1.6..3.6.
+    steps = [((0, 2 + (k - 1) * TREAD, 0), (1, 2 + k * TREAD, k * RISE), "stairs") for k in range(1, 17)]
+    walls = [((-0.2, -0.2, 0), (0, 10, 5), "wall"), ((4, -0.2, 0), (4.2, 10, 5), "wall"),
+             ((0, -0.2, 0), (4, 0, 5), "wall"), ((0, 10, 0), (4, 10.2, 5), "wall"), ((1, 2, 0), (1.2, 10, 5), "wall")]
+    scene = box_scene([((0, 0, -0.2), (4, 10, 0), "floor"), ((0, 6.8, 2.6), (4, 10, 2.8), "floor"),
+                       ((2, 1.6, 0), (3, 3.6, 0.5), "bed"), *steps, *walls], floors=(0.0, 2.8), scan="flight")
+    save_scene(scene, tmp_path / "scenes")
+    load_occupancy(tmp_path, scene.scan)
+    env = ContinuousEnv(SceneWorld(tmp_path), observe=False, view_size=64)
+    places = np.array([[0.5, 1.0, 0.0], [0.5, 3.0, 4 * RISE], [2.5, 1.0, 0.0]])  # the foot, mid-flight, the bed
+    _, depth = env.panoramas("flight", places, np.zeros(3))  # all facing +y
+    ahead = depth_free_distance(depth)[:, angle_bin(0.0)]
+    assert ahead[0] >= 3.0 and ahead[1] >= 3.0  # up the flight: a floor (the old planar rule read 1.2 and 0.7)
+    assert ahead[2] < 1.0  # the bed's top is no flight
+    waypoints = GeometricWaypoints().predict_waypoints(None, depth[:1])[0]
+    assert np.any((np.abs(waypoints[:, 0]) < np.radians(10)) & (waypoints[:, 1] >= 2.5))  # a waypoint up the stairs

@@ -37,6 +37,7 @@ MAX_HIGH_LEVEL_STEPS = 15  # ETPNav's
 ACTIONS_PER_MOVE = 120  # low-level actions one high-level move may spend
 TEACHER_STOP = 1.0  # metres: the teacher stops this near the goal (well inside the 3 m success radius)
 TEACHER_PROGRESS = 0.25  # metres: ... or when no place is at least this much nearer the goal than the agent
+TEACHER_GIVE_UP = 3.0  # ... unless the agent is farther than this (the success radius): then it goes on
 TWO_PI = 2 * np.pi
 
 
@@ -265,8 +266,10 @@ class TopoEnv:
 
     def pseudo_label(self, i: int) -> str | None:
         """The place on the shortest way to the goal: the ghost (else, when there is none, a node other than the
-        current one) minimising the known-graph trip to it plus its geodesic distance to the goal; None (stop)
-        within TEACHER_STOP of the goal, or when no place is TEACHER_PROGRESS nearer the goal than the agent."""
+        current one) minimising the known-graph trip to it plus its geodesic distance to the goal (read at the
+        nearest walkable cell, as a navigation mesh snaps a query); None (stop) within TEACHER_STOP of the goal,
+        or when no place is TEACHER_PROGRESS nearer the goal and the agent is within TEACHER_GIVE_UP of it
+        (farther out stopping fails for sure, so the teacher goes on to the best place)."""
         episode = self._episodes[i]
         topomap = episode.topomap
         here = self.env.distance_to_goal(i)
@@ -291,8 +294,8 @@ class TopoEnv:
             return None
         world = self.env.to_world(i, np.array(points)[:, :2])
         origin_z = self.env.world_position(i)[2] - self.env.pose(i)[0][2]
-        to_goal = self.env.goal_field(i)(np.column_stack([world, np.array(points)[:, 2] + origin_z]))
-        if not np.any(to_goal <= here - TEACHER_PROGRESS):
+        to_goal = self.env.goal_field(i)(np.column_stack([world, np.array(points)[:, 2] + origin_z]), snap=True)
+        if not np.any(to_goal <= here - TEACHER_PROGRESS) and here <= TEACHER_GIVE_UP:
             return None
         total = np.round(np.asarray(trips) + to_goal, 6)
         best = np.lexsort((np.arange(len(keys)), np.asarray(trips), total))[0]

@@ -50,6 +50,12 @@ MAX_DISTANCE = float(BIN_DISTANCES[-1])
 BODY_RADIUS = 0.1  # the continuous agent's radius (vpnav.env.occupancy.AgentShape)
 OBSTACLE_LOW, OBSTACLE_HIGH = 0.2, 1.5  # heights above the floor the body occupies (max_climb .. height)
 PROBE_RANGE = 5.0  # free distances are measured up to this far (metres)
+MAX_CLIMB = 0.2  # the highest step the body climbs (vpnav.env.occupancy.AgentShape.max_climb)
+STEP_FACE = 0.05  # metres beyond a bin's first obstacle that count as its face
+STAIR_SLOPE = 0.7  # the floor may rise this much per metre unseen (VPN-Synth's flights: 0.58 .. 0.67)
+MIN_FLIGHT = 0.35  # metres a floor must rise over seen steps to count as a flight (two risers)
+CLIMB_CELL = 0.05  # metres: the cells a climb walks through (the occupancy grid's)
+_SEGMENT, _HEIGHT_OFFSET = 100.0, 20.0  # sort keys: segment * _SEGMENT + height + _HEIGHT_OFFSET
 MIN_OPEN = 1.0  # a direction leads somewhere when at least this much is free (metres)
 PEAK_HALF_WIDTH = 5  # bins: an open peak is the farthest direction within +-15 degrees ...
 PROMINENCE_HALF_WIDTH = 20  # bins: ... and reaches PROMINENCE farther than the nearest wall within +-60 degrees
@@ -148,23 +154,65 @@ def peak_waypoints(free: np.ndarray, max_count: int = MAX_WAYPOINTS) -> list[np.
 
 def depth_free_distance(depth: np.ndarray, max_range: float = PROBE_RANGE) -> np.ndarray:
     """(P, A) the free distance of every direction seen in z-depth panoramas (P, V, S, S): the horizontal distance
-    to the nearest point at a height the body occupies (OBSTACLE_LOW .. OBSTACLE_HIGH above the floor) in that
-    3 degree bin, less the body radius, at most ``max_range`` (pixels without a hit see nothing)."""
+    to the nearest point at a height the body occupies (OBSTACLE_LOW .. OBSTACLE_HIGH above the floor under it)
+    in that 3 degree bin, less the body radius, at most ``max_range`` (pixels without a hit see nothing). The
+    floor starts at the agent's own and rises over steps (``_climb``), so a flight of stairs reads as open."""
     depth = np.asarray(depth, np.float64)
     p, v, s, _ = depth.shape
     focal = (s / 2) / math.tan(VIEW_FOV / 2)
     centres = np.arange(s) + 0.5 - s / 2
     right, down = centres[None, :] / focal, centres[:, None] / focal  # (1, S) and (S, 1): per unit of depth
-    horizontal = depth * np.sqrt(1.0 + right**2)  # (P, V, S, S)
-    height = CAMERA_HEIGHT - depth * down
     angle = np.arange(v)[:, None, None] * (2 * math.pi / v) + np.arctan(right)[None]  # (V, 1, S)
     bins = np.broadcast_to(angle_bin(angle), depth.shape[1:])
-    obstacle = (depth > 0) & (height > OBSTACLE_LOW) & (height < OBSTACLE_HIGH)
-    free = np.full((p, ANGLE_BINS), max_range)
-    rows = np.broadcast_to(np.arange(p)[:, None, None, None], depth.shape)
-    np.minimum.at(free, (rows[obstacle], bins[None].repeat(p, 0)[obstacle]),
-                  np.maximum(horizontal[obstacle] - BODY_RADIUS, 0.0))
-    return free
+    hit = depth > 0
+    row = (np.arange(p)[:, None, None, None] * ANGLE_BINS + bins[None])[hit]  # (N,) panorama and bin of a pixel
+    reach = (depth * np.sqrt(1.0 + right**2))[hit]  # (N,) horizontal distances
+    height = (CAMERA_HEIGHT - depth * down)[hit]  # (N,) above the agent's floor
+    obstacle = (height > OBSTACLE_LOW) & (height < OBSTACLE_HIGH)
+    nearest = np.full(p * ANGLE_BINS, np.inf)
+    np.minimum.at(nearest, row[obstacle], reach[obstacle])
+    # A face whose top is a step above the floor (a riser, not a wall or furniture) may lead up a flight.
+    face = obstacle & (reach <= nearest[row] + STEP_FACE)
+    top = np.zeros(p * ANGLE_BINS)
+    np.maximum.at(top, row[face], height[face])
+    steps = (nearest < max_range + BODY_RADIUS) & (top <= 2 * MAX_CLIMB + STAIR_SLOPE * nearest)
+    if steps.any():
+        mine = steps[row] & (reach < max_range + BODY_RADIUS)
+        nearest[steps] = _climb(row[mine], reach[mine], height[mine], np.flatnonzero(steps), nearest[steps])
+    return np.clip(nearest - BODY_RADIUS, 0.0, max_range).reshape(p, ANGLE_BINS)
+
+
+def _climb(row: np.ndarray, reach: np.ndarray, height: np.ndarray, rows: np.ndarray, planar: np.ndarray
+           ) -> np.ndarray:
+    """The distance to the first obstacle of each of ``rows`` (sorted bin ids) over its pixels (``row``, ``reach``,
+    ``height``), walked outwards in CLIMB_CELL cells: a floor starts at 0 under the agent; a cell whose pixels
+    are all at most MAX_CLIMB above it, plus STAIR_SLOPE per metre unseen since the last floor cell (the camera
+    sees no floor within about its height, nor the treads above it), raises it to their highest; a cell with a
+    pixel above that but below the floor + OBSTACLE_HIGH stops the walk. A row whose floor rose less than
+    MIN_FLIGHT after its first floor cell climbed no flight (a bed's top seen from beside it): its ``planar``
+    distance stands."""
+    cells = int(np.ceil(reach.max() / CLIMB_CELL)) + 1
+    segment = np.searchsorted(rows, row) * cells + (reach / CLIMB_CELL).astype(np.int64)  # (N,) row and cell
+    keys = np.sort(segment * _SEGMENT + (height + _HEIGHT_OFFSET))  # heights sorted within each segment
+    floor, seen_at, first = np.zeros(len(rows)), np.zeros(len(rows)), np.full(len(rows), np.nan)
+    found = np.full(len(rows), np.inf)
+    base = np.arange(len(rows)) * cells
+    for cell in range(cells):
+        start = (base + cell) * _SEGMENT
+        near = (cell + 0.5) * CLIMB_CELL
+        reachable = floor + MAX_CLIMB + STAIR_SLOPE * np.maximum(near - seen_at - CLIMB_CELL, 0.0)
+        lo = np.searchsorted(keys, start)  # the segment's first pixel
+        cut = np.searchsorted(keys, start + reachable + _HEIGHT_OFFSET, side="right")  # past the climbable ones
+        above = np.where(cut < len(keys), keys[np.minimum(cut, len(keys) - 1)] - start - _HEIGHT_OFFSET, np.inf)
+        open_ = np.isinf(found)
+        stop = open_ & (above < floor + OBSTACLE_HIGH) & (above < _SEGMENT - _HEIGHT_OFFSET)
+        found[stop] = near - CLIMB_CELL / 2
+        step = open_ & ~stop & (cut > lo)
+        top = keys[np.maximum(cut - 1, 0)] - start - _HEIGHT_OFFSET
+        first = np.where(step & np.isnan(first), top, first)
+        floor = np.where(step, np.maximum(floor, top), floor)
+        seen_at = np.where(step, near, seen_at)
+    return np.where(floor - first >= MIN_FLIGHT, found, planar)
 
 
 class GeometricWaypoints:
