@@ -41,6 +41,17 @@ def test_the_oracle_reaches_every_goal_and_the_random_walker_few(world, tmp_path
     assert last_json(capsys)["SR"] < 50.0
 
 
+def test_the_topological_teacher_reaches_the_goals_on_the_true_waypoints(world, tmp_path, capsys):
+    rows = {}
+    for source in ("truth", "geometric"):
+        assert main(["eval", "--setting", "ce", "--data", str(world), "--split", "val_unseen", "--agent", "teacher",
+                     "--waypoints", source, "--out", str(tmp_path / source), "--pictures", "0"]) == 0
+        rows[source] = last_json(capsys)
+    # The teacher's labels lead to every goal of this small house (100 on both here; a margin for other CPUs).
+    assert rows["truth"]["SR"] >= 75.0 and rows["geometric"]["SR"] >= 75.0
+    assert "agent teacher" in (tmp_path / "truth" / "metrics.md").read_text()
+
+
 def test_the_predictions_file_scores_the_same_with_vpnav_metrics(world, tmp_path, capsys):
     out = tmp_path / "oracle"
     assert main(["eval", "--setting", "ce", "--data", str(world), "--split", "val_unseen", "--agent", "oracle",
@@ -68,8 +79,10 @@ def test_bad_input_is_one_line_and_exit_2(world, tmp_path, capsys):
                                                             "--agent", "nope")
     assert "needs a checkpoint of `vpnav train --setting ce`" in fails("--data", str(world), "--split", "val_unseen",
                                                                        "--agent", "vpnet")
-    assert "--ckpt and --waypoints are options of the vpnet agent" in fails(
+    assert "--waypoints is an option of the vpnet and teacher agents" in fails(
         "--data", str(world), "--split", "val_unseen", "--agent", "oracle", "--waypoints", "truth")
+    assert "--ckpt is an option of the vpnet agent" in fails(
+        "--data", str(world), "--split", "val_unseen", "--agent", "teacher", "--ckpt", str(world / "manifest.json"))
     assert "--connectivity is not an option" in fails("--data", str(world), "--split", "val_unseen", "--agent",
                                                       "oracle", "--connectivity", str(world))
     with gzip.open(world / "R2R-CE_val_unseen.json.gz", "rt") as f:

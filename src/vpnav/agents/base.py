@@ -38,6 +38,21 @@ class ContinuousAgent(Protocol):
         none (the random walker, the oracle)."""
 
 
+@runtime_checkable
+class HighLevelAgent(Protocol):
+    """An agent of the topological map (VPNet-CE, the map's teacher): it steps in the high-level environment it
+    builds around the runner's continuous one, one place (or stop) per observation."""
+
+    def high_level_env(self, env: Any) -> Any:
+        """The environment it steps in (a vpnav.agents.topo_env.TopoEnv around ``env``)."""
+
+    def reset(self, observations: list[Observation]) -> None:
+        """Start a new batch of episodes."""
+
+    def act(self, observations: list[Observation]) -> list[Action]:
+        """One high-level action per observation."""
+
+
 # name -> "module:factory"; a factory takes keyword options only and returns an Agent. No agent is handed the
 # environment: what it needs of the task comes as plain values, the options in OFFERED_OPTIONS, which go to every
 # agent whose factory takes them: `seed` (an agent without randomness need not take it), `max_steps` (the
@@ -54,11 +69,14 @@ AGENTS = {
 }
 # The continuous setting's agents map ContinuousObservations to low-level action ids (vpnav.env.continuous); the
 # oracle's `teacher` is then the environment's teacher_action (agent i's next low-level action on its geodesic).
+# The topological map's teacher (the training's pseudo label) takes its truth by name from the high-level
+# environment it steps in (vpnav.agents.baselines_ce.TopologicalTeacher).
 CE_AGENTS = {
     "random": "vpnav.agents.baselines_ce:random_agent",
     "oracle": "vpnav.agents.baselines_ce:oracle_agent",
     "follower": "vpnav.agents.follower_ce:follower_agent",
     "vpnet": "vpnav.agents.vpnet_agent:vpnet_ce_agent",
+    "teacher": "vpnav.agents.baselines_ce:teacher_agent",
 }
 SETTINGS = {"discrete": AGENTS, "ce": CE_AGENTS}
 

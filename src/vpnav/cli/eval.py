@@ -6,6 +6,7 @@ import argparse
 import json
 import shlex
 from pathlib import Path
+from typing import Any
 
 from vpnav.cli.args import existing_dir, existing_file, non_negative_int, positive_int
 
@@ -59,8 +60,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the checkpoint trained)")
     parser.add_argument("--prompt-repair", action=argparse.BooleanOptionalAction, help="vpnet: mend the prompt's "
                         "salt-and-pepper pixels before encoding, or not (default: as the checkpoint trained)")
-    parser.add_argument("--waypoints", metavar="SOURCE", help="ce, vpnet: the waypoint source, geometric or a "
-                        "checkpoint of `vpnav train waypoints` (default: the one the checkpoint trained with)")
+    parser.add_argument("--waypoints", metavar="SOURCE", help="ce, vpnet and teacher: the waypoint source, "
+                        "geometric, truth or a checkpoint of `vpnav train waypoints` (vpnet's default: the one the "
+                        "checkpoint trained with; the teacher's: geometric)")
     parser.add_argument("--per-scene", type=positive_int, help="waypoints: samples per scene (default: as the "
                         "checkpoint validated, else 48)")
     parser.set_defaults(func=run)
@@ -147,9 +149,15 @@ def run_continuous(args: argparse.Namespace) -> int:
             raise VpnavError(f"--{name} is not an option of the continuous setting (it reads DIR/scenes and DIR/maps)")
     if args.data is None:
         raise VpnavError("the continuous setting needs --data DIR (its scenes, occupancy grids and maps)")
-    if (args.ckpt is not None or args.waypoints is not None) and args.agent != "vpnet":
-        raise VpnavError("--ckpt and --waypoints are options of the vpnet agent")
-    size, compass, options = DEFAULT_SIZE, False, {}
+    if args.ckpt is not None and args.agent != "vpnet":
+        raise VpnavError("--ckpt is an option of the vpnet agent")
+    if args.waypoints is not None and args.agent not in ("vpnet", "teacher"):
+        raise VpnavError("--waypoints is an option of the vpnet and teacher agents")
+    size, compass, options = DEFAULT_SIZE, False, dict[str, Any]()
+    if args.agent == "teacher":
+        from vpnav.train.loop import waypoint_source
+
+        options = {"waypoints": waypoint_source(args.waypoints or "geometric")}
     if args.agent == "vpnet":
         from vpnav.train.checkpoint import load_for_inference
         from vpnav.train.loop import waypoint_source

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from vpnav.agents.base import ContinuousAgent, agent_factory, make_continuous_agent
+from vpnav.agents.base import ContinuousAgent, HighLevelAgent, agent_factory, make_continuous_agent
 from vpnav.agents.vpnet_agent import TopologicalAgent
 from vpnav.data.episodes import STOP, ContinuousEpisode, GroundTruth, load_continuous_episodes, load_ground_truth
 from vpnav.data.features import world_encoder
@@ -111,13 +111,13 @@ def load_continuous_eval_data(cfg: ContinuousEvalConfig) -> ContinuousEvalData:
     return ContinuousEvalData(SceneWorld(data), episodes, ground_truth, maps, prompts)
 
 
-def run_continuous_agent(env: ContinuousEnv, agent: ContinuousAgent | TopologicalAgent,
+def run_continuous_agent(env: ContinuousEnv, agent: ContinuousAgent | HighLevelAgent,
                          episodes: Sequence[ContinuousEpisode], batch: int = 16,
                          desc: str = "episodes") -> list[ContinuousPrediction]:
-    """Run `agent` over `episodes`, `batch` at a time, to the end of each; one prediction per episode. A
-    topological agent steps in its high-level environment around `env`, which records the low-level run."""
+    """Run `agent` over `episodes`, `batch` at a time, to the end of each; one prediction per episode. An agent of
+    the topological map steps in its high-level environment around `env`, which records the low-level run."""
     runs: list[ContinuousPrediction] = []
-    stepped: Any = agent.high_level_env(env) if isinstance(agent, TopologicalAgent) else env
+    stepped: Any = agent.high_level_env(env) if isinstance(agent, HighLevelAgent) else env
     with tqdm(total=len(episodes), desc=desc, unit="ep", disable=None) as bar:
         for start in range(0, len(episodes), batch):
             chunk = episodes[start:start + batch]
