@@ -18,8 +18,8 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
                                train_overrides=TINY + ("aug_in_ratio=0",), waypoint_samples=8)
     report, rows = run_continuous_demo(tmp_path, cfg, command=main)
     text = report.read_text()
-    assert set(rows) == {"random", "oracle", "vpnet_geometric", "vpnet_truth"} or \
-        set(rows) == {"random", "oracle", "vpnet_predicted", "vpnet_truth"}
+    assert set(rows) == {"random", "oracle", "teacher", "vpnet_geometric", "vpnet_truth"} or \
+        set(rows) == {"random", "oracle", "teacher", "vpnet_predicted", "vpnet_truth"}
     assert rows["oracle"]["SR"] == 100.0 and all(row["episodes"] == 4 for row in rows.values())
     assert "## Waypoints" in text and "geometric baseline" in text and "vpnet_truth" in text
     assert "vpnav train --setting ce" in text and (tmp_path / "curves_ce.png").exists()

@@ -3,8 +3,9 @@
 Stages: the world (the discrete demo's, which gains the continuous files, or a new one), the waypoint predictor
 (a short run of `vpnav train waypoints`, scored beside the geometric baseline), VPNet-CE `small` trained on the
 topological maps of the better-scoring of the two, and val_unseen evaluations of the random walker, the oracle,
-VPNet-CE with its waypoints and VPNet-CE with the true ones (what the policy loses without the predictor's
-errors). Finished stages are skipped when the demo runs again on the same folder.
+the topological map's teacher on the same waypoints, VPNet-CE with its waypoints and VPNet-CE with the true
+ones (what the policy loses without the predictor's errors). Finished stages are skipped when the demo runs
+again on the same folder.
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                done=(run_dir / "best.pt").exists())
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
     rows: dict[str, dict] = {}
-    runs = [("random", "-", []), ("oracle", "-", []),
+    runs = [("random", "-", []), ("oracle", "-", []), ("teacher", "-", ["--waypoints", source]),
             ("vpnet", "predicted" if source != "geometric" else "geometric", ["--ckpt", str(run_dir / "best.pt")]),
             ("vpnet", "truth", ["--ckpt", str(run_dir / "best.pt"), "--waypoints", "truth"])]
     for name, waypoints, extra in runs:
@@ -118,7 +119,8 @@ def write_continuous_report(out: Path, stages: Stages, rows: dict[str, dict], wa
     for label, avg in rows.items():
         lines.append(f"| {label} | " + " | ".join(f"{avg[k]:.2f}" for k in keys) + f" | {int(avg['episodes'])} |")
     lines += ["", "SR, OSR, SPL, nDTW, SDTW in percent, TL and NE in metres (NE geodesic on the occupancy grid), "
-              "success within 3 m; collisions per episode. vpnet_truth: the same policy on the true waypoints.", ""]
+              "success within 3 m; collisions per episode. teacher: the training's teacher walked on the policy's "
+              "waypoints (what imitation can reach); vpnet_truth: the policy on the true waypoints.", ""]
     if (run_dir / "curves.png").exists():
         shutil.copyfile(run_dir / "curves.png", out / "curves_ce.png")
         lines += ["## VPNet-CE learning curves", "", "![curves](curves_ce.png)", ""]
