@@ -80,7 +80,8 @@ def vpnet_agent(seed: int = 0, policy: NavigationPolicy | None = None) -> VPNetA
 class TopologicalAgent:
     """VPNet in the continuous setting: it acts on the places of the topological map its waypoint source builds
     (``high_level_env`` wraps the continuous environment the runner holds). As ETPNav, stopping goes back to the
-    visited node where stopping scored highest (the policy's stop probability at each visit), then stops."""
+    visited node where stopping scored highest (the policy's stop probability at each visit), then stops; so does
+    the last high-level step, instead of a move the step limit would end wherever it leads."""
 
     def __init__(self, agent: VPNetAgent, waypoints: WaypointSource, max_steps: int = MAX_HIGH_LEVEL_STEPS):
         self.agent = agent
@@ -114,9 +115,12 @@ class TopologicalAgent:
                 self._best_stop[i] = (p_stop, here)
             action = context.action(i, int(row.argmax()))
             best = self._best_stop[i][1]
-            if action.is_stop and best != here:
+            last = observations[i].step + 1 >= self.max_steps  # the episode ends after this action
+            if (action.is_stop or last) and best != here:
                 action = Action.move(best)
                 self._returning[i] = True
+            elif last:
+                action = Action.stop()
             actions[i] = action
         return actions
 
