@@ -41,16 +41,6 @@ def test_geodesic_distance_in_an_l_corridor_matches_the_analytic_length(corridor
     assert abs(float(arm(start[None])[0]) - 4.0) <= 0.05
 
 
-def test_a_snapped_read_takes_the_nearest_walkable_cell_of_a_point_just_off_the_area(corridor):
-    field = corridor.distance_field(np.array([5.5, 5.5, 0.0]))
-    against_block = np.array([[2.5, 1.03, 0.0]])  # within the body radius of the block's face: not walkable
-    on_area = np.array([[2.5, 0.85, 0.0]])
-    assert corridor.locate(against_block)[0] == -1 and np.isinf(field(against_block)[0])
-    snapped = float(field(against_block, snap=True)[0])
-    assert np.isfinite(snapped) and abs(snapped - float(field(on_area)[0])) < 0.1
-    assert np.isinf(field(np.array([[2.5, 3.0, 0.0]]), snap=True)[0])  # deep under the block: nothing near
-
-
 def test_a_growing_field_reads_as_the_whole_one_beyond_its_first_limit(corridor):
     goal, start = np.array([5.5, 5.5, 0.0]), np.array([0.5, 0.5, 0.0])
     whole = corridor.distance_field(goal)

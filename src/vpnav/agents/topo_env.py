@@ -266,10 +266,10 @@ class TopoEnv:
 
     def pseudo_label(self, i: int) -> str | None:
         """The place on the shortest way to the goal: the ghost (else, when there is none, a node other than the
-        current one) minimising the known-graph trip to it plus its geodesic distance to the goal (read at the
-        nearest walkable cell, as a navigation mesh snaps a query); None (stop) within TEACHER_STOP of the goal,
-        or when no place is TEACHER_PROGRESS nearer the goal and the agent is within TEACHER_GIVE_UP of it
-        (farther out stopping fails for sure, so the teacher goes on to the best place)."""
+        current one) minimising the known-graph trip to it plus its geodesic distance to the goal; None (stop)
+        within TEACHER_STOP of the goal, or when no place is TEACHER_PROGRESS nearer the goal and the agent is
+        within TEACHER_GIVE_UP of it (farther out stopping fails for sure, so the teacher goes on to the best
+        place)."""
         episode = self._episodes[i]
         topomap = episode.topomap
         here = self.env.distance_to_goal(i)
@@ -294,7 +294,7 @@ class TopoEnv:
             return None
         world = self.env.to_world(i, np.array(points)[:, :2])
         origin_z = self.env.world_position(i)[2] - self.env.pose(i)[0][2]
-        to_goal = self.env.goal_field(i)(np.column_stack([world, np.array(points)[:, 2] + origin_z]), snap=True)
+        to_goal = self.env.goal_field(i)(np.column_stack([world, np.array(points)[:, 2] + origin_z]))
         if not np.any(to_goal <= here - TEACHER_PROGRESS) and here <= TEACHER_GIVE_UP:
             return None
         total = np.round(np.asarray(trips) + to_goal, 6)

@@ -281,11 +281,9 @@ class DistanceField:
     predecessors: np.ndarray  # (N,) next node towards the goal, -9999 at the goal and where unreachable
     pending: float = np.inf  # the search stopped at this distance: a read beyond it completes the field
 
-    def __call__(self, points: np.ndarray, snap: bool = False) -> np.ndarray:
-        """(n,) geodesic distance of (x, y, z) points to the goal (inf off the walkable area or unreachable);
-        with ``snap`` a point off it reads from the nearest node within SNAP_RADIUS (Occupancy.snap), as a
-        navigation mesh's geodesic query snaps its ends."""
-        nodes = self.occupancy.snap(points) if snap else self.occupancy.locate(points)
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """(n,) geodesic distance of (x, y, z) points to the goal (inf off the walkable area or unreachable)."""
+        nodes = self.occupancy.locate(points)
         return np.where(nodes >= 0, self._read(np.maximum(nodes, 0)), np.inf)
 
     def _read(self, nodes: np.ndarray) -> np.ndarray:
