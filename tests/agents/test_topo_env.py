@@ -162,30 +162,12 @@ class ScriptedPolicy:
         return Action.stop() if key is None else Action.move(key)
 
 
-def test_the_vpnet_agent_stops_at_the_node_where_stopping_scored_highest(corridor):
+def back_to_n0(corridor, rows: list[list[float]], keys: list[str | None], max_steps: int = 15):
+    """A scripted VPNet-CE agent whose scores first move it to g0 and then bring it back to n0: the agent and
+    what the step back to n0 returned."""
     from vpnav.agents.vpnet_agent import TopologicalAgent
 
-    # At n0 stop scores 0.48 but moving to g0 wins; at g0 stopping wins with 0.36 only: back to n0, then stop.
-    policy = ScriptedPolicy([[2.0, 2.1, -9.0], [1.0, 0.9, 0.9], [0.0, 9.0, 0.0]], [None, "g0", "g1"])
-    agent = TopologicalAgent(policy, AheadAndBehind())  # type: ignore[arg-type]
-    env = agent.high_level_env(ContinuousEnv(corridor, view_size=16))
-    observations = env.reset([episode()])
-    agent.reset(observations)
-    assert agent.act(observations) == [Action.move("g0")]
-    observations, _, _ = env.step([Action.move("g0")])
-    assert agent.act(observations) == [Action.move("n0")]
-    observations, _, _ = env.step([Action.move("n0")])
-    assert observations[0].viewpoint == "n0"
-    assert agent.act(observations) == [Action.stop()]  # whatever the policy would do next
-
-
-def test_on_its_last_step_the_vpnet_agent_goes_back_to_its_best_stop_node(corridor):
-    from vpnav.agents.vpnet_agent import TopologicalAgent
-
-    # Two high-level steps: at n0 stop scores highest of all, yet moving to g0 wins; at g0 the policy would move
-    # on to g2, but that is the last step, so the agent goes back to n0, where the step limit ends the episode.
-    policy = ScriptedPolicy([[2.0, 2.1, -9.0], [0.0, -9.0, 5.0]], [None, "g0", "g2"])
-    agent = TopologicalAgent(policy, AheadAndBehind(), max_steps=2)  # type: ignore[arg-type]
+    agent = TopologicalAgent(ScriptedPolicy(rows, keys), AheadAndBehind(), max_steps=max_steps)  # type: ignore[arg-type]
     env = agent.high_level_env(ContinuousEnv(corridor, view_size=16))
     observations = env.reset([episode()])
     agent.reset(observations)
@@ -193,4 +175,19 @@ def test_on_its_last_step_the_vpnet_agent_goes_back_to_its_best_stop_node(corrid
     observations, _, _ = env.step([Action.move("g0")])
     assert agent.act(observations) == [Action.move("n0")]
     observations, dones, _ = env.step([Action.move("n0")])
+    return agent, env, observations, dones
+
+
+def test_the_vpnet_agent_stops_at_the_node_where_stopping_scored_highest(corridor):
+    # At n0 stop scores 0.48 but moving to g0 wins; at g0 stopping wins with 0.36 only: back to n0, then stop.
+    agent, _, observations, _ = back_to_n0(corridor, [[2.0, 2.1, -9.0], [1.0, 0.9, 0.9], [0.0, 9.0, 0.0]],
+                                           [None, "g0", "g1"])
+    assert observations[0].viewpoint == "n0"
+    assert agent.act(observations) == [Action.stop()]  # whatever the policy would do next
+
+
+def test_on_its_last_step_the_vpnet_agent_goes_back_to_its_best_stop_node(corridor):
+    # Two high-level steps: at n0 stop scores highest of all, yet moving to g0 wins; at g0 the policy would move
+    # on to g2, but that is the last step, so the agent goes back to n0, where the step limit ends the episode.
+    _, env, _, dones = back_to_n0(corridor, [[2.0, 2.1, -9.0], [0.0, -9.0, 5.0]], [None, "g0", "g2"], max_steps=2)
     assert dones == [True] and np.linalg.norm(env.env.world_position(0)[:2] - [0.5, 0.5]) < 0.25
