@@ -153,14 +153,14 @@ def run_continuous(args: argparse.Namespace) -> int:
         raise VpnavError("--ckpt is an option of the vpnet agent")
     if args.waypoints is not None and args.agent not in ("vpnet", "teacher"):
         raise VpnavError("--waypoints is an option of the vpnet and teacher agents")
-    size, compass, options = DEFAULT_SIZE, False, dict[str, Any]()
-    if args.agent == "teacher":
+    size, compass = DEFAULT_SIZE, False
+    options: dict[str, Any] = {}
+    if args.agent in ("teacher", "vpnet"):  # the agents of the topological map
         from vpnav.train.loop import waypoint_source
-
+    if args.agent == "teacher":
         options = {"waypoints": waypoint_source(args.waypoints or "geometric")}
     if args.agent == "vpnet":
         from vpnav.train.checkpoint import load_for_inference
-        from vpnav.train.loop import waypoint_source
 
         if args.ckpt is None:
             raise VpnavError("the vpnet agent needs a checkpoint of `vpnav train --setting ce` (--ckpt RUN/best.pt)")
