@@ -73,11 +73,11 @@ def run(args: argparse.Namespace) -> int:
     raw = np.array(cpu["raw Embree first hit"])
     print(f"scene {scene.scan}: {len(scene.faces)} faces, {len(scene.graph)} viewpoints; "
           f"{args.panoramas} panoramas of {NUM_VIEWS} views {size} x {size} = {rays} rays per batch; {cores}")
-    print(f"{'':24s} {'cpu s':>8s} {'wall s':>8s} {'pano/s':>8s} {'Mrays/s':>8s} {'vs raw':>7s}")
+    print(f"{'':24s} {'cpu ms':>8s} {'wall ms':>8s} {'pano/s':>8s} {'Mrays/s':>8s} {'vs raw':>7s}")
     ratios = {name: float(np.median(raw / np.array(seconds))) for name, seconds in cpu.items()}
     for name, seconds in cpu.items():
         best = int(np.argmin(seconds))
-        print(f"{name:24s} {seconds[best]:8.3f} {wall[name][best]:8.3f} {args.panoramas / seconds[best]:8.1f} "
+        print(f"{name:24s} {1e3 * seconds[best]:8.2f} {1e3 * wall[name][best]:8.2f} {args.panoramas / seconds[best]:8.1f} "
               f"{rays / seconds[best] / 1e6:8.2f} {ratios[name]:7.2f}")
     ratio = ratios["renderer (rgb + depth)"]
     verdict = "meets" if ratio >= TARGET else "misses"
