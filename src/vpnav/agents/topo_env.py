@@ -56,6 +56,8 @@ class _Episode:
     done: bool = False
     visited: list[int] = field(default_factory=list)  # nodes in visit order
     observation: Observation | None = None
+    floors: dict[tuple[int, int, float, float], float] = field(default_factory=dict)  # _ghost_floors' heights by
+    # (ghost, approach node, x, y): a ghost's walk is walked again only when it merges or gains a nearer node
 
     def key(self, node: int) -> str:
         replaced = self.topomap.replaced.get(node)
@@ -171,11 +173,17 @@ class TopoEnv:
         if not ghosts:
             return np.zeros((0, 3))
         topomap = episode.topomap
-        starts = np.array([topomap.node_positions[topomap.approach(g)] for g in ghosts])
-        positions = np.array([topomap.ghosts[g].position for g in ghosts])
-        ends = self.env.walk_end(i, starts, positions)
-        reached = np.linalg.norm(ends[:, :2] - positions, axis=1) <= MERGE_RADIUS  # False on NaN rows
-        return np.column_stack([positions, np.where(reached, ends[:, 2], starts[:, 2])])
+        approach = [topomap.approach(g) for g in ghosts]
+        positions = np.array([topomap.ghosts[g].position for g in ghosts], np.float64)
+        keys = [(g, n, float(x), float(y)) for g, n, (x, y) in zip(ghosts, approach, positions, strict=True)]
+        new = [k for k, key in enumerate(keys) if key not in episode.floors]
+        if new:
+            starts = np.array([topomap.node_positions[approach[k]] for k in new])
+            ends = self.env.walk_end(i, starts, positions[new])
+            reached = np.linalg.norm(ends[:, :2] - positions[new], axis=1) <= MERGE_RADIUS  # False on NaN rows
+            for k, z in zip(new, np.where(reached, ends[:, 2], starts[:, 2]), strict=True):
+                episode.floors[keys[k]] = float(z)
+        return np.column_stack([positions, [episode.floors[key] for key in keys]])
 
     def _walk(self, controllers: dict[int, PointController]) -> None:
         """Drive the agents with controllers until each has arrived, given up, or spent its actions."""

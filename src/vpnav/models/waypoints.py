@@ -175,7 +175,10 @@ def depth_free_distance(depth: np.ndarray, max_range: float = PROBE_RANGE) -> np
     face = obstacle & (reach <= nearest[row] + STEP_FACE)
     top = np.zeros(p * ANGLE_BINS)
     np.maximum.at(top, row[face], height[face])
-    steps = (nearest < max_range + BODY_RADIUS) & (top <= 2 * MAX_CLIMB + STAIR_SLOPE * nearest)
+    # Steps closer than a face show as nearer faces, except in the floor the camera does not see, within about
+    # its height: only that stretch may hide a flight's treads.
+    unseen = np.minimum(nearest, CAMERA_HEIGHT)
+    steps = (nearest < max_range + BODY_RADIUS) & (top <= 2 * MAX_CLIMB + STAIR_SLOPE * unseen)
     if steps.any():
         mine = steps[row] & (reach < max_range + BODY_RADIUS)
         nearest[steps] = _climb(row[mine], reach[mine], height[mine], np.flatnonzero(steps), nearest[steps])
