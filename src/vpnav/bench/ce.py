@@ -1,12 +1,16 @@
 """`vpnav bench ce`: the continuous simulator on one core: low-level agent-steps per second without
 observations (batch 64), 12-view RGB-D panoramas per second, geodesic queries per second from a cached field,
-what building a scene's occupancy grid and one distance field costs, and VPNet-CE's high-level steps per second.
+what building a scene's occupancy grid and one distance field costs, VPNet-CE's high-level steps per second and,
+on a VPN-Synth folder with R2R-CE episodes, the seconds of a VPNet-CE training iteration.
 
 The scenes are a VPN-Synth folder's (--data: scenes/ and occupancy/), else one generated house. Random
 low-level actions (VLN-CE's random shares, without STOP) move the agents; a finished agent restarts at once.
 A high-level step is everything one VPNet-CE decision costs (vpnav.agents.topo_env): the panorama, its
 features, the waypoint source, the map, the network's step and the low-level walk to the chosen place; the
-policy is `small` with fresh weights (or --ckpt's), 16 agents together, blank prompts, the compass on.
+policy is `small` with fresh weights (or --ckpt's), 16 agents together, blank prompts, the compass on. A training
+iteration is `vpnav train --setting ce`'s (vpnav.train.loop.run_iteration, the `small` preset, geometric waypoints,
+one thread): a behaviour-cloning one and a BC + DAgger one, each timed after one untimed iteration, with every
+training scene's grid and renderer built before the clock starts.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from tqdm import tqdm
 from vpnav.agents.topo_env import TopoEnv
 from vpnav.agents.vpnet_agent import VPNetAgent
 from vpnav.bench.cores import one_core
-from vpnav.cli.args import existing_dir, positive_int
+from vpnav.cli.args import existing_dir, non_negative_int, positive_int
 from vpnav.data.episodes import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, ContinuousEpisode
 from vpnav.data.features import PixStatsEncoder
 from vpnav.data.prompts import PromptImage
@@ -50,6 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", type=Path, help="a VPNet-CE checkpoint to time (default: `small`, fresh weights)")
     parser.add_argument("--waypoints", default="geometric", help="waypoint source: geometric (default) or a "
                         "checkpoint of `vpnav train waypoints`")
+    parser.add_argument("--train-iterations", type=non_negative_int, default=3,
+                        help="VPNet-CE training iterations of each kind to time, with --data (default 3; 0: none)")
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -144,6 +150,32 @@ def measure_high_level(world: SceneWorld, scans: list[str], count: int, view_siz
     return done / (time.perf_counter() - start)
 
 
+def measure_training(data: Path, iterations: int, seed: int) -> tuple[float, float]:
+    """Seconds of a behaviour-cloning iteration and of a BC + DAgger one of VPNet-CE `small` (module docstring)."""
+    from vpnav.train.config import apply_overrides, preset
+    from vpnav.train.loop import run_iteration, set_up
+
+    cfg = apply_overrides(preset("small"), ["setting=ce", "model.local_branch=false", "threads=1", "val_episodes=1",
+                                            f"seed={seed}"])
+    with tempfile.TemporaryDirectory(prefix="vpnav-bench-ce-train-") as out:
+        session = set_up(cfg, data, out)
+        world = session.data.world
+        assert world is not None, "the continuous setting's data has its world"
+        for scan in sorted({episode.scan for pool in session.data.pools.values() for episode in pool}):
+            _ = world.occupancy(scan).components, world.renderer(scan)  # built once, before the clock starts
+        seconds = []
+        with tqdm(total=2 * (iterations + 1), desc="training iterations", unit="it", disable=None) as bar:
+            for first in (cfg.route_pretrain_iters, cfg.bc_only_iters):  # behaviour cloning, then BC + DAgger
+                run_iteration(session, first)
+                bar.update()
+                start = time.perf_counter()
+                for iteration in range(first + 1, first + 1 + iterations):
+                    run_iteration(session, iteration)
+                    bar.update()
+                seconds.append((time.perf_counter() - start) / iterations)
+    return seconds[0], seconds[1]
+
+
 def _policy(ckpt: Path | None) -> NavigationPolicy:
     from vpnav.models.vpnet_policy import VPNetPolicy
     from vpnav.train.checkpoint import load_for_inference
@@ -180,6 +212,8 @@ def run(args: argparse.Namespace) -> int:
         field_seconds, queries = measure_geodesics(world, scans[0], rng)
         high_level = measure_high_level(world, scans, args.high_level_steps, args.view_size, _policy(args.ckpt),
                                         args.waypoints, rng)
+        trains = args.data is not None and args.train_iterations > 0
+        training = measure_training(data, args.train_iterations, args.seed) if trains else None
     print(f"scenes: {len(scans)} of {data if args.data else 'one generated house'}; {cores}")
     print(f"occupancy grid of {scans[0]}: {len(grid):,} walkable cells in {build_seconds:.2f} s; "
           f"one distance field in {field_seconds * 1000:.0f} ms")
@@ -190,4 +224,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"| geodesic queries/s from a cached field | {queries:,.0f} | 100,000 |")
     policy = args.ckpt or "small, fresh weights"
     print(f"| VPNet-CE high-level steps/s ({policy}; {args.waypoints} waypoints; 16 agents) | {high_level:,.1f} | 20 |")
+    if training is None:
+        print("training iterations: timed with --data (a VPN-Synth folder with R2R-CE episodes)")
+    else:
+        print(f"| VPNet-CE `small` training iteration, behaviour cloning (s) | {training[0]:.2f} | - |")
+        print(f"| VPNet-CE `small` training iteration, BC + DAgger (s) | {training[1]:.2f} | - |")
     return 0

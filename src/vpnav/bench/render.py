@@ -77,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
     ratios = {name: float(np.median(raw / np.array(seconds))) for name, seconds in cpu.items()}
     for name, seconds in cpu.items():
         best = int(np.argmin(seconds))
-        print(f"{name:24s} {1e3 * seconds[best]:8.2f} {1e3 * wall[name][best]:8.2f} {args.panoramas / seconds[best]:8.1f} "
-              f"{rays / seconds[best] / 1e6:8.2f} {ratios[name]:7.2f}")
+        print(f"{name:24s} {1e3 * seconds[best]:8.2f} {1e3 * wall[name][best]:8.2f} "
+              f"{args.panoramas / seconds[best]:8.1f} {rays / seconds[best] / 1e6:8.2f} {ratios[name]:7.2f}")
     ratio = ratios["renderer (rgb + depth)"]
     verdict = "meets" if ratio >= TARGET else "misses"
     print(f"rgb + depth at {ratio:.2f} of the raw Embree ray rate ({verdict} the {TARGET} target); CPU seconds, "
