@@ -55,6 +55,18 @@ def test_a_growing_field_reads_as_the_whole_one_beyond_its_first_limit(corridor)
     assert np.isinf(limited(start[None])[0])
 
 
+def test_a_growing_field_reads_places_no_walk_reaches_without_completing_itself():
+    room = build_occupancy(wall_room())  # two halves: the wall parts x < 2 from x > 2.2
+    goal = np.array([1.0, 2.0, 0.0])
+    whole, field = room.distance_field(goal), room.distance_field(goal, limit=0.5, grow=True)
+    beyond = np.array([[3.0, 2.0, 0.0], [2.1, 2.0, 0.0]])  # the other half, and the wall itself (off the grid)
+    assert np.isinf(field(beyond)).all() and np.isinf(whole(beyond)).all()
+    assert field.pending == 0.5  # both are unreachable in the whole field too: no search beyond the limit
+    far = np.array([[0.3, 0.3, 0.0]])
+    np.testing.assert_array_equal(field(far), whole(far))
+    assert np.isinf(field.pending)
+
+
 def test_grid_distances_in_the_open_stay_within_three_percent_in_every_direction():
     occupancy = build_occupancy(wall_room())
     start = np.array([0.3, 0.3, 0.0])

@@ -284,17 +284,26 @@ class DistanceField:
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """(n,) geodesic distance of (x, y, z) points to the goal (inf off the walkable area or unreachable)."""
         nodes = self.occupancy.locate(points)
-        return np.where(nodes >= 0, self._read(np.maximum(nodes, 0)), np.inf)
+        distances = np.full(len(nodes), np.inf)
+        on = nodes >= 0
+        distances[on] = self._read(nodes[on])
+        return distances
 
     def _read(self, nodes: np.ndarray) -> np.ndarray:
-        """The distances of nodes, after completing the field when one of them lies beyond a pending limit."""
+        """The distances of nodes, after completing the field when one of them lies beyond a pending limit (a
+        node joined to the goal still at inf; a node of another component is at inf in the whole field too)."""
         distances = self.distances[nodes]
-        if np.isfinite(self.pending) and not np.all(np.isfinite(distances)):
+        if np.isfinite(self.pending) and np.any(~np.isfinite(distances) & self._joined(nodes)):
             self.distances, self.predecessors = dijkstra(self.occupancy.graph, indices=self.goal_node,
                                                          return_predecessors=True)
             self.pending = np.inf
             distances = self.distances[nodes]
         return distances
+
+    def _joined(self, nodes: np.ndarray) -> np.ndarray:
+        """Whether each node shares the goal's connected component (a walkable path joins them)."""
+        components = self.occupancy.components
+        return components[nodes] == components[self.goal_node]
 
     @property
     def goal(self) -> np.ndarray:
