@@ -8,6 +8,7 @@ import pytest
 
 from tests.env.box_scenes import two_storeys, wall_room
 from vpnav.data.episodes import ContinuousEpisode
+from vpnav.env import continuous
 from vpnav.env.continuous import (
     FORWARD_STEP,
     MOVE_FORWARD,
@@ -17,6 +18,8 @@ from vpnav.env.continuous import (
     TURN_RIGHT,
     ContinuousEnv,
     SceneWorld,
+    march,
+    try_move,
 )
 from vpnav.env.occupancy import load_occupancy
 from vpnav.errors import VpnavError
@@ -200,3 +203,37 @@ def test_a_straight_walk_ends_on_the_floor_it_reaches(world):
     assert ends[0, 2] == pytest.approx(2.8) and ends[1, 2] == pytest.approx(0.0)
     short = env.walk_end(0, start[None], np.array([[start[0] - 5.0, start[1]]]))[0]  # off the floor's edge
     assert short[2] == 0.0 and np.linalg.norm(short[:2] - start[:2]) < 0.6
+
+
+def one_sub_step_at_a_time(occupancy, xy, node, delta, steps):
+    """march's meaning, written out: try_move sub-step by sub-step, each walk ending at its first blocked one."""
+    xy, node, made = xy.copy(), node.copy(), np.zeros(len(xy), np.int64)
+    for i in range(len(xy)):
+        for _ in range(steps[i]):
+            moved, moved_node = try_move(occupancy, xy[i:i + 1], node[i:i + 1], delta[i:i + 1])
+            if moved_node[0] < 0:
+                break
+            xy[i], node[i], made[i] = moved[0], moved_node[0], made[i] + 1
+    return xy, node, made
+
+
+@pytest.mark.parametrize("points_at_once", [continuous.MARCH_POINTS, 100])
+def test_march_walks_as_sub_steps_one_at_a_time_up_stairs_and_into_walls(world, monkeypatch, points_at_once):
+    monkeypatch.setattr(continuous, "MARCH_POINTS", points_at_once)  # 100: a few walks at a time
+    rng = np.random.default_rng(0)
+    for scan in ("wallroom", "storeys"):
+        occupancy = world.occupancy(scan)
+        nodes = rng.integers(len(occupancy), size=24)
+        xy = occupancy.node_xy[nodes] + rng.uniform(-0.02, 0.02, (24, 2))
+        nodes = occupancy.locate(np.column_stack([xy, occupancy.node_z[nodes]]))
+        angle, length = rng.uniform(0, 2 * np.pi, 24), rng.uniform(0, 4, 24)
+        steps = np.ceil(length / (0.5 * occupancy.resolution)).astype(np.int64)
+        steps[nodes < 0] = steps[:4] = 0
+        delta = np.column_stack([np.cos(angle), np.sin(angle)]) * (length / np.maximum(steps, 1))[:, None]
+        expected = one_sub_step_at_a_time(occupancy, xy, nodes, delta, steps)
+        marched = march(occupancy, xy, nodes, delta, steps)
+        for got, want in zip(marched, expected, strict=True):
+            np.testing.assert_array_equal(got, want)
+        assert (marched[2] < steps).any() and (marched[2][4:] > 0).any()  # some walks met an obstacle
+        if scan == "storeys":
+            assert len(np.unique(occupancy.node_z[marched[1][marched[2] > 0]])) > 1  # ... and some climbed

@@ -53,6 +53,7 @@ GOAL_FIELD_MARGIN = 8.0  # metres beyond the start's distance the goal's first d
 TWO_PI = 2 * np.pi
 # _STEP_OF[dy + 1, dx + 1]: index in vpnav.env.occupancy.STEPS of a move to a neighbouring cell (-1: same cell).
 _STEP_OF = np.array([[5, 6, 7], [4, -1, 0], [3, 2, 1]])
+MARCH_POINTS = 1 << 20  # march holds at most about this many sub-step points at once
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -506,20 +507,43 @@ def march(occupancy: Occupancy, xy: np.ndarray, node: np.ndarray, delta: np.ndar
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Straight walks as the simulator moves: from (n, 2) world points on their nodes (n,), up to ``steps`` (n,)
     sub-steps of ``delta`` (n, 2) each (``try_move``'s, at most one cell), each walk ending at its first blocked
-    sub-step. Returns the end points, their nodes and the sub-steps made."""
-    xy, node = np.array(xy, np.float64), np.array(node, np.int64)
-    made = np.zeros(len(xy), np.int64)
-    going = np.asarray(steps) > 0
-    for k in range(int(np.max(steps, initial=0))):
-        live = np.flatnonzero(going & (steps > k))
-        if not len(live):
-            break
-        moved, moved_node = try_move(occupancy, xy[live], node[live], delta[live])
-        blocked = moved_node < 0
-        xy[live[~blocked]], node[live[~blocked]] = moved[~blocked], moved_node[~blocked]
-        made[live[~blocked]] += 1
-        going[live[blocked]] = False
+    sub-step. Returns the end points, their nodes and the sub-steps made (those of sub-steps one at a time, to
+    the bit: the points are running sums, and only the sub-steps that change cell follow the grid's edges)."""
+    xy, node = np.array(xy, np.float64).reshape(-1, 2), np.array(node, np.int64).reshape(-1)
+    delta = np.broadcast_to(np.asarray(delta, np.float64), xy.shape)
+    steps = np.maximum(np.broadcast_to(np.asarray(steps, np.int64), node.shape), 0)
+    made = steps.copy()
+    rows = max(1, MARCH_POINTS // (int(np.max(steps, initial=0)) + 1))  # walks marched together
+    for chunk in range(0, len(xy), rows):
+        part = slice(chunk, chunk + rows)
+        xy[part], node[part], made[part] = _march_chunk(occupancy, xy[part], node[part], delta[part], steps[part])
     return xy, node, made
+
+
+def _march_chunk(occupancy: Occupancy, xy: np.ndarray, node: np.ndarray, delta: np.ndarray, steps: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``march`` of a few walks: every sub-step's point and cell at once, then the cell changes in turn."""
+    n, most = len(xy), int(np.max(steps, initial=0))
+    if most == 0:
+        return xy, node, np.zeros(n, np.int64)
+    points = np.cumsum(np.concatenate([xy[:, None], np.broadcast_to(delta[:, None], (n, most, 2))], axis=1), axis=1)
+    cells = np.floor((points - occupancy.origin) / occupancy.resolution).astype(np.int64)
+    move = np.clip(cells[:, 1:] - cells[:, :-1], -1, 1)
+    code = _STEP_OF[move[..., 1] + 1, move[..., 0] + 1]  # (n, most): each sub-step's move, -1 within a cell
+    walk, sub_step = np.nonzero((code >= 0) & (np.arange(most) < steps[:, None]))  # by walk, then sub-step
+    rank = np.arange(len(walk)) - np.searchsorted(walk, walk)  # which of its walk's cell changes it is
+    order = np.argsort(rank, kind="stable")
+    bounds = np.searchsorted(rank[order], np.arange(int(rank.max(initial=-1)) + 2))
+    made, blocked = steps.copy(), np.zeros(n, bool)
+    for first, last in zip(bounds[:-1], bounds[1:], strict=True):  # the j-th cell change of every walk
+        pick = order[first:last]
+        pick = pick[~blocked[walk[pick]]]
+        w, k = walk[pick], sub_step[pick]
+        moved = occupancy.neighbours[code[w, k], node[w]]
+        stop = moved < 0
+        blocked[w[stop]], made[w[stop]] = True, k[stop]
+        node[w[~stop]] = moved[~stop]
+    return points[np.arange(n), made], node, made
 
 
 def _farthest_in_sight(occupancy: Occupancy, here: np.ndarray, path: np.ndarray) -> int:
