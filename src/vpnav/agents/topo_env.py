@@ -35,7 +35,7 @@ from vpnav.world.geometry import heading_of, wrap_angle
 
 MAX_HIGH_LEVEL_STEPS = 15  # ETPNav's
 ACTIONS_PER_MOVE = 120  # low-level actions one high-level move may spend
-TEACHER_STOP = 1.0  # metres: the teacher stops this near the goal (well inside the 3 m success radius)
+TEACHER_STOP = 1.5  # metres: the teacher stops this near the goal (ETPNav's; well inside the 3 m success radius)
 TEACHER_PROGRESS = 0.25  # metres: ... or when no place is at least this much nearer the goal than the agent
 TEACHER_GIVE_UP = 3.0  # ... unless the agent is farther than this (the success radius): then it goes on
 TWO_PI = 2 * np.pi
