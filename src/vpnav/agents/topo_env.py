@@ -164,16 +164,16 @@ class TopoEnv:
         floor a walk to it reaches (``_ghost_floors``)."""
         if kind != "ghost":
             return episode.topomap.node_positions[place]
-        return self._ghost_floors(i, episode, [place])[0]
+        return self._ghost_floors(i, episode, [place], [episode.topomap.approach(place)])[0]
 
-    def _ghost_floors(self, i: int, episode: _Episode, ghosts: list[int]) -> np.ndarray:
+    def _ghost_floors(self, i: int, episode: _Episode, ghosts: list[int], approach: list[int]) -> np.ndarray:
         """(n, 3) episode-frame places of ghosts for the teachers and teleports (the environment's truth): each
-        ghost's (x, y) at the height where a straight walk from its approach node ends, when that walk ends
-        within MERGE_RADIUS of it (the floor the walk reaches, up or down stairs), else at the node's height."""
+        ghost's (x, y) at the height where a straight walk from its approach node (``approach``, the
+        TopoMap.approach of each) ends, when that walk ends within MERGE_RADIUS of it (the floor the walk
+        reaches, up or down stairs), else at the node's height."""
         if not ghosts:
             return np.zeros((0, 3))
         topomap = episode.topomap
-        approach = [topomap.approach(g) for g in ghosts]
         positions = np.array([topomap.ghosts[g].position for g in ghosts], np.float64)
         keys = [(g, n, float(x), float(y)) for g, n, (x, y) in zip(ghosts, approach, positions, strict=True)]
         new = [k for k, key in enumerate(keys) if key not in episode.floors]
@@ -286,8 +286,9 @@ class TopoEnv:
         from_here = topomap.node_distances(episode.current)
         keys, points, trips = [], [], []
         ghosts = topomap.ghost_ids()
-        for ghost, end in zip(ghosts, self._ghost_floors(i, episode, ghosts), strict=True):  # each ghost on the
-            start = topomap.approach(ghost)  # floor a walk to it reaches
+        approach = [topomap.approach(ghost) for ghost in ghosts]
+        ends = self._ghost_floors(i, episode, ghosts, approach)  # each ghost on the floor a walk to it reaches
+        for ghost, start, end in zip(ghosts, approach, ends, strict=True):
             leg = np.linalg.norm(topomap.ghosts[ghost].position - topomap.node_positions[start][:2])
             keys.append(f"g{ghost}")
             points.append(end)
