@@ -16,7 +16,7 @@ from vpnav.cli import main
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.train.checkpoint import FORMAT, VERSION, load_checkpoint, load_model, migrate_config, save_checkpoint
-from vpnav.train.config import PRESETS, TrainConfig, apply_overrides, preset
+from vpnav.train.config import PRESETS, TrainConfig, apply_overrides, preset, setting_overrides
 
 # The presets' every value on main before the bare config became `small` (commit b34a1da): nothing may drift.
 SMALL_ON_MAIN = {
@@ -85,6 +85,13 @@ def test_the_presets_keep_their_values_and_the_bare_config_is_small():
     assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)
     assert TrainConfig() == PRESETS["small"] == preset("small")
     assert preset("small") is not PRESETS["small"] and preset("small").model is not PRESETS["small"].model
+
+
+def test_a_new_run_of_the_continuous_setting_has_no_local_branch():
+    ce = apply_overrides(preset("small"), setting_overrides("ce"))
+    discrete = apply_overrides(preset("small"), setting_overrides("discrete"))
+    assert (ce.setting, ce.model.local_branch) == ("ce", False)
+    assert (discrete.setting, discrete.model.local_branch) == ("discrete", True)
 
 
 def test_choices_are_the_literal_annotations():

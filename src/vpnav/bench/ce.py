@@ -152,11 +152,10 @@ def measure_high_level(world: SceneWorld, scans: list[str], count: int, view_siz
 
 def measure_training(data: Path, iterations: int, seed: int) -> tuple[float, float]:
     """Seconds of a behaviour-cloning iteration and of a BC + DAgger one of VPNet-CE `small` (module docstring)."""
-    from vpnav.train.config import apply_overrides, preset
+    from vpnav.train.config import apply_overrides, preset, setting_overrides
     from vpnav.train.loop import run_iteration, set_up
 
-    cfg = apply_overrides(preset("small"), ["setting=ce", "model.local_branch=false", "threads=1", "val_episodes=1",
-                                            f"seed={seed}"])
+    cfg = apply_overrides(preset("small"), [*setting_overrides("ce"), "threads=1", "val_episodes=1", f"seed={seed}"])
     with tempfile.TemporaryDirectory(prefix="vpnav-bench-ce-train-") as out:
         session = set_up(cfg, data, out)
         world = session.data.world

@@ -43,7 +43,7 @@ from vpnav.errors import VpnavError
 from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.models.vpnet import VPNet
 from vpnav.train.checkpoint import save_checkpoint
-from vpnav.train.config import apply_overrides, preset
+from vpnav.train.config import apply_overrides, preset, setting_overrides
 
 WORLD = SynthConfig(seed=0, train_scenes=1, val_unseen_scenes=2, test_scenes=0, aug_out_scenes=0, view_size=32,
                     episodes_per_scene={"train": 2, "val_seen": 0, "val_unseen": 10, "test": 0, "aug_in": 0,
@@ -121,7 +121,7 @@ def _measure(service: TapService, agent: str, setting: str, args: argparse.Names
 def _untrained_small(data: Path, path: Path, setting: str) -> Path:
     """An untrained VPNet `small` of a training setting (CHECKPOINT_SETTINGS) over the data's view features."""
     if setting == "ce":  # as `vpnav train --setting ce` makes it: the world encoder's features, no local branch
-        overrides = ["setting=ce", "model.local_branch=false", f"model.view_feature_dim={world_encoder(data).dim}"]
+        overrides = [*setting_overrides("ce"), f"model.view_feature_dim={world_encoder(data).dim}"]
     else:
         features = Path(data) / FEATURES_FILE
         overrides = [f"model.view_feature_dim={FeatureStore(features).dim if features.is_file() else 0}"]

@@ -95,9 +95,11 @@ def _chosen_overrides(args: argparse.Namespace) -> list[str]:
 
     if args.from_pretraining is not None and args.resume:
         raise VpnavError("--from-pretraining starts a new run; --resume continues one: pass one of them")
-    chosen = [f"setting={args.setting}"] if args.setting else []
-    if args.setting == "ce" and not args.resume:
-        chosen.append("model.local_branch=false")  # VPNet-CE: the global branch alone, as the paper's
+    from vpnav.train.config import setting_overrides
+
+    chosen = []
+    if args.setting:  # a resumed run keeps its model as saved
+        chosen = [f"setting={args.setting}"] if args.resume else setting_overrides(args.setting)
     if args.init_from is not None:
         if args.resume or args.from_pretraining is not None:
             raise VpnavError("--init-from starts a new run from another's weights: not with --resume or "

@@ -191,6 +191,11 @@ def preset(name: str) -> TrainConfig:
     return replace(base, model=replace(base.model))
 
 
+def setting_overrides(setting: str) -> list[str]:
+    """The overrides that turn a preset into a new run of the setting: VPNet-CE has no local branch, as the paper's."""
+    return [f"setting={setting}"] + (["model.local_branch=false"] if setting == "ce" else [])
+
+
 def _parse_value(text: str, kind: Any, key: str) -> Any:
     """``text`` as a value of the annotated type ``kind`` (int, float, bool, str, a Literal of strings, or an
     Optional of one)."""
