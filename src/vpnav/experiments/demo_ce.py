@@ -19,7 +19,7 @@ from vpnav.errors import VpnavError
 from vpnav.eval.metrics import average_metrics
 from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS
 from vpnav.eval.waypoints import TRUTH_NOTE, waypoint_table
-from vpnav.experiments.demo import Command, Stages, commands_table, write_markdown
+from vpnav.experiments.demo import EVAL_JOBS, Command, Stages, commands_table, write_markdown
 from vpnav.fileio import read_json
 
 SPLIT = "val_unseen"
@@ -42,6 +42,7 @@ class ContinuousDemoConfig:
     train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
     # (None: the predictor's config's)
+    eval_jobs: int = EVAL_JOBS  # evaluations run at a time, one torch thread each (as the discrete demo's)
 
 
 def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
@@ -84,18 +85,18 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                         *(word for item in cfg.train_overrides for word in ("--set", item))],
                done=(run_dir / "best.pt").exists())
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
-    rows: dict[str, dict] = {}
     runs = [("random", "-", []), ("oracle", "-", []), ("teacher", "-", ["--waypoints", source]),
             ("vpnet", "predicted" if source != "geometric" else "geometric", ["--ckpt", str(run_dir / "best.pt")]),
             ("vpnet", "truth", ["--ckpt", str(run_dir / "best.pt"), "--waypoints", "truth"])]
-    for name, waypoints, extra in runs:
-        label = name if waypoints == "-" else f"{name}_{waypoints}"
-        target = ce / "eval" / label
-        stages.run(f"evaluate {label} on {SPLIT}", ["eval", "--setting", "ce", "--data", str(world), "--split",
-                                                    SPLIT, "--agent", name, "--out", str(target), *extra,
-                                                    "--compass" if compass else "--no-compass"])
-        rows[label] = average_metrics(read_json(target / "metrics_per_episode.json", "per-episode metrics"),
-                                      CE_METRICS + (COLLISIONS,))
+    labels = [name if waypoints == "-" else f"{name}_{waypoints}" for name, waypoints, _ in runs]
+    evaluations = [(f"evaluate {label} on {SPLIT}", ["eval", "--setting", "ce", "--data", str(world), "--split",
+                                                     SPLIT, "--agent", name, "--out", str(ce / "eval" / label),
+                                                     *extra, "--compass" if compass else "--no-compass"])
+                   for label, (name, _, extra) in zip(labels, runs, strict=True)]
+    stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1])  # VPNet-CE's first
+    rows = {label: average_metrics(read_json(ce / "eval" / label / "metrics_per_episode.json",
+                                             "per-episode metrics"), CE_METRICS + (COLLISIONS,))
+            for label in labels}
     report = write_continuous_report(out, stages, rows, scored, run_dir, time.perf_counter() - start)
     return report, rows
 
