@@ -34,10 +34,10 @@ class ContinuousDemoConfig:
     val_unseen_scenes: int = 10
     waypoint_iters: int = 300
     # The best VPNet-CE recipe of docs/results.md: the `small` preset's 750 iterations of route pretraining and 700
-    # of navigation, but 500 of them in BC + DAgger (the preset's 100 left VPNet-CE 4.25 SR points lower, 300 1.5).
+    # of navigation, all of them in BC + DAgger (each step from the preset's 100 to 300, 500 and 700 raised SR).
     iters: int = 1450
     route_pretrain_iters: int = 750
-    bc_only_iters: int = 950
+    bc_only_iters: int = 750
     seed: int = 0
     train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
