@@ -33,9 +33,9 @@ class ContinuousDemoConfig:
     train_scenes: int = 60
     val_unseen_scenes: int = 10
     waypoint_iters: int = 300
-    # The best VPNet-CE recipe of docs/results.md: the `small` preset's 750 iterations of route pretraining and 700
-    # of navigation, all of them in BC + DAgger (each step from the preset's 100 to 300, 500 and 700 raised SR).
-    iters: int = 1450
+    # The best VPNet-CE recipe of docs/results.md: the `small` preset's 750 iterations of route pretraining, then
+    # 900 of navigation, all in BC + DAgger (each step from the preset's 100 to 300, 500, 700 and 900 raised SR).
+    iters: int = 1650
     route_pretrain_iters: int = 750
     bc_only_iters: int = 750
     seed: int = 0
