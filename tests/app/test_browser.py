@@ -69,11 +69,11 @@ def open_floor(browser, url: str, scan: str, floor: int, setting: str = "discret
     if setting != "discrete":
         page.select_option("#setting", setting)
         page.wait_for_function("s => window.tapToNavigate.setting === s", arg=setting)
-    page.select_option("#scan", scan)
-    page.wait_for_function("scan => document.querySelector('#floor option') && "
-                           "document.querySelector('#scan').value === scan", arg=scan)
+    page.select_option("#scan", scan)  # the page reads loading until the scan's first floor is shown
+    page.wait_for_selector("body[data-state=ready]")
     page.select_option("#floor", str(floor))
-    page.wait_for_function("floor => window.tapToNavigate.floor === floor", arg=floor)
+    page.wait_for_selector("body[data-state=ready]")
+    assert page.evaluate("() => window.tapToNavigate.floor") == floor
     return page
 
 

@@ -62,8 +62,15 @@ async function start() {
   $("export").disabled = !state.info.collect;
   if (!state.info.collect) $("export").title = "start the server with --collect DIR to export routes";
   chooseSetting(state.info.setting, false);
-  await chooseScan(state.scans[0].scan);
-  document.body.dataset.state = "ready";
+  await whileLoading(() => chooseScan(state.scans[0].scan)).catch((e) => say(e.message, true));
+}
+
+// The body reads data-state=loading while a scan or floor is being shown (taps wait for it), ready after.
+let loads = 0;
+async function whileLoading(work) {
+  loads++;
+  document.body.dataset.state = "loading";
+  try { await work(); } finally { if (--loads === 0) document.body.dataset.state = "ready"; }
 }
 
 const NOTES = {
@@ -204,6 +211,7 @@ canvas.addEventListener("wheel", (event) => {
 
 function addTap(x, y) {
   if (state.navigating) return;
+  if (loads > 0) { say("The map is still loading: tap again in a moment."); return; }
   const [u, v] = toMap(x, y);
   const f = floorInfo(state.floor);
   if (u < 0 || v < 0 || u > f.width - 1 || v > f.height - 1) { say("That tap is off the map."); return; }
@@ -427,8 +435,10 @@ function drawAgent() {
 // --- wiring -------------------------------------------------------------------------------------------------
 
 $("setting").addEventListener("change", (e) => chooseSetting(e.target.value));
-$("scan").addEventListener("change", (e) => chooseScan(e.target.value).catch((err) => say(err.message, true)));
-$("floor").addEventListener("change", (e) => chooseFloor(Number(e.target.value), true).catch((err) => say(err.message, true)));
+$("scan").addEventListener("change", (e) => whileLoading(() => chooseScan(e.target.value))
+  .catch((err) => say(err.message, true)));
+$("floor").addEventListener("change", (e) => whileLoading(() => chooseFloor(Number(e.target.value), true))
+  .catch((err) => say(err.message, true)));
 $("undo").addEventListener("click", () => { state.taps.pop(); updateRoute(); });
 $("clear").addEventListener("click", () => { state.taps = []; updateRoute(); });
 $("navigate").addEventListener("click", navigate);
