@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from vpnav.cli import main
 from vpnav.experiments.demo_ce import ContinuousDemoConfig, run_continuous_demo
 from vpnav.experiments.synth import SynthConfig, build_synth
@@ -23,4 +25,13 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
     assert rows["oracle"]["SR"] == 100.0 and all(row["episodes"] == 4 for row in rows.values())
     assert "## Waypoints" in text and "geometric baseline" in text and "vpnet_truth" in text
     assert "vpnav train --setting ce" in text and (tmp_path / "curves_ce.png").exists()
-    assert "| build the world (continuous files) | 0 |" in text  # the world was there: reused
+    assert "| build the world (continuous files) | done before |" in text  # the world was there: reused
+
+    again, rows_again = run_continuous_demo(tmp_path, cfg, command=main)  # everything done: only the report
+    assert rows_again == rows
+    assert all(f"| evaluate {label} on val_unseen | done before |" in again.read_text() for label in rows)
+    best = tmp_path / "ce" / "vpnet" / "best.pt"
+    os.utime(best)  # now: a checkpoint newer than the scores, evaluated again
+    text = run_continuous_demo(tmp_path, cfg, command=main)[0].read_text()
+    assert "| evaluate random on val_unseen | done before |" not in text
+    assert "| train VPNet-CE small | done before |" in text

@@ -3,7 +3,8 @@
 Stages: build the default world, render a panorama, build prompts, train VPNet `small`, evaluate the
 baselines and VPNet on val_seen, val_unseen and test, and write a report with the metrics table, the learning
 curves and trajectory pictures. Every stage is an ordinary vpnav command, so the report lists the commands
-that reproduce it; finished stages are skipped when the demo is run again on the same folder.
+that reproduce it; finished stages are skipped when the demo is run again on the same folder (an evaluation
+while its scores are newer than the world and the checkpoint).
 """
 
 from __future__ import annotations
@@ -48,12 +49,12 @@ class Stages:
 
     def __init__(self, command: Command) -> None:
         self.command = command
-        self.log: list[tuple[str, str, float]] = []
+        self.log: list[tuple[str, str, float | None]] = []  # seconds, None: done before
 
     def run(self, name: str, argv: list[str], done: bool = False) -> None:
         command = shlex.join(["vpnav", *argv])
         if done:
-            self.log.append((name, command, 0.0))
+            self.log.append((name, command, None))
             return
         print(f"== {name}: {command}", flush=True)
         start = time.perf_counter()
@@ -61,25 +62,35 @@ class Stages:
             raise VpnavError(f"demo stage '{name}' failed (command: {command})")
         self.log.append((name, command, time.perf_counter() - start))
 
-    def run_together(self, stages: Sequence[tuple[str, list[str]]], jobs: int, order: Sequence[int] | None = None
-                     ) -> None:
+    def run_together(self, stages: Sequence[tuple[str, list[str]]], jobs: int, order: Sequence[int] | None = None,
+                     done: Sequence[bool] | None = None) -> None:
         """Run independent stages ``jobs`` at a time, each in a fresh process with one torch thread (the command
         must be a module-level function), started in ``order`` (indices into ``stages``; default as given) and
-        logged as given."""
+        logged as given; a stage whose ``done`` is true is only logged, as ``run`` does."""
+        finished = list(done) if done is not None else [False] * len(stages)
         if jobs <= 1:
-            for name, argv in stages:
-                self.run(name, argv)
+            for (name, argv), skip in zip(stages, finished, strict=True):
+                self.run(name, argv, done=skip)
             return
         with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_one_thread_worker) as pool:
-            started = {k: pool.submit(_timed, self.command, stages[k][1]) for k in order or range(len(stages))}
-            for (name, argv), future in zip(stages, (started[k] for k in range(len(stages))), strict=True):
-                status, took = future.result()
+            started = {k: pool.submit(_timed, self.command, stages[k][1]) for k in order or range(len(stages))
+                       if not finished[k]}
+            for k, (name, argv) in enumerate(stages):
+                if finished[k]:
+                    self.run(name, argv, done=True)
+                    continue
+                status, took = started[k].result()
                 command = shlex.join(["vpnav", *argv])
                 print(f"== {name} ({took:.0f} s): {command}", flush=True)
                 if status != 0:
                     raise VpnavError(f"demo stage '{name}' failed (command: {command})")
                 self.log.append((name, command, took))
+
+
+def up_to_date(product: Path, *sources: Path) -> bool:
+    """Make's rule: ``product`` exists and is no older than any of ``sources`` (each must exist)."""
+    return product.exists() and all(product.stat().st_mtime >= source.stat().st_mtime for source in sources)
 
 
 def _one_thread_worker() -> None:
@@ -138,8 +149,12 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
                                                     "--compass" if compass else "--no-compass",
                                                     "--pictures", str(REPORT_PICTURES.get(split, 0))])
                    for name, extra in agents for split in SPLITS]
+    # An evaluation is redone when the world or VPNet's checkpoint is newer than its scores.
+    sources = [manifest, *([run_dir / "best.pt"] if cfg.vpnet else [])]
+    done = [up_to_date(evals / f"{name}_{split}" / "metrics_per_episode.json", *sources)
+            for name, _ in agents for split in SPLITS]
     # VPNet's evaluations, the longest, start first
-    stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1])
+    stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1], done=done)
     results = {(name, split): _averages(evals / f"{name}_{split}") for name, _ in agents for split in SPLITS}
     report = write_report(out, stages, results, run_dir if cfg.vpnet else None, time.perf_counter() - start,
                           compass)
@@ -194,9 +209,10 @@ def write_report(out: Path, stages: Stages, results: dict, run_dir: Path | None,
 
 
 def commands_table(stages: Stages) -> list[str]:
-    """A report's "Commands" section: every stage, its seconds and its command."""
+    """A report's "Commands" section: every stage, its seconds ("done before" when skipped) and its command."""
     lines = ["## Commands", "", "| stage | seconds | command |", "|---|---|---|"]
-    return lines + [f"| {name} | {took:.0f} | `{command}` |" for name, command, took in stages.log]
+    return lines + [f"| {name} | {'done before' if took is None else f'{took:.0f}'} | `{command}` |"
+                    for name, command, took in stages.log]
 
 
 def write_markdown(path: Path, lines: list[str]) -> Path:

@@ -5,7 +5,7 @@ Stages: the world (the discrete demo's, which gains the continuous files, or a n
 topological maps of the better-scoring of the two, and val_unseen evaluations of the random walker, the oracle,
 the topological map's teacher on the same waypoints, VPNet-CE with its waypoints and VPNet-CE with the true
 ones (what the policy loses without the predictor's errors). Finished stages are skipped when the demo runs
-again on the same folder.
+again on the same folder (an evaluation while its scores are newer than the world and both checkpoints).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from vpnav.errors import VpnavError
 from vpnav.eval.metrics import average_metrics
 from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS
 from vpnav.eval.waypoints import TRUTH_NOTE, waypoint_table
-from vpnav.experiments.demo import EVAL_JOBS, Command, Stages, commands_table, write_markdown
+from vpnav.experiments.demo import EVAL_JOBS, Command, Stages, commands_table, up_to_date, write_markdown
 from vpnav.fileio import read_json
 
 SPLIT = "val_unseen"
@@ -93,7 +93,10 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                                      SPLIT, "--agent", name, "--out", str(ce / "eval" / label),
                                                      *extra, "--compass" if compass else "--no-compass"])
                    for label, (name, _, extra) in zip(labels, runs, strict=True)]
-    stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1])  # VPNet-CE's first
+    # An evaluation is redone when the world, the waypoint predictor or VPNet-CE is newer than its scores.
+    sources = [manifest, waypoint_run / "best.pt", run_dir / "best.pt"]
+    done = [up_to_date(ce / "eval" / label / "metrics_per_episode.json", *sources) for label in labels]
+    stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1], done=done)  # VPNet-CE's first
     rows = {label: average_metrics(read_json(ce / "eval" / label / "metrics_per_episode.json",
                                              "per-episode metrics"), CE_METRICS + (COLLISIONS,))
             for label in labels}
