@@ -78,8 +78,9 @@ def small_reading_as_drawn() -> TrainConfig:
 
 def test_the_presets_keep_their_values_and_the_bare_config_is_small():
     small = with_kind(SMALL_ON_MAIN)
-    since = {"iters": 1450, "route_pretrain_iters": 750, "bc_only_iters": 1350,  # 700 navigation iterations (were
-             "noise_ratio": 0.3}  # 400), noise augmentation
+    since = {"iters": 2200, "route_pretrain_iters": 1500, "bc_only_iters": 2100,  # 700 navigation iterations (were
+             "route_pretrain_batch": 32, "prompt_lr_in_navigation": 2.0,  # 400), twice the updates of half the prompts
+             "noise_ratio": 0.3}  # noise augmentation
     assert preset("small").to_dict() == {**small, **since, "model": {**small["model"], "route_turns": 4,
                                                                               "prompt_repair": True}}  # versions 6, 7
     assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)

@@ -33,11 +33,14 @@ class ContinuousDemoConfig:
     train_scenes: int = 60
     val_unseen_scenes: int = 10
     waypoint_iters: int = 300
-    # The best VPNet-CE recipe of docs/results.md: the `small` preset's 750 iterations of route pretraining, then
-    # 900 of navigation, all in BC + DAgger (each step from the preset's 100 to 300, 500, 700 and 900 raised SR).
+    # The best VPNet-CE recipe of docs/results.md: 750 iterations of route pretraining on 64 prompts (the `small`
+    # preset's until it moved to 1,500 of 32), then 900 of navigation, all in BC + DAgger (each step from the
+    # preset's 100 to 300, 500, 700 and 900 raised SR), one learning rate for the prompt side and the rest.
     iters: int = 1650
     route_pretrain_iters: int = 750
+    route_pretrain_batch: int = 64
     bc_only_iters: int = 750
+    prompt_lr_in_navigation: float = 1.0
     seed: int = 0
     train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
@@ -81,7 +84,9 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
     stages.run("train VPNet-CE small", ["train", "--setting", "ce", "--data", str(world), "--out", str(run_dir),
                                         "--waypoints", source, "--iters", str(cfg.iters),
                                         "--set", f"route_pretrain_iters={cfg.route_pretrain_iters}",
+                                        "--set", f"route_pretrain_batch={cfg.route_pretrain_batch}",
                                         "--set", f"bc_only_iters={cfg.bc_only_iters}",
+                                        "--set", f"prompt_lr_in_navigation={cfg.prompt_lr_in_navigation}",
                                         *(word for item in cfg.train_overrides for word in ("--set", item))],
                done=(run_dir / "best.pt").exists())
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))

@@ -32,10 +32,12 @@ C = TypeVar("C")  # a training config: a dataclass whose field ``model`` is its 
 class TrainConfig:
     """One training run of VPNet (BC + DAgger, paper Eq. 9-10). The defaults are the ``small`` preset.
 
-    ``small`` fits a 2-core CPU within the demo budget (docs/results.md): 750 route-pretraining iterations of 64
-    prompts (about 0.5 s each), then 600 of behaviour cloning (about 0.6 s) and 100 of BC + DAgger (0.9 s; batch 16),
-    two threads; the navigation layers get their own warm-up and cosine from iteration 750 (schedule "phases").
-    SR grows with the navigation iterations more than with the reader's last ones (docs/results.md). With the
+    ``small`` fits a 2-core CPU within the demo budget (docs/results.md): 1,500 route-pretraining iterations of 32
+    prompts (about 0.15 s each: the reader gains more from updates than from prompts per update), then 600 of
+    behaviour cloning (about 0.6 s) and 100 of BC + DAgger (0.9 s; batch 16), two threads; the navigation layers get
+    their own warm-up and cosine from iteration 1,500 (schedule "phases"), the prompt side's rate doubled there, where
+    the run's cosine has brought it to a quarter. SR grows with the navigation iterations more than with the
+    reader's last ones (docs/results.md). With the
     compass and unrotated prompts: the arrows' directions on the map are directions in the world. Trajectory
     augmentation (aug_in) adds prompts the route reader has not seen; 30 % of every batch is drawn with one of the
     evaluation's prompt noises. No dropout: a few hundred updates underfit. Its matrices are too small to gain
@@ -44,13 +46,13 @@ class TrainConfig:
 
     preset: str = "small"  # the preset this config started from (informative)
     model: VPNetConfig = field(default_factory=lambda: VPNetConfig.preset("small", dropout=0.0))
-    iters: int = 1450  # optimiser updates
+    iters: int = 2200  # optimiser updates
     batch_size: int = 16  # episodes per update (split across DDP ranks)
     lr: float = 3e-3
     weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, embeddings of size 1)
     prompt_lr_scale: float = 1.0  # the prompt encoder's (and route reader's) learning rate is lr times this; 0
     # freezes them (a pretrained ViT, `vpnav pretrain prompt`)
-    prompt_lr_in_navigation: float = 1.0  # ... times this too once route pretraining is over (0: the reader
+    prompt_lr_in_navigation: float = 2.0  # ... times this too once route pretraining is over (0: the reader
     # stays as pretraining left it while the navigation layers learn)
     schedule: Schedule = "phases"  # learning rate after warm-up: constant, cosine decay to 0, or phases (as
     # cosine, but the navigation layers warm up and decay again from the end of route pretraining: they start
@@ -58,11 +60,11 @@ class TrainConfig:
     warmup_iters: int = 50  # linear learning-rate warm-up
     grad_clip: float = 5.0  # max gradient norm, 0 = off
     bc_weight: float = 0.5  # lambda of L = lambda L_BC + (1 - lambda) L_DAG
-    bc_only_iters: int = 1350  # behaviour-cloning warm-up: lambda = 1 for the first iterations
+    bc_only_iters: int = 2100  # behaviour-cloning warm-up: lambda = 1 for the first iterations
     branch_loss_weight: float = 0.0  # extra cross-entropy on the global and local logits (DUET's loss_nav_3)
     route_loss_weight: float = 1.0  # auxiliary loss of the route reader (needs model.route_tokens > 0)
-    route_pretrain_iters: int = 750  # first iterations: prompts only, the route reader's loss (part of iters)
-    route_pretrain_batch: int = 64  # episodes' prompts per route-pretraining iteration
+    route_pretrain_iters: int = 1500  # first iterations: prompts only, the route reader's loss (part of iters)
+    route_pretrain_batch: int = 32  # episodes' prompts per route-pretraining iteration
     route_jitter: float = 3.0  # px (at the model's image size) the route reader's teacher-forced points move
     route_pretrain_rotation: bool = True  # rotate route-pretraining prompts by 0/90/180/270 (even without
     # prompt_rotation: the reader reads moves in the image's frame, so turned prompts are four times the data)
@@ -179,7 +181,7 @@ PRESETS: dict[str, TrainConfig] = {
                          schedule="constant", warmup_iters=0, grad_clip=40.0, bc_only_iters=0, route_loss_weight=0.0,
                          route_pretrain_iters=0, compass=False, prompt_rotation=True, aug_in_ratio=0.0,
                          noise_ratio=0.0, val_every=2000, val_episodes=0, ckpt_every=2000, log_every=100, threads=0,
-                         amp=True),
+                         amp=True, route_pretrain_batch=64, prompt_lr_in_navigation=1.0),
 }
 
 
