@@ -250,8 +250,10 @@ def test_learning_rate_schedules():
     model = VPNetPolicy(apply_overrides(preset("small"), TINY_MODEL).model)
 
     def rates(**values) -> list[list[float]]:
-        """Per parameter group, the factor of every iteration."""
-        cfg = replace(preset("small"), iters=20, warmup_iters=2, lr=1.0, route_pretrain_iters=10, **values)
+        """Per parameter group, the factor of every iteration (one rate for all unless told: the preset's prompt
+        side doubles in navigation)."""
+        cfg = replace(preset("small"), iters=20, warmup_iters=2, lr=1.0, route_pretrain_iters=10,
+                      **{"prompt_lr_in_navigation": 1.0, **values})
         optimizer, scheduler = make_optimizer(model, cfg)
         assert sum(len(g["params"]) for g in optimizer.param_groups) == len(list(model.parameters()))
         return [[f(step) for step in range(cfg.iters)] for f in scheduler.lr_lambdas]
