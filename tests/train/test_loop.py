@@ -125,17 +125,20 @@ def test_a_run_starts_exactly_from_another_runs_route_pretraining(world, tmp_pat
     # ends exactly where training it from iteration 0 ends.
     reader = ("iters=5", "route_pretrain_iters=2", "route_pretrain_batch=4", "model.route_tokens=2",
               "model.prompt_stem=conv", "aug_in_ratio=0.5", "val_every=5", "ckpt_every=5")
-    first = train(tiny_config(*reader), world, tmp_path / "first", progress=False)
+    first = train(tiny_config(*reader, "prompt_lr_in_navigation=1"), world, tmp_path / "first", progress=False)
     pretrained = tmp_path / "first" / "pretrained.pt"
     assert pretrained.exists() and len(first.losses) == 5
-    other = tiny_config(*reader, "random_heading=false", "prompt_rotation=true", "bc_only_iters=3")
+    other = tiny_config(*reader, "random_heading=false", "prompt_rotation=true", "bc_only_iters=3",
+                        "prompt_lr_in_navigation=2")  # the fork's first step at its own rate, not first's
     whole = train(other, world, tmp_path / "whole", progress=False)
     forked = train(other, world, tmp_path / "forked", progress=False, start_from=pretrained)
     assert first.losses[:2] == whole.losses[:2] and forked.losses == whole.losses[2:]
     assert json.loads((tmp_path / "forked" / "origin.json").read_text())["from_pretraining"] == str(pretrained)
     for a, b in zip(whole.model.parameters(), forked.model.parameters(), strict=True):
         assert torch.equal(a, b)
-    timeless = [[{k: v for k, v in row.items() if k != "elapsed_s"} for row in run.history] for run in (whole, forked)]
+    # The rows up to the fork are first's: their lr (the next iteration's) is first's schedule.
+    timeless = [[{k: v for k, v in row.items() if k != "elapsed_s" and (k != "lr" or row["iteration"] > 2)}
+                 for row in run.history] for run in (whole, forked)]
     assert timeless[0] == timeless[1]
     # What would change the pretraining, and what is no pretraining's end, are refused.
     with pytest.raises(VpnavError, match="differs in aug_in_ratio"):

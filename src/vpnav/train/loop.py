@@ -619,6 +619,11 @@ class RunState:
         load_weights(self.policy, state, path)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        # The saved rates are the saved config's; a fork from pretrained.pt (or a resume with another `iters`)
+        # takes its next step at this config's schedule, as a run that had trained to here would.
+        for group, base, schedule in zip(self.optimizer.param_groups, self.scheduler.base_lrs,
+                                         self.scheduler.lr_lambdas, strict=True):
+            group["lr"] = base * schedule(self.scheduler.last_epoch)
         self.sampler.load_state_dict(state["data"])
         self.history, self.best, self.iteration = list(state["history"]), dict(state["best"]), int(state["iteration"])
         self.elapsed_before = float(state["elapsed_s"])
