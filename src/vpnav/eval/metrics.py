@@ -19,6 +19,8 @@ from vpnav.data.episodes import Episode, validate_episodes
 from vpnav.errors import VpnavError, shorten
 from vpnav.world.graph import GraphSource, NavGraph
 
+PER_EPISODE_FILE = "metrics_per_episode.json"  # an evaluation's every episode's metrics (`vpnav eval` OUT)
+
 THRESHOLD = 3.0
 METRICS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 

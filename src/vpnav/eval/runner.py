@@ -38,7 +38,7 @@ from vpnav.data.prompts import (
 )
 from vpnav.env.discrete import DiscreteEnv, FeatureProvider, PromptProvider
 from vpnav.errors import VpnavError
-from vpnav.eval.metrics import Prediction, Scores, reading_averages, score_predictions
+from vpnav.eval.metrics import PER_EPISODE_FILE, Prediction, Scores, reading_averages, score_predictions
 from vpnav.eval.report import write_metrics_markdown, write_trajectory_picture
 from vpnav.fileio import check_output_path, remove_path, replace_dir, safe_name, staging_dir, write_json
 from vpnav.models.policy import ROUTE_READING
@@ -239,7 +239,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, float]:
     with staging_dir(out / PICTURES_DIR) as pictures:
         drawn = write_pictures(pictures, data, predictions, cfg.pictures, cfg.seed)
         write_json(out / "preds.json", predictions)
-        write_json(out / "metrics_per_episode.json", scores.per_episode, indent=1)
+        write_json(out / PER_EPISODE_FILE, scores.per_episode, indent=1)
         write_metrics_markdown(out / "metrics.md", scores.averages, title=_title(cfg), command=cfg.command,
                                options=_options(cfg), notes=reading_lines(scores.averages))
         if drawn:

@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpnav.errors import VpnavError
+from vpnav.eval.metrics import PER_EPISODE_FILE
 from vpnav.fileio import atomic_path, remove_temporaries
 
 if TYPE_CHECKING:
@@ -203,7 +204,7 @@ class _Grid:
              self.out / "logs" / f"train_{row.run_name}.log")
 
     def evaluate(self, row: Ablation, split: str) -> None:
-        metrics = eval_dir(row, self.out, split) / "metrics_per_episode.json"
+        metrics = eval_dir(row, self.out, split) / PER_EPISODE_FILE
         best = self.out / "runs" / row.run_name / "best.pt"
         if not metrics.exists() or metrics.stat().st_mtime < best.stat().st_mtime:  # none, or of an older best.pt
             config = json.loads((self.out / "runs" / row.run_name / "config.json").read_text())
@@ -285,7 +286,7 @@ def write_table(rows: Sequence[Ablation], data: Path, out: Path, iters: int, bas
             runs: list[dict[str, Any]] = []
             values: dict[str, list[float]] = {k: [] for k in (*TABLE_KEYS, "route_read")}
             for row in same:
-                per_episode = json.loads((eval_dir(row, out, split) / "metrics_per_episode.json").read_text())
+                per_episode = json.loads((eval_dir(row, out, split) / PER_EPISODE_FILE).read_text())
                 averages = {**average_metrics(per_episode), **reading_averages(per_episode)}
                 reported = [k for k in values if k in averages]
                 for k in reported:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vpnav.errors import VpnavError
+from vpnav.eval.metrics import PER_EPISODE_FILE
 from vpnav.fileio import atomic_path, read_json
 
 SPLITS = ("val_seen", "val_unseen", "test")  # best.pt is chosen on val_unseen: test is the held-out score
@@ -144,25 +145,25 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
     # Every agent gets what VPNet was trained with: the compass when its config has it.
     compass = cfg.vpnet and bool(read_json(run_dir / "config.json", "training config").get("compass"))
 
+    outputs = {(name, split): evals / f"{name}_{split}" for name, _ in agents for split in SPLITS}
     evaluations = [(f"evaluate {name} on {split}", ["eval", "--data", str(world), "--split", split, "--agent", name,
-                                                    "--out", str(evals / f"{name}_{split}"), *extra,
+                                                    "--out", str(outputs[name, split]), *extra,
                                                     "--compass" if compass else "--no-compass",
                                                     "--pictures", str(REPORT_PICTURES.get(split, 0))])
                    for name, extra in agents for split in SPLITS]
     # An evaluation is redone when the world or VPNet's checkpoint is newer than its scores.
     sources = [manifest, *([run_dir / "best.pt"] if cfg.vpnet else [])]
-    done = [up_to_date(evals / f"{name}_{split}" / "metrics_per_episode.json", *sources)
-            for name, _ in agents for split in SPLITS]
+    done = [up_to_date(folder / PER_EPISODE_FILE, *sources) for folder in outputs.values()]
     # VPNet's evaluations, the longest, start first
     stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1], done=done)
-    results = {(name, split): _averages(evals / f"{name}_{split}") for name, _ in agents for split in SPLITS}
+    results = {key: _averages(folder) for key, folder in outputs.items()}
     report = write_report(out, stages, results, run_dir if cfg.vpnet else None, time.perf_counter() - start,
                           compass)
     return report, results
 
 
 def _averages(eval_dir: Path) -> dict:
-    rows = read_json(eval_dir / "metrics_per_episode.json", "per-episode metrics")
+    rows = read_json(eval_dir / PER_EPISODE_FILE, "per-episode metrics")
     from vpnav.eval.metrics import average_metrics, reading_averages
 
     return {**average_metrics(rows), **reading_averages(rows)}

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vpnav.errors import VpnavError
-from vpnav.eval.metrics import average_metrics
+from vpnav.eval.metrics import PER_EPISODE_FILE, average_metrics
 from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS
 from vpnav.eval.waypoints import TRUTH_NOTE, waypoint_table
 from vpnav.experiments.demo import EVAL_JOBS, Command, Stages, commands_table, up_to_date, write_markdown
@@ -94,17 +94,17 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
             ("vpnet", "predicted" if source != "geometric" else "geometric", ["--ckpt", str(run_dir / "best.pt")]),
             ("vpnet", "truth", ["--ckpt", str(run_dir / "best.pt"), "--waypoints", "truth"])]
     labels = [name if waypoints == "-" else f"{name}_{waypoints}" for name, waypoints, _ in runs]
+    scores = {label: ce / "eval" / label / PER_EPISODE_FILE for label in labels}
     evaluations = [(f"evaluate {label} on {SPLIT}", ["eval", "--setting", "ce", "--data", str(world), "--split",
-                                                     SPLIT, "--agent", name, "--out", str(ce / "eval" / label),
+                                                     SPLIT, "--agent", name, "--out", str(scores[label].parent),
                                                      *extra, "--compass" if compass else "--no-compass"])
                    for label, (name, _, extra) in zip(labels, runs, strict=True)]
     # An evaluation is redone when the world, the waypoint predictor or VPNet-CE is newer than its scores.
     sources = [manifest, waypoint_run / "best.pt", run_dir / "best.pt"]
-    done = [up_to_date(ce / "eval" / label / "metrics_per_episode.json", *sources) for label in labels]
+    done = [up_to_date(path, *sources) for path in scores.values()]
     stages.run_together(evaluations, cfg.eval_jobs, order=range(len(evaluations))[::-1], done=done)  # VPNet-CE's first
-    rows = {label: average_metrics(read_json(ce / "eval" / label / "metrics_per_episode.json",
-                                             "per-episode metrics"), CE_METRICS + (COLLISIONS,))
-            for label in labels}
+    rows = {label: average_metrics(read_json(path, "per-episode metrics"), CE_METRICS + (COLLISIONS,))
+            for label, path in scores.items()}
     report = write_continuous_report(out, stages, rows, scored, run_dir, time.perf_counter() - start)
     return report, rows
 
