@@ -157,6 +157,28 @@ def test_observations_are_read_only_panoramas_in_the_episode_frame(world):
     assert seen.heading == pytest.approx(np.pi / 2) and seen.frame_heading == pytest.approx(np.pi / 2)
 
 
+def test_agents_at_one_pose_share_one_rendering_until_they_part(world, monkeypatch):
+    """Training's twin rollouts stand at the same pose while they agree: their panorama is made once, and it is
+    the one each would see alone."""
+    rendered = []
+    panoramas = ContinuousEnv.panoramas
+    monkeypatch.setattr(ContinuousEnv, "panoramas",
+                        lambda self, scan, positions, headings: rendered.append(len(positions))
+                        or panoramas(self, scan, positions, headings))
+    env = ContinuousEnv(world, view_size=16)
+    start = episode("wallroom", (1.0, 2.0, 0.0), np.pi / 2, (1.0, 3.5, 0.0))
+    other = episode("wallroom", (1.5, 2.5, 0.0), 0.0, (1.0, 3.5, 0.0), episode_id=1)
+    observations = env.reset([start, other, start])
+    assert rendered == [2]
+    assert np.array_equal(observations[0].depth, observations[2].depth)
+    observations = env.step([TURN_LEFT, MOVE_FORWARD, TURN_RIGHT])[0]  # the twins part
+    assert rendered[-1] == 3
+    alone = ContinuousEnv(world, view_size=16)
+    alone.reset([start])
+    expected = alone.step([TURN_RIGHT])[0][0]
+    assert np.array_equal(observations[2].rgb, expected.rgb) and np.array_equal(observations[2].depth, expected.depth)
+
+
 def test_a_start_off_the_walkable_area_is_one_clear_error(world):
     env = ContinuousEnv(world, observe=False)
     with pytest.raises(VpnavError, match="episode 7 .*start_position .* not on the walkable area"):

@@ -148,9 +148,10 @@ def test_navigator_scores_only_what_the_agent_may_choose(world):
     assert len(navigator.memories[1]) == 0  # not stepped
 
 
-def test_copies_share_the_first_step_only_when_their_inputs_are_the_same(world):
-    """Training rolls out k copies of a batch side by side; their first step runs the network once and hands its
-    output to every copy. The scores, the later steps and the gradients are those of k separate rows."""
+def test_copies_share_the_steps_while_their_inputs_are_the_same(world):
+    """Training rolls out k copies of a batch side by side; while a copy has had the first copy's inputs at every
+    step, the network runs once for both and hands its output to each. The scores, the later steps and the
+    gradients are those of k separate rows."""
     env, episodes = make_env(world)
     model = VPNet(TINY).train()
     runs, encoded = {}, []
@@ -163,14 +164,22 @@ def test_copies_share_the_first_step_only_when_their_inputs_are_the_same(world):
         navigator.start(observations, copies=copies)
         first = navigator.step(observations, [0, 1, 2, 3]).fused_logits
         assert encoded[-1] == 4 // copies  # panoramas encoded at the first step
-        moves = [Action.move(obs.candidate_ids[k % len(obs.candidate_ids)]) for k, obs in enumerate(observations)]
-        observations, _, _ = env.step(moves)  # the copies part ways
-        second = navigator.step(observations, [0, 1, 2, 3]).fused_logits
-        torch.where(torch.isfinite(second), second, 0.0).sum().backward()
-        runs[copies] = (first, second, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
-    (first, second, grads), (first_1, second_1, grads_1) = runs[2], runs[1]
+        same = [Action.move(obs.candidate_ids[0]) for obs in observations]
+        observations, _, _ = env.step([same[0], same[1], same[0], Action.stop()])  # episode 1's copy stops
+        together = navigator.step(observations, [0, 1, 2]).fused_logits
+        assert encoded[-1] == (3 if copies == 1 else 2)  # episode 0's copy still has the same inputs
+        moves = [Action.move(obs.candidate_ids[-1]) for obs in observations[:2]]
+        observations, _, _ = env.step([*moves, Action.move(observations[2].candidate_ids[0]), None])  # they part
+        second = navigator.step(observations, [0, 1, 2]).fused_logits
+        assert encoded[-1] == 3
+        sum(torch.where(torch.isfinite(x), x, 0.0).sum() for x in (together, second)).backward()
+        runs[copies] = (first, together, second,
+                        {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    (first, together, second, grads), (first_1, together_1, second_1, grads_1) = runs[2], runs[1]
     torch.testing.assert_close(first, first_1)
     torch.testing.assert_close(first[:2], first[2:], rtol=0, atol=0)  # one computation for both copies
+    torch.testing.assert_close(together[0], together[2], rtol=0, atol=0)  # and again at the second step
+    torch.testing.assert_close(together, together_1)
     torch.testing.assert_close(second, second_1)
     assert grads.keys() == grads_1.keys()
     for name, grad in grads.items():

@@ -28,7 +28,7 @@ import numpy as np
 from vpnav.agents.topomap import MERGE_RADIUS, PointController, TopoMap, waypoint_positions
 from vpnav.data.episodes import STOP, ContinuousEpisode
 from vpnav.data.prompts import SeededNoise
-from vpnav.env.continuous import ContinuousEnv, ContinuousObservation
+from vpnav.env.continuous import ContinuousEnv, ContinuousObservation, same_views
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 from vpnav.world.geometry import heading_of, wrap_angle
@@ -209,10 +209,12 @@ class TopoEnv:
         truth = getattr(self.waypoints, "true_waypoints", None)  # the truth's waypoints (evaluation), by name
         if truth is not None:
             predicted = truth(self.env, agents)
-        else:
-            depth = np.stack([observations[i].depth for i in agents])
-            rgb = np.stack([observations[i].rgb for i in agents])
-            predicted = self.waypoints.predict_waypoints(rgb, depth)
+        else:  # once per panorama: agents at the same pose (twin rollouts) see the same
+            rows, firsts = same_views(self.env, agents)
+            depth = np.stack([observations[i].depth for i in firsts])
+            rgb = np.stack([observations[i].rgb for i in firsts])
+            once = self.waypoints.predict_waypoints(rgb, depth)
+            predicted = [once[r] for r in rows]
         for i, waypoints, origin in zip(agents, predicted, came_from, strict=True):
             obs, episode = observations[i], self._episodes[i]
             known = episode.topomap.nearest_node(obs.position[:2]) if episode.topomap.num_nodes else None

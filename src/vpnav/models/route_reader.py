@@ -53,9 +53,12 @@ class RouteReading:
     # each patch (R: none), then that move's direction
 
     def select(self, index: Tensor) -> RouteReading:
-        refined, patches = (None if t is None else t[index] for t in (self.refined_start_logits, self.patch_logits))
-        return RouteReading(self.start_logits[index], self.move_logits[index], self.moves[index], self.tokens[index],
-                            refined, patches)
+        """The episodes at ``index`` (a (B',) long tensor); index_select, whose backward is a fast index_add."""
+        refined, patches = (None if t is None else t.index_select(0, index)
+                            for t in (self.refined_start_logits, self.patch_logits))
+        start, moves_logits, moves, tokens = (t.index_select(0, index) for t in (self.start_logits, self.move_logits,
+                                                                                self.moves, self.tokens))
+        return RouteReading(start, moves_logits, moves, tokens, refined, patches)
 
 
 class RouteReader(nn.Module):

@@ -155,10 +155,12 @@ class PromptMemory:
     route_taught: RouteReading | None = None  # the reader teacher-forced at given waypoints (training), for its loss
 
     def select(self, index: Tensor) -> PromptMemory:
-        """The episodes at ``index`` (a (B',) long tensor), e.g. those still running."""
+        """The episodes at ``index`` (a (B',) long tensor), e.g. those still running. index_select, not indexing:
+        its backward is an index_add, several times faster on a CPU than indexing's accumulating index_put."""
         route, taught = (None if r is None else r.select(index) for r in (self.route, self.route_taught))
-        return PromptMemory(self.tokens[index], self.mask[index], tuple(kv[index] for kv in self.graph_kv),
-                            tuple(kv[index] for kv in self.local_kv), route, taught)
+        return PromptMemory(self.tokens.index_select(0, index), self.mask.index_select(0, index),
+                            tuple(kv.index_select(0, index) for kv in self.graph_kv),
+                            tuple(kv.index_select(0, index) for kv in self.local_kv), route, taught)
 
 
 @dataclass
@@ -189,7 +191,7 @@ class VPNetOutput:
 
     def select(self, index: Tensor) -> VPNetOutput:
         """The rows at ``index`` (a (B',) long tensor)."""
-        return VPNetOutput(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+        return VPNetOutput(**{f.name: getattr(self, f.name).index_select(0, index) for f in fields(self)})
 
 
 # --------------------------------------------------------------------------------------------------------------

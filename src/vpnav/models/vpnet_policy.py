@@ -113,10 +113,10 @@ class NodeFeatureBank:
         if num_nodes > self.capacity:
             raise ValueError(f"{num_nodes} nodes asked of a bank holding {self.capacity}")
         nodes = self._nodes
-        sums, counts = nodes.sums[episodes, :num_nodes], nodes.counts[episodes, :num_nodes]
+        sums, counts, visited, visited_feats = (t[:, :num_nodes].index_select(0, episodes)
+                                                for t in (nodes.sums, nodes.counts, nodes.visited, nodes.visited_feats))
         partial = sums / counts.clamp(min=1)[:, :, None]
-        return torch.where(nodes.visited[episodes, :num_nodes, None], nodes.visited_feats[episodes, :num_nodes],
-                           partial)
+        return torch.where(visited[:, :, None], visited_feats, partial)
 
 
 @dataclass
@@ -323,7 +323,9 @@ class Navigator:
         self.device = torch.device(device)
         self.memories: list[GraphMemory] = []
         self.bank = NodeFeatureBank(model.cfg.hidden, 0)
-        self._copies, self._first_step = 1, False  # the batch's copies; before its first step
+        self._copies = 1  # the batch's copies
+        self._in_step: set[int] = set()  # slots of a later copy that have had their first copy's inputs at
+        # every step so far (their memories hold the same), so they take that row's computation
         self.prompt: PromptMemory | None = None
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
@@ -351,7 +353,8 @@ class Navigator:
         self.prompt = prompt
         self.memories = [GraphMemory() for _ in observations]
         self.bank = NodeFeatureBank(cfg.hidden, len(observations))
-        self._copies, self._first_step = copies, True
+        self._copies = copies
+        self._in_step = set(range(len(observations) // copies, len(observations)))
         self._selected = (tuple(range(len(observations))), self.prompt)
 
     def step(self, observations: Sequence[Observation], active: Sequence[int]) -> VPNetOutput:
@@ -370,14 +373,17 @@ class Navigator:
                 obs.view_features, obs.view_headings + turn, obs.view_elevations, obs.candidate_views,
                 obs.candidate_headings + turn, obs.candidate_elevations)
             tokens.append((feats, angles, nav_types, np.append(neighbours, -1)[candidate]))
-        # The first step of k copies of a batch (training's rollouts side by side) sees k times the same inputs:
-        # it runs the network on the first copy and hands its output to every copy.
-        shared = self._copies if self._first_step and self._same_across_copies(active, tokens) else 1
-        self._first_step = False
-        unique = len(active) // shared
-        views, counts = self._encode_panoramas(tokens[:unique])  # (unique, V, H)
-        if shared > 1:
-            views, counts = views.repeat(shared, 1, 1), counts * shared  # (R, V, H), the list repeated
+        # k copies of a batch (training's rollouts side by side) see the same inputs for as long as a later copy's
+        # episode takes the same actions as the first copy's: the network runs on that row once for both.
+        source = self._sources(active, tokens)  # (R,) the row whose computation each row takes
+        unique = sorted(set(source))
+        place = {r: k for k, r in enumerate(unique)}  # row -> its row among the computed ones
+        shared = len(unique) < len(active)
+        gather = torch.as_tensor([place[r] for r in source], device=self.device) if shared else None
+        views, unique_counts = self._encode_panoramas([tokens[r] for r in unique])  # (U, V, H)
+        counts = [unique_counts[place[r]] for r in source]
+        if gather is not None:
+            views = views.index_select(0, gather)  # (R, V, H)
         R, V, n = len(active), views.shape[1], max(len(self.memories[i]) for i in active)
         step_ids, xyz, dist = np.zeros((R, n), np.int64), np.zeros((R, n, 3)), np.zeros((R, n, n))
         view_nodes = np.full((R, V), -1, np.int64)
@@ -390,30 +396,41 @@ class Navigator:
         current = torch.as_tensor([self.memories[i].current for i in active], device=to)
         view_counts, view_nodes_t = torch.as_tensor(counts, device=to), torch.from_numpy(view_nodes).to(to)
         self.bank.visit(rows, current, views, view_counts, view_nodes_t, n)
-        u = slice(0, unique)
+        u = torch.as_tensor(unique, device=to)
         graphs = KnownGraphs(
-            node_feats=self.bank.features(rows[u], n),
-            sizes=torch.as_tensor([len(self.memories[i]) for i in active[u]], device=to),
-            node_step_ids=torch.from_numpy(step_ids[u]).to(to), node_xyz=torch.from_numpy(xyz[u]).float().to(to),
-            pair_dist=torch.from_numpy(dist[u]).float().to(to), current=current[u],
-            heading=torch.as_tensor([self.memories[i].heading for i in active[u]], dtype=torch.float32, device=to),
-            view_embeds=views[u], view_counts=view_counts[u], view_nodes=view_nodes_t[u])
-        out = self.model(self._prompts_of(prompt, tuple(active[u])), graphs.step_inputs())
-        return out if shared == 1 else out.select(torch.arange(unique, device=to).repeat(shared))
+            node_feats=self.bank.features(rows.index_select(0, u), n),
+            sizes=torch.as_tensor([len(self.memories[active[r]]) for r in unique], device=to),
+            node_step_ids=torch.from_numpy(step_ids[unique]).to(to),
+            node_xyz=torch.from_numpy(xyz[unique]).float().to(to),
+            pair_dist=torch.from_numpy(dist[unique]).float().to(to), current=current[u],
+            heading=torch.as_tensor([self.memories[active[r]].heading for r in unique], dtype=torch.float32,
+                                    device=to),
+            view_embeds=views.index_select(0, u) if shared else views, view_counts=view_counts[u],
+            view_nodes=view_nodes_t[u])
+        out = self.model(self._prompts_of(prompt, tuple(active[r] for r in unique)), graphs.step_inputs())
+        return out if gather is None else out.select(gather)
 
-    def _same_across_copies(self, active: Sequence[int], tokens: Sequence[tuple[np.ndarray, ...]]) -> bool:
-        """Whether every copy's episodes have the same known graph and view tokens as the first copy's."""
-        if self._copies == 1 or len(active) != len(self.memories):
-            return False
-        unique = len(active) // self._copies
-
-        def same(a: int, b: int) -> bool:
-            m, o = self.memories[a], self.memories[b]
-            return (m.ids == o.ids and m.heading == o.heading and np.array_equal(m.xyz, o.xyz)
+    def _sources(self, active: Sequence[int], tokens: Sequence[tuple[np.ndarray, ...]]) -> list[int]:
+        """For each row of ``active``, the row whose computation it takes: its first copy's, while that slot runs
+        and every input so far has been the same (the known graph and the view tokens), else its own. A slot that
+        once differs is computed on its own from then on (its feature bank row holds other visits)."""
+        unique = len(self.memories) // self._copies
+        row_of = {i: r for r, i in enumerate(active)}
+        source = list(range(len(active)))
+        for r, i in enumerate(active):
+            if i not in self._in_step:
+                continue
+            first = row_of.get(i % unique)
+            m = self.memories[i]
+            o = None if first is None else self.memories[i % unique]
+            if o is not None and first is not None and (
+                    m.ids == o.ids and m.heading == o.heading and np.array_equal(m.xyz, o.xyz)
                     and np.array_equal(m.dist, o.dist) and np.array_equal(m.step_ids, o.step_ids)
-                    and all(np.array_equal(x, y) for x, y in zip(tokens[a], tokens[b], strict=True)))
-
-        return all(same(r % unique, r) for r in range(unique, len(active)))
+                    and all(np.array_equal(x, y) for x, y in zip(tokens[r], tokens[first], strict=True))):
+                source[r] = first
+            else:
+                self._in_step.discard(i)
+        return source
 
     def _prompts_of(self, prompt: PromptMemory, active: tuple[int, ...]) -> PromptMemory:
         """The prompt memory of the running episodes (selected again only when that set changes)."""
