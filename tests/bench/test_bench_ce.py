@@ -28,6 +28,6 @@ def test_bench_ce_times_vpnet_ce_training_iterations_on_a_world_with_episodes(tm
                  "--view-size", "16", "--high-level-steps", "4", "--train-iterations", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| VPNet-CE `small` training")]
     assert [row.split("|")[1].strip() for row in rows] == [
-        "VPNet-CE `small` training iteration, behaviour cloning (s)",
-        "VPNet-CE `small` training iteration, BC + DAgger (s)"]
+        "VPNet-CE `small` training iteration (small, fresh weights), behaviour cloning (s)",
+        "VPNet-CE `small` training iteration (small, fresh weights), BC + DAgger (s)"]
     assert all(float(row.split("|")[2]) > 0 for row in rows)

@@ -56,8 +56,9 @@ class _Episode:
     done: bool = False
     visited: list[int] = field(default_factory=list)  # nodes in visit order
     observation: Observation | None = None
-    floors: dict[tuple[int, int, float, float], float] = field(default_factory=dict)  # _ghost_floors' heights by
-    # (ghost, approach node, x, y): a ghost's walk is walked again only when it merges or gains a nearer node
+    floors: dict[tuple[float, ...], float] = field(default_factory=dict)  # _ghost_floors' heights by walk (the
+    # approach node's x y z, the ghost's x y): a ghost's walk is walked again only when it merges or gains a nearer
+    # node. Agents of one episode (training's twin rollouts) share it: a walk depends only on the episode's frame
 
     def key(self, node: int) -> str:
         replaced = self.topomap.replaced.get(node)
@@ -103,7 +104,8 @@ class TopoEnv:
     def reset(self, episodes: Sequence[ContinuousEpisode], prompt_rotations: Sequence[int] | None = None,
               prompt_noises: Sequence[SeededNoise | None] | None = None) -> list[Observation]:
         observations = self.env.reset(episodes, prompt_rotations, prompt_noises)
-        self._episodes = [_Episode(TopoMap()) for _ in episodes]
+        floors: dict[int, dict[tuple[float, ...], float]] = {}  # one per episode, shared by the agents of it
+        self._episodes = [_Episode(TopoMap(), floors=floors.setdefault(id(e), {})) for e in episodes]
         self._arrive(list(range(len(episodes))), observations, [None] * len(episodes))
         return self.observations()
 
@@ -175,7 +177,8 @@ class TopoEnv:
             return np.zeros((0, 3))
         topomap = episode.topomap
         positions = np.array([topomap.ghosts[g].position for g in ghosts], np.float64)
-        keys = [(g, n, float(x), float(y)) for g, n, (x, y) in zip(ghosts, approach, positions, strict=True)]
+        keys = [(*map(float, topomap.node_positions[n]), float(x), float(y))
+                for n, (x, y) in zip(approach, positions, strict=True)]
         new = [k for k, key in enumerate(keys) if key not in episode.floors]
         if new:
             starts = np.array([topomap.node_positions[approach[k]] for k in new])

@@ -9,8 +9,9 @@ A high-level step is everything one VPNet-CE decision costs (vpnav.agents.topo_e
 features, the waypoint source, the map, the network's step and the low-level walk to the chosen place; the
 policy is `small` with fresh weights (or --ckpt's), 16 agents together, blank prompts, the compass on. A training
 iteration is `vpnav train --setting ce`'s (vpnav.train.loop.run_iteration, the `small` preset, geometric waypoints,
-one thread): a behaviour-cloning one and a BC + DAgger one, each timed after one untimed iteration, with every
-training scene's grid and renderer built before the clock starts.
+one thread, from --ckpt's weights when given): a behaviour-cloning one and a BC + DAgger one, each timed after one
+untimed iteration, with every training scene's grid and renderer built before the clock starts. A trained
+policy's DAgger rollouts keep to their teacher-forced twins' for longer, and share their work while they do.
 """
 
 from __future__ import annotations
@@ -150,12 +151,15 @@ def measure_high_level(world: SceneWorld, scans: list[str], count: int, view_siz
     return done / (time.perf_counter() - start)
 
 
-def measure_training(data: Path, iterations: int, seed: int) -> tuple[float, float]:
-    """Seconds of a behaviour-cloning iteration and of a BC + DAgger one of VPNet-CE `small` (module docstring)."""
+def measure_training(data: Path, iterations: int, seed: int, ckpt: Path | None = None) -> tuple[float, float]:
+    """Seconds of a behaviour-cloning iteration and of a BC + DAgger one of VPNet-CE `small`, from ``ckpt``'s
+    weights when given (module docstring)."""
     from vpnav.train.config import apply_overrides, preset, setting_overrides
     from vpnav.train.loop import run_iteration, set_up
 
-    cfg = apply_overrides(preset("small"), [*setting_overrides("ce"), "threads=1", "val_episodes=1", f"seed={seed}"])
+    weights = [] if ckpt is None else [f"init_weights={ckpt}"]
+    cfg = apply_overrides(preset("small"), [*setting_overrides("ce"), "threads=1", "val_episodes=1", f"seed={seed}",
+                                            *weights])
     with tempfile.TemporaryDirectory(prefix="vpnav-bench-ce-train-") as out:
         session = set_up(cfg, data, out)
         world = session.data.world
@@ -212,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
         high_level = measure_high_level(world, scans, args.high_level_steps, args.view_size, _policy(args.ckpt),
                                         args.waypoints, rng)
         trains = args.data is not None and args.train_iterations > 0
-        training = measure_training(data, args.train_iterations, args.seed) if trains else None
+        training = measure_training(data, args.train_iterations, args.seed, args.ckpt) if trains else None
     print(f"scenes: {len(scans)} of {data if args.data else 'one generated house'}; {cores}")
     print(f"occupancy grid of {scans[0]}: {len(grid):,} walkable cells in {build_seconds:.2f} s; "
           f"one distance field in {field_seconds * 1000:.0f} ms")
@@ -226,6 +230,6 @@ def run(args: argparse.Namespace) -> int:
     if training is None:
         print("training iterations: timed with --data (a VPN-Synth folder with R2R-CE episodes)")
     else:
-        print(f"| VPNet-CE `small` training iteration, behaviour cloning (s) | {training[0]:.2f} | - |")
-        print(f"| VPNet-CE `small` training iteration, BC + DAgger (s) | {training[1]:.2f} | - |")
+        print(f"| VPNet-CE `small` training iteration ({policy}), behaviour cloning (s) | {training[0]:.2f} | - |")
+        print(f"| VPNet-CE `small` training iteration ({policy}), BC + DAgger (s) | {training[1]:.2f} | - |")
     return 0

@@ -284,6 +284,14 @@ class GraphMemory:
 
 
 
+def _same_inputs(a: GraphMemory, b: GraphMemory, tokens_a: tuple[np.ndarray, ...],
+                 tokens_b: tuple[np.ndarray, ...]) -> bool:
+    """Whether two episodes' known graphs and current view tokens are the same."""
+    return (a.ids == b.ids and a.heading == b.heading and np.array_equal(a.xyz, b.xyz)
+            and np.array_equal(a.dist, b.dist) and np.array_equal(a.step_ids, b.step_ids)
+            and all(np.array_equal(x, y) for x, y in zip(tokens_a, tokens_b, strict=True)))
+
+
 def prompt_tensors(prompts: Sequence[Sequence[np.ndarray]], size: int, device: torch.device | str = "cpu",
                    repair: bool = False) -> tuple[Tensor, Tensor]:
     """Episodes' prompt images (their pixels, H x W x 3 uint8, in traversal order, as observations carry them) ->
@@ -418,15 +426,9 @@ class Navigator:
         row_of = {i: r for r, i in enumerate(active)}
         source = list(range(len(active)))
         for r, i in enumerate(active):
-            if i not in self._in_step:
-                continue
-            first = row_of.get(i % unique)
-            m = self.memories[i]
-            o = None if first is None else self.memories[i % unique]
-            if o is not None and first is not None and (
-                    m.ids == o.ids and m.heading == o.heading and np.array_equal(m.xyz, o.xyz)
-                    and np.array_equal(m.dist, o.dist) and np.array_equal(m.step_ids, o.step_ids)
-                    and all(np.array_equal(x, y) for x, y in zip(tokens[r], tokens[first], strict=True))):
+            first = row_of.get(i % unique) if i in self._in_step else None
+            if first is not None and _same_inputs(self.memories[i % unique], self.memories[i], tokens[first],
+                                                  tokens[r]):
                 source[r] = first
             else:
                 self._in_step.discard(i)
