@@ -28,7 +28,7 @@ import numpy as np
 from vpnav.agents.topomap import MERGE_RADIUS, PointController, TopoMap, waypoint_positions
 from vpnav.data.episodes import STOP, ContinuousEpisode
 from vpnav.data.prompts import SeededNoise
-from vpnav.env.continuous import ContinuousEnv, ContinuousObservation, same_views
+from vpnav.env.continuous import ContinuousEnv, ContinuousObservation
 from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 from vpnav.world.geometry import heading_of, wrap_angle
@@ -213,7 +213,7 @@ class TopoEnv:
         if truth is not None:
             predicted = truth(self.env, agents)
         else:  # once per panorama: agents at the same pose (twin rollouts) see the same
-            rows, firsts = same_views(self.env, agents)
+            rows, firsts = self.env.same_views(agents)
             depth = np.stack([observations[i].depth for i in firsts])
             rgb = np.stack([observations[i].rgb for i in firsts])
             once = self.waypoints.predict_waypoints(rgb, depth)

@@ -335,7 +335,7 @@ class ContinuousEnv:
         for i in stale:
             by_scan.setdefault(self._agents[i].episode.scan, []).append(i)
         for scan, members in by_scan.items():
-            rows, firsts = same_views(self, members)
+            rows, firsts = self.same_views(members)
             views: tuple[np.ndarray | None, ...] = (None, None, None)
             if self.observe:
                 rgb, depth = self.panoramas(scan, np.array([self.world_position(i) for i in firsts]),
@@ -346,10 +346,13 @@ class ContinuousEnv:
                 agent.observation = self._observation(agent, *(None if v is None else v[k] for v in views))
         return [a.observation for a in self._agents if a.observation is not None]
 
-    def view_key(self, i: int) -> tuple[str, bytes, float]:
-        """What agent i's panorama depends on, its scene and world pose: agents with equal keys see the same."""
-        agent = self._agents[i]
-        return agent.episode.scan, agent.positions[-1].tobytes(), agent.heading
+    def same_views(self, agents: Sequence[int]) -> tuple[list[int], list[int]]:
+        """The agents grouped by what they see, their scene and world pose: for each agent the row of its group,
+        and the first agent of every group (the one whose panorama is made once for the group)."""
+        groups: dict[tuple[str, bytes, float], int] = {}
+        rows = [groups.setdefault((a.episode.scan, a.positions[-1].tobytes(), a.heading), len(groups))
+                for a in (self._agents[i] for i in agents)]
+        return rows, [agents[rows.index(k)] for k in range(len(groups))]
 
     def panoramas(self, scan: str, positions: np.ndarray, headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """rgb (P, V, S, S, 3) and depth (P, V, S, S) of agents standing at world `positions` (base on the
@@ -481,14 +484,6 @@ class ContinuousEnv:
             return STOP
         target = path[_farthest_in_sight(self.world.occupancy(agent.episode.scan), here, path)]
         return action_towards(target[:2] - here[:2], agent.heading)
-
-
-def same_views(env: ContinuousEnv, agents: Sequence[int]) -> tuple[list[int], list[int]]:
-    """The agents grouped by what they see (ContinuousEnv.view_key): for each agent the row of its group, and
-    the first agent of every group (the one whose panorama is made once for the group)."""
-    groups: dict[tuple[str, bytes, float], int] = {}
-    rows = [groups.setdefault(env.view_key(i), len(groups)) for i in agents]
-    return rows, [agents[rows.index(k)] for k in range(len(groups))]
 
 
 def _goal_key(episode: ContinuousEpisode) -> tuple[str, tuple[float, ...]]:

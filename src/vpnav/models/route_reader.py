@@ -56,9 +56,9 @@ class RouteReading:
         """The episodes at ``index`` (a (B',) long tensor); index_select, whose backward is a fast index_add."""
         refined, patches = (None if t is None else t.index_select(0, index)
                             for t in (self.refined_start_logits, self.patch_logits))
-        start, moves_logits, moves, tokens = (t.index_select(0, index) for t in (self.start_logits, self.move_logits,
-                                                                                self.moves, self.tokens))
-        return RouteReading(start, moves_logits, moves, tokens, refined, patches)
+        start_logits, move_logits, moves, tokens = (t.index_select(0, index) for t in (
+            self.start_logits, self.move_logits, self.moves, self.tokens))
+        return RouteReading(start_logits, move_logits, moves, tokens, refined, patches)
 
 
 class RouteReader(nn.Module):
