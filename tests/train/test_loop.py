@@ -21,6 +21,7 @@ from vpnav.bench.infer import SCAN, SyntheticWorld
 from vpnav.cli import main
 from vpnav.data.episodes import load_episodes, save_episodes
 from vpnav.data.prompts import DrawnPrompts
+from vpnav.env.continuous import ContinuousEnv
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent, score
@@ -480,6 +481,32 @@ def test_ce_training_runs_on_the_topological_map_and_resumes_exactly(world, tmp_
     assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet", "--ckpt", str(ckpt),
                  "--out", str(tmp_path / "eval_discrete")]) == 2
     assert "trained in the continuous setting" in capsys.readouterr().err
+
+
+def test_a_ce_policy_sees_the_view_size_it_trained_on_wherever_it_runs(world, tmp_path, capsys, monkeypatch):
+    sizes: list[int] = []
+    panoramas = ContinuousEnv.panoramas
+
+    def spy(env: ContinuousEnv, *args):
+        sizes.append(env.view_size)
+        return panoramas(env, *args)
+
+    monkeypatch.setattr(ContinuousEnv, "panoramas", spy)
+    cfg = tiny_config("setting=ce", "iters=2", "bc_only_iters=1", "val_episodes=2", "model.view_feature_dim=152",
+                      "model.local_branch=false", "view_size=16")
+    train(cfg, world, tmp_path / "run", progress=False)  # rollouts and their validation
+    assert sizes and set(sizes) == {16}
+    ckpt = tmp_path / "run" / "best.pt"
+    for extra, size in (([], 16), (["--view-size", "24"], 24)):  # the checkpoint's size, unless told another
+        sizes.clear()
+        assert main(["eval", "--setting", "ce", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet",
+                     "--ckpt", str(ckpt), "--out", str(tmp_path / f"eval{size}"), "--pictures", "0", *extra]) == 0
+        assert set(sizes) == {size}
+        assert f"view size {size}" in (tmp_path / f"eval{size}" / "metrics.md").read_text()
+    capsys.readouterr()
+    assert main(["train", "--setting", "ce", "--data", str(world), "--out", str(tmp_path / "bad"),
+                 "--set", "view_size=4"]) == 2
+    assert "view_size must be at least 8 pixels" in capsys.readouterr().err
 
 
 def test_a_ce_run_starts_from_the_weights_of_a_discrete_vpnet(world, tmp_path, capsys):

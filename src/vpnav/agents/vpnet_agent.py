@@ -81,17 +81,23 @@ class TopologicalAgent:
     """VPNet in the continuous setting: it acts on the places of the topological map its waypoint source builds
     (``high_level_env`` wraps the continuous environment the runner holds). As ETPNav, stopping goes back to the
     visited node where stopping scored highest (the policy's stop probability at each visit), then stops; so does
-    the last high-level step, instead of a move the step limit would end wherever it leads."""
+    the last high-level step, instead of a move the step limit would end wherever it leads. ``view_size``: the
+    pixels per side of the views its policy was trained on, which ``high_level_env`` renders (None: the
+    environment's own)."""
 
-    def __init__(self, agent: VPNetAgent, waypoints: WaypointSource, max_steps: int = MAX_HIGH_LEVEL_STEPS):
+    def __init__(self, agent: VPNetAgent, waypoints: WaypointSource, max_steps: int = MAX_HIGH_LEVEL_STEPS,
+                 view_size: int | None = None):
         self.agent = agent
         self.waypoints = waypoints
         self.max_steps = max_steps
+        self.view_size = view_size
         self._best_stop: list[tuple[float, str]] = []  # per episode: (highest stop probability, at which node)
         self._returning: list[bool] = []
 
     def high_level_env(self, env: ContinuousEnv) -> TopoEnv:
         """The environment it steps in: ``env`` seen through its topological map, walking every move."""
+        if self.view_size is not None:
+            env.view_size = self.view_size
         return TopoEnv(env, self.waypoints, max_steps=self.max_steps)
 
     def reset(self, observations: list[Observation]) -> None:
@@ -126,9 +132,10 @@ class TopologicalAgent:
 
 
 def vpnet_ce_agent(seed: int = 0, policy: NavigationPolicy | None = None, waypoints: WaypointSource | None = None,
-                   high_level_steps: int = MAX_HIGH_LEVEL_STEPS) -> TopologicalAgent:
+                   high_level_steps: int = MAX_HIGH_LEVEL_STEPS, view_size: int | None = None) -> TopologicalAgent:
     """The continuous setting's factory: VPNet-CE (a policy of `vpnav train --setting ce`) on the topological map
-    of ``waypoints`` (the command line builds the source the checkpoint trained with, or the one it is given)."""
+    of ``waypoints`` (the command line builds the source the checkpoint trained with, or the one it is given),
+    seeing views of ``view_size`` pixels (the checkpoint's config's)."""
     if waypoints is None:
         raise VpnavError("the continuous vpnet agent needs a waypoint source (geometric or a waypoint checkpoint)")
-    return TopologicalAgent(vpnet_agent(seed, policy), waypoints, high_level_steps)
+    return TopologicalAgent(vpnet_agent(seed, policy), waypoints, high_level_steps, view_size)

@@ -239,7 +239,7 @@ class TapService:
                 waypoints = waypoint_source(trained.waypoints)
             except VpnavError as e:
                 raise VpnavError(f"checkpoint {ckpt} navigates on the waypoints of {trained.waypoints}: {e}") from None
-            options |= {"waypoints": waypoints, "high_level_steps": trained.max_steps}
+            options |= {"waypoints": waypoints, "high_level_steps": trained.max_steps, "view_size": trained.view_size}
         self.policy, self.vpnet_setting, self.vpnet_options = policy, setting, options
         self.vpnet_compass, self.encoder = trained.compass, encoder
         self.prompt_sizes[setting] = trained.model.image_size

@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=positive_int, default=64, help="agents stepped together (default 64)")
     parser.add_argument("--steps", type=positive_int, default=100_000, help="agent-steps to time (default 100000)")
     parser.add_argument("--panoramas", type=positive_int, default=256, help="panoramas to render (default 256)")
-    parser.add_argument("--view-size", type=positive_int, default=64)
+    parser.add_argument("--view-size", type=positive_int, help="pixels per side of the 12 views (default: --ckpt's, "
+                        "else 64)")
     parser.add_argument("--high-level-steps", type=positive_int, default=200,
                         help="VPNet-CE high-level steps to time (default 200)")
     parser.add_argument("--ckpt", type=Path, help="a VPNet-CE checkpoint to time (default: `small`, fresh weights)")
@@ -151,15 +152,16 @@ def measure_high_level(world: SceneWorld, scans: list[str], count: int, view_siz
     return done / (time.perf_counter() - start)
 
 
-def measure_training(data: Path, iterations: int, seed: int, ckpt: Path | None = None) -> tuple[float, float]:
-    """Seconds of a behaviour-cloning iteration and of a BC + DAgger one of VPNet-CE `small`, from ``ckpt``'s
-    weights when given (module docstring)."""
+def measure_training(data: Path, iterations: int, seed: int, view_size: int, ckpt: Path | None = None
+                     ) -> tuple[float, float]:
+    """Seconds of a behaviour-cloning iteration and of a BC + DAgger one of VPNet-CE `small` on views of
+    ``view_size`` pixels, from ``ckpt``'s weights when given (module docstring)."""
     from vpnav.train.config import apply_overrides, preset, setting_overrides
     from vpnav.train.loop import run_iteration, set_up
 
     weights = [] if ckpt is None else [f"init_weights={ckpt}"]
     cfg = apply_overrides(preset("small"), [*setting_overrides("ce"), "threads=1", "val_episodes=1", f"seed={seed}",
-                                            *weights])
+                                            f"view_size={view_size}", *weights])
     with tempfile.TemporaryDirectory(prefix="vpnav-bench-ce-train-") as out:
         session = set_up(cfg, data, out)
         world = session.data.world
@@ -179,21 +181,25 @@ def measure_training(data: Path, iterations: int, seed: int, ckpt: Path | None =
     return seconds[0], seconds[1]
 
 
-def _policy(ckpt: Path | None) -> NavigationPolicy:
+def _policy(ckpt: Path | None) -> tuple[NavigationPolicy, int]:
+    """The policy to time and the view size it was trained on (`small`'s fresh weights without ``ckpt``)."""
     from vpnav.models.vpnet_policy import VPNetPolicy
     from vpnav.train.checkpoint import load_for_inference
     from vpnav.train.config import preset
 
     if ckpt is None:
-        return VPNetPolicy(replace(preset("small").model, view_feature_dim=PixStatsEncoder.dim))
+        cfg = preset("small")
+        return VPNetPolicy(replace(cfg.model, view_feature_dim=PixStatsEncoder.dim)), cfg.view_size
     policy, trained = load_for_inference(ckpt)
     if trained.setting != "ce":
         raise VpnavError(f"{ckpt} was trained in the discrete setting, not the continuous one")
-    return policy
+    return policy, trained.view_size
 
 
 def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
+    policy, trained_size = _policy(args.ckpt)
+    view_size = trained_size if args.view_size is None else args.view_size
     with one_core() as cores, tempfile.TemporaryDirectory(prefix="vpnav-bench-ce-") as tmp:
         data = Path(args.data) if args.data else Path(tmp)
         if args.data is None:
@@ -211,25 +217,24 @@ def run(args: argparse.Namespace) -> int:
         for scan in scans:
             _ = world.occupancy(scan).graph, world.renderer(scan)  # built once, before the clock starts
         steps = measure_steps(world, scans, args.batch, args.steps, rng)
-        panoramas = measure_panoramas(world, scans, args.panoramas, args.view_size, rng)
+        panoramas = measure_panoramas(world, scans, args.panoramas, view_size, rng)
         field_seconds, queries = measure_geodesics(world, scans[0], rng)
-        high_level = measure_high_level(world, scans, args.high_level_steps, args.view_size, _policy(args.ckpt),
-                                        args.waypoints, rng)
+        high_level = measure_high_level(world, scans, args.high_level_steps, view_size, policy, args.waypoints, rng)
         trains = args.data is not None and args.train_iterations > 0
-        training = measure_training(data, args.train_iterations, args.seed, args.ckpt) if trains else None
+        training = measure_training(data, args.train_iterations, args.seed, view_size, args.ckpt) if trains else None
     print(f"scenes: {len(scans)} of {data if args.data else 'one generated house'}; {cores}")
     print(f"occupancy grid of {scans[0]}: {len(grid):,} walkable cells in {build_seconds:.2f} s; "
           f"one distance field in {field_seconds * 1000:.0f} ms")
     print("| quantity | measured | target |")
     print("|---|---:|---:|")
     print(f"| agent-steps/s, batch {args.batch}, no observations | {steps:,.0f} | 5,000 |")
-    print(f"| panoramas/s (12 views, {args.view_size} x {args.view_size}, RGB + depth) | {panoramas:,.1f} | 100 |")
+    print(f"| panoramas/s (12 views, {view_size} x {view_size}, RGB + depth) | {panoramas:,.1f} | 100 |")
     print(f"| geodesic queries/s from a cached field | {queries:,.0f} | 100,000 |")
-    policy = args.ckpt or "small, fresh weights"
-    print(f"| VPNet-CE high-level steps/s ({policy}; {args.waypoints} waypoints; 16 agents) | {high_level:,.1f} | 20 |")
+    timed = args.ckpt or "small, fresh weights"
+    print(f"| VPNet-CE high-level steps/s ({timed}; {args.waypoints} waypoints; 16 agents) | {high_level:,.1f} | 20 |")
     if training is None:
         print("training iterations: timed with --data (a VPN-Synth folder with R2R-CE episodes)")
     else:
-        print(f"| VPNet-CE `small` training iteration ({policy}), behaviour cloning (s) | {training[0]:.2f} | - |")
-        print(f"| VPNet-CE `small` training iteration ({policy}), BC + DAgger (s) | {training[1]:.2f} | - |")
+        print(f"| VPNet-CE `small` training iteration ({timed}), behaviour cloning (s) | {training[0]:.2f} | - |")
+        print(f"| VPNet-CE `small` training iteration ({timed}), BC + DAgger (s) | {training[1]:.2f} | - |")
     return 0

@@ -52,7 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="moves before a forced stop (default 15; ce: low-level actions, default 500)")
     parser.add_argument("--gt", type=existing_file,
                         help="ce: dense ground-truth file (default DIR/{split}_gt.json.gz)")
-    parser.add_argument("--view-size", type=positive_int, default=64, help="ce: pixels per side of the 12 views")
+    parser.add_argument("--view-size", type=positive_int, help="ce: pixels per side of the 12 views (default: the "
+                        "vpnet checkpoint's, else 64)")
     parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet), or of the waypoint "
                         "predictor (waypoints)")
     parser.add_argument("--route-turns", type=int, choices=(1, 2, 4), help="vpnet: decode the drawn route from "
@@ -136,7 +137,7 @@ def run_continuous(args: argparse.Namespace) -> int:
     import torch
 
     from vpnav.data.prompts import DEFAULT_SIZE
-    from vpnav.env.continuous import DEFAULT_MAX_STEPS
+    from vpnav.env.continuous import DEFAULT_MAX_STEPS, DEFAULT_VIEW_SIZE
     from vpnav.errors import VpnavError
     from vpnav.eval.runner_ce import ContinuousEvalConfig, evaluate_continuous
     from vpnav.fileio import check_output_path
@@ -169,11 +170,13 @@ def run_continuous(args: argparse.Namespace) -> int:
             raise VpnavError(f"{args.ckpt} was trained in the discrete setting: evaluate it without --setting ce")
         args.waypoints = trained.waypoints if args.waypoints is None else args.waypoints
         size, compass = trained.model.image_size, trained.compass
+        args.view_size = trained.view_size if args.view_size is None else args.view_size
         options = {"policy": policy, "waypoints": waypoint_source(args.waypoints),
                    "high_level_steps": trained.max_steps}
     args.size = size if args.size is None else args.size
     args.compass = compass if args.compass is None else args.compass
     args.max_steps = DEFAULT_MAX_STEPS if args.max_steps is None else args.max_steps
+    args.view_size = DEFAULT_VIEW_SIZE if args.view_size is None else args.view_size
     cfg = ContinuousEvalConfig(agent=args.agent, out=args.out, data=args.data, split=args.split,
                                episodes=args.episodes, gt=args.gt, compass=args.compass, noise=args.noise,
                                form=args.form, size=args.size, batch=args.batch, seed=args.seed,

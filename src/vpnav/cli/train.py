@@ -40,7 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="vpnet: start at the end of another run's route pretraining (its RUN/pretrained.pt), "
                              "as if this run had trained it; the config may differ from that run's only in what "
                              "acts after route pretraining (random_heading, prompt_rotation, compass, max_steps, "
-                             "bc_weight, bc_only_iters, branch_loss_weight) and in logging and threads")
+                             "bc_weight, bc_only_iters, branch_loss_weight, prompt_lr_in_navigation, view_size) and in "
+                             "logging and threads")
     parser.add_argument("--init-from", type=Path, metavar="CKPT",
                         help="vpnet: start the policy from the weights of another run's checkpoint of either "
                              "setting, e.g. VPNet-CE from the discrete VPNet's RUN/best.pt (the config's "

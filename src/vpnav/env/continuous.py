@@ -47,6 +47,8 @@ TURN_ANGLE = np.radians(15.0)
 CAMERA_HEIGHT = 1.25
 VIEW_FOV_DEG = 90.0
 DEFAULT_VIEWS = 12
+DEFAULT_VIEW_SIZE = 64  # pixels per side of a rendered view
+MIN_VIEW_SIZE = 8  # the smallest views the pixstats encoder describes (its 4 x 4 cells and 1 / 8 strips)
 DEFAULT_MAX_STEPS = 500
 GOTO_REACHED = 0.2  # goto stops this near its target (metres)
 GOAL_FIELD_MARGIN = 8.0  # metres beyond the start's distance the goal's first distance search reaches
@@ -140,9 +142,12 @@ class ContinuousEnv:
 
     def __init__(self, world: SceneWorld, prompts: ContinuousPromptProvider | None = None,
                  encoder: Encoder | None = None, compass: bool = False, max_steps: int = DEFAULT_MAX_STEPS,
-                 num_views: int = DEFAULT_VIEWS, view_size: int = 64, observe: bool = True):
+                 num_views: int = DEFAULT_VIEWS, view_size: int = DEFAULT_VIEW_SIZE, observe: bool = True):
         if num_views < 1 or max_steps < 1:
             raise VpnavError("the continuous environment needs at least one view and one step")
+        if view_size < MIN_VIEW_SIZE:
+            raise VpnavError(f"views of {view_size} pixels: the continuous environment renders at least "
+                             f"{MIN_VIEW_SIZE}")
         self.world = world
         self.prompts = prompts
         self.encoder = encoder

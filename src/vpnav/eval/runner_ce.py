@@ -31,7 +31,7 @@ from vpnav.data.prompts import (
     parse_noise,
     prompt_dir,
 )
-from vpnav.env.continuous import DEFAULT_MAX_STEPS, ContinuousEnv, SceneWorld
+from vpnav.env.continuous import DEFAULT_MAX_STEPS, DEFAULT_VIEW_SIZE, ContinuousEnv, SceneWorld
 from vpnav.errors import VpnavError
 from vpnav.eval.metrics_ce import (
     CE_METRICS,
@@ -67,7 +67,7 @@ class ContinuousEvalConfig:
     seed: int = 0
     pictures: int = 8
     max_steps: int = DEFAULT_MAX_STEPS
-    view_size: int = 64
+    view_size: int = DEFAULT_VIEW_SIZE
     agent_options: dict = field(default_factory=dict)
     command: str = ""
 

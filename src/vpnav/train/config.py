@@ -19,6 +19,7 @@ from typing import Any, Literal, TypeVar
 
 from vpnav.checks import check_field_kinds, first_failure, kind_name, type_options
 from vpnav.data.prompts import Noise, PromptForm, parse_noise
+from vpnav.env.continuous import DEFAULT_VIEW_SIZE, MIN_VIEW_SIZE
 from vpnav.errors import VpnavError
 from vpnav.models.vpnet import VPNetConfig
 
@@ -95,6 +96,8 @@ class TrainConfig:
     # or a checkpoint of `vpnav train waypoints`
     teleport: bool = True  # ce: training rollouts set the agent down at the chosen place (ETPNav's option);
     # validation always walks with the low-level actions
+    view_size: int = DEFAULT_VIEW_SIZE  # ce: pixels per side of the 12 rendered views the policy sees, in training
+    # and wherever it runs after (32: fewer rays, a faster iteration; docs/benchmarks.md)
 
     def __post_init__(self) -> None:
         check_field_kinds(self, "training config")
@@ -147,6 +150,7 @@ class TrainConfig:
             (self.route_pretrain_batch >= 1, "route_pretrain_batch must be at least 1"),
             (0.0 <= self.noise_ratio <= 1.0, "noise_ratio must lie in [0, 1]"),
             (self.max_steps >= 1, "max_steps must be at least 1"),
+            (self.view_size >= MIN_VIEW_SIZE, f"view_size must be at least {MIN_VIEW_SIZE} pixels"),
             (self.aug_in_ratio >= 0 and self.aug_out_ratio >= 0 and self.aug_in_ratio + self.aug_out_ratio < 1,
              "aug_in_ratio and aug_out_ratio must be >= 0 and sum to less than 1"),
             (min(self.val_every, self.ckpt_every, self.log_every) >= 1,

@@ -65,7 +65,7 @@ RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every
                   "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
 AFTER_PRETRAINING_KEYS = ("random_heading", "prompt_rotation", "compass", "max_steps", "bc_weight",
-                          "bc_only_iters", "branch_loss_weight", "prompt_lr_in_navigation")
+                          "bc_only_iters", "branch_loss_weight", "prompt_lr_in_navigation", "view_size")
 """Config keys that act only after route pretraining (on rollouts): a run that differs from another only in these
 computes the same route-pretraining iterations, so it may start from that run's RUN/pretrained.pt (``start_from``
 of ``train``)."""
@@ -191,7 +191,7 @@ def make_env(data: TrainData, cfg: TrainConfig, validation: bool = False,
         return DiscreteEnv(data.graphs, data.features, prompts, max_steps=cfg.max_steps, compass=cfg.compass,
                            seed=cfg.seed)
     assert data.world is not None, "the continuous setting's data has its world"
-    env = ContinuousEnv(data.world, prompts, encoder=data.encoder, compass=cfg.compass)
+    env = ContinuousEnv(data.world, prompts, encoder=data.encoder, compass=cfg.compass, view_size=cfg.view_size)
     return TopoEnv(env, waypoints or waypoint_source(cfg.waypoints), max_steps=cfg.max_steps,
                    teleport=cfg.teleport and not validation)
 
