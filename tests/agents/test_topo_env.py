@@ -83,6 +83,20 @@ def test_the_pseudo_label_heads_for_the_goal_and_stops_near_it(corridor):
     assert env.reference_next(0) is None
 
 
+def test_agents_of_one_episode_that_made_the_same_moves_share_their_pseudo_label(corridor, monkeypatch):
+    env = topo_env(corridor, teleport=True)
+    computed = []
+    compute = TopoEnv._pseudo_label
+    monkeypatch.setattr(TopoEnv, "_pseudo_label", lambda self, i: computed.append(i) or compute(self, i))
+    twin = episode()
+    env.reset([twin, twin, episode()])  # twin rollouts of one episode, and another episode from the same start
+    assert [env.pseudo_label(i) for i in range(3)] == ["g0", "g0", "g0"] and computed == [0, 2]
+    env.step([Action.move("g0"), Action.move("g1"), Action.move("g0")])  # the twins part
+    assert env.pseudo_label(0) == "g2" and env.pseudo_label(2) == "g2" and computed == [0, 2, 0, 2]
+    assert env.pseudo_label(1) == "g0" and computed[-1] == 1  # it tried the place behind: its own label
+    assert env.reference_next(0) == "g2" and len(computed) == 5  # asked again in the same state: kept
+
+
 class Behind:
     """A scripted waypoint source: one waypoint 2 m behind, whatever it sees."""
 

@@ -25,6 +25,8 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
     assert rows["oracle"]["SR"] == 100.0 and all(row["episodes"] == 4 for row in rows.values())
     assert "## Waypoints" in text and "geometric baseline" in text and "vpnet_truth" in text
     assert "vpnav train --setting ce" in text and (tmp_path / "curves_ce.png").exists()
+    assert "--set view_size=32" in text  # VPNet-CE trains and runs on 32-pixel views, and so does its teacher
+    assert "--view-size 32" in next(line for line in text.splitlines() if line.startswith("| evaluate teacher"))
     assert "| build the world (continuous files) | done before |" in text  # the world was there: reused
 
     again, rows_again = run_continuous_demo(tmp_path, cfg, command=main)  # everything done: only the report

@@ -59,6 +59,9 @@ class _Episode:
     floors: dict[tuple[float, ...], float] = field(default_factory=dict)  # _ghost_floors' heights by walk (the
     # approach node's x y z, the ghost's x y): a ghost's walk is walked again only when it merges or gains a nearer
     # node. Agents of one episode (training's twin rollouts) share it: a walk depends only on the episode's frame
+    moves: list[str] = field(default_factory=list)  # the places acted on so far ("stop" for a stop)
+    labels: dict[tuple[str, ...], str | None] = field(default_factory=dict)  # the pseudo label after each sequence
+    # of moves, shared by the agents of one episode: agents that made the same moves stand in the same state
 
     def key(self, node: int) -> str:
         replaced = self.topomap.replaced.get(node)
@@ -104,8 +107,11 @@ class TopoEnv:
     def reset(self, episodes: Sequence[ContinuousEpisode], prompt_rotations: Sequence[int] | None = None,
               prompt_noises: Sequence[SeededNoise | None] | None = None) -> list[Observation]:
         observations = self.env.reset(episodes, prompt_rotations, prompt_noises)
-        floors: dict[int, dict[tuple[float, ...], float]] = {}  # one per episode, shared by the agents of it
-        self._episodes = [_Episode(TopoMap(), floors=floors.setdefault(id(e), {})) for e in episodes]
+        shared: dict[int, tuple[dict, dict]] = {}  # an episode's walk heights and labels, shared by its agents
+        self._episodes = []
+        for e in episodes:
+            floors, labels = shared.setdefault(id(e), ({}, {}))
+            self._episodes.append(_Episode(TopoMap(), floors=floors, labels=labels))
         self._arrive(list(range(len(episodes))), observations, [None] * len(episodes))
         return self.observations()
 
@@ -127,6 +133,7 @@ class TopoEnv:
             if action is None or episode.done:
                 continue
             episode.steps += 1
+            episode.moves.append("stop" if action.is_stop else str(action.viewpoint))
             if action.is_stop:
                 stops.append(i)
                 continue
@@ -282,7 +289,14 @@ class TopoEnv:
         current one) minimising the known-graph trip to it plus its geodesic distance to the goal; None (stop)
         within TEACHER_STOP of the goal, or when no place is TEACHER_PROGRESS nearer the goal and the agent is
         within TEACHER_GIVE_UP of it (farther out stopping fails for sure, so the teacher goes on to the best
-        place)."""
+        place). Computed once for the agents of an episode that made the same moves (twin rollouts in step)."""
+        episode = self._episodes[i]
+        moves = tuple(episode.moves)
+        if moves not in episode.labels:
+            episode.labels[moves] = self._pseudo_label(i)
+        return episode.labels[moves]
+
+    def _pseudo_label(self, i: int) -> str | None:
         episode = self._episodes[i]
         topomap = episode.topomap
         here = self.env.distance_to_goal(i)

@@ -41,6 +41,8 @@ class ContinuousDemoConfig:
     route_pretrain_batch: int = 64
     bc_only_iters: int = 750
     prompt_lr_in_navigation: float = 1.0
+    view_size: int = 32  # pixels per side of the rendered views: 32 trains about 1.66 x faster than 64, at the same
+    # SR (docs/results.md, "Towards a shorter CE demo")
     seed: int = 0
     train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
@@ -87,10 +89,13 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                         "--set", f"route_pretrain_batch={cfg.route_pretrain_batch}",
                                         "--set", f"bc_only_iters={cfg.bc_only_iters}",
                                         "--set", f"prompt_lr_in_navigation={cfg.prompt_lr_in_navigation}",
+                                        "--set", f"view_size={cfg.view_size}",
                                         *(word for item in cfg.train_overrides for word in ("--set", item))],
                done=(run_dir / "best.pt").exists())
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
-    runs = [("random", "-", []), ("oracle", "-", []), ("teacher", "-", ["--waypoints", source]),
+    # The teacher walks on the waypoints the policy trained on: those of the same source at the same view size.
+    teacher = ["--waypoints", source, "--view-size", str(cfg.view_size)]
+    runs = [("random", "-", []), ("oracle", "-", []), ("teacher", "-", teacher),
             ("vpnet", "predicted" if source != "geometric" else "geometric", ["--ckpt", str(run_dir / "best.pt")]),
             ("vpnet", "truth", ["--ckpt", str(run_dir / "best.pt"), "--waypoints", "truth"])]
     labels = [name if waypoints == "-" else f"{name}_{waypoints}" for name, waypoints, _ in runs]
