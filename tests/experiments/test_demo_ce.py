@@ -27,6 +27,7 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
     assert "vpnav train --setting ce" in text and (tmp_path / "curves_ce.png").exists()
     assert "--set view_size=32" in text  # VPNet-CE trains and runs on 32-pixel views, and so does its teacher
     assert "--view-size 32" in next(line for line in text.splitlines() if line.startswith("| evaluate teacher"))
+    assert "--view-size 32" in next(line for line in text.splitlines() if line.startswith("| score the waypoint"))
     assert "| build the world (continuous files) | done before |" in text  # the world was there: reused
 
     again, rows_again = run_continuous_demo(tmp_path, cfg, command=main)  # everything done: only the report

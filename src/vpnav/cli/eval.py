@@ -53,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--gt", type=existing_file,
                         help="ce: dense ground-truth file (default DIR/{split}_gt.json.gz)")
     parser.add_argument("--view-size", type=positive_int, help="ce: pixels per side of the 12 views (default: the "
-                        "vpnet checkpoint's, else 64)")
+                        "vpnet checkpoint's, else 64); waypoints: the size the panoramas are rendered at before "
+                        "the predictors (default: the one the predictor trained on, else 64)")
     parser.add_argument("--ckpt", type=existing_file, help="checkpoint of a trained agent (vpnet), or of the waypoint "
                         "predictor (waypoints)")
     parser.add_argument("--route-turns", type=int, choices=(1, 2, 4), help="vpnet: decode the drawn route from "
@@ -219,11 +220,12 @@ def run_waypoints(args: argparse.Namespace) -> int:
     predictors: dict[str, WaypointSource] = {"geometric baseline": GeometricWaypoints()}
     if args.ckpt:
         predictors = {f"learned ({args.ckpt})": load_waypoint_predictor(args.ckpt), **predictors}
-    rows = {name: evaluate_predictor(p, args.data, samples, spec.render_size) for name, p in predictors.items()}
+    render_size = args.view_size or spec.render_size
+    rows = {name: evaluate_predictor(p, args.data, samples, render_size) for name, p in predictors.items()}
     rows[TRUTH_ROW] = score_by_kind(TrueWaypoints.sample_waypoints(samples), samples)
     command = shlex.join(["vpnav", "eval", "waypoints", "--data", str(args.data), "--split", split,
                           *(["--ckpt", str(args.ckpt)] if args.ckpt else []), "--per-scene", str(spec.per_scene),
-                          "--out", str(args.out)])
+                          "--view-size", str(render_size), "--out", str(args.out)])
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "waypoints.json", {"command": command, "samples": len(samples), "rows": rows}, indent=1)
     lines = [f"`{command}` ({len(samples)} samples of {split}, {int(samples.at_viewpoint.sum())} at viewpoints)", "",

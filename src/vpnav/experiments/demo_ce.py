@@ -72,8 +72,10 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                                 "--cache", str(ce / "waypoint_samples"),
                                                 *(word for item in per_scene for word in ("--set", item))],
                done=(waypoint_run / "best.pt").exists())
+    # Scored on views of the size navigation renders, so the choice between the two is made on what it will see.
     stages.run("score the waypoint predictors", ["eval", "waypoints", "--data", str(world), "--ckpt",
                                                  str(waypoint_run / "best.pt"), "--out", str(waypoint_eval),
+                                                 "--view-size", str(cfg.view_size),
                                                  *(word for n in samples for word in ("--per-scene", n))],
                done=(waypoint_eval / "waypoints.json").exists())
     scored = read_json(waypoint_eval / "waypoints.json", "waypoint scores")["rows"]
