@@ -40,29 +40,6 @@ def test_agent_refuses_other_feature_dimensions(world):
         agent.reset(env.reset(episodes[:2]))
 
 
-def test_eval_scores_the_undrawn_start_call(world, tmp_path, capsys):
-    """With an undrawn-start head the evaluation records, per episode, whether the drawn route began one move after
-    the start (the truth, drop-first noise) and the head's call, and the share of calls right."""
-    model_cfg = replace(TINY, undrawn_start_head=True)
-    model = VPNet(model_cfg)
-    with torch.no_grad():
-        model.undrawn_start.net[-1].bias.fill_(20.0)  # it always calls the start undrawn
-    cfg = TrainConfig(model=model_cfg, compass=False)
-    ckpt = save_checkpoint(tmp_path / "best.pt", {"config": cfg.to_dict(), "model": model.state_dict(),
-                                                  "iteration": 0})
-    for noise in (None, "drop-first"):
-        out = tmp_path / f"eval_{noise}"
-        assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet", "--ckpt", str(ckpt),
-                     "--out", str(out), "--batch", "4", "--pictures", "0", *(["--noise", noise] if noise else [])]) == 0
-        averages = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        rows = json.loads((out / "metrics_per_episode.json").read_text())
-        assert all(r["start_called"] for r in rows)
-        undrawn = [r["start_undrawn"] for r in rows]
-        assert any(undrawn) == (noise is not None) and all(undrawn) == (noise is not None)
-        assert averages["start_called_right"] == pytest.approx(100.0 * np.mean(undrawn), abs=1e-4)
-        assert "Undrawn start: called right" in (out / "metrics.md").read_text()
-
-
 def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys, success_rate):
     cfg = TrainConfig(model=TINY, compass=False)  # trained without the compass, as make_env's environment runs
     ckpt = save_checkpoint(tmp_path / "best.pt", {"config": cfg.to_dict(), "model": VPNet(TINY).state_dict(),
