@@ -6,16 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from scipy.sparse.csgraph import shortest_path
 from tiny_vpnet import TINY, build_world, make_env
 
 from vpnav.agents.baselines import RandomAgent
-from vpnav.data.prompts import Noise, PromptImage, SeededNoise, salt_and_pepper
+from vpnav.data.prompts import PromptImage, salt_and_pepper
 from vpnav.env.discrete import Action
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
-from vpnav.models.route_reader import route_loss
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.models.vpnet_policy import (
     STOP,
@@ -285,40 +283,3 @@ def test_vpnet_policy_route_supervision_losses_and_accuracy(world):
     assert without.auxiliary_supervision(prompts, 3.0, untouched) is None
     assert torch.equal(untouched.get_state(), torch.Generator().manual_seed(0).get_state())  # nothing drawn
     assert without.auxiliary_accuracy(prompts) == {} and without.auxiliary_losses(context, None) == {}
-
-
-def test_the_undrawn_start_head_decides_when_the_drawn_route_is_due(world):
-    """A drop-first prompt begins one move after the start. In training the route shift is taught from the truth
-    and the head learns it (its first-step logit, in the route reading's loss); at inference the head's call at the
-    first step sets the shift from the next step on."""
-    policy = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "undrawn_start_head": True}), seed=0)
-    env, episodes = make_env(world)
-    observations = env.reset(episodes[:2], prompt_noises=[SeededNoise(Noise(drop_first=True), 0), None])
-    prompts = [env.drawn_prompts(i) for i in range(2)]
-    supervision = policy.auxiliary_supervision(prompts, 0.0, torch.Generator().manual_seed(0))
-    assert supervision.undrawn_start.tolist() == [1.0, 0.0]
-    context = policy.start(observations * 2, copies=2, supervision=supervision)
-    assert context.route_shift.tolist() == [1.0, 0.0, 1.0, 0.0]
-    policy.step(context, observations * 2, [0, 1, 2, 3])
-    assert context.route_shift.tolist() == [1.0, 0.0, 1.0, 0.0]  # taught: the head does not decide
-    head = policy.undrawn_start.net[-1]
-    with torch.no_grad():
-        taught = policy.auxiliary_losses(context, supervision)[ROUTE_READING]
-        reading = route_loss(context.prompt.route_taught.select(torch.arange(2)), supervision, policy.route_reader)
-        bce = F.binary_cross_entropy_with_logits(context.start_logits[:2], supervision.undrawn_start)
-        torch.testing.assert_close(taught, reading + bce)
-    policy.auxiliary_losses(context, supervision)[ROUTE_READING].backward()
-    assert head.weight.grad is not None and head.weight.grad.abs().sum() > 0
-    policy.eval()
-    with torch.no_grad():
-        for bias, shift in ((20.0, 1.0), (-20.0, 0.0)):
-            head.bias.fill_(bias)
-            starts = env.reset(episodes[:2])
-            context = policy.start(starts)
-            assert context.route_shift.tolist() == [0.0, 0.0]
-            first = policy.step(context, starts, [0, 1]).logits
-            assert context.route_shift.tolist() == [shift, shift]
-            head.bias.fill_(-bias)  # later steps keep the first step's call
-            moved, _, _ = env.step([context.action(i, int(first[i, 1:].argmax()) + 1) for i in range(2)])
-            policy.step(context, moved, [0, 1])
-            assert context.route_shift.tolist() == [shift, shift]

@@ -61,13 +61,13 @@ def with_kind(config: dict) -> dict:
     augmentation (off) and prompt_lr_scale, version 5 the route reader's patch head (off), version 6 its reading of
     turned prompts (one turn: as drawn), version 7 the mending of salt-and-pepper pixels (off), version 8 the
     prompt side's learning-rate factor in navigation (1: one rate), version 9 the weights a run starts from (its
-    seed's), version 10 the continuous setting's view size (64 pixels), version 11 the undrawn-start head (off)."""
+    seed's), version 10 the continuous setting's view size (64 pixels)."""
     return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True, "noise_ratio": 0.0,
             "prompt_lr_scale": 1.0, "prompt_lr_in_navigation": 1.0, "init_weights": None,
             "view_size": 64,
             "train_noises": "salt-pepper:0.2;drop-first;jitter:2",
             "model": {**config["model"], "kind": "vpnet", "local_branch": True, "route_patch_head": False,
-                      "route_turns": 1, "prompt_repair": False, "undrawn_start_head": False}}
+                      "route_turns": 1, "prompt_repair": False}}
 
 
 def small_reading_as_drawn() -> TrainConfig:
@@ -182,7 +182,7 @@ def _version_1_checkpoint(path, config: dict, model: VPNet | None = None) -> Non
 
 
 def test_checkpoints_of_format_version_1_load(tmp_path):
-    assert VERSION == 11
+    assert VERSION == 10
     written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
     model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
     _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
@@ -195,9 +195,9 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == with_kind(BARE_ON_MAIN)
     assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**with_kind(PAPER_ON_MAIN)["model"],
                                                                    "grad_checkpoint": "none"}
-    # This version writes version 11, whose configs are complete.
+    # This version writes version 10, whose configs are complete.
     save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
-    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 11
+    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 10
     incomplete = {k: v for k, v in TrainConfig().to_dict().items() if k != "lr"}
     save_checkpoint(tmp_path / "incomplete.pt", {"config": incomplete, "model": {}, "iteration": 0})
     with pytest.raises(VpnavError, match=r"incomplete.pt: not a vpnav training config \(missing lr\)"):
@@ -229,15 +229,6 @@ def test_checkpoints_of_format_version_9_saw_views_of_64_pixels(tmp_path):
     assert (cfg.setting, cfg.view_size) == ("ce", 64)
     with pytest.raises(VpnavError, match="view_size must be at least 8 pixels"):
         replace(cfg, view_size=4).validate()
-
-
-def test_checkpoints_of_format_version_10_have_no_undrawn_start_head(tmp_path):
-    saved = apply_overrides(preset("small"), ["model.undrawn_start_head=true"]).to_dict()
-    del saved["model"]["undrawn_start_head"]
-    torch.save({"format": FORMAT, "version": 10, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v10.pt")
-    assert load_checkpoint(tmp_path / "v10.pt")["config"].model.undrawn_start_head is False
-    with pytest.raises(VpnavError, match=r"undrawn_start_head needs a route reader"):
-        VPNetConfig(undrawn_start_head=True)
 
 
 def test_checkpoints_of_format_version_6_read_the_pixels_as_they_come(tmp_path):

@@ -290,8 +290,6 @@ class RouteSupervision:
     patch_moves: Tensor | None = None  # (B, K, G^2) long, with a patch head: the first move r < R whose segment
     # crosses each patch, R where none does; IGNORE for padding images and for patches only later moves cross
     patch_directions: Tensor | None = None  # (B, K, G^2) long: that move's direction bin, IGNORE off the route
-    undrawn_start: Tensor | None = None  # (B,) float: 1 where the route drawn begins one move after the agent's
-    # start (drop-first noise), else 0
 
 
 def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteReader,
@@ -332,12 +330,11 @@ def route_supervision(prompts: Sequence[Sequence[PromptImage]], reader: RouteRea
                          IGNORE)
     queries = RouteQueries(torch.from_numpy(image).to(device), torch.from_numpy(xy).to(device),
                            torch.from_numpy(valid).to(device))
-    undrawn = torch.tensor([float(any(p.undrawn_start for p in episode)) for episode in prompts], device=device)
     if reader.patch_head is None:
-        return RouteSupervision(queries, moves, starts, undrawn_start=undrawn)
+        return RouteSupervision(queries, moves, starts)
     patch_moves, patch_directions = patch_targets(prompts, reader)
     return RouteSupervision(queries, moves, starts, torch.from_numpy(patch_moves).to(device),
-                            torch.from_numpy(patch_directions).to(device), undrawn)
+                            torch.from_numpy(patch_directions).to(device))
 
 
 def model_points(prompt: PromptImage, size: int) -> np.ndarray:

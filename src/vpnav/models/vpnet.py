@@ -76,9 +76,6 @@ class VPNetConfig:
     # degrees) or 4 quarter turns, averaging the reader's scores at every step (a reader trained on turned prompts)
     route_patch_head: bool = False  # route reader: a linear head on every patch token names the drawn move
     # crossing it and that move's direction (`vpnav pretrain prompt`: routes readable from the tokens themselves)
-    undrawn_start_head: bool = False  # with the route reader (beyond the paper): at the first step a head on the
-    # stop node tells whether the agent stands one move before the drawn route (drop-first noise: the first arrow
-    # missing, so no trace of the start in the image); the route's moves are then taken one move later
     prompt_repair: bool = False  # mend the prompt's salt-and-pepper pixels before encoding (beyond the paper): in an
     # image with more than 1 % pure white pixels, every pure white or black one takes its 3 x 3 neighbours' mean
     grad_checkpoint: Literal["none", "prompt", "all"] = "none"  # gradient checkpointing: "none", "prompt" (the
@@ -117,8 +114,6 @@ class VPNetConfig:
             (self.distance_scale > 0, "distance_scale must be positive"),
             (self.route_turns in TURNS, f"route_turns must be one of {', '.join(map(str, TURNS))}"),
             (self.route_turns == 1 or not self.route_refine_start, "route_turns > 1 needs route_refine_start=False"),
-            (self.route_tokens > 0 or not self.undrawn_start_head, "undrawn_start_head needs a route reader "
-             "(route_tokens > 0)"),
         ])
         if self.route_tokens > 0 and self.max_floors is not None:
             raise VpnavError("the route reader (route_tokens > 0) needs max_floors=None (it reads every floor image)")
@@ -181,8 +176,6 @@ class StepInputs:
     view_embeds: Tensor  # (B, V, H) the current node's contextual view tokens (encode_panorama)
     view_mask: Tensor  # (B, V) bool, True = a real view token
     view_to_node: Tensor  # (B, V) long, node index (>= 1) a navigable view leads to, 0 = not navigable
-    route_shift: Tensor | None = None  # (B,) float in [0, 1]: how far the drawn route lags the moves made (1: it
-    # begins one move after the start, see VPNetConfig.undrawn_start_head); None = 0
 
 
 @dataclass
@@ -326,9 +319,6 @@ class VPNet(nn.Module):
                                                    checkpointed)
             self.local_head = ScoreHead(H)
             self.fuse_head = ScoreHead(H, in_dim=2 * H)
-        # Whether the drawn route begins one move after the start (beyond the paper), registered last so a model
-        # without it starts from the same weights.
-        self.undrawn_start = ScoreHead(H) if cfg.undrawn_start_head else None
         pos_scale = torch.tensor([1.0] * ANGLE_DIM + [1.0 / cfg.distance_scale] * (POS_DIM - ANGLE_DIM))
         self.register_buffer("pos_scale", pos_scale, persistent=False)
         self.init_weights(seed)
@@ -508,29 +498,14 @@ class VPNet(nn.Module):
             node_embeds=nodes,
         )
 
-    def undrawn_start_logits(self, node_embeds: Tensor) -> Tensor:
-        """(B,) logits that the drawn route begins one move after the agent's start, from a first step's
-        graph-aware node embeddings (B, N, H) (VPNetOutput.node_embeds): its stop node's."""
-        if self.undrawn_start is None:
-            raise ValueError("this VPNet has no undrawn-start head (undrawn_start_head = False)")
-        return self.undrawn_start(node_embeds[:, 0])
-
     def _route_now(self, prompt: PromptMemory, step: StepInputs) -> Tensor | float:
         """The route reader's token of the move due now, (B, 1, H), or 0 without a reader. Every action reaches a
-        node not visited before (visited nodes are masked), so the moves made so far are the visits minus one; a
-        route that begins one move after the start (``route_shift`` 1) is due one move later, its first move
-        both at the start and after the first move."""
+        node not visited before (visited nodes are masked), so the moves made so far are the visits minus one."""
         if prompt.route is None:
             return 0.0
-        made = step.node_step_ids.max(1).values - 1  # (B,)
+        made = (step.node_step_ids.max(1).values - 1).clamp(0, self.cfg.route_tokens - 1)  # (B,)
         rows = torch.arange(made.shape[0], device=made.device)
-        last = self.cfg.route_tokens - 1
-        now = prompt.route.tokens[rows, made.clamp(0, last)].to(step.node_feats.dtype)  # (B, H)
-        if step.route_shift is not None:
-            late = prompt.route.tokens[rows, (made - 1).clamp(0, last)].to(now.dtype)
-            shift = step.route_shift.to(now.dtype)[:, None]
-            now = now + shift * (late - now)
-        return now[:, None]
+        return prompt.route.tokens[rows, made][:, None].to(step.node_feats.dtype)
 
     @staticmethod
     def _map_local_to_global(view_scores: Tensor, view_to_node: Tensor, visited_mask: Tensor, N: int) -> Tensor:

@@ -9,7 +9,7 @@ training and of the VPNet agent. Design notes: docs/architecture.md, "VPNet".
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -335,20 +335,15 @@ class Navigator:
         self._in_step: set[int] = set()  # slots of a later copy that have had their first copy's inputs at
         # every step so far (their memories hold the same), so they take that row's computation
         self.prompt: PromptMemory | None = None
-        self.route_shift: Tensor | None = None  # (E,) with an undrawn-start head: 1 where the drawn route begins one
-        # move after the start (taught in training, else the head's call at the first step)
-        self.start_logits: Tensor | None = None  # (E,) the head's logits at each episode's first step
-        self._shift_taught = False
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
     def start(self, observations: Sequence[Observation], copies: int = 1,
-              route_queries: RouteQueries | None = None, undrawn_start: Tensor | None = None) -> None:
+              route_queries: RouteQueries | None = None) -> None:
         """New episodes: encode their prompts once and start empty memories.
 
         With ``copies`` = k the batch is k repetitions of the same episodes in the same order (training rolls
         out each episode twice): only the first repetition's prompts are encoded. ``route_queries`` (training)
-        teacher-force the model's route reader for the first repetition, ``undrawn_start`` (B / k,) its route
-        shift (else, with the head, the head decides it at the first step).
+        teacher-force the model's route reader for the first repetition.
         """
         cfg = self.model.cfg
         if len(observations) % copies:
@@ -369,13 +364,6 @@ class Navigator:
         self._copies = copies
         self._in_step = set(range(len(observations) // copies, len(observations)))
         self._selected = (tuple(range(len(observations))), self.prompt)
-        self.start_logits = None
-        self.route_shift = None
-        self._shift_taught = undrawn_start is not None
-        if self.model.undrawn_start is not None:
-            self.start_logits = torch.zeros(len(observations), device=self.device)
-            self.route_shift = (torch.zeros(len(observations), device=self.device) if undrawn_start is None
-                                else undrawn_start.to(self.device, torch.float32).repeat(copies))
 
     def step(self, observations: Sequence[Observation], active: Sequence[int]) -> VPNetOutput:
         """Scores of the episodes ``active`` (indices into the batch) at their current observations; row r of the
@@ -427,27 +415,8 @@ class Navigator:
                                     device=to),
             view_embeds=views.index_select(0, u) if shared else views, view_counts=view_counts[u],
             view_nodes=view_nodes_t[u])
-        inputs = graphs.step_inputs()
-        if self.route_shift is not None:
-            inputs = replace(inputs, route_shift=self.route_shift.index_select(0, rows.index_select(0, u)))
-        out = self.model(self._prompts_of(prompt, tuple(active[r] for r in unique)), inputs)
-        self._decide_route_shift(out, [active[r] for r in unique])
+        out = self.model(self._prompts_of(prompt, tuple(active[r] for r in unique)), graphs.step_inputs())
         return out if gather is None else out.select(gather)
-
-    def _decide_route_shift(self, out: VPNetOutput, episodes: Sequence[int]) -> None:
-        """At each episode's first step, the undrawn-start head's logit; the shift it implies from the next step
-        on, unless training taught it. (At the first step the shift changes nothing: no move has been made.)"""
-        if self.start_logits is None or self.route_shift is None:
-            return
-        first = [r for r, i in enumerate(episodes) if self.memories[i].step_ids.max() == 1]
-        if not first:
-            return
-        rows = torch.as_tensor(first, device=self.device)
-        cells = torch.as_tensor([episodes[r] for r in first], device=self.device)
-        logits = self.model.undrawn_start_logits(out.node_embeds.index_select(0, rows)).float()
-        self.start_logits = self.start_logits.index_copy(0, cells, logits)
-        if not self._shift_taught:
-            self.route_shift = self.route_shift.index_copy(0, cells, (logits > 0).float())
 
     def _sources(self, active: Sequence[int], tokens: Sequence[tuple[np.ndarray, ...]]) -> list[int]:
         """For each row of ``active``, the row whose computation it takes: its first copy's, while that slot runs
@@ -517,8 +486,7 @@ class VPNetPolicy(VPNet):
     def start(self, observations: Sequence[Observation], copies: int = 1,
               supervision: RouteSupervision | None = None) -> Navigator:
         navigator = Navigator(self, device_of(self))
-        navigator.start(observations, copies=copies, route_queries=None if supervision is None else supervision.queries,
-                        undrawn_start=None if supervision is None else supervision.undrawn_start)
+        navigator.start(observations, copies=copies, route_queries=None if supervision is None else supervision.queries)
         return navigator
 
     def step(self, context: Navigator, observations: Sequence[Observation], active: Sequence[int]) -> StepScores:
@@ -538,11 +506,7 @@ class VPNetPolicy(VPNet):
         taught = None if context.prompt is None else context.prompt.route_taught
         assert taught is not None and self.route_reader is not None, "started with the reader's supervision"
         first = torch.arange(supervision.moves.shape[0], device=device_of(self))  # the first copy's prompts
-        loss = route_loss(taught.select(first), supervision, self.route_reader)
-        if context.start_logits is not None and supervision.undrawn_start is not None:
-            loss = loss + F.binary_cross_entropy_with_logits(context.start_logits.index_select(0, first),
-                                                             supervision.undrawn_start.float())
-        return {ROUTE_READING: loss}
+        return {ROUTE_READING: route_loss(taught.select(first), supervision, self.route_reader)}
 
     def pretraining_losses(self, prompts: Sequence[Sequence[PromptImage]], supervision: RouteSupervision | None
                            ) -> dict[str, Tensor]:

@@ -7,13 +7,12 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 11 adds ``model.undrawn_start_head``. 10 adds ``view_size``. 9 adds ``init_weights``. 8 adds
-``prompt_lr_in_navigation``. 7 adds ``model.prompt_repair``. 6 adds ``model.route_turns``. 5 adds
-``model.route_patch_head``. 4 adds the prompt-noise augmentation (``noise_ratio``, ``train_noises``) and
-``prompt_lr_scale``. 3 adds the continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
-``model.local_branch``). 2 stores every field of the config of its time. 1 could leave fields out, which then took
-the defaults of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset then), and may
-hold ``model.route_layers`` of the retired learned-query route reader.
+Format versions: 10 adds ``view_size``. 9 adds ``init_weights``. 8 adds ``prompt_lr_in_navigation``. 7 adds
+``model.prompt_repair``. 6 adds ``model.route_turns``. 5 adds ``model.route_patch_head``. 4 adds the prompt-noise
+augmentation (``noise_ratio``, ``train_noises``) and ``prompt_lr_scale``. 3 adds the continuous setting's fields
+(``setting``, ``waypoints``, ``teleport``, ``model.local_branch``). 2 stores every field of the config of its time.
+1 could leave fields out, which then took the defaults of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``,
+not the ``small`` preset then), and may hold ``model.route_layers`` of the retired learned-query route reader.
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import EVAL_NOISES, TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 11
+VERSION = 10
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -133,14 +132,6 @@ def _config_from_version_9(config: dict[str, Any]) -> dict[str, Any]:
     return {"view_size": 64, **config}
 
 
-def _config_from_version_10(config: dict[str, Any]) -> dict[str, Any]:
-    """A version-10 config as version 11: the undrawn-start head (model.undrawn_start_head) came in version 11;
-    older models take the drawn route's first move as the agent's first."""
-    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
-        return config
-    return {**config, "model": {"undrawn_start_head": False, **config["model"]}}
-
-
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
                                                                            2: _config_from_version_2,
                                                                            3: _config_from_version_3,
@@ -149,8 +140,7 @@ CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _
                                                                            6: _config_from_version_6,
                                                                            7: _config_from_version_7,
                                                                            8: _config_from_version_8,
-                                                                           9: _config_from_version_9,
-                                                                           10: _config_from_version_10}
+                                                                           9: _config_from_version_9}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 
