@@ -22,7 +22,7 @@ from vpnav.env.discrete import DiscreteEnv
 from vpnav.errors import VpnavError
 from vpnav.eval.runner import run_agent
 from vpnav.models.vpnet import VPNet, VPNetConfig
-from vpnav.models.vpnet_policy import VPNetPolicy
+from vpnav.models.vpnet_policy import Navigator, VPNetPolicy
 from vpnav.train.checkpoint import load_for_inference, save_checkpoint
 from vpnav.train.config import TrainConfig
 from vpnav.world.graph import GraphStore
@@ -38,6 +38,27 @@ def test_agent_refuses_other_feature_dimensions(world):
     agent = VPNetAgent(VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "view_feature_dim": 16})))
     with pytest.raises(VpnavError, match="expects 16-D view features but the environment gives 152-D"):
         agent.reset(env.reset(episodes[:2]))
+
+
+def test_eval_scores_the_undrawn_start_call(world, tmp_path, capsys, monkeypatch):
+    """With the undrawn-start rule the evaluation records, per episode, whether the drawn route began one move after
+    the start (the truth, drop-first noise) and the agent's call, and the share of calls right. (The rule itself:
+    tests/models/test_vpnet_policy.py; here every route is called undrawn.)"""
+    monkeypatch.setattr(Navigator, "_first_arrow_fits_nowhere", lambda self, i: True)
+    cfg = TrainConfig(model=TINY)  # with the compass, as `small`
+    ckpt = save_checkpoint(tmp_path / "best.pt", {"config": cfg.to_dict(), "model": VPNet(TINY).state_dict(),
+                                                  "iteration": 0})
+    for noise in (None, "drop-first"):
+        out = tmp_path / f"eval_{noise}"
+        assert main(["eval", "--data", str(world), "--split", "val_unseen", "--agent", "vpnet", "--ckpt", str(ckpt),
+                     "--undrawn-start-angle", "20", "--out", str(out), "--batch", "4", "--pictures", "0",
+                     *(["--noise", noise] if noise else [])]) == 0
+        assert "--undrawn-start-angle 20.0" in (out / "metrics.md").read_text()
+        averages = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        rows = json.loads((out / "metrics_per_episode.json").read_text())
+        assert all(r["start_called"] for r in rows) and all(r["start_undrawn"] == (noise is not None) for r in rows)
+        assert averages["start_called_right"] == (0.0 if noise is None else 100.0)
+        assert "Undrawn start: called right" in (out / "metrics.md").read_text()
 
 
 def test_eval_command_runs_the_vpnet_agent(world, tmp_path, capsys, success_rate):

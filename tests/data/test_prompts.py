@@ -28,6 +28,7 @@ from vpnav.data.prompts import (
     prompt_from_taps,
     render_floor,
     repair_salt_and_pepper,
+    rotate_prompts,
     route_prompt_from_taps,
     salt_and_pepper,
 )
@@ -268,6 +269,9 @@ def test_drop_first_removes_exactly_the_first_arrow():
     waypoints = [(0, tuple(p)) for p in pts]
     via_noise = draw_prompt({0: grey_map()}, waypoints, size=box[2] - box[0], noise=parse_noise("drop-first"))
     np.testing.assert_array_equal(via_noise[0].image, dropped)
+    assert via_noise[0].undrawn_start and rotate_prompts(via_noise, 90)[0].undrawn_start  # the truth, for training
+    assert not draw_prompt({0: grey_map()}, waypoints)[0].undrawn_start
+    assert not draw_prompt({0: grey_map()}, waypoints, form="d", noise=parse_noise("drop-first"))[0].undrawn_start
 
 
 def test_drop_first_leaves_no_trace_of_the_removed_waypoint():
@@ -281,6 +285,7 @@ def test_drop_first_leaves_no_trace_of_the_removed_waypoint():
     dropped = draw_prompt(maps, waypoints, noise=parse_noise("drop-first"))
     without = draw_prompt(maps, waypoints[:1] + waypoints[2:])
     assert len(dropped) == len(without) == 2
+    assert not any(p.undrawn_start for p in dropped)  # the start (floor 0) is drawn; the floor run lost its first
     for got, expected in zip(dropped, without, strict=True):
         np.testing.assert_array_equal(got.image, expected.image)
         np.testing.assert_allclose(got.points, expected.points)

@@ -1,5 +1,7 @@
 """VPNet: presets, shapes, masks, floor handling, the local-to-global mapping, gradients and a small learning check."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
@@ -315,6 +317,26 @@ def test_route_reader_appends_route_tokens_and_decodes_a_chain():
     assert torch.isfinite(out.fused_logits[:, 0]).all()
     assert torch.equal(reader.cell_of(reader.cell_xy), torch.arange(C))  # cell centres map back to their cells
     assert tiny().encode_prompts(images, floor_mask).route is None
+
+
+def test_a_route_shift_takes_the_drawn_moves_one_move_later():
+    """Under drop-first the drawn route begins one move after the start: with route_shift 1 the move due after m
+    moves is drawn move m - 1 (move 0 at the start too), a shift between 0 and 1 mixes the two, and 0 is none."""
+    model = tiny(route_tokens=3, prompt_stem="conv")
+    images, floor_mask, step, _ = batch(model)  # 0, 2 and 1 moves made
+    rows = [0, 1, 2]
+    with torch.no_grad():
+        memory = model.encode_prompts(images, floor_mask)
+        tokens = memory.route.tokens
+        now = model._route_now(memory, step)[:, 0]
+        torch.testing.assert_close(now, tokens[rows, [0, 2, 1]])
+        for shift in (1.0, 0.25):
+            shifted = model._route_now(memory, replace(step, route_shift=torch.full((3,), shift)))[:, 0]
+            torch.testing.assert_close(shifted, (1 - shift) * now + shift * tokens[rows, [0, 1, 0]])
+        out = model(memory, replace(step, route_shift=torch.zeros(3)))
+        torch.testing.assert_close(out.fused_logits, model(memory, step).fused_logits)
+    with pytest.raises(VpnavError, match=r"undrawn_start_angle must lie in \[0, 180\)"):
+        tiny(route_tokens=3, undrawn_start_angle=180.0)
 
 
 def test_route_reader_teacher_forcing_stands_at_the_given_waypoints():

@@ -14,6 +14,7 @@ from vpnav.data.prompts import PromptImage, salt_and_pepper
 from vpnav.env.discrete import Action
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
+from vpnav.models.route_reader import MOVE_ARROW
 from vpnav.models.vpnet import VPNet, VPNetConfig
 from vpnav.models.vpnet_policy import (
     STOP,
@@ -283,3 +284,36 @@ def test_vpnet_policy_route_supervision_losses_and_accuracy(world):
     assert without.auxiliary_supervision(prompts, 3.0, untouched) is None
     assert torch.equal(untouched.get_state(), torch.Generator().manual_seed(0).get_state())  # nothing drawn
     assert without.auxiliary_accuracy(prompts) == {} and without.auxiliary_losses(context, None) == {}
+
+
+def test_a_first_arrow_that_fits_no_neighbour_shifts_the_route_one_move(world):
+    """With the compass, at the first step: a first arrow read along a neighbour of the start keeps the drawn route
+    as the agent's; one pointing the rule's angle or more away from every neighbour makes its moves come one move
+    later, from then on. Without the compass, and in training, there is no call."""
+    policy = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "undrawn_start_angle": 20.0}), seed=0)
+    env, episodes = make_env(world, compass=True)
+    starts = env.reset(episodes[:2])
+    offsets = np.asarray(starts[0].candidate_positions)[:, :2] - np.asarray(starts[0].position)[:2]
+    headings = np.arctan2(offsets[:, 1], offsets[:, 0])
+    grid = np.radians(np.arange(360.0))
+    gaps = np.degrees(np.abs((grid[:, None] - headings[None, :] + np.pi) % (2 * np.pi) - np.pi).min(1))
+    assert gaps.max() > 20.0  # a direction this far from every neighbour exists
+    away = np.array([np.cos(grid[gaps.argmax()]), np.sin(grid[gaps.argmax()])])
+    policy.eval()
+    for direction, shift in ((offsets[0], 0.0), (away, 1.0)):
+        with torch.no_grad():
+            context = policy.start(starts)
+            context.prompt.route.moves[0, 0] = torch.tensor([MOVE_ARROW, 10 * direction[0], -10 * direction[1]])
+            first = policy.step(context, starts, [0, 1]).logits
+            assert float(context.route_shift[0]) == shift
+            moved, _, _ = env.step([context.action(i, int(first[i, 1:].argmax()) + 1) for i in range(2)])
+            policy.step(context, moved, [0, 1])
+            assert float(context.route_shift[0]) == shift  # the first step's call stands
+        starts = env.reset(episodes[:2])
+    without_compass = make_env(world)[0].reset(episodes[:2])
+    with torch.no_grad():
+        context = policy.start(without_compass)
+        context.prompt.route.moves[0, 0] = torch.tensor([MOVE_ARROW, 10 * away[0], -10 * away[1]])
+        policy.step(context, without_compass, [0, 1])
+    assert float(context.route_shift[0]) == 0.0
+    assert policy.train().start(starts).route_shift is None  # an inference rule: training rollouts make no call

@@ -61,13 +61,13 @@ def with_kind(config: dict) -> dict:
     augmentation (off) and prompt_lr_scale, version 5 the route reader's patch head (off), version 6 its reading of
     turned prompts (one turn: as drawn), version 7 the mending of salt-and-pepper pixels (off), version 8 the
     prompt side's learning-rate factor in navigation (1: one rate), version 9 the weights a run starts from (its
-    seed's), version 10 the continuous setting's view size (64 pixels)."""
+    seed's), version 10 the continuous setting's view size (64 pixels), version 11 the undrawn-start rule (off)."""
     return {**config, "setting": "discrete", "waypoints": "geometric", "teleport": True, "noise_ratio": 0.0,
             "prompt_lr_scale": 1.0, "prompt_lr_in_navigation": 1.0, "init_weights": None,
             "view_size": 64,
             "train_noises": "salt-pepper:0.2;drop-first;jitter:2",
             "model": {**config["model"], "kind": "vpnet", "local_branch": True, "route_patch_head": False,
-                      "route_turns": 1, "prompt_repair": False}}
+                      "route_turns": 1, "prompt_repair": False, "undrawn_start_angle": 0.0}}
 
 
 def small_reading_as_drawn() -> TrainConfig:
@@ -83,7 +83,8 @@ def test_the_presets_keep_their_values_and_the_bare_config_is_small():
              "route_pretrain_batch": 32, "prompt_lr_in_navigation": 2.0,  # 400), twice the updates of half the prompts
              "noise_ratio": 0.3}  # noise augmentation
     assert preset("small").to_dict() == {**small, **since, "model": {**small["model"], "route_turns": 4,
-                                                                              "prompt_repair": True}}  # versions 6, 7
+                                                                              "prompt_repair": True,  # versions 6, 7
+                                                                              "undrawn_start_angle": 20.0}}  # 11
     assert preset("paper").to_dict() == with_kind(PAPER_ON_MAIN)
     assert TrainConfig() == PRESETS["small"] == preset("small")
     assert preset("small") is not PRESETS["small"] and preset("small").model is not PRESETS["small"].model
@@ -182,7 +183,7 @@ def _version_1_checkpoint(path, config: dict, model: VPNet | None = None) -> Non
 
 
 def test_checkpoints_of_format_version_1_load(tmp_path):
-    assert VERSION == 10
+    assert VERSION == 11
     written_by_main = {**SMALL_ON_MAIN, "model": {**SMALL_ON_MAIN["model"], **TINY_MODEL}}
     model = VPNet(VPNetConfig(**written_by_main["model"]), seed=2)
     _version_1_checkpoint(tmp_path / "main.pt", written_by_main, model)
@@ -195,9 +196,9 @@ def test_checkpoints_of_format_version_1_load(tmp_path):
     assert load_checkpoint(tmp_path / "sparse.pt")["config"].to_dict() == with_kind(BARE_ON_MAIN)
     assert migrate_config({"model": {}, "lr": 0.5}, 1)["model"] == {**with_kind(PAPER_ON_MAIN)["model"],
                                                                    "grad_checkpoint": "none"}
-    # This version writes version 10, whose configs are complete.
+    # This version writes version 11, whose configs are complete.
     save_checkpoint(tmp_path / "now.pt", {"config": TrainConfig().to_dict(), "model": {}, "iteration": 0})
-    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 10
+    assert torch.load(tmp_path / "now.pt", weights_only=True)["version"] == 11
     incomplete = {k: v for k, v in TrainConfig().to_dict().items() if k != "lr"}
     save_checkpoint(tmp_path / "incomplete.pt", {"config": incomplete, "model": {}, "iteration": 0})
     with pytest.raises(VpnavError, match=r"incomplete.pt: not a vpnav training config \(missing lr\)"):
@@ -229,6 +230,16 @@ def test_checkpoints_of_format_version_9_saw_views_of_64_pixels(tmp_path):
     assert (cfg.setting, cfg.view_size) == ("ce", 64)
     with pytest.raises(VpnavError, match="view_size must be at least 8 pixels"):
         replace(cfg, view_size=4).validate()
+
+
+def test_checkpoints_of_format_version_10_take_the_drawn_start_as_theirs(tmp_path):
+    saved = preset("small").to_dict()
+    assert saved["model"]["undrawn_start_angle"] == 20.0  # the preset's now
+    del saved["model"]["undrawn_start_angle"]
+    torch.save({"format": FORMAT, "version": 10, "config": saved, "model": {}, "iteration": 0}, tmp_path / "v10.pt")
+    assert load_checkpoint(tmp_path / "v10.pt")["config"].model.undrawn_start_angle == 0.0
+    ce = apply_overrides(preset("small"), setting_overrides("ce"))
+    assert ce.model.undrawn_start_angle == 0.0  # measured in the discrete setting only
 
 
 def test_checkpoints_of_format_version_6_read_the_pixels_as_they_come(tmp_path):

@@ -62,6 +62,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the checkpoint trained)")
     parser.add_argument("--prompt-repair", action=argparse.BooleanOptionalAction, help="vpnet: mend the prompt's "
                         "salt-and-pepper pixels before encoding, or not (default: as the checkpoint trained)")
+    parser.add_argument("--undrawn-start-angle", type=float, metavar="DEG", help="vpnet, with the compass: take a "
+                        "route whose first arrow points DEG degrees or more away from every neighbour of the start "
+                        "as one that begins one move later (its first arrow missing); 0 turns it off (default: the "
+                        "checkpoint's)")
     parser.add_argument("--waypoints", metavar="SOURCE", help="ce, vpnet and teacher: the waypoint source, "
                         "geometric, truth or a checkpoint of `vpnav train waypoints` (vpnet's default: the one the "
                         "checkpoint trained with; the teacher's: geometric)")
@@ -75,8 +79,9 @@ def command_line(args: argparse.Namespace) -> str:
     words = ["vpnav", "eval"]
     if args.setting != "discrete":
         words += ["--setting", args.setting]
-    for name in ("data", "split", "connectivity", "episodes", "gt", "maps", "agent", "ckpt", "route_turns", "waypoints",
-                 "noise", "form", "size", "batch", "seed", "max_steps", "view_size", "pictures", "out"):
+    for name in ("data", "split", "connectivity", "episodes", "gt", "maps", "agent", "ckpt", "route_turns",
+                 "undrawn_start_angle", "waypoints", "noise", "form", "size", "batch", "seed", "max_steps", "view_size",
+                 "pictures", "out"):
         value = getattr(args, name)
         if value is not None:
             words += [f"--{name.replace('_', '-')}", str(value)]
@@ -98,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
         raise VpnavError("--agent is required (random, oracle, follower, ...)")
     if args.per_scene is not None:
         raise VpnavError("--per-scene is an option of `vpnav eval waypoints`")
-    for name, value in (("route-turns", args.route_turns), ("prompt-repair", args.prompt_repair)):
+    for name, value in (("route-turns", args.route_turns), ("prompt-repair", args.prompt_repair),
+                        ("undrawn-start-angle", args.undrawn_start_angle)):
         if value is not None and (args.agent != "vpnet" or args.ckpt is None):
             raise VpnavError(f"--{name} is an option of the vpnet agent with a checkpoint (--ckpt)")
     if args.setting == "ce":
@@ -116,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     if args.agent == "vpnet" and args.ckpt:  # read once: the policy, and the prompt size and compass it trained with
         from vpnav.train.checkpoint import load_for_inference
 
-        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair)
+        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair,
+                                             undrawn_start_angle=args.undrawn_start_angle)
         if trained.setting != "discrete":
             raise VpnavError(f"{args.ckpt} was trained in the continuous setting: evaluate it with --setting ce")
         size, compass, options = trained.model.image_size, trained.compass, {"policy": policy}
@@ -166,7 +173,8 @@ def run_continuous(args: argparse.Namespace) -> int:
 
         if args.ckpt is None:
             raise VpnavError("the vpnet agent needs a checkpoint of `vpnav train --setting ce` (--ckpt RUN/best.pt)")
-        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair)
+        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair,
+                                             undrawn_start_angle=args.undrawn_start_angle)
         if trained.setting != "ce":
             raise VpnavError(f"{args.ckpt} was trained in the discrete setting: evaluate it without --setting ce")
         args.waypoints = trained.waypoints if args.waypoints is None else args.waypoints

@@ -59,13 +59,16 @@ Waypoint = tuple[int, tuple[float, float]]  # (floor index, (u, v) pixel)
 class PromptImage:
     """One prompt image: S x S x 3 uint8 RGB, the floor it shows and, when known, where the waypoints drawn on it
     lie: (n, 2) float (x, y) pixel positions (pixel centres at integers), after any rotation (a waypoint that
-    drop-first noise leaves undrawn is not among them). Drawn prompts know them; prompts read back from PNG files
-    do not (None). Only the pixels are for agents (the environment's observations carry nothing else); the floor
-    and the waypoints are the truth, for training and tests."""
+    drop-first noise leaves undrawn is not among them, and ``undrawn_start`` then says so). Drawn prompts know
+    them; prompts read back from PNG files do not (None). Only the pixels are for agents (the environment's
+    observations carry nothing else); the floor, the waypoints and ``undrawn_start`` are the truth, for training,
+    scoring and tests."""
 
     image: np.ndarray
     floor: int
     points: np.ndarray | None = None
+    undrawn_start: bool = False  # drop-first noise left the path's first waypoint (the agent's start) out of this
+    # image: the route drawn begins one move after the start
 
 
 @dataclass(frozen=True)
@@ -181,8 +184,8 @@ def rotate_prompts(prompts: list[PromptImage], rotation: int) -> list[PromptImag
     if rotation == 0:
         return prompts
     code = _CV2_ROTATIONS[rotation]
-    return [PromptImage(cv2.rotate(p.image, code), p.floor, rotate_points(p.points, rotation, p.image.shape[0]))
-            for p in prompts]
+    return [PromptImage(cv2.rotate(p.image, code), p.floor, rotate_points(p.points, rotation, p.image.shape[0]),
+                        p.undrawn_start) for p in prompts]
 
 
 def rotate_points(points: np.ndarray | None, rotation: int, size: int) -> np.ndarray | None:
@@ -362,7 +365,7 @@ def draw_prompt(floor_images: dict[int, np.ndarray], waypoints: Sequence[Waypoin
                                              skip_first_arrow=noise.drop_first and k == first_arrow_run)
         if noise.salt_pepper > 0:
             image = salt_and_pepper(image, noise.salt_pepper, rng)
-        prompts.append(PromptImage(image, floor, uv))
+        prompts.append(PromptImage(image, floor, uv, undrawn_start=len(uv) < len(pts) and ix[0] == 0))
     return rotate_prompts(prompts, rotation)
 
 

@@ -108,16 +108,22 @@ def average_metrics(per_episode: Sequence[Mapping[str, object]], keys: Sequence[
 def reading_averages(per_episode: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     """Of an evaluation whose rows carry a route reading (route_read, route_moves_right, route_moves: the
     evaluator's RouteReadingScores): route_read, the percentage of routes read wholly right; route_moves_read, of
-    moves; SR_read and SR_misread, SR on either part (NaN when it is empty). Empty for rows without a reading."""
+    moves; SR_read and SR_misread, SR on either part (NaN when it is empty); with an undrawn-start head
+    (start_undrawn, start_called), start_called_right, the percentage of episodes whose start it called right.
+    Empty for rows without a reading."""
     if not per_episode or "route_read" not in per_episode[0]:
         return {}
     read = [float(row["SR"]) for row in per_episode if float(row["route_read"]) > 0]
     misread = [float(row["SR"]) for row in per_episode if float(row["route_read"]) == 0]
     moves = sum(int(row["route_moves"]) for row in per_episode)
     right = sum(int(row["route_moves_right"]) for row in per_episode)
-    return {"route_read": 100.0 * len(read) / len(per_episode), "route_moves_read": 100.0 * right / max(moves, 1),
-            "SR_read": float(np.mean(read)) if read else math.nan,
-            "SR_misread": float(np.mean(misread)) if misread else math.nan}
+    averages = {"route_read": 100.0 * len(read) / len(per_episode), "route_moves_read": 100.0 * right / max(moves, 1),
+                "SR_read": float(np.mean(read)) if read else math.nan,
+                "SR_misread": float(np.mean(misread)) if misread else math.nan}
+    if "start_called" in per_episode[0]:
+        called_right = [bool(row["start_called"]) == bool(row["start_undrawn"]) for row in per_episode]
+        averages["start_called_right"] = 100.0 * sum(called_right) / len(per_episode)
+    return averages
 
 
 @dataclass

@@ -42,6 +42,7 @@ from vpnav.eval.metrics import PER_EPISODE_FILE, Prediction, Scores, reading_ave
 from vpnav.eval.report import write_metrics_markdown, write_trajectory_picture
 from vpnav.fileio import check_output_path, remove_path, replace_dir, safe_name, staging_dir, write_json
 from vpnav.models.policy import ROUTE_READING
+from vpnav.models.vpnet_policy import Navigator
 from vpnav.world.graph import GraphStore
 
 FEATURES_FILE = "features.h5"
@@ -188,12 +189,14 @@ def run_agent(env: DiscreteEnv, agent: Agent, episodes: Sequence[Episode], batch
 
 class RouteReadingScores:
     """The evaluator's scoring of a route-reading agent's reading (``after_batch`` of run_agent): per episode,
-    the moves of the prompt it was given that its policy decodes right (ROUTE_READING). The truth (the waypoints
-    the prompt was drawn with) goes to the policy's scoring method only, never to the acting agent."""
+    the moves of the prompt it was given that its policy decodes right (ROUTE_READING), and with an undrawn-start
+    head whether it took the route as beginning one move after its start, and whether it did. The truth (the
+    waypoints the prompt was drawn with) goes to the scoring only, never to the acting agent."""
 
     def __init__(self, agent: VPNetAgent):
         self.agent = agent
         self.per_episode: list[tuple[int, int]] = []
+        self.starts: list[tuple[bool, bool]] = []  # per episode with the head: (undrawn start, the head's call)
 
     @staticmethod
     def applies(agent: Agent) -> TypeGuard[VPNetAgent]:
@@ -205,12 +208,19 @@ class RouteReadingScores:
             scored = self.agent.policy.auxiliary_accuracy([env.drawn_prompts(i) for i in range(n)],
                                                           self.agent.context)
         self.per_episode.extend(scored[ROUTE_READING])
+        context = self.agent.context
+        if isinstance(context, Navigator) and context.route_shift is not None:
+            calls = (context.route_shift[:n] > 0.5).tolist()
+            self.starts.extend((any(p.undrawn_start for p in env.drawn_prompts(i)), bool(calls[i])) for i in range(n))
 
     def add_to(self, scores: Scores) -> None:
-        """Per-episode route_moves_right, route_moves and route_read (100: every move read right, else 0), and
-        their averages (vpnav.eval.metrics.reading_averages)."""
+        """Per-episode route_moves_right, route_moves and route_read (100: every move read right, else 0), with
+        the head start_undrawn and start_called, and their averages (vpnav.eval.metrics.reading_averages)."""
         for row, (right, total) in zip(scores.per_episode, self.per_episode, strict=True):
             row.update(route_moves_right=right, route_moves=total, route_read=100.0 * (total > 0 and right == total))
+        if self.starts:
+            for row, (undrawn, called) in zip(scores.per_episode, self.starts, strict=True):
+                row.update(start_undrawn=undrawn, start_called=called)
         scores.averages.update(reading_averages(scores.per_episode))
 
 
@@ -255,7 +265,9 @@ def reading_lines(averages: dict[str, float]) -> list[str]:
         return []
     return [f"Route reading: {averages['route_read']:.2f} % of the routes read wholly right "
             f"({averages['route_moves_read']:.2f} % of the moves); SR {averages['SR_read']:.2f} on the routes read "
-            f"right, {averages['SR_misread']:.2f} on those misread."]
+            f"right, {averages['SR_misread']:.2f} on those misread."] + (
+        [f"Undrawn start: called right in {averages['start_called_right']:.2f} % of the episodes (whether the drawn "
+         f"route begins one move after the start)."] if "start_called_right" in averages else [])
 
 
 def prompt_scale(maps: MapStore, episodes: Sequence[Episode | ContinuousEpisode]) -> dict[str, float]:

@@ -76,6 +76,10 @@ class VPNetConfig:
     # degrees) or 4 quarter turns, averaging the reader's scores at every step (a reader trained on turned prompts)
     route_patch_head: bool = False  # route reader: a linear head on every patch token names the drawn move
     # crossing it and that move's direction (`vpnav pretrain prompt`: routes readable from the tokens themselves)
+    undrawn_start_angle: float = 0.0  # with the route reader and the compass (beyond the paper; inference only):
+    # when no neighbour of the start lies within this many degrees of the first arrow read, the drawn route is taken
+    # to begin one move after the start (its first arrow missing, drop-first noise) and its moves come one move
+    # later; 0 = off
     prompt_repair: bool = False  # mend the prompt's salt-and-pepper pixels before encoding (beyond the paper): in an
     # image with more than 1 % pure white pixels, every pure white or black one takes its 3 x 3 neighbours' mean
     grad_checkpoint: Literal["none", "prompt", "all"] = "none"  # gradient checkpointing: "none", "prompt" (the
@@ -114,6 +118,7 @@ class VPNetConfig:
             (self.distance_scale > 0, "distance_scale must be positive"),
             (self.route_turns in TURNS, f"route_turns must be one of {', '.join(map(str, TURNS))}"),
             (self.route_turns == 1 or not self.route_refine_start, "route_turns > 1 needs route_refine_start=False"),
+            (0 <= self.undrawn_start_angle < 180, "undrawn_start_angle must lie in [0, 180) degrees"),
         ])
         if self.route_tokens > 0 and self.max_floors is not None:
             raise VpnavError("the route reader (route_tokens > 0) needs max_floors=None (it reads every floor image)")
@@ -126,10 +131,11 @@ class VPNetConfig:
 PRESETS: dict[str, VPNetConfig] = {
     # Trains from scratch on a 2-core CPU: 112 px prompts in 7 x 7 patches (50 tokens per floor) behind a
     # convolutional stem, and the route reader (up to 6 moves and the end, in 4 px cells), which reads every prompt in
-    # its four quarter turns at inference; salt-and-pepper pixels are mended before encoding.
+    # its four quarter turns at inference; salt-and-pepper pixels are mended before encoding. A route whose first
+    # arrow points 20 degrees or more away from every neighbour of the start is taken to begin one move after it.
     "small": VPNetConfig(hidden=128, n_heads=4, dropout=0.1, image_size=112, patch_size=16, prompt_layers=3,
                          pano_layers=1, graph_layers=2, local_layers=1, view_feature_dim=256, prompt_stem="conv",
-                         route_tokens=7, route_turns=4, prompt_repair=True),
+                         route_tokens=7, route_turns=4, prompt_repair=True, undrawn_start_angle=20.0),
     # The paper: ViT-B/16 at 224 px, layers 12 / 2 / 4 / 4, hidden 768, DUET's 768-D ViT view features. The
     # ViT's activations are recomputed in the backward pass: 0.35 GiB less at batch 10 on a CPU (5.17 against
     # 5.52 GiB), the time within run-to-run noise (docs/benchmarks.md).
@@ -176,6 +182,8 @@ class StepInputs:
     view_embeds: Tensor  # (B, V, H) the current node's contextual view tokens (encode_panorama)
     view_mask: Tensor  # (B, V) bool, True = a real view token
     view_to_node: Tensor  # (B, V) long, node index (>= 1) a navigable view leads to, 0 = not navigable
+    route_shift: Tensor | None = None  # (B,) float in [0, 1]: how far the drawn route lags the moves made (1: it
+    # begins one move after the start, see VPNetConfig.undrawn_start_angle); None = 0
 
 
 @dataclass
@@ -500,12 +508,20 @@ class VPNet(nn.Module):
 
     def _route_now(self, prompt: PromptMemory, step: StepInputs) -> Tensor | float:
         """The route reader's token of the move due now, (B, 1, H), or 0 without a reader. Every action reaches a
-        node not visited before (visited nodes are masked), so the moves made so far are the visits minus one."""
+        node not visited before (visited nodes are masked), so the moves made so far are the visits minus one; a
+        route that begins one move after the start (``route_shift`` 1) is due one move later, its first move
+        both at the start and after the first move."""
         if prompt.route is None:
             return 0.0
-        made = (step.node_step_ids.max(1).values - 1).clamp(0, self.cfg.route_tokens - 1)  # (B,)
+        made = step.node_step_ids.max(1).values - 1  # (B,)
         rows = torch.arange(made.shape[0], device=made.device)
-        return prompt.route.tokens[rows, made][:, None].to(step.node_feats.dtype)
+        last = self.cfg.route_tokens - 1
+        now = prompt.route.tokens[rows, made.clamp(0, last)].to(step.node_feats.dtype)  # (B, H)
+        if step.route_shift is not None:
+            late = prompt.route.tokens[rows, (made - 1).clamp(0, last)].to(now.dtype)
+            shift = step.route_shift.to(now.dtype)[:, None]
+            now = now + shift * (late - now)
+        return now[:, None]
 
     @staticmethod
     def _map_local_to_global(view_scores: Tensor, view_to_node: Tensor, visited_mask: Tensor, N: int) -> Tensor:

@@ -9,7 +9,7 @@ training and of the VPNet agent. Design notes: docs/architecture.md, "VPNet".
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -22,7 +22,14 @@ from vpnav.data.prompts import PromptImage, repair_salt_and_pepper
 from vpnav.env.discrete import Action, Observation, prompt_pixels
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, ParameterGroup, StepScores, device_of
-from vpnav.models.route_reader import RouteQueries, RouteSupervision, reading_accuracy, route_loss, route_supervision
+from vpnav.models.route_reader import (
+    MOVE_ARROW,
+    RouteQueries,
+    RouteSupervision,
+    reading_accuracy,
+    route_loss,
+    route_supervision,
+)
 from vpnav.models.vpnet import (
     PromptMemory,
     StepInputs,
@@ -229,6 +236,7 @@ class GraphMemory:
         self.step_ids = np.zeros(0, np.int64)  # (n,) visit order, 1 = start, 0 = not visited
         self.current = -1
         self.heading = 0.0  # the heading the model's angles are relative to (see Navigator)
+        self.compass = False  # whether that heading is the world's (the observations carry the compass)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -271,7 +279,8 @@ class GraphMemory:
             step_ids[current] = step_ids.max() + 1
         self.step_ids = step_ids
         self.current = current
-        self.heading = 0.0 if obs.heading is not None else float(obs.frame_heading)
+        self.compass = obs.heading is not None
+        self.heading = 0.0 if self.compass else float(obs.frame_heading)
         return neighbours
 
     def viewpoint(self, logit_index: int) -> str | None:
@@ -335,6 +344,8 @@ class Navigator:
         self._in_step: set[int] = set()  # slots of a later copy that have had their first copy's inputs at
         # every step so far (their memories hold the same), so they take that row's computation
         self.prompt: PromptMemory | None = None
+        self.route_shift: Tensor | None = None  # (E,) with undrawn_start_angle: 1 where the drawn route is taken to
+        # begin one move after the start (the call at each episode's first step)
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
     def start(self, observations: Sequence[Observation], copies: int = 1,
@@ -364,6 +375,8 @@ class Navigator:
         self._copies = copies
         self._in_step = set(range(len(observations) // copies, len(observations)))
         self._selected = (tuple(range(len(observations))), self.prompt)
+        calls = cfg.undrawn_start_angle > 0 and not self.model.training  # an inference rule: training teaches none
+        self.route_shift = torch.zeros(len(observations), device=self.device) if calls else None
 
     def step(self, observations: Sequence[Observation], active: Sequence[int]) -> VPNetOutput:
         """Scores of the episodes ``active`` (indices into the batch) at their current observations; row r of the
@@ -415,8 +428,42 @@ class Navigator:
                                     device=to),
             view_embeds=views.index_select(0, u) if shared else views, view_counts=view_counts[u],
             view_nodes=view_nodes_t[u])
-        out = self.model(self._prompts_of(prompt, tuple(active[r] for r in unique)), graphs.step_inputs())
+        inputs = graphs.step_inputs()
+        self._call_route_shifts(active)
+        if self.route_shift is not None:
+            inputs = replace(inputs, route_shift=self.route_shift.index_select(0, rows.index_select(0, u)))
+        out = self.model(self._prompts_of(prompt, tuple(active[r] for r in unique)), inputs)
         return out if gather is None else out.select(gather)
+
+    def _call_route_shifts(self, active: Sequence[int]) -> None:
+        """At each episode's first step (its start and its neighbours known, nothing moved yet, so the shift
+        changes nothing there), whether its drawn route begins one move after the start: from the next step on
+        its moves then come one move later (VPNetConfig.undrawn_start_angle)."""
+        if self.route_shift is None:
+            return
+        first = [i for i in active if self.memories[i].step_ids.max() == 1]
+        if first:
+            calls = torch.tensor([float(self._first_arrow_fits_nowhere(i)) for i in first], device=self.device)
+            self.route_shift = self.route_shift.index_copy(0, torch.as_tensor(first, device=self.device), calls)
+
+    def _first_arrow_fits_nowhere(self, i: int) -> bool:
+        """With the compass, whether no neighbour of episode i's start lies within ``undrawn_start_angle`` degrees
+        of the first arrow the route reader read (image x right, y down; the maps' up is the world's +y). A route
+        drawn from the start has its first neighbour on that arrow; the image keeps no other trace of a start left
+        out (docs/results.md, "Drop-first")."""
+        memory = self.memories[i]
+        route = None if self.prompt is None else self.prompt.route
+        if route is None or not memory.compass or len(memory) < 2:
+            return False
+        kind, dx, dy = route.moves[i, 0].tolist()
+        if int(kind) != MOVE_ARROW or dx == dy == 0:
+            return False
+        arrow = np.array([dx, -dy]) / np.hypot(dx, dy)
+        offsets = memory.xyz[:, :2] - memory.xyz[memory.current, :2]
+        offsets = np.delete(offsets, memory.current, axis=0)
+        lengths = np.linalg.norm(offsets, axis=1)
+        cosines = offsets @ arrow / np.maximum(lengths, 1e-9)
+        return bool(cosines.max() < np.cos(np.radians(self.model.cfg.undrawn_start_angle)))
 
     def _sources(self, active: Sequence[int], tokens: Sequence[tuple[np.ndarray, ...]]) -> list[int]:
         """For each row of ``active``, the row whose computation it takes: its first copy's, while that slot runs

@@ -7,12 +7,13 @@ of every command (train --resume, eval, the VPNet agent): it reads with ``weight
 plain Python values, nothing that executes code) and turns the config of an older format version into one of
 this version through ``CONFIG_MIGRATIONS``.
 
-Format versions: 10 adds ``view_size``. 9 adds ``init_weights``. 8 adds ``prompt_lr_in_navigation``. 7 adds
-``model.prompt_repair``. 6 adds ``model.route_turns``. 5 adds ``model.route_patch_head``. 4 adds the prompt-noise
-augmentation (``noise_ratio``, ``train_noises``) and ``prompt_lr_scale``. 3 adds the continuous setting's fields
-(``setting``, ``waypoints``, ``teleport``, ``model.local_branch``). 2 stores every field of the config of its time.
-1 could leave fields out, which then took the defaults of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``,
-not the ``small`` preset then), and may hold ``model.route_layers`` of the retired learned-query route reader.
+Format versions: 11 adds ``model.undrawn_start_angle``. 10 adds ``view_size``. 9 adds ``init_weights``. 8 adds
+``prompt_lr_in_navigation``. 7 adds ``model.prompt_repair``. 6 adds ``model.route_turns``. 5 adds
+``model.route_patch_head``. 4 adds the prompt-noise augmentation (``noise_ratio``, ``train_noises``) and
+``prompt_lr_scale``. 3 adds the continuous setting's fields (``setting``, ``waypoints``, ``teleport``,
+``model.local_branch``). 2 stores every field of the config of its time. 1 could leave fields out, which then took
+the defaults of the bare ``TrainConfig()`` of that time (``V1_DEFAULTS``, not the ``small`` preset then), and may
+hold ``model.route_layers`` of the retired learned-query route reader.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from vpnav.models.vpnet import VPNetConfig
 from vpnav.train.config import EVAL_NOISES, TrainConfig, config_differences
 
 FORMAT = "vpnav-vpnet-checkpoint"
-VERSION = 10
+VERSION = 11
 
 V1_DEFAULTS: dict[str, Any] = {
     "preset": "small", "iters": 700, "batch_size": 16, "lr": 1e-3, "weight_decay": 0.01, "schedule": "cosine",
@@ -132,6 +133,15 @@ def _config_from_version_9(config: dict[str, Any]) -> dict[str, Any]:
     return {"view_size": 64, **config}
 
 
+def _config_from_version_10(config: dict[str, Any]) -> dict[str, Any]:
+    """A version-10 config as version 11: taking a route whose first arrow fits no neighbour of the start as one
+    that begins a move later (model.undrawn_start_angle) came in version 11; older models take the drawn route's
+    first move as the agent's first (0: off)."""
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+        return config
+    return {**config, "model": {"undrawn_start_angle": 0.0, **config["model"]}}
+
+
 CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _config_from_version_1,
                                                                            2: _config_from_version_2,
                                                                            3: _config_from_version_3,
@@ -140,7 +150,8 @@ CONFIG_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _
                                                                            6: _config_from_version_6,
                                                                            7: _config_from_version_7,
                                                                            8: _config_from_version_8,
-                                                                           9: _config_from_version_9}
+                                                                           9: _config_from_version_9,
+                                                                           10: _config_from_version_10}
 """Format version v -> the function that turns the config of a version-v checkpoint into one of version v + 1."""
 
 
@@ -248,15 +259,18 @@ def take_weights(model: NavigationPolicy, path: str | os.PathLike) -> None:
 
 
 def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None,
-                 prompt_repair: bool | None = None) -> tuple[NavigationPolicy, TrainConfig]:
+                 prompt_repair: bool | None = None, undrawn_start_angle: float | None = None
+                 ) -> tuple[NavigationPolicy, TrainConfig]:
     """The policy of a checkpoint, in eval mode on ``device``, and the training config it was trained with;
     ``route_turns`` overrides how many turns of the prompt its route reader decodes from, ``prompt_repair``
-    whether salt-and-pepper pixels are mended before encoding (neither changes a weight)."""
+    whether salt-and-pepper pixels are mended before encoding, ``undrawn_start_angle`` when a route is taken to
+    begin one move after the start (none of them changes a weight; None: as trained)."""
     state = load_checkpoint(path, device="cpu")
-    if route_turns is not None and state["config"].model.route_tokens == 0:
-        raise VpnavError(f"checkpoint {path} has no route reader to read turned prompts (route_turns)")
-    changes = {name: value for name, value in (("route_turns", route_turns), ("prompt_repair", prompt_repair))
-               if value is not None}
+    changes = {name: value for name, value in (("route_turns", route_turns), ("prompt_repair", prompt_repair),
+                                               ("undrawn_start_angle", undrawn_start_angle)) if value is not None}
+    reading = sorted(set(changes) & {"route_turns", "undrawn_start_angle"})
+    if reading and state["config"].model.route_tokens == 0:
+        raise VpnavError(f"checkpoint {path} has no route reader ({', '.join(reading)} needs one)")
     if changes:
         trained = state["config"]
         state["config"] = replace(trained, model=replace(trained.model, **changes))
@@ -267,11 +281,11 @@ def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu", ro
 
 
 def load_for_inference(path: str | os.PathLike, device: torch.device | str = "cpu", route_turns: int | None = None,
-                       prompt_repair: bool | None = None) -> tuple[NavigationPolicy, TrainConfig]:
+                       prompt_repair: bool | None = None, undrawn_start_angle: float | None = None
+                       ) -> tuple[NavigationPolicy, TrainConfig]:
     """The policy of a checkpoint ready to act (eval mode, bf16 weights where its config trained with amp and
-    bf16 is fast on ``device``) and its training config (``route_turns`` and ``prompt_repair`` as in
-    ``load_trained``)."""
-    policy, cfg = load_trained(path, device, route_turns, prompt_repair)
+    bf16 is fast on ``device``) and its training config (the overrides as in ``load_trained``)."""
+    policy, cfg = load_trained(path, device, route_turns, prompt_repair, undrawn_start_angle)
     return inference_precision(policy, cfg.amp, device), cfg
 
 
