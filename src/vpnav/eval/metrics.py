@@ -108,7 +108,7 @@ def average_metrics(per_episode: Sequence[Mapping[str, object]], keys: Sequence[
 def reading_averages(per_episode: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     """Of an evaluation whose rows carry a route reading (route_read, route_moves_right, route_moves: the
     evaluator's RouteReadingScores): route_read, the percentage of routes read wholly right; route_moves_read, of
-    moves; SR_read and SR_misread, SR on either part (NaN when it is empty); with an undrawn-start head
+    moves; SR_read and SR_misread, SR on either part (NaN when it is empty); with the undrawn-start rule
     (start_undrawn, start_called), start_called_right, the percentage of episodes whose start it called right.
     Empty for rows without a reading."""
     if not per_episode or "route_read" not in per_episode[0]:

@@ -189,14 +189,14 @@ def run_agent(env: DiscreteEnv, agent: Agent, episodes: Sequence[Episode], batch
 
 class RouteReadingScores:
     """The evaluator's scoring of a route-reading agent's reading (``after_batch`` of run_agent): per episode,
-    the moves of the prompt it was given that its policy decodes right (ROUTE_READING), and with an undrawn-start
-    head whether it took the route as beginning one move after its start, and whether it did. The truth (the
-    waypoints the prompt was drawn with) goes to the scoring only, never to the acting agent."""
+    the moves of the prompt it was given that its policy decodes right (ROUTE_READING), and with the undrawn-start
+    rule (model.undrawn_start_angle) whether it took the route as beginning one move after its start, and whether
+    it did. The truth (the prompt as drawn) goes to the scoring only, never to the acting agent."""
 
     def __init__(self, agent: VPNetAgent):
         self.agent = agent
         self.per_episode: list[tuple[int, int]] = []
-        self.starts: list[tuple[bool, bool]] = []  # per episode with the head: (undrawn start, the head's call)
+        self.starts: list[tuple[bool, bool]] = []  # per episode with the rule: (undrawn start, the agent's call)
 
     @staticmethod
     def applies(agent: Agent) -> TypeGuard[VPNetAgent]:
@@ -215,7 +215,7 @@ class RouteReadingScores:
 
     def add_to(self, scores: Scores) -> None:
         """Per-episode route_moves_right, route_moves and route_read (100: every move read right, else 0), with
-        the head start_undrawn and start_called, and their averages (vpnav.eval.metrics.reading_averages)."""
+        the rule start_undrawn and start_called, and their averages (vpnav.eval.metrics.reading_averages)."""
         for row, (right, total) in zip(scores.per_episode, self.per_episode, strict=True):
             row.update(route_moves_right=right, route_moves=total, route_read=100.0 * (total > 0 and right == total))
         if self.starts:
