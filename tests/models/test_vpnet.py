@@ -319,9 +319,9 @@ def test_route_reader_appends_route_tokens_and_decodes_a_chain():
     assert tiny().encode_prompts(images, floor_mask).route is None
 
 
-def test_a_route_shift_takes_the_drawn_moves_one_move_later():
-    """Under drop-first the drawn route begins one move after the start: with route_shift 1 the move due after m
-    moves is drawn move m - 1 (move 0 at the start too), a shift between 0 and 1 mixes the two, and 0 is none."""
+def test_a_route_lag_takes_the_drawn_moves_one_move_later():
+    """Under drop-first the drawn route begins one move after the start: with route_lag 1 the move due after m
+    moves is drawn move m - 1 (move 0 at the start too), and 0 is none."""
     model = tiny(route_tokens=3, prompt_stem="conv")
     images, floor_mask, step, _ = batch(model)  # 0, 2 and 1 moves made
     rows = [0, 1, 2]
@@ -330,10 +330,11 @@ def test_a_route_shift_takes_the_drawn_moves_one_move_later():
         tokens = memory.route.tokens
         now = model._route_now(memory, step)[:, 0]
         torch.testing.assert_close(now, tokens[rows, [0, 2, 1]])
-        for shift in (1.0, 0.25):
-            shifted = model._route_now(memory, replace(step, route_shift=torch.full((3,), shift)))[:, 0]
-            torch.testing.assert_close(shifted, (1 - shift) * now + shift * tokens[rows, [0, 1, 0]])
-        out = model(memory, replace(step, route_shift=torch.zeros(3)))
+        lagged = model._route_now(memory, replace(step, route_lag=torch.ones(3, dtype=torch.long)))[:, 0]
+        torch.testing.assert_close(lagged, tokens[rows, [0, 1, 0]])
+        mixed = model._route_now(memory, replace(step, route_lag=torch.tensor([1, 0, 1])))[:, 0]
+        torch.testing.assert_close(mixed, tokens[rows, [0, 2, 0]])
+        out = model(memory, replace(step, route_lag=torch.zeros(3, dtype=torch.long)))
         torch.testing.assert_close(out.fused_logits, model(memory, step).fused_logits)
     with pytest.raises(VpnavError, match=r"undrawn_start_angle must lie in \[0, 180\)"):
         tiny(route_tokens=3, undrawn_start_angle=180.0)

@@ -300,20 +300,20 @@ def test_a_first_arrow_that_fits_no_neighbour_shifts_the_route_one_move(world):
     assert gaps.max() > 20.0  # a direction this far from every neighbour exists
     away = np.array([np.cos(grid[gaps.argmax()]), np.sin(grid[gaps.argmax()])])
     policy.eval()
-    for direction, shift in ((offsets[0], 0.0), (away, 1.0)):
+    for direction, lag in ((offsets[0], 0), (away, 1)):
         with torch.no_grad():
             context = policy.start(starts)
             context.prompt.route.moves[0, 0] = torch.tensor([MOVE_ARROW, 10 * direction[0], -10 * direction[1]])
             first = policy.step(context, starts, [0, 1]).logits
-            assert float(context.route_shift[0]) == shift
+            assert int(context.route_lags[0]) == lag
             moved, _, _ = env.step([context.action(i, int(first[i, 1:].argmax()) + 1) for i in range(2)])
             policy.step(context, moved, [0, 1])
-            assert float(context.route_shift[0]) == shift  # the first step's call stands
+            assert int(context.route_lags[0]) == lag  # the first step's call stands
         starts = env.reset(episodes[:2])
     without_compass = make_env(world)[0].reset(episodes[:2])
     with torch.no_grad():
         context = policy.start(without_compass)
         context.prompt.route.moves[0, 0] = torch.tensor([MOVE_ARROW, 10 * away[0], -10 * away[1]])
         policy.step(context, without_compass, [0, 1])
-    assert float(context.route_shift[0]) == 0.0
-    assert policy.train().start(starts).route_shift is None  # an inference rule: training rollouts make no call
+    assert int(context.route_lags[0]) == 0
+    assert policy.train().start(starts).route_lags is None  # an inference rule: training rollouts make no call

@@ -6,9 +6,13 @@ import argparse
 import json
 import shlex
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vpnav.cli.args import existing_dir, existing_file, non_negative_int, positive_int
+
+if TYPE_CHECKING:
+    from vpnav.models.policy import NavigationPolicy
+    from vpnav.train.config import TrainConfig
 
 FORM_CHOICES = ("a", "b", "c", "d", "e")
 
@@ -120,12 +124,7 @@ def run(args: argparse.Namespace) -> int:
     check_output_path(args.out, folder=True, what="output folder")  # before the checkpoint is read
     size, compass, options = DEFAULT_SIZE, False, {"ckpt": args.ckpt} if args.ckpt else {}
     if args.agent == "vpnet" and args.ckpt:  # read once: the policy, and the prompt size and compass it trained with
-        from vpnav.train.checkpoint import load_for_inference
-
-        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair,
-                                             undrawn_start_angle=args.undrawn_start_angle)
-        if trained.setting != "discrete":
-            raise VpnavError(f"{args.ckpt} was trained in the continuous setting: evaluate it with --setting ce")
+        policy, trained = load_vpnet(args, "discrete")
         size, compass, options = trained.model.image_size, trained.compass, {"policy": policy}
     args.size = size if args.size is None else args.size
     args.compass = compass if args.compass is None else args.compass
@@ -169,14 +168,9 @@ def run_continuous(args: argparse.Namespace) -> int:
     if args.agent == "teacher":
         options = {"waypoints": waypoint_source(args.waypoints or "geometric")}
     if args.agent == "vpnet":
-        from vpnav.train.checkpoint import load_for_inference
-
         if args.ckpt is None:
             raise VpnavError("the vpnet agent needs a checkpoint of `vpnav train --setting ce` (--ckpt RUN/best.pt)")
-        policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair,
-                                             undrawn_start_angle=args.undrawn_start_angle)
-        if trained.setting != "ce":
-            raise VpnavError(f"{args.ckpt} was trained in the discrete setting: evaluate it without --setting ce")
+        policy, trained = load_vpnet(args, "ce")
         args.waypoints = trained.waypoints if args.waypoints is None else args.waypoints
         size, compass = trained.model.image_size, trained.compass
         args.view_size = trained.view_size if args.view_size is None else args.view_size
@@ -195,6 +189,21 @@ def run_continuous(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}/preds.json, metrics_per_episode.json, metrics.md, trajectories/")
     print(json.dumps({key: round(value, 4) for key, value in averages.items()}))
     return 0
+
+
+def load_vpnet(args: argparse.Namespace, setting: str) -> tuple[NavigationPolicy, TrainConfig]:
+    """The policy of ``args.ckpt`` with the command's inference options (--route-turns, --prompt-repair,
+    --undrawn-start-angle) and its training config; a VpnavError when it was trained in the other setting."""
+    from vpnav.errors import VpnavError
+    from vpnav.train.checkpoint import load_for_inference
+
+    policy, trained = load_for_inference(args.ckpt, route_turns=args.route_turns, prompt_repair=args.prompt_repair,
+                                         undrawn_start_angle=args.undrawn_start_angle)
+    if trained.setting != setting:
+        other = "with --setting ce" if trained.setting == "ce" else "without --setting ce"
+        raise VpnavError(f"{args.ckpt} was trained in the {'continuous' if trained.setting == 'ce' else 'discrete'} "
+                         f"setting: evaluate it {other}")
+    return policy, trained
 
 
 def run_waypoints(args: argparse.Namespace) -> int:

@@ -204,14 +204,14 @@ class RouteReadingScores:
         return isinstance(agent, VPNetAgent) and ROUTE_READING in agent.policy.auxiliary_tasks
 
     def __call__(self, env: DiscreteEnv, n: int) -> None:
+        drawn = [env.drawn_prompts(i) for i in range(n)]
         with self.agent.inference_context():
-            scored = self.agent.policy.auxiliary_accuracy([env.drawn_prompts(i) for i in range(n)],
-                                                          self.agent.context)
+            scored = self.agent.policy.auxiliary_accuracy(drawn, self.agent.context)
         self.per_episode.extend(scored[ROUTE_READING])
         context = self.agent.context
-        if isinstance(context, Navigator) and context.route_shift is not None:
-            calls = (context.route_shift[:n] > 0.5).tolist()
-            self.starts.extend((any(p.undrawn_start for p in env.drawn_prompts(i)), bool(calls[i])) for i in range(n))
+        if isinstance(context, Navigator) and context.route_lags is not None:
+            self.starts.extend((any(p.undrawn_start for p in prompts), bool(lag))
+                               for prompts, lag in zip(drawn, context.route_lags[:n], strict=True))
 
     def add_to(self, scores: Scores) -> None:
         """Per-episode route_moves_right, route_moves and route_read (100: every move read right, else 0), with

@@ -182,8 +182,8 @@ class StepInputs:
     view_embeds: Tensor  # (B, V, H) the current node's contextual view tokens (encode_panorama)
     view_mask: Tensor  # (B, V) bool, True = a real view token
     view_to_node: Tensor  # (B, V) long, node index (>= 1) a navigable view leads to, 0 = not navigable
-    route_shift: Tensor | None = None  # (B,) float in [0, 1]: how far the drawn route lags the moves made (1: it
-    # begins one move after the start, see VPNetConfig.undrawn_start_angle); None = 0
+    route_lag: Tensor | None = None  # (B,) long: moves the drawn route lags the moves made (1: it begins one move
+    # after the start, see VPNetConfig.undrawn_start_angle); None = 0
 
 
 @dataclass
@@ -509,19 +509,16 @@ class VPNet(nn.Module):
     def _route_now(self, prompt: PromptMemory, step: StepInputs) -> Tensor | float:
         """The route reader's token of the move due now, (B, 1, H), or 0 without a reader. Every action reaches a
         node not visited before (visited nodes are masked), so the moves made so far are the visits minus one; a
-        route that begins one move after the start (``route_shift`` 1) is due one move later, its first move
-        both at the start and after the first move."""
+        route that lags them (``route_lag`` 1: it begins one move after the start) is due that much later, its
+        first move both at the start and after the first move."""
         if prompt.route is None:
             return 0.0
-        made = step.node_step_ids.max(1).values - 1  # (B,)
-        rows = torch.arange(made.shape[0], device=made.device)
-        last = self.cfg.route_tokens - 1
-        now = prompt.route.tokens[rows, made.clamp(0, last)].to(step.node_feats.dtype)  # (B, H)
-        if step.route_shift is not None:
-            late = prompt.route.tokens[rows, (made - 1).clamp(0, last)].to(now.dtype)
-            shift = step.route_shift.to(now.dtype)[:, None]
-            now = now + shift * (late - now)
-        return now[:, None]
+        due = step.node_step_ids.max(1).values - 1  # (B,) the moves made
+        if step.route_lag is not None:
+            due = due - step.route_lag
+        due = due.clamp(0, self.cfg.route_tokens - 1)
+        rows = torch.arange(due.shape[0], device=due.device)
+        return prompt.route.tokens[rows, due][:, None].to(step.node_feats.dtype)
 
     @staticmethod
     def _map_local_to_global(view_scores: Tensor, view_to_node: Tensor, visited_mask: Tensor, N: int) -> Tensor:

@@ -344,8 +344,9 @@ class Navigator:
         self._in_step: set[int] = set()  # slots of a later copy that have had their first copy's inputs at
         # every step so far (their memories hold the same), so they take that row's computation
         self.prompt: PromptMemory | None = None
-        self.route_shift: Tensor | None = None  # (E,) with undrawn_start_angle: 1 where the drawn route is taken to
-        # begin one move after the start (the call at each episode's first step)
+        self.route_lags: np.ndarray | None = None  # (E,) int, with undrawn_start_angle: 1 where the drawn route is
+        # taken to begin one move after the start (the call at each episode's first step)
+        self._uncalled: set[int] = set()  # episodes whose first step has not come yet
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
     def start(self, observations: Sequence[Observation], copies: int = 1,
@@ -376,7 +377,8 @@ class Navigator:
         self._in_step = set(range(len(observations) // copies, len(observations)))
         self._selected = (tuple(range(len(observations))), self.prompt)
         calls = cfg.undrawn_start_angle > 0 and not self.model.training  # an inference rule: training teaches none
-        self.route_shift = torch.zeros(len(observations), device=self.device) if calls else None
+        self.route_lags = np.zeros(len(observations), np.int64) if calls else None
+        self._uncalled = set(range(len(observations))) if calls else set()
 
     def step(self, observations: Sequence[Observation], active: Sequence[int]) -> VPNetOutput:
         """Scores of the episodes ``active`` (indices into the batch) at their current observations; row r of the
@@ -429,22 +431,21 @@ class Navigator:
             view_embeds=views.index_select(0, u) if shared else views, view_counts=view_counts[u],
             view_nodes=view_nodes_t[u])
         inputs = graphs.step_inputs()
-        self._call_route_shifts(active)
-        if self.route_shift is not None:
-            inputs = replace(inputs, route_shift=self.route_shift.index_select(0, rows.index_select(0, u)))
+        if self.route_lags is not None:
+            self._call_route_lags(active)
+            lags = self.route_lags[[active[r] for r in unique]]
+            inputs = replace(inputs, route_lag=torch.from_numpy(lags).to(to))
         out = self.model(self._prompts_of(prompt, tuple(active[r] for r in unique)), inputs)
         return out if gather is None else out.select(gather)
 
-    def _call_route_shifts(self, active: Sequence[int]) -> None:
-        """At each episode's first step (its start and its neighbours known, nothing moved yet, so the shift
-        changes nothing there), whether its drawn route begins one move after the start: from the next step on
-        its moves then come one move later (VPNetConfig.undrawn_start_angle)."""
-        if self.route_shift is None:
-            return
-        first = [i for i in active if self.memories[i].step_ids.max() == 1]
-        if first:
-            calls = torch.tensor([float(self._first_arrow_fits_nowhere(i)) for i in first], device=self.device)
-            self.route_shift = self.route_shift.index_copy(0, torch.as_tensor(first, device=self.device), calls)
+    def _call_route_lags(self, active: Sequence[int]) -> None:
+        """At each episode's first step (its start and its neighbours known, nothing moved yet, so the lag changes
+        nothing there), whether its drawn route begins one move after the start: from the next step on its moves
+        then come one move later (VPNetConfig.undrawn_start_angle)."""
+        assert self.route_lags is not None, "called with the rule on"
+        for i in self._uncalled.intersection(active):
+            self.route_lags[i] = int(self._first_arrow_fits_nowhere(i))
+        self._uncalled.difference_update(active)
 
     def _first_arrow_fits_nowhere(self, i: int) -> bool:
         """With the compass, whether no neighbour of episode i's start lies within ``undrawn_start_angle`` degrees
