@@ -11,11 +11,11 @@ from tiny_vpnet import TINY, build_world, make_env
 
 from vpnav.agents.baselines import RandomAgent
 from vpnav.data.prompts import PromptImage, salt_and_pepper
-from vpnav.env.discrete import Action
+from vpnav.env.discrete import Action, Observation
 from vpnav.errors import VpnavError
 from vpnav.models.policy import ROUTE_READING, NavigationPolicy, StepScores, build_policy
-from vpnav.models.route_reader import MOVE_ARROW
-from vpnav.models.vpnet import VPNet, VPNetConfig
+from vpnav.models.route_reader import MOVE_ARROW, MOVE_END
+from vpnav.models.vpnet import VPNet, VPNetConfig, VPNetOutput
 from vpnav.models.vpnet_policy import (
     STOP,
     EpisodeGraph,
@@ -289,7 +289,7 @@ def test_vpnet_policy_route_supervision_losses_and_accuracy(world):
 def test_a_first_arrow_that_fits_no_neighbour_shifts_the_route_one_move(world):
     """With the compass, at the first step: a first arrow read along a neighbour of the start keeps the drawn route
     as the agent's; one pointing the rule's angle or more away from every neighbour makes its moves come one move
-    later, from then on. Without the compass, and in training, there is no call."""
+    later. Without the compass, and in training, there is no call."""
     policy = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "undrawn_start_angle": 20.0}), seed=0)
     env, episodes = make_env(world, compass=True)
     starts = env.reset(episodes[:2])
@@ -304,12 +304,8 @@ def test_a_first_arrow_that_fits_no_neighbour_shifts_the_route_one_move(world):
         with torch.no_grad():
             context = policy.start(starts)
             context.prompt.route.moves[0, 0] = torch.tensor([MOVE_ARROW, 10 * direction[0], -10 * direction[1]])
-            first = policy.step(context, starts, [0, 1]).logits
+            policy.step(context, starts, [0, 1])
             assert int(context.route_lags[0]) == lag
-            moved, _, _ = env.step([context.action(i, int(first[i, 1:].argmax()) + 1) for i in range(2)])
-            policy.step(context, moved, [0, 1])
-            assert int(context.route_lags[0]) == lag  # the first step's call stands
-        starts = env.reset(episodes[:2])
     without_compass = make_env(world)[0].reset(episodes[:2])
     with torch.no_grad():
         context = policy.start(without_compass)
@@ -317,3 +313,79 @@ def test_a_first_arrow_that_fits_no_neighbour_shifts_the_route_one_move(world):
         policy.step(context, without_compass, [0, 1])
     assert int(context.route_lags[0]) == 0
     assert policy.train().start(starts).route_lags is None  # an inference rule: training rollouts make no call
+
+
+def _arrive(memory: GraphMemory, place: str, places: dict[str, tuple[float, float]],
+            neighbours: tuple[str, ...]) -> np.ndarray:
+    """The memory arrives at ``place`` of a hand-made flat graph (compass on); returns the neighbours' rows."""
+    def at(name: str) -> np.ndarray:
+        return np.array([*places[name], 0.0])
+    k, empty = len(neighbours), np.zeros(0)
+    obs = Observation(0, "scan", place, 0, False, at(place), 0.0, 0.0, np.zeros((36, 1), np.float32), np.zeros(36),
+                      np.zeros(36), neighbours, np.zeros(k, np.int64), empty, empty,
+                      np.array([np.linalg.norm(at(n) - at(place)) for n in neighbours]),
+                      np.array([at(n) for n in neighbours]).reshape(k, 3), ())
+    return memory.observe(obs)
+
+
+PLACES = {"S": (0, 0), "A": (2, 0), "B": (0, 2), "C": (-2, 0), "A1": (2, -2), "A2": (4, 0), "A3": (4, 2),
+          "B1": (1.5, 3.5), "B2": (3.5, 3.5)}
+
+
+@pytest.mark.parametrize("arrows, around, walk, lags, restricted", [
+    # the first arrow (north-east) fits no neighbour of S: A is tried and refuted (none of A's neighbours is on
+    # that arrow), then only S's untried neighbours B and C are allowed; B's neighbour B1 is on the arrow, and
+    # B1's neighbour B2 on the second: B begins the route two moves after the start
+    (((1, 1), (1, 0)), {"A": ("S", "A1"), "B": ("S", "B1"), "B1": ("B", "B2")}, ("S", "A", "B", "B1", "B2"),
+     (1, 2, 2, 2, 2), ((), ("B", "C"), (), (), ())),
+    # the same, but nothing of B1's is on the second arrow: B is refuted a move later, and C is left
+    (((1, 1), (1, 0)), {"A": ("S", "A1"), "B": ("S", "B1"), "B1": ("B",)}, ("S", "A", "B", "B1"), (1, 2, 2, 4),
+     ((), ("B", "C"), (), ("C",))),
+    # the first arrow fits A, and the second fits A's neighbour A2 (east): the route begins at the start
+    (((1, 0), (1, 0)), {"A": ("S", "A1", "A2")}, ("S", "A", "A2"), (0, 0, 0), ((), (), ())),
+    # the first arrow fits A, the second (north) fits nothing at A but the first fits A2, and the second A3 from
+    # there: it begins at A
+    (((1, 0), (0, 1)), {"A": ("S", "A1", "A2"), "A2": ("A", "A3")}, ("S", "A", "A2", "A3"), (0, 1, 1, 1),
+     ((), (), (), ())),
+    # nothing fits anywhere: every neighbour of S is tried, then the route is taken to begin at the last one
+    (((1, 1), (0, -1)), {"A": ("S",), "B": ("S",), "C": ("S",)}, ("S", "A", "B", "C"), (1, 2, 3, 3),
+     ((), ("B", "C"), ("C",), ())),
+])
+def test_the_undrawn_start_search_tries_the_starts_neighbours_until_one_fits(world, arrows, around, walk, lags,
+                                                                              restricted):
+    """A hand-made flat graph, the compass on, arrows as the route reader reads them (image y down): as the agent
+    arrives, the search keeps, shifts or refutes where the drawn route begins, and a refuted beginning leaves only
+    the start's untried neighbours to move to."""
+    around = {"S": ("A", "B", "C"), "A2": ("A",), "A3": ("A2",), "B2": ("B1",), **around}
+    policy = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "undrawn_start_angle": 20.0}), seed=0).eval()
+    env, episodes = make_env(world, compass=True)
+    with torch.no_grad():
+        context = policy.start(env.reset(episodes[:1]))
+    moves = context.prompt.route.moves
+    moves[0] = torch.tensor([MOVE_END, 0.0, 0.0])  # the route's end after its arrows: the search stops there
+    for k, (dx, dy) in enumerate(arrows):
+        moves[0, k] = torch.tensor([MOVE_ARROW, 10.0 * dx, -10.0 * dy])
+    memory = context.memories[0] = GraphMemory()
+    for place, lag, allowed in zip(walk, lags, restricted, strict=True):
+        context._search_route_start(0, _arrive(memory, place, PLACES, around[place]))
+        assert int(context.route_lags[0]) == lag, place
+        rows = context._restricted.get(0, np.zeros(0, np.int64))
+        assert sorted(memory.ids[r] for r in rows) == sorted(allowed), place
+
+
+def test_a_restricted_episode_scores_only_the_starts_untried_neighbours(world):
+    """While the undrawn-start search refutes a beginning, that episode's every other action (stop included) is
+    masked; the other episodes' scores are untouched."""
+    policy = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "undrawn_start_angle": 20.0}), seed=0).eval()
+    env, episodes = make_env(world, compass=True)
+    with torch.no_grad():
+        context = policy.start(env.reset(episodes[:2]))
+    logits = torch.randn(2, 6)
+    out = VPNetOutput(logits, logits + 1, logits + 2, torch.ones(2, 1), torch.zeros(2, 1), torch.zeros(2, 6, 1))
+    context._restricted[1] = np.array([1, 3])  # memory rows 1 and 3: logits 2 and 4
+    masked = context._restrict(out, [0, 1])
+    for name, shift in (("global_logits", 0), ("local_logits", 1), ("fused_logits", 2)):
+        scores = getattr(masked, name)
+        assert torch.equal(scores[0], logits[0] + shift)
+        assert torch.isfinite(scores[1]).tolist() == [False, False, True, False, True, False]
+        assert torch.equal(scores[1, [2, 4]], logits[1, [2, 4]] + shift)

@@ -77,9 +77,9 @@ class VPNetConfig:
     route_patch_head: bool = False  # route reader: a linear head on every patch token names the drawn move
     # crossing it and that move's direction (`vpnav pretrain prompt`: routes readable from the tokens themselves)
     undrawn_start_angle: float = 0.0  # with the route reader and the compass (beyond the paper; inference only):
-    # when no neighbour of the start lies within this many degrees of the first arrow read, the drawn route is taken
-    # to begin one move after the start (its first arrow missing, drop-first noise) and its moves come one move
-    # later; 0 = off
+    # an arrow fits a move when they are this many degrees apart or less; when no neighbour of the start fits the
+    # first arrow read, the drawn route is taken to begin at a neighbour (its first arrow missing, drop-first
+    # noise), and where it begins is tested on the next arrows as the agent arrives (Navigator); 0 = off
     prompt_repair: bool = False  # mend the prompt's salt-and-pepper pixels before encoding (beyond the paper): in an
     # image with more than 1 % pure white pixels, every pure white or black one takes its 3 x 3 neighbours' mean
     grad_checkpoint: Literal["none", "prompt", "all"] = "none"  # gradient checkpointing: "none", "prompt" (the

@@ -41,6 +41,7 @@ from vpnav.models.vpnet import (
 )
 
 STOP = 0  # logit index of the stop action
+START_CHECKS = 3  # arrows that must fit where they are due before the undrawn-start search takes a beginning
 PROMPT_SIDE = ("vit.", "floor_order.", "route_reader.")  # parameter names of the prompt encoder and route reader
 
 
@@ -344,9 +345,14 @@ class Navigator:
         self._in_step: set[int] = set()  # slots of a later copy that have had their first copy's inputs at
         # every step so far (their memories hold the same), so they take that row's computation
         self.prompt: PromptMemory | None = None
-        self.route_lags: np.ndarray | None = None  # (E,) int, with undrawn_start_angle: 1 where the drawn route is
-        # taken to begin one move after the start (the call at each episode's first step)
+        self.route_lags: np.ndarray | None = None  # (E,) int, with undrawn_start_angle: the moves the drawn route
+        # lags the moves made (0: it begins at the start; k: at the place reached by the k-th move)
         self._uncalled: set[int] = set()  # episodes whose first step has not come yet
+        self._start_searches: dict[int, tuple[np.ndarray, int]] = {}  # episodes still testing where their drawn
+        # route begins: their start's neighbours (memory rows; where it begins when not at the start), and how many
+        # arrows have fitted where they were due since the last beginning tried
+        self._restricted: dict[int, np.ndarray] = {}  # episodes whose move now must go to one of these rows (an
+        # untried neighbour of the start)
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
     def start(self, observations: Sequence[Observation], copies: int = 1,
@@ -379,6 +385,7 @@ class Navigator:
         calls = cfg.undrawn_start_angle > 0 and not self.model.training  # an inference rule: training teaches none
         self.route_lags = np.zeros(len(observations), np.int64) if calls else None
         self._uncalled = set(range(len(observations))) if calls else set()
+        self._start_searches, self._restricted = {}, {}
 
     def step(self, observations: Sequence[Observation], active: Sequence[int]) -> VPNetOutput:
         """Scores of the episodes ``active`` (indices into the batch) at their current observations; row r of the
@@ -391,6 +398,8 @@ class Navigator:
             obs = observations[i]
             memory = self.memories[i]
             neighbours = memory.observe(obs)
+            if self.route_lags is not None:
+                self._search_route_start(i, neighbours)
             turn = obs.frame_heading - memory.heading  # 0 without a compass
             feats, angles, nav_types, candidate = panorama_tokens(
                 obs.view_features, obs.view_headings + turn, obs.view_elevations, obs.candidate_views,
@@ -432,39 +441,92 @@ class Navigator:
             view_nodes=view_nodes_t[u])
         inputs = graphs.step_inputs()
         if self.route_lags is not None:
-            self._call_route_lags(active)
             lags = self.route_lags[[active[r] for r in unique]]
             inputs = replace(inputs, route_lag=torch.from_numpy(lags).to(to))
         out = self.model(self._prompts_of(prompt, tuple(active[r] for r in unique)), inputs)
-        return out if gather is None else out.select(gather)
+        out = out if gather is None else out.select(gather)
+        return self._restrict(out, active) if self._restricted.keys() & set(active) else out
 
-    def _call_route_lags(self, active: Sequence[int]) -> None:
-        """At each episode's first step (its start and its neighbours known, nothing moved yet, so the lag changes
-        nothing there), whether its drawn route begins one move after the start: from the next step on its moves
-        then come one move later (VPNetConfig.undrawn_start_angle)."""
+    def _search_route_start(self, i: int, neighbours: np.ndarray) -> None:
+        """The undrawn-start rule (VPNetConfig.undrawn_start_angle), at episode i's arrival at a place, its memory
+        updated (``neighbours``: the rows of the place's neighbours). With the compass, a drawn route's arrows lie
+        along the known graph's edges, up to the reader's error, so where the route begins is a hypothesis the
+        agent tests as it arrives, until START_CHECKS arrows have fitted where they were due:
+        - at the start, no neighbour within the angle of the first arrow read says the route begins at a neighbour
+          of the start (its first arrow undrawn): its moves come one move later (route lag 1);
+        - at each arrival the arrow due there must fit a neighbour not visited yet; when the first move's end
+          fails the second arrow, that place is taken as the route's beginning if the first arrow fits there;
+        - any other failure refutes the beginning: the next move goes to a neighbour of the start not tried yet
+          (the highest scored one), which becomes the beginning, the lag growing by the moves made since.
+        A floor change or the end due ends the search, as does a start with no neighbour left to try."""
         assert self.route_lags is not None, "called with the rule on"
-        for i in self._uncalled.intersection(active):
-            self.route_lags[i] = int(self._first_arrow_fits_nowhere(i))
-        self._uncalled.difference_update(active)
-
-    def _first_arrow_fits_nowhere(self, i: int) -> bool:
-        """With the compass, whether no neighbour of episode i's start lies within ``undrawn_start_angle`` degrees
-        of the first arrow the route reader read (image x right, y down; the maps' up is the world's +y). A route
-        drawn from the start has its first neighbour on that arrow; the image keeps no other trace of a start left
-        out (docs/results.md, "Drop-first")."""
         memory = self.memories[i]
+        self._restricted.pop(i, None)
+        if i in self._uncalled:
+            self._uncalled.discard(i)
+            first = self._drawn_direction(i, 0)
+            if first is not None and memory.compass and len(neighbours):
+                fits = self._fits(memory, neighbours, first)
+                self.route_lags[i] = int(not fits)
+                self._start_searches[i] = (neighbours.copy(), int(fits))
+            return
+        if i not in self._start_searches:
+            return
+        start_neighbours, fitted = self._start_searches.pop(i)
+        moves, lag = int(memory.step_ids.max()) - 1, int(self.route_lags[i])
+        due = self._drawn_direction(i, moves - lag)
+        if due is None:
+            return
+        if self._fits(memory, neighbours, due):
+            fitted += 1
+        elif lag == 0 and moves == 1 and self._fits(memory, neighbours, self._first_direction(i)):
+            self.route_lags[i], fitted = 1, 1
+        else:
+            untried = start_neighbours[memory.step_ids[start_neighbours] == 0]
+            if not len(untried):
+                self.route_lags[i] = moves  # nothing left to try: the route begins here
+                return
+            self.route_lags[i], fitted = moves + 1, 0
+            self._restricted[i] = untried
+        if fitted < START_CHECKS:
+            self._start_searches[i] = (start_neighbours, fitted)
+
+    def _first_direction(self, i: int) -> np.ndarray:
+        """The first drawn arrow's direction of an episode whose search runs (it began with that arrow)."""
+        first = self._drawn_direction(i, 0)
+        assert first is not None, "a search begins with a first arrow"
+        return first
+
+    def _drawn_direction(self, i: int, move: int) -> np.ndarray | None:
+        """The unit direction of episode i's drawn move ``move`` as the route reader read it, in the world's xy
+        (image x right, y down; the maps' up is the world's +y), or None when that move is no arrow."""
         route = None if self.prompt is None else self.prompt.route
-        if route is None or not memory.compass or len(memory) < 2:
-            return False
-        kind, dx, dy = route.moves[i, 0].tolist()
+        if route is None or move >= route.moves.shape[1]:
+            return None
+        kind, dx, dy = route.moves[i, move].tolist()
         if int(kind) != MOVE_ARROW or dx == dy == 0:
-            return False
-        arrow = np.array([dx, -dy]) / np.hypot(dx, dy)
-        offsets = memory.xyz[:, :2] - memory.xyz[memory.current, :2]
-        offsets = np.delete(offsets, memory.current, axis=0)
-        lengths = np.linalg.norm(offsets, axis=1)
-        cosines = offsets @ arrow / np.maximum(lengths, 1e-9)
-        return bool(cosines.max() < np.cos(np.radians(self.model.cfg.undrawn_start_angle)))
+            return None
+        return np.array([dx, -dy]) / np.hypot(dx, dy)
+
+    def _fits(self, memory: GraphMemory, rows: np.ndarray, direction: np.ndarray) -> bool:
+        """Whether a place of ``rows`` not visited yet lies within ``undrawn_start_angle`` degrees of ``direction``
+        seen from the memory's current place (a drawn route never returns to a place it has passed)."""
+        rows = rows[memory.step_ids[rows] == 0]
+        offsets = memory.xyz[rows, :2] - memory.xyz[memory.current, :2]
+        cosines = offsets @ direction / np.maximum(np.linalg.norm(offsets, axis=1), 1e-9)
+        return bool(len(rows)) and bool(cosines.max() >= np.cos(np.radians(self.model.cfg.undrawn_start_angle)))
+
+    def _restrict(self, out: VPNetOutput, active: Sequence[int]) -> VPNetOutput:
+        """``out`` with the rows of restricted episodes (the undrawn-start search) scoring only their allowed
+        places: every other action, stop included, -inf."""
+        allowed = torch.ones_like(out.fused_logits, dtype=torch.bool)
+        for r, i in enumerate(active):
+            rows = self._restricted.get(i)
+            if rows is not None:
+                allowed[r] = False
+                allowed[r, torch.from_numpy(rows + 1).to(allowed.device)] = True
+        return replace(out, **{name: getattr(out, name).masked_fill(~allowed, -torch.inf)
+                               for name in ("global_logits", "local_logits", "fused_logits")})
 
     def _sources(self, active: Sequence[int], tokens: Sequence[tuple[np.ndarray, ...]]) -> list[int]:
         """For each row of ``active``, the row whose computation it takes: its first copy's, while that slot runs
