@@ -45,7 +45,7 @@ def test_eval_scores_the_undrawn_start_call(world, tmp_path, capsys, monkeypatch
     the start (the truth, drop-first noise) and the agent's call, and the share of calls right. (The rule itself:
     tests/models/test_vpnet_policy.py; here no arrow fits anywhere, so every route is called undrawn.)"""
     monkeypatch.setattr(Navigator, "_drawn_direction", lambda self, i, move: np.array([1.0, 0.0]))
-    monkeypatch.setattr(Navigator, "_fits", lambda self, memory, rows, direction: False)
+    monkeypatch.setattr(Navigator, "_fitting", lambda self, memory, rows, direction: rows[:0])
     cfg = TrainConfig(model=TINY)  # with the compass, as `small`
     ckpt = save_checkpoint(tmp_path / "best.pt", {"config": cfg.to_dict(), "model": VPNet(TINY).state_dict(),
                                                   "iteration": 0})

@@ -328,35 +328,39 @@ def _arrive(memory: GraphMemory, place: str, places: dict[str, tuple[float, floa
     return memory.observe(obs)
 
 
-PLACES = {"S": (0, 0), "A": (2, 0), "B": (0, 2), "C": (-2, 0), "A1": (2, -2), "A2": (4, 0), "A3": (4, 2),
-          "B1": (1.5, 3.5), "B2": (3.5, 3.5)}
+PLACES = {"S": (0, 0), "A": (2, 0), "B": (0, 2), "C": (-2, 0), "D": (2.2, 0.4), "A1": (2, -2), "A2": (4, 0),
+          "A3": (4, 2), "B1": (1.5, 3.5), "B2": (3.5, 3.5), "D1": (2.2, 2.4)}
 
 
 @pytest.mark.parametrize("arrows, around, walk, lags, restricted", [
-    # the first arrow (north-east) fits no neighbour of S: A is tried and refuted (none of A's neighbours is on
-    # that arrow), then only S's untried neighbours B and C are allowed; B's neighbour B1 is on the arrow, and
-    # B1's neighbour B2 on the second: B begins the route two moves after the start
+    # the first arrow (north-east) fits no neighbour of S, so the route begins at one of them: A is tried and
+    # refuted (none of its neighbours is on that arrow), leaving B and C; B1 is on the arrow from B, B2 on the
+    # second from B1, and then the route ends: it begins at B, two moves after the start
     (((1, 1), (1, 0)), {"A": ("S", "A1"), "B": ("S", "B1"), "B1": ("B", "B2")}, ("S", "A", "B", "B1", "B2"),
-     (1, 2, 2, 2, 2), ((), ("B", "C"), (), (), ())),
+     (1, 2, 2, 2, 2), (("A", "B", "C"), ("B", "C"), ("B1",), ("B2",), ())),
     # the same, but nothing of B1's is on the second arrow: B is refuted a move later, and C is left
     (((1, 1), (1, 0)), {"A": ("S", "A1"), "B": ("S", "B1"), "B1": ("B",)}, ("S", "A", "B", "B1"), (1, 2, 2, 4),
-     ((), ("B", "C"), (), ("C",))),
+     (("A", "B", "C"), ("B", "C"), ("B1",), ("C",))),
     # the first arrow fits A, and the second fits A's neighbour A2 (east): the route begins at the start
-    (((1, 0), (1, 0)), {"A": ("S", "A1", "A2")}, ("S", "A", "A2"), (0, 0, 0), ((), (), ())),
+    (((1, 0), (1, 0)), {"A": ("S", "A1", "A2")}, ("S", "A", "A2"), (0, 0, 0), (("A",), ("A2",), ())),
     # the first arrow fits A, the second (north) fits nothing at A but the first fits A2, and the second A3 from
     # there: it begins at A
     (((1, 0), (0, 1)), {"A": ("S", "A1", "A2"), "A2": ("A", "A3")}, ("S", "A", "A2", "A3"), (0, 1, 1, 1),
-     ((), (), (), ())),
-    # nothing fits anywhere: every neighbour of S is tried, then the route is taken to begin at the last one
+     (("A",), ("A2",), ("A3",), ())),
+    # the first arrow fits A and D; the second fits nothing at A, so D, the other place on the first arrow, is
+    # next, and the route goes on from there (one move late, for the move to A)
+    (((1, 0), (0, 1)), {"S": ("A", "B", "C", "D"), "A": ("S", "A1"), "D": ("S", "D1")}, ("S", "A", "D"), (0, 1, 1),
+     (("A", "D"), ("D",), ("D1",))),
+    # nothing fits anywhere: every neighbour of S is tried, then the search ends at the last one
     (((1, 1), (0, -1)), {"A": ("S",), "B": ("S",), "C": ("S",)}, ("S", "A", "B", "C"), (1, 2, 3, 3),
-     ((), ("B", "C"), ("C",), ())),
+     (("A", "B", "C"), ("B", "C"), ("C",), ())),
 ])
 def test_the_undrawn_start_search_tries_the_starts_neighbours_until_one_fits(world, arrows, around, walk, lags,
                                                                               restricted):
     """A hand-made flat graph, the compass on, arrows as the route reader reads them (image y down): as the agent
-    arrives, the search keeps, shifts or refutes where the drawn route begins, and a refuted beginning leaves only
-    the start's untried neighbours to move to."""
-    around = {"S": ("A", "B", "C"), "A2": ("A",), "A3": ("A2",), "B2": ("B1",), **around}
+    arrives, the depth-first search keeps, shifts or refutes where the drawn route begins, and allows only the
+    places its next option names."""
+    around = {"S": ("A", "B", "C"), "A2": ("A",), "A3": ("A2",), "B2": ("B1",), "D1": ("D",), **around}
     policy = VPNetPolicy(VPNetConfig.preset("small", **{**TINY.__dict__, "undrawn_start_angle": 20.0}), seed=0).eval()
     env, episodes = make_env(world, compass=True)
     with torch.no_grad():

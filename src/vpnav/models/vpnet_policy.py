@@ -41,7 +41,7 @@ from vpnav.models.vpnet import (
 )
 
 STOP = 0  # logit index of the stop action
-START_CHECKS = 3  # arrows that must fit where they are due before the undrawn-start search takes a beginning
+START_CHECKS = 4  # arrows that must fit where they are due before the undrawn-start search takes a beginning
 PROMPT_SIDE = ("vit.", "floor_order.", "route_reader.")  # parameter names of the prompt encoder and route reader
 
 
@@ -325,6 +325,16 @@ def prompt_tensors(prompts: Sequence[Sequence[np.ndarray]], size: int, device: t
     return images_t, torch.from_numpy(mask).to(device)
 
 
+@dataclass
+class StartSearch:
+    """One episode's search for where its drawn route begins (Navigator._search_route_start): the places left to
+    try, latest last, each as (memory rows, the drawn move due on arrival there, the arrows fitted in a row on
+    arrival), and the arrows fitted in a row where they were due so far."""
+
+    options: list[tuple[np.ndarray, int, int]]
+    fitted: int = 0
+
+
 class Navigator:
     """Builds VPNet's per-step inputs for a batch of episodes and runs the model (training and inference): VPNet's
     episode context (vpnav.models.policy.EpisodeContext).
@@ -348,9 +358,7 @@ class Navigator:
         self.route_lags: np.ndarray | None = None  # (E,) int, with undrawn_start_angle: the moves the drawn route
         # lags the moves made (0: it begins at the start; k: at the place reached by the k-th move)
         self._uncalled: set[int] = set()  # episodes whose first step has not come yet
-        self._start_searches: dict[int, tuple[np.ndarray, int]] = {}  # episodes still testing where their drawn
-        # route begins: their start's neighbours (memory rows; where it begins when not at the start), and how many
-        # arrows have fitted where they were due since the last beginning tried
+        self._start_searches: dict[int, StartSearch] = {}  # episodes still testing where their drawn route begins
         self._restricted: dict[int, np.ndarray] = {}  # episodes whose move now must go to one of these rows (an
         # untried neighbour of the start)
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
@@ -449,47 +457,70 @@ class Navigator:
 
     def _search_route_start(self, i: int, neighbours: np.ndarray) -> None:
         """The undrawn-start rule (VPNetConfig.undrawn_start_angle), at episode i's arrival at a place, its memory
-        updated (``neighbours``: the rows of the place's neighbours). With the compass, a drawn route's arrows lie
-        along the known graph's edges, up to the reader's error, so where the route begins is a hypothesis the
-        agent tests as it arrives, until START_CHECKS arrows have fitted where they were due:
-        - at the start, no neighbour within the angle of the first arrow read says the route begins at a neighbour
-          of the start (its first arrow undrawn): its moves come one move later (route lag 1);
-        - at each arrival the arrow due there must fit a neighbour not visited yet; when the first move's end
-          fails the second arrow, that place is taken as the route's beginning if the first arrow fits there;
-        - any other failure refutes the beginning: the next move goes to a neighbour of the start not tried yet
-          (the highest scored one), which becomes the beginning, the lag growing by the moves made since.
-        A floor change or the end due ends the search, as does a start with no neighbour left to try."""
+        updated (``neighbours``: the rows of the place's neighbours).
+
+        With the compass a drawn route's arrows lie along the graph's edges, up to the reader's error, so where
+        the route begins is tested as the agent goes, depth first (docs/architecture.md):
+        - at the start the first arrow read must fit a neighbour; when none does, the route is taken to begin at a
+          neighbour of the start (its first arrow undrawn, drop-first noise) and its moves come one move later;
+        - at each arrival the arrow due there must fit a neighbour not visited yet, and the next move goes to one
+          that fits (the highest scored); the first move's end may also be the route's beginning, when the first
+          arrow fits there and the second does not, or later, when the second fails further on;
+        - an arrow that fits nowhere refutes the latest choice: the agent goes to the next place left to try, the
+          other fitting neighbours of the places it passed first, then the start's untried neighbours as the
+          route's beginning, and the lag follows from the arrow due there.
+        The search ends once START_CHECKS arrows in a row fit where they are due, at a floor change or the end,
+        and when nothing is left to try."""
         assert self.route_lags is not None, "called with the rule on"
         memory = self.memories[i]
         self._restricted.pop(i, None)
         if i in self._uncalled:
             self._uncalled.discard(i)
             first = self._drawn_direction(i, 0)
-            if first is not None and memory.compass and len(neighbours):
-                fits = self._fits(memory, neighbours, first)
-                self.route_lags[i] = int(not fits)
-                self._start_searches[i] = (neighbours.copy(), int(fits))
+            if first is None or not memory.compass or not len(neighbours):
+                return
+            fitting = self._fitting(memory, neighbours, first)
+            self._start_searches[i] = StartSearch([(neighbours.copy(), 0, 0)] + [(fitting, 1, 1)] * bool(len(fitting)))
+            self._go_on(i, self._start_searches[i])  # the start's neighbours as the beginning, tried last
             return
         if i not in self._start_searches:
             return
-        start_neighbours, fitted = self._start_searches.pop(i)
+        search = self._start_searches[i]
         moves, lag = int(memory.step_ids.max()) - 1, int(self.route_lags[i])
-        due = self._drawn_direction(i, moves - lag)
-        if due is None:
+        due = moves - lag
+        direction = self._drawn_direction(i, due)
+        if direction is None:
+            del self._start_searches[i]
             return
-        if self._fits(memory, neighbours, due):
-            fitted += 1
-        elif lag == 0 and moves == 1 and self._fits(memory, neighbours, self._first_direction(i)):
-            self.route_lags[i], fitted = 1, 1
-        else:
-            untried = start_neighbours[memory.step_ids[start_neighbours] == 0]
-            if not len(untried):
-                self.route_lags[i] = moves  # nothing left to try: the route begins here
+        if lag == 0 and moves == 1:  # here may be the route's beginning: tried when the route from the start fails
+            beginning = self._fitting(memory, neighbours, self._first_direction(i))
+            if len(beginning):
+                search.options.append((beginning, 1, 1))
+        fitting = self._fitting(memory, neighbours, direction)
+        if len(fitting):
+            search.fitted += 1
+            if search.fitted >= START_CHECKS:
+                del self._start_searches[i]
+                self._restricted[i] = fitting
                 return
-            self.route_lags[i], fitted = moves + 1, 0
-            self._restricted[i] = untried
-        if fitted < START_CHECKS:
-            self._start_searches[i] = (start_neighbours, fitted)
+            search.options.append((fitting, due + 1, search.fitted))
+        self._go_on(i, search)
+
+    def _go_on(self, i: int, search: StartSearch) -> None:
+        """Episode i's next move goes to the latest option left (places not visited yet), with the lag that makes
+        that option's arrow due there; with no option left the search ends where the agent stands."""
+        assert self.route_lags is not None, "called with the rule on"
+        memory = self.memories[i]
+        moves = int(memory.step_ids.max()) - 1
+        while search.options:
+            rows, due, fitted = search.options.pop()
+            rows = rows[memory.step_ids[rows] == 0]
+            if len(rows):
+                search.options.append((rows, due, fitted))  # the places left of it stay an option
+                self.route_lags[i], search.fitted = moves + 1 - due, fitted
+                self._restricted[i] = rows
+                return
+        del self._start_searches[i]
 
     def _first_direction(self, i: int) -> np.ndarray:
         """The first drawn arrow's direction of an episode whose search runs (it began with that arrow)."""
@@ -508,13 +539,13 @@ class Navigator:
             return None
         return np.array([dx, -dy]) / np.hypot(dx, dy)
 
-    def _fits(self, memory: GraphMemory, rows: np.ndarray, direction: np.ndarray) -> bool:
-        """Whether a place of ``rows`` not visited yet lies within ``undrawn_start_angle`` degrees of ``direction``
+    def _fitting(self, memory: GraphMemory, rows: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """The places of ``rows`` not visited yet that lie within ``undrawn_start_angle`` degrees of ``direction``
         seen from the memory's current place (a drawn route never returns to a place it has passed)."""
         rows = rows[memory.step_ids[rows] == 0]
         offsets = memory.xyz[rows, :2] - memory.xyz[memory.current, :2]
         cosines = offsets @ direction / np.maximum(np.linalg.norm(offsets, axis=1), 1e-9)
-        return bool(len(rows)) and bool(cosines.max() >= np.cos(np.radians(self.model.cfg.undrawn_start_angle)))
+        return rows[cosines >= np.cos(np.radians(self.model.cfg.undrawn_start_angle))]
 
     def _restrict(self, out: VPNetOutput, active: Sequence[int]) -> VPNetOutput:
         """``out`` with the rows of restricted episodes (the undrawn-start search) scoring only their allowed
