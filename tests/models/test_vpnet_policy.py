@@ -305,7 +305,7 @@ def test_a_first_arrow_that_fits_no_neighbour_shifts_the_route_one_move(world):
             context = policy.start(starts)
             context.prompt.route.moves[0, 0] = torch.tensor([MOVE_ARROW, 10 * direction[0], -10 * direction[1]])
             policy.step(context, starts, [0, 1])
-            assert int(context.route_lags[0]) == lag
+            assert int(context.route_lags[0]) == lag and bool(context.undrawn_starts[0]) == bool(lag)
     without_compass = make_env(world)[0].reset(episodes[:2])
     with torch.no_grad():
         context = policy.start(without_compass)
@@ -332,31 +332,31 @@ PLACES = {"S": (0, 0), "A": (2, 0), "B": (0, 2), "C": (-2, 0), "D": (2.2, 0.4), 
           "A3": (4, 2), "B1": (1.5, 3.5), "B2": (3.5, 3.5), "D1": (2.2, 2.4)}
 
 
-@pytest.mark.parametrize("arrows, around, walk, lags, restricted", [
+@pytest.mark.parametrize("arrows, around, walk, lags, restricted, undrawn", [
     # the first arrow (north-east) fits no neighbour of S, so the route begins at one of them: A is tried and
     # refuted (none of its neighbours is on that arrow), leaving B and C; B1 is on the arrow from B, B2 on the
     # second from B1, and then the route ends: it begins at B, two moves after the start
     (((1, 1), (1, 0)), {"A": ("S", "A1"), "B": ("S", "B1"), "B1": ("B", "B2")}, ("S", "A", "B", "B1", "B2"),
-     (1, 2, 2, 2, 2), (("A", "B", "C"), ("B", "C"), ("B1",), ("B2",), ())),
+     (1, 2, 2, 2, 2), (("A", "B", "C"), ("B", "C"), ("B1",), ("B2",), ()), True),
     # the same, but nothing of B1's is on the second arrow: B is refuted a move later, and C is left
     (((1, 1), (1, 0)), {"A": ("S", "A1"), "B": ("S", "B1"), "B1": ("B",)}, ("S", "A", "B", "B1"), (1, 2, 2, 4),
-     (("A", "B", "C"), ("B", "C"), ("B1",), ("C",))),
+     (("A", "B", "C"), ("B", "C"), ("B1",), ("C",)), True),
     # the first arrow fits A, and the second fits A's neighbour A2 (east): the route begins at the start
-    (((1, 0), (1, 0)), {"A": ("S", "A1", "A2")}, ("S", "A", "A2"), (0, 0, 0), (("A",), ("A2",), ())),
+    (((1, 0), (1, 0)), {"A": ("S", "A1", "A2")}, ("S", "A", "A2"), (0, 0, 0), (("A",), ("A2",), ()), False),
     # the first arrow fits A, the second (north) fits nothing at A but the first fits A2, and the second A3 from
     # there: it begins at A
     (((1, 0), (0, 1)), {"A": ("S", "A1", "A2"), "A2": ("A", "A3")}, ("S", "A", "A2", "A3"), (0, 1, 1, 1),
-     (("A",), ("A2",), ("A3",), ())),
+     (("A",), ("A2",), ("A3",), ()), True),
     # the first arrow fits A and D; the second fits nothing at A, so D, the other place on the first arrow, is
     # next, and the route goes on from there (one move late, for the move to A)
     (((1, 0), (0, 1)), {"S": ("A", "B", "C", "D"), "A": ("S", "A1"), "D": ("S", "D1")}, ("S", "A", "D"), (0, 1, 1),
-     (("A", "D"), ("D",), ("D1",))),
+     (("A", "D"), ("D",), ("D1",)), False),
     # nothing fits anywhere: every neighbour of S is tried, then the search ends at the last one
     (((1, 1), (0, -1)), {"A": ("S",), "B": ("S",), "C": ("S",)}, ("S", "A", "B", "C"), (1, 2, 3, 3),
-     (("A", "B", "C"), ("B", "C"), ("C",), ())),
+     (("A", "B", "C"), ("B", "C"), ("C",), ()), True),
 ])
 def test_the_undrawn_start_search_tries_the_starts_neighbours_until_one_fits(world, arrows, around, walk, lags,
-                                                                              restricted):
+                                                                              restricted, undrawn):
     """A hand-made flat graph, the compass on, arrows as the route reader reads them (image y down): as the agent
     arrives, the depth-first search keeps, shifts or refutes where the drawn route begins, and allows only the
     places its next option names."""
@@ -375,6 +375,7 @@ def test_the_undrawn_start_search_tries_the_starts_neighbours_until_one_fits(wor
         assert int(context.route_lags[0]) == lag, place
         rows = context._restricted.get(0, np.zeros(0, np.int64))
         assert sorted(memory.ids[r] for r in rows) == sorted(allowed), place
+    assert bool(context.undrawn_starts[0]) == undrawn  # the call the evaluation scores
 
 
 def test_a_restricted_episode_scores_only_the_starts_untried_neighbours(world):

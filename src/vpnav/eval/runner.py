@@ -209,9 +209,9 @@ class RouteReadingScores:
             scored = self.agent.policy.auxiliary_accuracy(drawn, self.agent.context)
         self.per_episode.extend(scored[ROUTE_READING])
         context = self.agent.context
-        if isinstance(context, Navigator) and context.route_lags is not None:
-            self.starts.extend((any(p.undrawn_start for p in prompts), bool(lag))
-                               for prompts, lag in zip(drawn, context.route_lags[:n], strict=True))
+        if isinstance(context, Navigator) and context.undrawn_starts is not None:
+            self.starts.extend((any(p.undrawn_start for p in prompts), bool(called))
+                               for prompts, called in zip(drawn, context.undrawn_starts[:n], strict=True))
 
     def add_to(self, scores: Scores) -> None:
         """Per-episode route_moves_right, route_moves and route_read (100: every move read right, else 0), with

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -325,14 +326,25 @@ def prompt_tensors(prompts: Sequence[Sequence[np.ndarray]], size: int, device: t
     return images_t, torch.from_numpy(mask).to(device)
 
 
+class StartOption(NamedTuple):
+    """A place to try in the undrawn-start search: go to one of ``rows`` (memory rows), where drawn move ``due``
+    is due, ``fitted`` arrows having fitted in a row on arrival; ``undrawn``: whether the drawn route is then taken
+    to begin after the start."""
+
+    rows: np.ndarray
+    due: int
+    fitted: int
+    undrawn: bool
+
+
 @dataclass
 class StartSearch:
-    """One episode's search for where its drawn route begins (Navigator._search_route_start): the places left to
-    try, latest last, each as (memory rows, the drawn move due on arrival there, the arrows fitted in a row on
-    arrival), and the arrows fitted in a row where they were due so far."""
+    """One episode's search for where its drawn route begins (Navigator._search_route_start): the options left,
+    latest last, and the hypothesis followed now (the arrows fitted in a row, whether it begins after the start)."""
 
-    options: list[tuple[np.ndarray, int, int]]
+    options: list[StartOption]
     fitted: int = 0
+    undrawn: bool = False
 
 
 class Navigator:
@@ -356,7 +368,9 @@ class Navigator:
         # every step so far (their memories hold the same), so they take that row's computation
         self.prompt: PromptMemory | None = None
         self.route_lags: np.ndarray | None = None  # (E,) int, with undrawn_start_angle: the moves the drawn route
-        # lags the moves made (0: it begins at the start; k: at the place reached by the k-th move)
+        # lags the moves made (0: it begins at the start and the agent has not left it)
+        self.undrawn_starts: np.ndarray | None = None  # (E,) bool, with undrawn_start_angle: whether the drawn route
+        # is taken to begin after the start (its first arrow undrawn)
         self._uncalled: set[int] = set()  # episodes whose first step has not come yet
         self._start_searches: dict[int, StartSearch] = {}  # episodes still testing where their drawn route begins
         self._restricted: dict[int, np.ndarray] = {}  # episodes whose move now must go to one of these rows (an
@@ -392,6 +406,7 @@ class Navigator:
         self._selected = (tuple(range(len(observations))), self.prompt)
         calls = cfg.undrawn_start_angle > 0 and not self.model.training  # an inference rule: training teaches none
         self.route_lags = np.zeros(len(observations), np.int64) if calls else None
+        self.undrawn_starts = np.zeros(len(observations), bool) if calls else None
         self._uncalled = set(range(len(observations))) if calls else set()
         self._start_searches, self._restricted = {}, {}
 
@@ -480,22 +495,25 @@ class Navigator:
             if first is None or not memory.compass or not len(neighbours):
                 return
             fitting = self._fitting(memory, neighbours, first)
-            self._start_searches[i] = StartSearch([(neighbours.copy(), 0, 0)] + [(fitting, 1, 1)] * bool(len(fitting)))
-            self._go_on(i, self._start_searches[i])  # the start's neighbours as the beginning, tried last
+            options = [StartOption(neighbours.copy(), 0, 0, True)]  # the start's neighbours as the beginning, last
+            if len(fitting):
+                options.append(StartOption(fitting, 1, 1, False))
+            self._start_searches[i] = search = StartSearch(options)
+            self._go_on(i, search)
             return
         if i not in self._start_searches:
             return
         search = self._start_searches[i]
-        moves, lag = int(memory.step_ids.max()) - 1, int(self.route_lags[i])
-        due = moves - lag
+        moves = int(memory.step_ids.max()) - 1
+        due = moves - int(self.route_lags[i])
         direction = self._drawn_direction(i, due)
         if direction is None:
             del self._start_searches[i]
             return
-        if lag == 0 and moves == 1:  # here may be the route's beginning: tried when the route from the start fails
+        if due == 1 and not search.undrawn:  # the route's first move made: here may be its beginning instead
             beginning = self._fitting(memory, neighbours, self._first_direction(i))
             if len(beginning):
-                search.options.append((beginning, 1, 1))
+                search.options.append(StartOption(beginning, 1, 1, True))
         fitting = self._fitting(memory, neighbours, direction)
         if len(fitting):
             search.fitted += 1
@@ -503,21 +521,23 @@ class Navigator:
                 del self._start_searches[i]
                 self._restricted[i] = fitting
                 return
-            search.options.append((fitting, due + 1, search.fitted))
+            search.options.append(StartOption(fitting, due + 1, search.fitted, search.undrawn))
         self._go_on(i, search)
 
     def _go_on(self, i: int, search: StartSearch) -> None:
         """Episode i's next move goes to the latest option left (places not visited yet), with the lag that makes
-        that option's arrow due there; with no option left the search ends where the agent stands."""
-        assert self.route_lags is not None, "called with the rule on"
+        that option's move due there; with no option left the search ends where the agent stands."""
+        assert self.route_lags is not None and self.undrawn_starts is not None, "called with the rule on"
         memory = self.memories[i]
         moves = int(memory.step_ids.max()) - 1
         while search.options:
-            rows, due, fitted = search.options.pop()
-            rows = rows[memory.step_ids[rows] == 0]
+            option = search.options.pop()
+            rows = option.rows[memory.step_ids[option.rows] == 0]
             if len(rows):
-                search.options.append((rows, due, fitted))  # the places left of it stay an option
-                self.route_lags[i], search.fitted = moves + 1 - due, fitted
+                search.options.append(option._replace(rows=rows))  # the places left of it stay an option
+                self.route_lags[i] = moves + 1 - option.due
+                search.fitted, search.undrawn = option.fitted, option.undrawn
+                self.undrawn_starts[i] = option.undrawn
                 self._restricted[i] = rows
                 return
         del self._start_searches[i]
