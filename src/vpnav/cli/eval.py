@@ -66,9 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the checkpoint trained)")
     parser.add_argument("--prompt-repair", action=argparse.BooleanOptionalAction, help="vpnet: mend the prompt's "
                         "salt-and-pepper pixels before encoding, or not (default: as the checkpoint trained)")
-    parser.add_argument("--undrawn-start-angle", type=float, metavar="DEG", help="vpnet, with the compass: take a "
-                        "route whose first arrow points DEG degrees or more away from every neighbour of the start "
-                        "as one that begins one move later (its first arrow missing); 0 turns it off (default: the "
+    parser.add_argument("--undrawn-start-angle", type=float, metavar="DEG", help="vpnet, with the compass: search "
+                        "where the drawn route begins (the start, or a neighbour of it when its first arrow is "
+                        "missing), an arrow fitting a move within DEG degrees; 0 turns it off (default: the "
                         "checkpoint's)")
     parser.add_argument("--waypoints", metavar="SOURCE", help="ce, vpnet and teacher: the waypoint source, "
                         "geometric, truth or a checkpoint of `vpnav train waypoints` (vpnet's default: the one the "

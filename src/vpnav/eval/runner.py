@@ -190,8 +190,8 @@ def run_agent(env: DiscreteEnv, agent: Agent, episodes: Sequence[Episode], batch
 class RouteReadingScores:
     """The evaluator's scoring of a route-reading agent's reading (``after_batch`` of run_agent): per episode,
     the moves of the prompt it was given that its policy decodes right (ROUTE_READING), and with the undrawn-start
-    rule (model.undrawn_start_angle) whether it took the route as beginning one move after its start, and whether
-    it did. The truth (the prompt as drawn) goes to the scoring only, never to the acting agent."""
+    search (model.undrawn_start_angle) whether it took the route as beginning after its start, and whether it
+    did. The truth (the prompt as drawn) goes to the scoring only, never to the acting agent."""
 
     def __init__(self, agent: VPNetAgent):
         self.agent = agent
@@ -267,7 +267,7 @@ def reading_lines(averages: dict[str, float]) -> list[str]:
             f"({averages['route_moves_read']:.2f} % of the moves); SR {averages['SR_read']:.2f} on the routes read "
             f"right, {averages['SR_misread']:.2f} on those misread."] + (
         [f"Undrawn start: called right in {averages['start_called_right']:.2f} % of the episodes (whether the drawn "
-         f"route begins one move after the start)."] if "start_called_right" in averages else [])
+         f"route begins after the start, its first arrow undrawn)."] if "start_called_right" in averages else [])
 
 
 def prompt_scale(maps: MapStore, episodes: Sequence[Episode | ContinuousEpisode]) -> dict[str, float]:

@@ -131,8 +131,8 @@ class VPNetConfig:
 PRESETS: dict[str, VPNetConfig] = {
     # Trains from scratch on a 2-core CPU: 112 px prompts in 7 x 7 patches (50 tokens per floor) behind a
     # convolutional stem, and the route reader (up to 6 moves and the end, in 4 px cells), which reads every prompt in
-    # its four quarter turns at inference; salt-and-pepper pixels are mended before encoding. A route whose first
-    # arrow points 20 degrees or more away from every neighbour of the start is taken to begin one move after it.
+    # its four quarter turns at inference; salt-and-pepper pixels are mended before encoding. Where the drawn route
+    # begins (the start, or a neighbour when its first arrow is missing) is searched with 20-degree arrow fits.
     "small": VPNetConfig(hidden=128, n_heads=4, dropout=0.1, image_size=112, patch_size=16, prompt_layers=3,
                          pano_layers=1, graph_layers=2, local_layers=1, view_feature_dim=256, prompt_stem="conv",
                          route_tokens=7, route_turns=4, prompt_repair=True, undrawn_start_angle=20.0),
@@ -509,8 +509,8 @@ class VPNet(nn.Module):
     def _route_now(self, prompt: PromptMemory, step: StepInputs) -> Tensor | float:
         """The route reader's token of the move due now, (B, 1, H), or 0 without a reader. Every action reaches a
         node not visited before (visited nodes are masked), so the moves made so far are the visits minus one; a
-        route that lags them (``route_lag`` 1: it begins one move after the start) is due that much later, its
-        first move both at the start and after the first move."""
+        route that lags them (``route_lag`` k: it begins at the place k moves reach, or the agent made detours) is
+        due that much later, its first move due at every step until then."""
         if prompt.route is None:
             return 0.0
         due = step.node_step_ids.max(1).values - 1  # (B,) the moves made

@@ -263,8 +263,8 @@ def load_trained(path: str | os.PathLike, device: torch.device | str = "cpu", ro
                  ) -> tuple[NavigationPolicy, TrainConfig]:
     """The policy of a checkpoint, in eval mode on ``device``, and the training config it was trained with;
     ``route_turns`` overrides how many turns of the prompt its route reader decodes from, ``prompt_repair``
-    whether salt-and-pepper pixels are mended before encoding, ``undrawn_start_angle`` when a route is taken to
-    begin one move after the start (none of them changes a weight; None: as trained)."""
+    whether salt-and-pepper pixels are mended before encoding, ``undrawn_start_angle`` the arrow fit of the search
+    for where the drawn route begins (none of them changes a weight; None: as trained)."""
     state = load_checkpoint(path, device="cpu")
     changes = {name: value for name, value in (("route_turns", route_turns), ("prompt_repair", prompt_repair),
                                                ("undrawn_start_angle", undrawn_start_angle)) if value is not None}

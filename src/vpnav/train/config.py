@@ -199,8 +199,8 @@ def preset(name: str) -> TrainConfig:
 
 def setting_overrides(setting: str) -> list[str]:
     """The overrides that turn a preset into a new run of the setting: VPNet-CE has no local branch, as the paper's,
-    and does not take a route as beginning one move after the start (model.undrawn_start_angle: measured in the
-    discrete setting only)."""
+    and does not search where the drawn route begins (model.undrawn_start_angle: a search over graph
+    viewpoints, measured in the discrete setting only)."""
     return [f"setting={setting}"] + (["model.local_branch=false", "model.undrawn_start_angle=0"] if setting == "ce"
                                      else [])
 
