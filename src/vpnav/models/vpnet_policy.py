@@ -479,11 +479,11 @@ class Navigator:
         - at the start the first arrow read must fit a neighbour; when none does, the route is taken to begin at a
           neighbour of the start (its first arrow undrawn, drop-first noise) and its moves come one move later;
         - at each arrival the arrow due there must fit a neighbour not visited yet, and the next move goes to one
-          that fits (the highest scored); the first move's end may also be the route's beginning, when the first
-          arrow fits there and the second does not, or later, when the second fails further on;
-        - an arrow that fits nowhere refutes the latest choice: the agent goes to the next place left to try, the
-          other fitting neighbours of the places it passed first, then the start's untried neighbours as the
-          route's beginning, and the lag follows from the arrow due there.
+          that fits (the highest scored); the place the route's first move reaches may also be its beginning,
+          when the first arrow fits there: an option tried once the route taken from the start fails;
+        - an arrow that fits nowhere refutes the latest choice: the agent goes to the latest option left (the
+          other places that fit where it passed, that beginning), the start's untried neighbours as the route's
+          beginning last, and the lag follows from the arrow due there.
         The search ends once START_CHECKS arrows in a row fit where they are due, at a floor change or the end,
         and when nothing is left to try."""
         assert self.route_lags is not None, "called with the rule on"
