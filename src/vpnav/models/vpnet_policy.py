@@ -339,9 +339,11 @@ class StartOption(NamedTuple):
 
 @dataclass
 class StartSearch:
-    """One episode's search for where its drawn route begins (Navigator._search_route_start): the options left,
-    latest last, and the hypothesis followed now (the arrows fitted in a row, whether it begins after the start)."""
+    """One episode's search for where its drawn route begins (Navigator._search_route_start): the first drawn
+    arrow's direction, the options left, latest last, and the hypothesis followed now (the arrows fitted in a row,
+    whether it begins after the start)."""
 
+    first: np.ndarray  # (2,) unit direction in the world's xy
     options: list[StartOption]
     fitted: int = 0
     undrawn: bool = False
@@ -371,10 +373,9 @@ class Navigator:
         # lags the moves made (0: it begins at the start and the agent has not left it)
         self.undrawn_starts: np.ndarray | None = None  # (E,) bool, with undrawn_start_angle: whether the drawn route
         # is taken to begin after the start (its first arrow undrawn)
-        self._uncalled: set[int] = set()  # episodes whose first step has not come yet
         self._start_searches: dict[int, StartSearch] = {}  # episodes still testing where their drawn route begins
-        self._restricted: dict[int, np.ndarray] = {}  # episodes whose move now must go to one of these rows (an
-        # untried neighbour of the start)
+        self._restricted: dict[int, np.ndarray] = {}  # episodes whose move now must go to one of these rows (the
+        # places of the search's option followed)
         self._selected: tuple[tuple[int, ...], PromptMemory] | None = None  # the running episodes' prompts
 
     def start(self, observations: Sequence[Observation], copies: int = 1,
@@ -407,7 +408,6 @@ class Navigator:
         calls = cfg.undrawn_start_angle > 0 and not self.model.training  # an inference rule: training teaches none
         self.route_lags = np.zeros(len(observations), np.int64) if calls else None
         self.undrawn_starts = np.zeros(len(observations), bool) if calls else None
-        self._uncalled = set(range(len(observations))) if calls else set()
         self._start_searches, self._restricted = {}, {}
 
     def step(self, observations: Sequence[Observation], active: Sequence[int]) -> VPNetOutput:
@@ -489,8 +489,8 @@ class Navigator:
         assert self.route_lags is not None, "called with the rule on"
         memory = self.memories[i]
         self._restricted.pop(i, None)
-        if i in self._uncalled:
-            self._uncalled.discard(i)
+        moves = int(memory.step_ids.max()) - 1  # every step reaches a place not visited before
+        if moves == 0:
             first = self._drawn_direction(i, 0)
             if first is None or not memory.compass or not len(neighbours):
                 return
@@ -498,20 +498,19 @@ class Navigator:
             options = [StartOption(neighbours.copy(), 0, 0, True)]  # the start's neighbours as the beginning, last
             if len(fitting):
                 options.append(StartOption(fitting, 1, 1, False))
-            self._start_searches[i] = search = StartSearch(options)
-            self._go_on(i, search)
+            self._start_searches[i] = search = StartSearch(first, options)
+            self._go_on(i, search, moves)
             return
         if i not in self._start_searches:
             return
         search = self._start_searches[i]
-        moves = int(memory.step_ids.max()) - 1
         due = moves - int(self.route_lags[i])
         direction = self._drawn_direction(i, due)
         if direction is None:
             del self._start_searches[i]
             return
         if due == 1 and not search.undrawn:  # the route's first move made: here may be its beginning instead
-            beginning = self._fitting(memory, neighbours, self._first_direction(i))
+            beginning = self._fitting(memory, neighbours, search.first)
             if len(beginning):
                 search.options.append(StartOption(beginning, 1, 1, True))
         fitting = self._fitting(memory, neighbours, direction)
@@ -522,14 +521,13 @@ class Navigator:
                 self._restricted[i] = fitting
                 return
             search.options.append(StartOption(fitting, due + 1, search.fitted, search.undrawn))
-        self._go_on(i, search)
+        self._go_on(i, search, moves)
 
-    def _go_on(self, i: int, search: StartSearch) -> None:
-        """Episode i's next move goes to the latest option left (places not visited yet), with the lag that makes
-        that option's move due there; with no option left the search ends where the agent stands."""
+    def _go_on(self, i: int, search: StartSearch, moves: int) -> None:
+        """Episode i's next move (after ``moves`` moves) goes to the latest option left (places not visited yet),
+        with the lag that makes that option's move due there; with no option left the search ends where it stands."""
         assert self.route_lags is not None and self.undrawn_starts is not None, "called with the rule on"
         memory = self.memories[i]
-        moves = int(memory.step_ids.max()) - 1
         while search.options:
             option = search.options.pop()
             rows = option.rows[memory.step_ids[option.rows] == 0]
@@ -541,12 +539,6 @@ class Navigator:
                 self._restricted[i] = rows
                 return
         del self._start_searches[i]
-
-    def _first_direction(self, i: int) -> np.ndarray:
-        """The first drawn arrow's direction of an episode whose search runs (it began with that arrow)."""
-        first = self._drawn_direction(i, 0)
-        assert first is not None, "a search begins with a first arrow"
-        return first
 
     def _drawn_direction(self, i: int, move: int) -> np.ndarray | None:
         """The unit direction of episode i's drawn move ``move`` as the route reader read it, in the world's xy

@@ -134,9 +134,8 @@ def _config_from_version_9(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _config_from_version_10(config: dict[str, Any]) -> dict[str, Any]:
-    """A version-10 config as version 11: taking a route whose first arrow fits no neighbour of the start as one
-    that begins a move later (model.undrawn_start_angle) came in version 11; older models take the drawn route's
-    first move as the agent's first (0: off)."""
+    """A version-10 config as version 11: the search for where the drawn route begins (model.undrawn_start_angle)
+    came in version 11; older models take the drawn route's first move as the agent's first (0: off)."""
     if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
         return config
     return {**config, "model": {"undrawn_start_angle": 0.0, **config["model"]}}
