@@ -5,9 +5,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from vpnav.cli.args import existing_dir, positive_int
+
+if TYPE_CHECKING:
+    from vpnav.train.config import TrainConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,6 +52,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                              "setting, e.g. VPNet-CE from the discrete VPNet's RUN/best.pt (the config's "
                              "init_weights); every weight of the new policy must be there with its size")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available (vpnet)")
+    parser.add_argument("--processes", type=positive_int, default=1, metavar="N",
+                        help="vpnet: train in N processes on this machine, each a shard of every batch (as "
+                             "`torchrun --standalone --nproc_per_node N` would; gloo on the CPU, one GPU each with "
+                             "cuda), each with threads = the CPU count / N unless --set threads=... says otherwise; "
+                             "the continuous setting, whose rollouts are mostly Python, trains about 1.5 x faster "
+                             "with 2 on 2 cores")
     parser.add_argument("--cache", type=Path, help="waypoints: folder of the sampled panoramas and targets, "
                         "shared by runs on one world (default RUN/cache)")
     parser.set_defaults(func=run)
@@ -56,17 +67,20 @@ def run(args: argparse.Namespace) -> int:
     from vpnav.errors import VpnavError
     from vpnav.fileio import check_output_path
     from vpnav.train.config import apply_overrides, preset
-    from vpnav.train.loop import resume_config, train
+    from vpnav.train.loop import resume_config
 
     check_output_path(args.out, folder=True, what="run folder")
     if args.model == "waypoints":
-        if any(value is not None for value in (args.setting, args.waypoints, args.from_pretraining, args.init_from)):
-            raise VpnavError("--setting, --waypoints, --from-pretraining and --init-from are options of `vpnav train` "
-                             "(VPNet), not of waypoints")
+        if any(value is not None for value in (args.setting, args.waypoints, args.from_pretraining, args.init_from)) \
+                or args.processes > 1:
+            raise VpnavError("--setting, --waypoints, --from-pretraining, --init-from and --processes are options of "
+                             "`vpnav train` (VPNet), not of waypoints")
         return run_waypoints(args)
     if args.cache is not None:
         raise VpnavError("--cache is an option of `vpnav train waypoints`")
     chosen = _chosen_overrides(args)
+    if args.processes > 1 and not any(item.split("=", 1)[0].strip() == "threads" for item in args.overrides):
+        chosen.append(f"threads={max(1, (os.cpu_count() or 1) // args.processes)}")
     if args.resume:
         cfg = resume_config(args.out, chosen + args.overrides, args.iters)
         if args.config is not None and args.config != cfg.preset:
@@ -78,16 +92,38 @@ def run(args: argparse.Namespace) -> int:
         from vpnav.train.waypoints import load_waypoint_checkpoint
 
         load_waypoint_checkpoint(cfg.waypoints)  # a wrong file fails before any data is read
-    result = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
-                   start_from=args.from_pretraining)
-    if result.rank != 0:
+    start = {"resume": args.resume, "device": args.device, "start_from": args.from_pretraining}
+    if args.processes > 1:
+        from vpnav.train.processes import run_processes, under_torchrun
+
+        if under_torchrun():
+            raise VpnavError("--processes starts its own processes: leave it out under torchrun")
+        import torch
+
+        gpus = torch.cuda.device_count() if args.device != "cpu" else 0
+        if args.device == "cuda" and args.processes > gpus or args.device is None and 0 < gpus < args.processes:
+            raise VpnavError(f"--processes {args.processes} with cuda needs a GPU each; this machine has {gpus}")
+        summary = run_processes(train_summary, (cfg, args.data, args.out, start), args.processes)
+    else:
+        summary = train_summary(cfg, args.data, args.out, start)
+    if summary is None:  # a rank other than 0 under torchrun
         return 0
-    best = result.best
     print(f"wrote {args.out}/last.pt, best.pt, log.csv, curves.png, config.json")
-    print(json.dumps({"iterations": result.iteration, "best_val_spl": round(best["spl"], 2),
-                      "best_val_sr": None if best["sr"] is None else round(best["sr"], 2),
-                      "best_iteration": best["iteration"]}))
+    print(json.dumps(summary))
     return 0
+
+
+def train_summary(cfg: TrainConfig, data: Path, out: Path, start: dict[str, Any]) -> dict[str, Any] | None:
+    """Train (``start``: train's resume, device and start_from); rank 0's summary of the best validation, None on
+    the other ranks."""
+    from vpnav.train.loop import train
+
+    result = train(cfg, data, out, **start)
+    if result.rank != 0:
+        return None
+    best = result.best
+    return {"iterations": result.iteration, "best_val_spl": round(best["spl"], 2),
+            "best_val_sr": None if best["sr"] is None else round(best["sr"], 2), "best_iteration": best["iteration"]}
 
 
 def _chosen_overrides(args: argparse.Namespace) -> list[str]:

@@ -10,6 +10,7 @@ again on the same folder (an evaluation while its scores are newer than the worl
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -44,6 +45,9 @@ class ContinuousDemoConfig:
     view_size: int = 32  # pixels per side of the rendered views: 32 trains about 1.66 x faster than 64, at the same
     # SR (docs/results.md, "Towards a shorter CE demo")
     seed: int = 0
+    # VPNet-CE trains in this many processes, a shard of each batch each (`vpnav train --processes`): its rollouts
+    # are mostly Python, so two processes of one thread use two cores where one process uses about 1.2
+    train_processes: int = min(2, os.cpu_count() or 1)
     train_overrides: tuple[str, ...] = ()  # more `--set KEY=VALUE` of VPNet-CE's training (tests: a tiny model)
     waypoint_samples: int | None = None  # positions per scene of the waypoint predictor's training and scoring
     # (None: the predictor's config's)
@@ -91,7 +95,7 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                         "--set", f"route_pretrain_batch={cfg.route_pretrain_batch}",
                                         "--set", f"bc_only_iters={cfg.bc_only_iters}",
                                         "--set", f"prompt_lr_in_navigation={cfg.prompt_lr_in_navigation}",
-                                        "--set", f"view_size={cfg.view_size}",
+                                        "--set", f"view_size={cfg.view_size}", "--processes", str(cfg.train_processes),
                                         *(word for item in cfg.train_overrides for word in ("--set", item))],
                done=(run_dir / "best.pt").exists())
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))

@@ -47,7 +47,7 @@ from vpnav.data.prompts import ROTATIONS, DrawnPrompts, SeededNoise, episode_pro
 from vpnav.env.continuous import ContinuousEnv, SceneWorld
 from vpnav.env.discrete import Action, DiscreteEnv
 from vpnav.errors import VpnavError
-from vpnav.eval.metrics import THRESHOLD
+from vpnav.eval.metrics import THRESHOLD, average_metrics
 from vpnav.eval.metrics_ce import ContinuousPredictions, occupancy_geodesics, score_ce_predictions
 from vpnav.eval.runner import FEATURES_FILE, run_agent, score
 from vpnav.eval.runner_ce import run_continuous_agent
@@ -396,26 +396,37 @@ def validation_episodes(episodes: list[Episode], count: int, seed: int) -> list[
 
 
 def validate(policy: NavigationPolicy, data: TrainData, episodes: list, cfg: TrainConfig,
-             device: torch.device, batch: int = 32, waypoints: WaypointSource | None = None) -> dict[str, float]:
+             device: torch.device, batch: int = 32, waypoints: WaypointSource | None = None,
+             ddp: Distributed | None = None) -> dict[str, float]:
     """The greedy policy on ``episodes`` (their own headings, unrotated prompts): the averaged R2R metrics, or
-    VLN-CE's in the continuous setting (walking with the low-level actions)."""
+    VLN-CE's in the continuous setting (walking with the low-level actions). In a process group (``ddp``) every
+    rank runs and scores the episodes ``episodes[rank::world]`` and returns the averages over all of them."""
+    ddp = ddp or Distributed()
+    shard = episodes[ddp.rank::ddp.world]
     env = make_env(data, cfg, validation=True, waypoints=waypoints)
+    rows: list[dict] = []
+    keys: list[str] = []
     was_training = policy.training
     agent = VPNetAgent(policy)
     try:
         with autocast_for(device, cfg.amp):
-            if isinstance(env, TopoEnv):
+            if shard and isinstance(env, TopoEnv):
                 runs = run_continuous_agent(env.env, TopologicalAgent(agent, env.waypoints, cfg.max_steps),
-                                            episodes, batch, desc="validation")
-            else:
-                predictions = run_agent(env, agent, episodes, batch, desc="validation")
+                                            shard, batch, desc="validation")
+                predictions_ce = ContinuousPredictions(runs, {}, [run.episode_id for run in runs])
+                scores = score_ce_predictions(shard, data.ground_truth, predictions_ce,
+                                              occupancy_geodesics(data.root))
+                rows, keys = scores.per_episode, list(scores.averages)
+            elif shard and isinstance(env, DiscreteEnv):
+                scores = score(shard, run_agent(env, agent, shard, batch, desc="validation"), data.graphs)
+                rows, keys = scores.per_episode, list(scores.averages)
     finally:
         policy.train(was_training)
-    if isinstance(env, TopoEnv):
-        predictions_ce = ContinuousPredictions(runs, {}, [run.episode_id for run in runs])
-        geodesics = occupancy_geodesics(data.root)
-        return score_ce_predictions(episodes, data.ground_truth, predictions_ce, geodesics).averages
-    return score(episodes, predictions, data.graphs).averages
+    if ddp.world == 1:
+        return average_metrics(rows, [key for key in keys if key != "episodes"])
+    parts = _gather((rows, keys), ddp.world)
+    everyone = [row for part, _ in parts for row in part]
+    return average_metrics(everyone, [key for key in parts[0][1] if key != "episodes"])
 
 
 def auxiliary_accuracy(policy: NavigationPolicy, data: TrainData, episodes: list[Episode], cfg: TrainConfig,
@@ -784,9 +795,9 @@ def log_row(session: Session) -> dict[str, Any]:
 
 
 def validate_row(session: Session, row: dict[str, Any]) -> None:
-    """Validation when due (every ``val_every`` iterations and at the end; rank 0 runs it): the policy's
-    auxiliary tasks from the start, greedy navigation once route pretraining is over (or at the end); best.pt
-    when the SPL is the best so far. Fills the row's validation columns."""
+    """Validation when due (every ``val_every`` iterations and at the end): the policy's auxiliary tasks from the
+    start (rank 0), greedy navigation once route pretraining is over (or at the end; every rank its share of the
+    episodes); best.pt (rank 0) when the SPL is the best so far. Fills the row's validation columns."""
     cfg, state, ddp = session.cfg, session.state, session.ddp
     done = state.iteration
     if not (done % cfg.val_every == 0 or done == cfg.iters):
@@ -796,11 +807,11 @@ def validate_row(session: Session, row: dict[str, Any]) -> None:
         row.update({f"val_{task}": round(value, 2) for task, value in accuracy.items()})
     if done <= cfg.route_pretrain_iters and (done != cfg.iters or cfg.route_pretrain_iters == cfg.iters):
         return  # no navigation yet, or a run of route pretraining alone (`vpnav pretrain prompt`)
-    if ddp.main:
-        metrics = validate(state.policy, session.data, session.val_episodes, cfg, ddp.device)
-        row.update(val_sr=round(metrics["SR"], 2), val_spl=round(metrics["SPL"], 2), val_ne=round(metrics["NE"], 3))
-        if metrics["SPL"] > state.best["spl"]:
-            state.best = {"spl": metrics["SPL"], "sr": metrics["SR"], "iteration": done}
+    metrics = validate(state.policy, session.data, session.val_episodes, cfg, ddp.device, ddp=ddp)
+    row.update(val_sr=round(metrics["SR"], 2), val_spl=round(metrics["SPL"], 2), val_ne=round(metrics["NE"], 3))
+    if metrics["SPL"] > state.best["spl"]:
+        state.best = {"spl": metrics["SPL"], "sr": metrics["SR"], "iteration": done}
+        if ddp.main:
             save_checkpoint(session.out / "best.pt", {"config": cfg.to_dict(), "model": state.policy.state_dict(),
                                                       "iteration": done, "val": metrics})
     if ddp.world > 1:
