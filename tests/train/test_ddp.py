@@ -35,10 +35,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _worker(rank: int, world: int, port: int, config: dict, data: str, out: str) -> None:
+def _worker(rank: int, world: int, port: int, config: dict, data: str, out: str, resume: bool = False,
+            stop_after: int | None = None) -> None:
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
-    result = train(TrainConfig.from_dict(config), data, out, device="cpu", progress=False)
+    result = train(TrainConfig.from_dict(config), data, out, resume=resume, device="cpu", progress=False,
+                   stop_after=stop_after)
     torch.save({name: p.detach() for name, p in result.model.named_parameters()}, Path(out) / f"rank{rank}.pt")
     dist.destroy_process_group()
 
@@ -88,3 +90,19 @@ def test_two_ranks_train_vpnet_ce_in_sync(world, tmp_path):
     state = load_checkpoint(out / "last.pt")
     assert state["iteration"] == 2 and state["config"].setting == "ce"
     assert state["history"][-1]["val_sr"] is not None  # rank 0 validated by walking
+
+
+def test_two_ranks_resume_exactly(world, tmp_path):
+    # DAgger from the first navigation iteration: each rank samples its own actions, so an exact continuation
+    # needs every rank's random state back.
+    cfg = apply_overrides(preset("small"), [*CONFIG, "bc_weight=0.5", "bc_only_iters=1", "iters=4", "ckpt_every=1"])
+    whole, halves = tmp_path / "whole", tmp_path / "halves"
+    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(whole)), nprocs=2, join=True)
+    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(halves), False, 2), nprocs=2, join=True)
+    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(halves), True), nprocs=2, join=True)
+    for rank in range(2):
+        straight, resumed = (torch.load(run / f"rank{rank}.pt") for run in (whole, halves))
+        for name, value in straight.items():
+            assert torch.equal(value, resumed[name]), (rank, name)
+    rows = [load_checkpoint(run / "last.pt")["history"] for run in (whole, halves)]
+    assert [row["loss"] for row in rows[0]] == [row["loss"] for row in rows[1]]
