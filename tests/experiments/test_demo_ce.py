@@ -5,9 +5,8 @@ from __future__ import annotations
 import os
 
 from vpnav.cli import main
-from vpnav.experiments.demo_ce import ContinuousDemoConfig, run_continuous_demo, training_recipe
+from vpnav.experiments.demo_ce import ContinuousDemoConfig, run_continuous_demo
 from vpnav.experiments.synth import SynthConfig, build_synth
-from vpnav.fileio import write_json
 
 WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
              episodes_per_scene={"train": 3, "val_seen": 1, "val_unseen": 4, "aug_in": 2})
@@ -27,6 +26,7 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
     assert "## Waypoints" in text and "geometric baseline" in text and "vpnet_truth" in text
     assert "vpnav train --setting ce" in text and (tmp_path / "curves_ce.png").exists()
     assert "--set view_size=32" in text  # VPNet-CE trains and runs on 32-pixel views, and so does its teacher
+    assert f"--processes {cfg.train_processes}" in text  # two ranks on a machine of two cores or more
     assert "--view-size 32" in next(line for line in text.splitlines() if line.startswith("| evaluate teacher"))
     assert "--view-size 32" in next(line for line in text.splitlines() if line.startswith("| score the waypoint"))
     assert "| build the world (continuous files) | done before |" in text  # the world was there: reused
@@ -39,22 +39,3 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
     text = run_continuous_demo(tmp_path, cfg, command=main)[0].read_text()
     assert "| evaluate random on val_unseen | done before |" not in text
     assert "| train VPNet-CE small | done before |" in text
-
-
-def test_the_recipe_starts_from_the_discrete_demos_route_pretraining_when_it_is_there(tmp_path):
-    cfg = ContinuousDemoConfig(train_processes=2)
-    run, discrete = tmp_path / "ce" / "vpnet", tmp_path / "vpnet"
-    own = training_recipe(cfg, run, discrete)
-    assert "--init-from" not in own and own[own.index("--iters") + 1] == "1650"
-    assert "route_pretrain_iters=750" in own and "bc_only_iters=750" in own and "prompt_lr_in_navigation=1.0" in own
-    discrete.mkdir()
-    (discrete / "pretrained.pt").touch()
-    reused = training_recipe(cfg, run, discrete)
-    assert reused[:2] == ["--init-from", str(discrete / "pretrained.pt")]
-    assert reused[reused.index("--iters") + 1] == "900"  # the same 900 navigation iterations, all BC + DAgger
-    assert "route_pretrain_iters=0" in reused and "bc_only_iters=0" in reused
-    assert "prompt_lr_in_navigation=0.5" in reused and reused[-2:] == ["--processes", "2"]
-    assert training_recipe(ContinuousDemoConfig(reuse_discrete_reader=False), run, discrete)[0] == "--iters"
-    run.mkdir(parents=True)
-    write_json(run / "config.json", {"init_weights": None})  # begun without it: continued without it
-    assert training_recipe(cfg, run, discrete) == own

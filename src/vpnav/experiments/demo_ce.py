@@ -24,9 +24,6 @@ from vpnav.experiments.demo import EVAL_JOBS, Command, Stages, commands_table, u
 from vpnav.fileio import read_json
 
 SPLIT = "val_unseen"
-REUSED_READER_LR = 0.5  # prompt_lr_in_navigation when the prompt side starts trained (the `a450` run of
-# docs/results.md): a navigation run from iteration 0 gives it the full learning rate, where its own pretraining
-# would have left it part way down its decay
 
 
 @dataclass(frozen=True)
@@ -48,8 +45,6 @@ class ContinuousDemoConfig:
     view_size: int = 32  # pixels per side of the rendered views: 32 trains about 1.66 x faster than 64, at the same
     # SR (docs/results.md, "Towards a shorter CE demo")
     seed: int = 0
-    reuse_discrete_reader: bool = True  # start from DIR/vpnet/pretrained.pt (the discrete demo's route pretraining)
-    # when it is there, instead of pretraining the route reader again
     # VPNet-CE trains in this many processes, a shard of each batch each (`vpnav train --processes`): its rollouts
     # are mostly Python, so two processes of one thread use two cores where one process uses about 1.2
     train_processes: int = min(2, os.cpu_count() or 1)
@@ -95,7 +90,12 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
 
     run_dir = ce / "vpnet"
     stages.run("train VPNet-CE small", ["train", "--setting", "ce", "--data", str(world), "--out", str(run_dir),
-                                        "--waypoints", source, *training_recipe(cfg, run_dir, out / "vpnet"),
+                                        "--waypoints", source, "--iters", str(cfg.iters),
+                                        "--set", f"route_pretrain_iters={cfg.route_pretrain_iters}",
+                                        "--set", f"route_pretrain_batch={cfg.route_pretrain_batch}",
+                                        "--set", f"bc_only_iters={cfg.bc_only_iters}",
+                                        "--set", f"prompt_lr_in_navigation={cfg.prompt_lr_in_navigation}",
+                                        "--set", f"view_size={cfg.view_size}", "--processes", str(cfg.train_processes),
                                         *(word for item in cfg.train_overrides for word in ("--set", item))],
                done=(run_dir / "best.pt").exists())
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
@@ -118,26 +118,6 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
             for label, path in scores.items()}
     report = write_continuous_report(out, stages, rows, scored, run_dir, time.perf_counter() - start)
     return report, rows
-
-
-def training_recipe(cfg: ContinuousDemoConfig, run_dir: Path, discrete_run: Path) -> list[str]:
-    """`vpnav train --setting ce` arguments of the demo's recipe. The discrete demo's route pretraining
-    (``discrete_run``/pretrained.pt) read the same prompts: when it is there (and ``cfg.reuse_discrete_reader``),
-    VPNet-CE starts from its prompt encoder and route reader and trains only the navigation iterations, its prompt
-    side at half the learning rate. A run begun before (``run_dir``/config.json) keeps the start it had."""
-    reader = discrete_run / "pretrained.pt"
-    if (run_dir / "config.json").exists():
-        reused = read_json(run_dir / "config.json", "training config").get("init_weights") == str(reader)
-    else:
-        reused = cfg.reuse_discrete_reader and reader.exists()
-    skipped = cfg.route_pretrain_iters if reused else 0
-    prompt_lr = min(cfg.prompt_lr_in_navigation, REUSED_READER_LR) if reused else cfg.prompt_lr_in_navigation
-    return [*(["--init-from", str(reader)] if reused else []), "--iters", str(cfg.iters - skipped),
-            "--set", f"route_pretrain_iters={cfg.route_pretrain_iters - skipped}",
-            "--set", f"route_pretrain_batch={cfg.route_pretrain_batch}",
-            "--set", f"bc_only_iters={max(0, cfg.bc_only_iters - skipped)}",
-            "--set", f"prompt_lr_in_navigation={prompt_lr}", "--set", f"view_size={cfg.view_size}",
-            "--processes", str(cfg.train_processes)]
 
 
 def _f1(row: dict) -> float:
