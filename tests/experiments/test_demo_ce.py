@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import os
+import shutil
+
+import torch
 
 from vpnav.cli import main
+from vpnav.experiments.demo import training_progress
 from vpnav.experiments.demo_ce import ContinuousDemoConfig, run_continuous_demo
 from vpnav.experiments.synth import SynthConfig, build_synth
+from vpnav.fileio import read_json
+from vpnav.train.checkpoint import load_checkpoint
+from vpnav.train.config import TrainConfig
+from vpnav.train.loop import train
 
 WORLD = dict(seed=5, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
              episodes_per_scene={"train": 3, "val_seen": 1, "val_unseen": 4, "aug_in": 2})
@@ -39,3 +47,19 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
     text = run_continuous_demo(tmp_path, cfg, command=main)[0].read_text()
     assert "| evaluate random on val_unseen | done before |" not in text
     assert "| train VPNet-CE small | done before |" in text
+
+    # A demo interrupted after its training's first iteration goes on with that run (not with its best.pt).
+    run = tmp_path / "ce" / "vpnet"
+    saved = TrainConfig.from_dict(read_json(run / "config.json", "config"))
+    shutil.rmtree(run)
+    threads = torch.get_num_threads()
+    try:
+        train(saved, tmp_path / "world", run, stop_after=1, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert training_progress(run) == (False, ["--resume"])
+    text = run_continuous_demo(tmp_path, cfg, command=main)[0].read_text()
+    line = next(line for line in text.splitlines() if line.startswith("| train VPNet-CE small"))
+    assert "| done before |" not in line and "--resume" in line
+    assert load_checkpoint(run / "last.pt")["iteration"] == cfg.iters
+    assert training_progress(run) == (True, ["--resume"])

@@ -94,6 +94,19 @@ def up_to_date(product: Path, *sources: Path) -> bool:
     return product.exists() and all(product.stat().st_mtime >= source.stat().st_mtime for source in sources)
 
 
+def training_progress(run_dir: Path) -> tuple[bool, list[str]]:
+    """Whether the training run in ``run_dir`` has done all its iterations, and the `vpnav train` arguments that
+    go on with it (``--resume`` once it has a last.pt): an interrupted demo continues its training exactly instead
+    of taking the part-trained best.pt for the finished one."""
+    from vpnav.train.checkpoint import load_checkpoint
+
+    last = run_dir / "last.pt"
+    if not last.exists():
+        return False, []
+    state = load_checkpoint(last)
+    return int(state["iteration"]) >= state["config"].iters, ["--resume"]
+
+
 def _one_thread_worker() -> None:
     """Set up a process of ``Stages.run_together``: one torch thread, no progress bars (they would interleave)."""
     os.environ["TQDM_DISABLE"] = "1"
@@ -140,7 +153,8 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
         train = ["train", "--data", str(world), "--config", "small", "--out", str(run_dir)]
         if cfg.iters:  # the preset's phases scale with it
             train += ["--iters", str(cfg.iters)]
-        stages.run("train VPNet small", train, done=(run_dir / "best.pt").exists())
+        finished, resume = training_progress(run_dir)
+        stages.run("train VPNet small", train + resume, done=finished)
         agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
     # Every agent gets what VPNet was trained with: the compass when its config has it.
     compass = cfg.vpnet and bool(read_json(run_dir / "config.json", "training config").get("compass"))

@@ -20,7 +20,15 @@ from vpnav.errors import VpnavError
 from vpnav.eval.metrics import PER_EPISODE_FILE, average_metrics
 from vpnav.eval.metrics_ce import CE_METRICS, COLLISIONS
 from vpnav.eval.waypoints import TRUTH_NOTE, waypoint_table
-from vpnav.experiments.demo import EVAL_JOBS, Command, Stages, commands_table, up_to_date, write_markdown
+from vpnav.experiments.demo import (
+    EVAL_JOBS,
+    Command,
+    Stages,
+    commands_table,
+    training_progress,
+    up_to_date,
+    write_markdown,
+)
 from vpnav.fileio import read_json
 
 SPLIT = "val_unseen"
@@ -89,6 +97,7 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
         else "geometric"
 
     run_dir = ce / "vpnet"
+    finished, resume = training_progress(run_dir)
     stages.run("train VPNet-CE small", ["train", "--setting", "ce", "--data", str(world), "--out", str(run_dir),
                                         "--waypoints", source, "--iters", str(cfg.iters),
                                         "--set", f"route_pretrain_iters={cfg.route_pretrain_iters}",
@@ -96,8 +105,9 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                         "--set", f"bc_only_iters={cfg.bc_only_iters}",
                                         "--set", f"prompt_lr_in_navigation={cfg.prompt_lr_in_navigation}",
                                         "--set", f"view_size={cfg.view_size}", "--processes", str(cfg.train_processes),
-                                        *(word for item in cfg.train_overrides for word in ("--set", item))],
-               done=(run_dir / "best.pt").exists())
+                                        *(word for item in cfg.train_overrides for word in ("--set", item)),
+                                        *resume],
+               done=finished)
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
     # The teacher walks on the waypoints the policy trained on: those of the same source at the same view size.
     teacher = ["--waypoints", source, "--view-size", str(cfg.view_size)]
