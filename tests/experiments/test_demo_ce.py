@@ -8,11 +8,11 @@ import shutil
 import torch
 
 from vpnav.cli import main
-from vpnav.experiments.demo import training_progress
+from vpnav.experiments.demo import continued
 from vpnav.experiments.demo_ce import ContinuousDemoConfig, run_continuous_demo
 from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.fileio import read_json
-from vpnav.train.checkpoint import load_checkpoint
+from vpnav.train.checkpoint import load_checkpoint, run_finished
 from vpnav.train.config import TrainConfig
 from vpnav.train.loop import train
 
@@ -57,9 +57,9 @@ def test_the_continuous_demo_writes_its_report(tmp_path):
         train(saved, tmp_path / "world", run, stop_after=1, progress=False)
     finally:
         torch.set_num_threads(threads)
-    assert training_progress(run) == (False, ["--resume"])
+    assert not run_finished(run) and continued(run) == ["--resume"]
     text = run_continuous_demo(tmp_path, cfg, command=main)[0].read_text()
     line = next(line for line in text.splitlines() if line.startswith("| train VPNet-CE small"))
     assert "| done before |" not in line and "--resume" in line
     assert load_checkpoint(run / "last.pt")["iteration"] == cfg.iters
-    assert training_progress(run) == (True, ["--resume"])
+    assert run_finished(run) and not run_finished(run, iters=cfg.iters + 1)

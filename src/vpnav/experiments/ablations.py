@@ -168,17 +168,6 @@ def _run(words: list[str], log: Path) -> None:
         raise VpnavError(f"`vpnav {shlex.join(words)}` failed (exit {done.returncode}); see {log}")
 
 
-def run_finished(run: Path, iters: int) -> bool:
-    """Whether the training run in ``run`` has done its ``iters`` iterations (its log's last row) and has a
-    best.pt; an interrupted one is continued with --resume."""
-    log = run / "log.csv"
-    if not (run / "best.pt").exists() or not log.exists():
-        return False
-    rows = log.read_text().strip().splitlines()
-    last = rows[-1].split(",", 1)[0] if len(rows) > 1 else ""
-    return last.isdigit() and int(last) >= iters
-
-
 @dataclass
 class _Grid:
     """The runs of a grid being trained and evaluated: what a worker needs to do one run."""
@@ -213,6 +202,8 @@ class _Grid:
 
     def train_and_evaluate(self, run: Ablation) -> None:
         """Train the run unless it is done, then evaluate the rows it serves."""
+        from vpnav.train.checkpoint import run_finished
+
         try:
             if not run_finished(self.out / "runs" / run.run_name, self.iters):
                 self.train(run)

@@ -94,17 +94,10 @@ def up_to_date(product: Path, *sources: Path) -> bool:
     return product.exists() and all(product.stat().st_mtime >= source.stat().st_mtime for source in sources)
 
 
-def training_progress(run_dir: Path) -> tuple[bool, list[str]]:
-    """Whether the training run in ``run_dir`` has done all its iterations, and the `vpnav train` arguments that
-    go on with it (``--resume`` once it has a last.pt): an interrupted demo continues its training exactly instead
-    of taking the part-trained best.pt for the finished one."""
-    from vpnav.train.checkpoint import load_checkpoint
-
-    last = run_dir / "last.pt"
-    if not last.exists():
-        return False, []
-    state = load_checkpoint(last)
-    return int(state["iteration"]) >= state["config"].iters, ["--resume"]
+def continued(run_dir: Path) -> list[str]:
+    """The `vpnav train` arguments that go on with the run in ``run_dir`` (``--resume`` once it has a last.pt): an
+    interrupted demo continues its training exactly instead of taking the part-trained best.pt for the result."""
+    return ["--resume"] if (run_dir / "last.pt").exists() else []
 
 
 def _one_thread_worker() -> None:
@@ -123,6 +116,7 @@ def _timed(command: Command, argv: list[str]) -> tuple[int, float]:
 def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[tuple[str, str], dict]]:
     """Run every stage into `out` (skipping the finished ones); returns the report's path and the average
     metrics of every (agent, split)."""
+    from vpnav.train.checkpoint import run_finished
     from vpnav.world.graph import connectivity_path
 
     world, evals = out / "world", out / "eval"
@@ -153,8 +147,7 @@ def run_demo(out: Path, cfg: DemoConfig, command: Command) -> tuple[Path, dict[t
         train = ["train", "--data", str(world), "--config", "small", "--out", str(run_dir)]
         if cfg.iters:  # the preset's phases scale with it
             train += ["--iters", str(cfg.iters)]
-        finished, resume = training_progress(run_dir)
-        stages.run("train VPNet small", train + resume, done=finished)
+        stages.run("train VPNet small", train + continued(run_dir), done=run_finished(run_dir))
         agents.append(("vpnet", ["--ckpt", str(run_dir / "best.pt")]))
     # Every agent gets what VPNet was trained with: the compass when its config has it.
     compass = cfg.vpnet and bool(read_json(run_dir / "config.json", "training config").get("compass"))

@@ -25,7 +25,7 @@ from vpnav.experiments.demo import (
     Command,
     Stages,
     commands_table,
-    training_progress,
+    continued,
     up_to_date,
     write_markdown,
 )
@@ -65,6 +65,8 @@ class ContinuousDemoConfig:
 def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                         ) -> tuple[Path, dict[str, dict]]:
     """Run every stage into `out` (skipping the finished ones); the report's path and every row's averages."""
+    from vpnav.train.checkpoint import run_finished
+
     world, ce = out / "world", out / "ce"
     stages = Stages(command)
     start = time.perf_counter()
@@ -97,7 +99,6 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
         else "geometric"
 
     run_dir = ce / "vpnet"
-    finished, resume = training_progress(run_dir)
     stages.run("train VPNet-CE small", ["train", "--setting", "ce", "--data", str(world), "--out", str(run_dir),
                                         "--waypoints", source, "--iters", str(cfg.iters),
                                         "--set", f"route_pretrain_iters={cfg.route_pretrain_iters}",
@@ -106,8 +107,8 @@ def run_continuous_demo(out: Path, cfg: ContinuousDemoConfig, command: Command
                                         "--set", f"prompt_lr_in_navigation={cfg.prompt_lr_in_navigation}",
                                         "--set", f"view_size={cfg.view_size}", "--processes", str(cfg.train_processes),
                                         *(word for item in cfg.train_overrides for word in ("--set", item)),
-                                        *resume],
-               done=finished)
+                                        *continued(run_dir)],
+               done=run_finished(run_dir))
     compass = bool(read_json(run_dir / "config.json", "training config").get("compass"))
     # The teacher walks on the waypoints the policy trained on: those of the same source at the same view size.
     teacher = ["--waypoints", source, "--view-size", str(cfg.view_size)]

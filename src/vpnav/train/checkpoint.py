@@ -219,6 +219,16 @@ def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
     return state
 
 
+def run_finished(out: str | os.PathLike, iters: int | None = None) -> bool:
+    """Whether the run folder ``out`` holds a finished run: its last.pt has done ``iters`` iterations (None: the
+    iterations of its own config). A run that is not finished but has a last.pt continues with ``--resume``."""
+    last = Path(out) / "last.pt"
+    if not last.exists():
+        return False
+    state = load_checkpoint(last)
+    return int(state["iteration"]) >= (state["config"].iters if iters is None else iters)
+
+
 def check_config(state: dict[str, Any], expected: TrainConfig, path: str | os.PathLike,
                  may_differ: tuple[str, ...] = ()) -> None:
     """Raise VpnavError when the checkpoint's config differs from ``expected`` outside ``may_differ``."""
