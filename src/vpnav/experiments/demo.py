@@ -4,7 +4,7 @@ Stages: build the default world, render a panorama, build prompts, train VPNet `
 baselines and VPNet on val_seen, val_unseen and test, and write a report with the metrics table, the learning
 curves and trajectory pictures. Every stage is an ordinary vpnav command, so the report lists the commands
 that reproduce it; finished stages are skipped when the demo is run again on the same folder (an evaluation
-while its scores are newer than the world and the checkpoint).
+while its scores are newer than the world and the checkpoint), and an interrupted training goes on with --resume.
 """
 
 from __future__ import annotations

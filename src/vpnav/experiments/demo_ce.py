@@ -5,7 +5,8 @@ Stages: the world (the discrete demo's, which gains the continuous files, or a n
 topological maps of the better-scoring of the two, and val_unseen evaluations of the random walker, the oracle,
 the topological map's teacher on the same waypoints, VPNet-CE with its waypoints and VPNet-CE with the true
 ones (what the policy loses without the predictor's errors). Finished stages are skipped when the demo runs
-again on the same folder (an evaluation while its scores are newer than the world and both checkpoints).
+again on the same folder (an evaluation while its scores are newer than the world and both checkpoints), and an
+interrupted training goes on with --resume.
 """
 
 from __future__ import annotations
