@@ -56,8 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="vpnet: train in N processes on this machine, each a shard of every batch (as "
                              "`torchrun --standalone --nproc_per_node N` would; gloo on the CPU, one GPU each with "
                              "cuda), each with threads = the CPU count / N unless --set threads=... says otherwise; "
-                             "the continuous setting, whose rollouts are mostly Python, trains about 1.5 x faster "
-                             "with 2 on 2 cores")
+                             "the continuous setting, whose rollouts are mostly Python, trains about 1.3 x faster "
+                             "with 2 on 2 cores (docs/benchmarks.md)")
     parser.add_argument("--cache", type=Path, help="waypoints: folder of the sampled panoramas and targets, "
                         "shared by runs on one world (default RUN/cache)")
     parser.set_defaults(func=run)
