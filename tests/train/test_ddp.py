@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import os
-import socket
 from pathlib import Path
 
 import pytest
 import torch
 import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from vpnav.experiments.synth import SynthConfig, build_synth
 from vpnav.train.checkpoint import load_checkpoint
 from vpnav.train.config import TrainConfig, apply_overrides, preset
 from vpnav.train.loop import train
+from vpnav.train.processes import run_processes
 
 WORLD = dict(seed=4, train_scenes=1, val_unseen_scenes=1, test_scenes=0, aug_out_scenes=0, view_size=16,
              episodes_per_scene={"train": 8, "val_seen": 0, "val_unseen": 2, "test": 0, "aug_in": 0, "aug_out": 0})
@@ -29,19 +27,10 @@ CONFIG = ["model.hidden=32", "model.n_heads=2", "model.image_size=32", "model.pr
 # the route reader's points: each rank would draw its own.
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _worker(rank: int, world: int, port: int, config: dict, data: str, out: str, resume: bool = False,
-            stop_after: int | None = None) -> None:
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+def _worker(config: dict, data: str, out: str, resume: bool = False, stop_after: int | None = None) -> None:
     result = train(TrainConfig.from_dict(config), data, out, resume=resume, device="cpu", progress=False,
                    stop_after=stop_after)
-    torch.save({name: p.detach() for name, p in result.model.named_parameters()}, Path(out) / f"rank{rank}.pt")
+    torch.save({name: p.detach() for name, p in result.model.named_parameters()}, Path(out) / f"rank{result.rank}.pt")
     dist.destroy_process_group()
 
 
@@ -55,7 +44,7 @@ def world(tmp_path_factory):
 def test_two_ranks_stay_in_sync_and_match_one_process(world, tmp_path):
     cfg = apply_overrides(preset("small"), CONFIG)
     out = tmp_path / "ddp"
-    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(out)), nprocs=2, join=True)
+    run_processes(_worker, (cfg.to_dict(), str(world), str(out)), 2)
     ranks = [torch.load(out / f"rank{r}.pt") for r in range(2)]
     for name, value in ranks[0].items():
         assert torch.equal(value, ranks[1][name]), name
@@ -83,7 +72,7 @@ def test_two_ranks_train_vpnet_ce_in_sync(world, tmp_path):
     cfg = apply_overrides(preset("small"), [*CONFIG, "setting=ce", "iters=2", "val_every=2", "ckpt_every=2",
                                             "model.view_feature_dim=152", "model.local_branch=false"])
     out = tmp_path / "ddp_ce"
-    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(out)), nprocs=2, join=True)
+    run_processes(_worker, (cfg.to_dict(), str(world), str(out)), 2)
     ranks = [torch.load(out / f"rank{r}.pt") for r in range(2)]
     for name, value in ranks[0].items():
         assert torch.equal(value, ranks[1][name]), name
@@ -97,9 +86,9 @@ def test_two_ranks_resume_exactly(world, tmp_path):
     # needs every rank's random state back.
     cfg = apply_overrides(preset("small"), [*CONFIG, "bc_weight=0.5", "bc_only_iters=1", "iters=4", "ckpt_every=1"])
     whole, halves = tmp_path / "whole", tmp_path / "halves"
-    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(whole)), nprocs=2, join=True)
-    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(halves), False, 2), nprocs=2, join=True)
-    mp.spawn(_worker, args=(2, _free_port(), cfg.to_dict(), str(world), str(halves), True), nprocs=2, join=True)
+    run_processes(_worker, (cfg.to_dict(), str(world), str(whole)), 2)
+    run_processes(_worker, (cfg.to_dict(), str(world), str(halves), False, 2), 2)
+    run_processes(_worker, (cfg.to_dict(), str(world), str(halves), True), 2)
     for rank in range(2):
         straight, resumed = (torch.load(run / f"rank{rank}.pt") for run in (whole, halves))
         for name, value in straight.items():

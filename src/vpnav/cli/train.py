@@ -100,9 +100,10 @@ def run(args: argparse.Namespace) -> int:
             raise VpnavError("--processes starts its own processes: leave it out under torchrun")
         import torch
 
-        gpus = torch.cuda.device_count() if args.device != "cpu" else 0
-        if args.device == "cuda" and args.processes > gpus or args.device is None and 0 < gpus < args.processes:
-            raise VpnavError(f"--processes {args.processes} with cuda needs a GPU each; this machine has {gpus}")
+        on_gpus = args.device == "cuda" or args.device is None and torch.cuda.is_available()
+        if on_gpus and torch.cuda.device_count() < args.processes:
+            raise VpnavError(f"--processes {args.processes} with cuda needs a GPU each; this machine has "
+                             f"{torch.cuda.device_count()}")
         summary = run_processes(train_summary, (cfg, args.data, args.out, start), args.processes)
     else:
         summary = train_summary(cfg, args.data, args.out, start)

@@ -175,9 +175,10 @@ def save_tagged(path: str | os.PathLike, tag: str, version: int, state: dict[str
 
 
 def read_tagged(path: str | os.PathLike, tag: str, version: int, required: tuple[str, ...],
-                device: torch.device | str = "cpu") -> dict[str, Any]:
+                device: torch.device | str = "cpu", mmap: bool = False) -> dict[str, Any]:
     """The dict of a checkpoint of the format ``tag`` (versions 1 to ``version``) holding the keys ``required``;
-    a missing, truncated, foreign, other kind of or incomplete file raises VpnavError naming it."""
+    a missing, truncated, foreign, other kind of or incomplete file raises VpnavError naming it. With ``mmap``
+    its tensors are mapped from the file and read only when used."""
     path = Path(path)
     if not path.is_file():
         raise VpnavError(f"checkpoint not found: {path}")
@@ -185,7 +186,7 @@ def read_tagged(path: str | os.PathLike, tag: str, version: int, required: tuple
     if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; a truncated one has lost its directory
         raise VpnavError(f"{not_ours} (not a torch file, or a truncated one)")
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        state = torch.load(path, map_location=device, weights_only=True, mmap=mmap)
     except Exception:  # torch.load of a damaged or foreign file raises errors of many kinds
         raise VpnavError(f"{not_ours} (a damaged torch file, or one holding more than tensors and plain "
                          f"values)") from None
@@ -208,10 +209,12 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
     return save_tagged(path, FORMAT, VERSION, state)
 
 
-def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu") -> dict[str, Any]:
+def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu", mmap: bool = False
+                    ) -> dict[str, Any]:
     """Read a checkpoint written by ``save_checkpoint`` (of this or an older format version); a missing,
-    truncated, foreign or incomplete file raises VpnavError naming it. The result's "config" is a TrainConfig."""
-    state = read_tagged(path, FORMAT, VERSION, ("config", "model", "iteration"), device)
+    truncated, foreign or incomplete file raises VpnavError naming it. The result's "config" is a TrainConfig;
+    with ``mmap`` the tensors stay in the file until used."""
+    state = read_tagged(path, FORMAT, VERSION, ("config", "model", "iteration"), device, mmap)
     try:
         state["config"] = TrainConfig.from_dict(migrate_config(state["config"], state["version"]))
     except VpnavError as e:
@@ -225,7 +228,7 @@ def run_finished(out: str | os.PathLike, iters: int | None = None) -> bool:
     last = Path(out) / "last.pt"
     if not last.exists():
         return False
-    state = load_checkpoint(last)
+    state = load_checkpoint(last, mmap=True)  # two numbers: the weights and optimiser state stay unread
     return int(state["iteration"]) >= (state["config"].iters if iters is None else iters)
 
 

@@ -404,8 +404,6 @@ def validate(policy: NavigationPolicy, data: TrainData, episodes: list, cfg: Tra
     ddp = ddp or Distributed()
     shard = episodes[ddp.rank::ddp.world]
     env = make_env(data, cfg, validation=True, waypoints=waypoints)
-    rows: list[dict] = []
-    keys: list[str] = []
     was_training = policy.training
     agent = VPNetAgent(policy)
     try:
@@ -413,20 +411,21 @@ def validate(policy: NavigationPolicy, data: TrainData, episodes: list, cfg: Tra
             if shard and isinstance(env, TopoEnv):
                 runs = run_continuous_agent(env.env, TopologicalAgent(agent, env.waypoints, cfg.max_steps),
                                             shard, batch, desc="validation")
-                predictions_ce = ContinuousPredictions(runs, {}, [run.episode_id for run in runs])
-                scores = score_ce_predictions(shard, data.ground_truth, predictions_ce,
-                                              occupancy_geodesics(data.root))
-                rows, keys = scores.per_episode, list(scores.averages)
             elif shard and isinstance(env, DiscreteEnv):
-                scores = score(shard, run_agent(env, agent, shard, batch, desc="validation"), data.graphs)
-                rows, keys = scores.per_episode, list(scores.averages)
+                predictions = run_agent(env, agent, shard, batch, desc="validation")
     finally:
         policy.train(was_training)
-    if ddp.world == 1:
-        return average_metrics(rows, [key for key in keys if key != "episodes"])
-    parts = _gather((rows, keys), ddp.world)
-    everyone = [row for part, _ in parts for row in part]
-    return average_metrics(everyone, [key for key in parts[0][1] if key != "episodes"])
+    mine: tuple[list[dict], list[str]] = ([], [])  # this rank's per-episode rows and the names of their metrics
+    if shard:
+        if isinstance(env, TopoEnv):
+            predictions_ce = ContinuousPredictions(runs, {}, [run.episode_id for run in runs])
+            scores = score_ce_predictions(shard, data.ground_truth, predictions_ce, occupancy_geodesics(data.root))
+        else:
+            scores = score(shard, predictions, data.graphs)
+        mine = (scores.per_episode, [key for key in scores.averages if key != "episodes"])
+    parts = _gather(mine, ddp.world)
+    keys: list[str] = next((names for _, names in parts if names), [])
+    return average_metrics([row for rows, _ in parts for row in rows], keys)
 
 
 def auxiliary_accuracy(policy: NavigationPolicy, data: TrainData, episodes: list[Episode], cfg: TrainConfig,

@@ -14,8 +14,6 @@ from typing import Any
 
 from vpnav.errors import VpnavError
 
-DISTRIBUTED_VARIABLES = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
-
 
 def under_torchrun() -> bool:
     """Whether this process is one rank of a group some launcher started (torchrun, or ``run_processes``)."""
@@ -98,6 +96,7 @@ def _die_with_parent() -> None:
 
 
 def _free_port() -> int:
+    """A TCP port on 127.0.0.1 free now, for a group's rendezvous."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
