@@ -64,8 +64,8 @@ ORIGIN_FILE = "origin.json"  # in the folder of a run started from another's pre
 RESUMABLE_KEYS = ("iters", "val_every", "val_episodes", "ckpt_every", "log_every", "threads",
                   "model.grad_checkpoint")
 """Config keys a resumed run may change (they do not change what an iteration computes)."""
-AFTER_PRETRAINING_KEYS = ("random_heading", "prompt_rotation", "compass", "max_steps", "bc_weight",
-                          "bc_only_iters", "branch_loss_weight", "prompt_lr_in_navigation", "view_size")
+AFTER_PRETRAINING_KEYS = ("batch_size", "random_heading", "prompt_rotation", "compass", "max_steps",
+                          "bc_weight", "bc_only_iters", "branch_loss_weight", "prompt_lr_in_navigation", "view_size")
 """Config keys that act only after route pretraining (on rollouts): a run that differs from another only in these
 computes the same route-pretraining iterations, so it may start from that run's RUN/pretrained.pt (``start_from``
 of ``train``)."""
@@ -686,6 +686,18 @@ def pretrained_state(path: str | os.PathLike, cfg: TrainConfig) -> dict[str, Any
     return checkpoint
 
 
+def distributed(loss: nn.Module, cfg: TrainConfig, ddp: Distributed, iteration: int) -> nn.Module:
+    """``loss`` (a RolloutLoss, or the module inside a DistributedDataParallel) in DistributedDataParallel for the
+    iterations from ``iteration``: it looks for parameters without a gradient only where some have none, in route
+    pretraining (no navigation layers) and in rollouts of a policy whose route reading has no loss."""
+    module = loss.module if isinstance(loss, nn.parallel.DistributedDataParallel) else loss
+    assert isinstance(module, RolloutLoss)
+    unused = iteration < cfg.route_pretrain_iters or (ROUTE_READING in module.policy.auxiliary_tasks
+                                                      and cfg.route_loss_weight == 0)
+    return nn.parallel.DistributedDataParallel(module, device_ids=[ddp.device.index] if ddp.device.type == "cuda"
+                                               else None, find_unused_parameters=unused)
+
+
 def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
            device: str | None = None, start_from: str | os.PathLike | None = None) -> Session:
     """Everything a session needs: the process group, the data, the policy, its optimiser and the run state,
@@ -731,13 +743,7 @@ def set_up(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike
     env = make_env(data, cfg)
     loss: nn.Module = RolloutLoss(policy, env, cfg.branch_loss_weight, cfg.route_loss_weight, cfg.route_jitter)
     if ddp.world > 1:
-        # Iterations that leave parameters without a gradient: route pretraining (no navigation layers), and
-        # rollouts of a policy whose route reading has no loss.
-        unused = cfg.route_pretrain_iters > 0 or (ROUTE_READING in policy.auxiliary_tasks
-                                                  and cfg.route_loss_weight == 0)
-        loss = nn.parallel.DistributedDataParallel(
-            loss, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None,
-            find_unused_parameters=unused)
+        loss = distributed(loss, cfg, ddp, state.iteration)
     val_episodes = validation_episodes(data.val, cfg.val_episodes, cfg.seed)
     if ddp.main:
         write_json(out / "config.json", cfg.to_dict(), indent=1)
@@ -871,5 +877,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
             save_last(session)
         if done == cfg.route_pretrain_iters < cfg.iters:
             save_last(session, "pretrained.pt")
+            if session.ddp.world > 1:  # navigation gives every parameter a gradient: no more searching for unused ones
+                session.loss = distributed(session.loss, cfg, session.ddp, done)
     bar.close()
     return TrainResult(state.policy, state.iteration, state.history, state.best, losses, session.ddp.rank)
