@@ -877,7 +877,7 @@ def train(cfg: TrainConfig, data_dir: str | os.PathLike, out: str | os.PathLike,
             save_last(session)
         if done == cfg.route_pretrain_iters < cfg.iters:
             save_last(session, "pretrained.pt")
-            if session.ddp.world > 1:  # navigation gives every parameter a gradient: no more searching for unused ones
+            if session.ddp.world > 1:  # navigation's iterations give every parameter a gradient (see distributed)
                 session.loss = distributed(session.loss, cfg, session.ddp, done)
     bar.close()
     return TrainResult(state.policy, state.iteration, state.history, state.best, losses, session.ddp.rank)
