@@ -687,9 +687,9 @@ def pretrained_state(path: str | os.PathLike, cfg: TrainConfig) -> dict[str, Any
 
 
 def distributed(loss: nn.Module, cfg: TrainConfig, ddp: Distributed, iteration: int) -> nn.Module:
-    """``loss`` (a RolloutLoss, or the module inside a DistributedDataParallel) in DistributedDataParallel for the
-    iterations from ``iteration``: it looks for parameters without a gradient only where some have none, in route
-    pretraining (no navigation layers) and in rollouts of a policy whose route reading has no loss."""
+    """``loss`` (a RolloutLoss, or a DistributedDataParallel around one) wrapped anew in DistributedDataParallel for
+    the iterations from ``iteration``: it looks for parameters without a gradient only where some have none, in
+    route pretraining (no navigation layers) and in rollouts of a policy whose route reading has no loss."""
     module = loss.module if isinstance(loss, nn.parallel.DistributedDataParallel) else loss
     assert isinstance(module, RolloutLoss)
     unused = iteration < cfg.route_pretrain_iters or (ROUTE_READING in module.policy.auxiliary_tasks
